@@ -1,0 +1,45 @@
+cmake_minimum_required(VERSION 3.25)
+project(odufinder VERSION 0.1.0 LANGUAGES CXX)
+
+set(CMAKE_CXX_STANDARD 20)
+set(CMAKE_CXX_STANDARD_REQUIRED ON)
+set(CMAKE_CXX_EXTENSIONS OFF)
+set(CMAKE_EXPORT_COMPILE_COMMANDS ON)
+if(NOT CMAKE_BUILD_TYPE AND NOT CMAKE_CONFIGURATION_TYPES)
+  set(CMAKE_BUILD_TYPE RelWithDebInfo)
+endif()
+
+option(ODU_WERROR "Treat compiler warnings as errors (on in CI)" OFF)
+option(ODU_BUILD_BENCH "Build the benchmarks in bench/" ON)
+
+# Warnings for our own targets only; third-party headers come in as SYSTEM.
+add_library(odu_warnings INTERFACE)
+target_compile_options(odu_warnings INTERFACE -Wall -Wextra -Wpedantic -Wshadow=local
+                                              -Wnon-virtual-dtor -Wno-missing-field-initializers)
+if(ODU_WERROR)
+  target_compile_options(odu_warnings INTERFACE -Werror)
+endif()
+
+find_package(OpenCV 4 REQUIRED COMPONENTS core imgproc imgcodecs features2d calib3d flann)
+find_package(Eigen3 3.3 REQUIRED NO_MODULE)
+find_package(absl REQUIRED)
+find_package(Threads REQUIRED)
+find_package(GTest REQUIRED)
+find_package(CLI11 REQUIRED)
+find_package(nlohmann_json 3 REQUIRED)
+
+enable_testing()
+include(GoogleTest)
+
+# Where the real datasets live for tests that read them (they skip when it is absent).
+set(ODU_DATA_DIR "${CMAKE_SOURCE_DIR}/../shared/data" CACHE PATH "Real datasets (shared/data)")
+# Debian's opencv-doc ships the sample images the self-contained tests warp.
+set(ODU_OPENCV_SAMPLES "/usr/share/doc/opencv-doc/examples/data" CACHE PATH
+    "OpenCV sample images (Debian package opencv-doc)")
+
+add_subdirectory(core)
+add_subdirectory(cli)
+add_subdirectory(tests)
+if(ODU_BUILD_BENCH)
+  add_subdirectory(bench)
+endif()

@@ -1,0 +1,61 @@
+// Evaluation of a model on a queries manifest: the report of `odufinder eval`.
+#pragma once
+
+#include <string>
+#include <vector>
+
+#include <nlohmann/json.hpp>
+
+#include "absl/status/statusor.h"
+#include "catalog.h"
+#include "odu/core/recognizer.h"
+
+namespace odu::cli {
+
+struct EvalOptions {
+  core::RecognizerOptions recognizer;
+  bool ukbench = false;  // also the UKBench score (view-level top 4, the query itself counts)
+  int threads = 1;       // queries in parallel; 1 keeps per-query latency uncontended
+};
+
+struct QueryOutcome {
+  std::string path;
+  std::string truth;
+  std::string answer;           // top label, or "__unknown__" when not accepted
+  std::string top_label;        // top candidate whatever its confidence
+  double confidence = 0;
+  double score = 0;
+  int inliers = 0;
+  bool correct = false;         // answer == truth (unknown queries: answer is unknown)
+  bool in_top5 = false;
+  int ukbench_hits = 0;
+  double ms = 0;                // decode + whole recognition
+  double features_ms = 0;
+};
+
+struct EvalReport {
+  int queries = 0;
+  int known = 0;
+  int unknown = 0;
+  double recall_at_1 = 0;        // known queries answered with the right, accepted label
+  double ranking_recall_at_1 = 0;  // known queries whose top candidate is right (any confidence)
+  double recall_at_5 = 0;
+  double false_accept_rate = -1; // -1 when there are no __unknown__ queries
+  double false_reject_rate = 0;
+  double accuracy = 0;           // all queries, unknown counted right when answered unknown
+  double ukbench_score = -1;
+  double median_ms = 0;
+  double p95_ms = 0;
+  double median_features_ms = 0;
+  double ece = 0;                // calibration of the top candidate's confidence
+  double brier = 0;
+  std::vector<QueryOutcome> outcomes;
+  nlohmann::json ToJson(bool with_outcomes) const;
+  std::string ToTable() const;
+};
+
+absl::StatusOr<EvalReport> Evaluate(const core::Model& model,
+                                    const std::vector<ManifestEntry>& queries,
+                                    const EvalOptions& options);
+
+}  // namespace odu::cli

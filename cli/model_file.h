@@ -1,0 +1,51 @@
+// Reading and writing model files and images for the offline CLI.
+#pragma once
+
+#include <atomic>
+#include <functional>
+#include <memory>
+#include <string>
+#include <vector>
+
+#include <opencv2/core.hpp>
+
+#include "absl/status/statusor.h"
+#include "catalog.h"
+#include "odu/core/recognizer.h"
+
+namespace odu::cli {
+
+// Writes through a temporary file and rename, so a crash never leaves half a model.
+absl::Status SaveModel(const core::Model& model, const std::string& path);
+absl::StatusOr<std::unique_ptr<core::Model>> LoadModel(const std::string& path);
+
+// imread with a clear error naming the path.
+absl::StatusOr<cv::Mat> ReadImage(const std::string& path);
+
+// Features of every entry's image, in order, with `threads` workers; progress(done, total).
+absl::StatusOr<std::vector<core::Features>> ExtractAll(
+    const std::vector<ManifestEntry>& entries, const core::FeatureOptions& options, int threads,
+    const std::function<void(size_t, size_t)>& progress = nullptr);
+
+struct BuildSettings {
+  core::ModelOptions model;
+  core::RecognizerOptions recognizer;
+  int threads = 2;
+  // Catalog images warped for calibration (MakeCalibrationImage); 0 = no calibration.
+  int calibration_queries = 200;
+  uint64_t calibration_seed = 7;
+};
+
+// Extracts, trains the tree, indexes the catalog and calibrates the confidence model.
+// progress(phase, done, total).
+absl::StatusOr<std::unique_ptr<core::Model>> BuildFromManifest(
+    const std::vector<ManifestEntry>& catalog, const BuildSettings& settings,
+    const std::function<void(const std::string&, uint64_t, uint64_t)>& progress = nullptr);
+
+// A steady-clock Clock for recognition timings.
+class SteadyClock : public core::Clock {
+ public:
+  double NowMs() const override;
+};
+
+}  // namespace odu::cli

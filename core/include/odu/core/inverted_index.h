@@ -1,0 +1,75 @@
+// TF-IDF inverted file over visual words (Nister & Stewenius 2006, sec. 4; Sivic & Zisserman
+// 2003). Documents are bags of words; vectors are TF-IDF weighted and L1-normalized, and the
+// score of a document is the L1 distance to the query vector, in [0, 2] (0 best). It is
+// computed through the inverted file with Nister's identity
+//   |q - d|_1 = 2 + sum_{i in q and d} (|q_i - d_i| - |q_i| - |d_i|)
+// so a query touches only the postings of its own words, never every document.
+//
+// IDF policy: idf_i = ln(N / max(1, n_i)) with N documents and n_i of them containing word i,
+// taken from one snapshot of document frequencies (the "IDF table"). Raw term frequencies are
+// kept, and every stored weight is derived from the current table, so old and new documents
+// are always weighted alike. The table is recomputed (RefreshIdf, O(postings)) automatically
+// when the live document count has moved by more than `idf_refresh_fraction` since the last
+// refresh, and on demand; between refreshes added words use the current table (a word unseen
+// at the last refresh gets idf = ln(N_refresh)). Removing a document drops its postings at once.
+// After RefreshIdf, scores equal those of an index built from scratch with the same documents.
+//
+// Thread safety: const methods may run concurrently; mutations need exclusive access.
+#pragma once
+
+#include <cstdint>
+#include <functional>
+#include <memory>
+#include <span>
+#include <vector>
+
+#include "absl/status/status.h"
+#include "absl/status/statusor.h"
+
+namespace odu::core {
+
+class InvertedIndex {
+ public:
+  struct Options {
+    // Words present in more than this fraction of the documents are ignored when scoring
+    // (stop words). 1.0 = keep all.
+    double stop_word_fraction = 1.0;
+    // RefreshIdf runs by itself when the document count has changed by more than this
+    // fraction of the count at the last refresh.
+    double idf_refresh_fraction = 0.1;
+    absl::Status Validate() const;
+  };
+  struct Hit {
+    uint64_t doc_id = 0;
+    float distance = 2.0f;  // L1 distance in [0, 2]; 0 = identical
+  };
+
+  virtual ~InvertedIndex() = default;
+  static absl::StatusOr<std::unique_ptr<InvertedIndex>> Create(uint32_t num_words,
+                                                               const Options& options);
+
+  // Adds a document with its words (any order, repeats = term frequency). ALREADY_EXISTS for a
+  // known id, INVALID_ARGUMENT for a word >= num_words or no words.
+  virtual absl::Status Add(uint64_t doc_id, std::span<const uint32_t> words) = 0;
+  // NOT_FOUND for an unknown id.
+  virtual absl::Status Remove(uint64_t doc_id) = 0;
+  virtual void RefreshIdf() = 0;
+
+  // The `top_n` nearest documents, ascending distance (ties by doc id). `filter`, when set,
+  // keeps only documents for which it returns true. Documents sharing no word with the query
+  // are never returned.
+  virtual std::vector<Hit> Query(std::span<const uint32_t> words, size_t top_n,
+                                 const std::function<bool(uint64_t)>& filter = nullptr) const = 0;
+
+  // L1 distance between the query and one document, computed directly from the vectors
+  // (no inverted file); for tests and for explaining a result. NOT_FOUND for an unknown id.
+  virtual absl::StatusOr<float> Distance(std::span<const uint32_t> words,
+                                         uint64_t doc_id) const = 0;
+
+  virtual size_t NumDocuments() const = 0;
+  virtual uint32_t NumWords() const = 0;
+  virtual size_t NumPostings() const = 0;
+  virtual size_t MemoryBytes() const = 0;
+};
+
+}  // namespace odu::core

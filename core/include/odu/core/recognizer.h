@@ -1,0 +1,207 @@
+// The model library and recognition (ODUfinder sec. V, plus verification and calibration).
+//
+// A Model holds a vocabulary tree, a TF-IDF inverted index and the catalog views (labelled
+// documents: keypoints, descriptors, words). Recognize:
+//   1. SIFT features of the crop (features.h), quantized with the tree;
+//   2. the whole crop and each keypoint cluster (segmentation.h; ODUfinder eq. 1) query the
+//      index; each of a query's top `votes_per_query` views gains 2 - L1 distance (the paper's
+//      summed evidence);
+//   3. a view's evidence is divided by the number of queries, so the score stays in [0, 2]
+//      whatever the number of clusters (anchors.md b.2), and an object's score is that of its
+//      best view;
+//   4. the best views are verified geometrically (verification.h), which re-ranks them and
+//      gives each object its box;
+//   5. a calibrated logistic model (calibration.h) turns each object's evidence into a
+//      confidence; the crop is "unknown" when no object reaches `min_confidence`.
+//
+// Thread safety: const methods (Recognize, accessors) may run concurrently with each other;
+// AddView / RemoveView / SetCalibration need exclusive access (the server serializes them).
+#pragma once
+
+#include <array>
+#include <atomic>
+#include <cstdint>
+#include <functional>
+#include <map>
+#include <memory>
+#include <string>
+#include <unordered_map>
+#include <vector>
+
+#include <opencv2/core.hpp>
+
+#include "absl/status/statusor.h"
+#include "odu/core/calibration.h"
+#include "odu/core/features.h"
+#include "odu/core/inverted_index.h"
+#include "odu/core/segmentation.h"
+#include "odu/core/verification.h"
+#include "odu/core/vocabulary_tree.h"
+
+namespace odu::core {
+
+// Time source for per-stage timings; core reads no clock itself. Milliseconds, monotonic.
+class Clock {
+ public:
+  virtual ~Clock() = default;
+  virtual double NowMs() const = 0;
+};
+
+struct RecognizerOptions {
+  bool use_clusters = true;      // over-segmentation (paper IV-B); off = whole crop only
+  ClusterOptions clusters;
+  bool whole_image = true;       // the whole crop is one more query
+  int votes_per_query = 10;      // top views per query that gain evidence
+  bool verify = true;            // geometric verification of the best views
+  int verify_top = 10;           // views verified, at most 2 per object
+  VerificationOptions verification;
+  double min_confidence = 0.5;   // below: not accepted; no accepted object = "unknown"
+  int top_n = 10;                // objects returned, best first (1..100)
+  // Only objects for which this returns true are considered (a scope); null = all.
+  std::function<bool(uint32_t object_id)> scope;
+  absl::Status Validate() const;
+};
+
+struct Detection {
+  uint32_t object_id = 0;
+  std::string label;
+  uint64_t best_view = 0;
+  double score = 0;          // normalized evidence in [0, 2], higher is better
+  double confidence = 0;     // calibrated P(correct) in [0, 1]
+  bool accepted = false;     // confidence >= min_confidence
+  int inliers = 0;           // RANSAC inliers of the best verified view
+  int matches = 0;           // its ratio-test matches
+  cv::Rect box;              // query pixels; empty when unverified
+  std::array<cv::Point2f, 4> outline{};  // the view's outline in query pixels (when verified)
+  std::vector<int> clusters; // indices into Recognition::clusters that voted for it
+};
+
+struct StageTimes {
+  double features_ms = 0;
+  double quantize_ms = 0;
+  double cluster_ms = 0;
+  double query_ms = 0;
+  double verify_ms = 0;
+  double total_ms = 0;
+};
+
+struct RankedView {
+  uint64_t view_id = 0;
+  uint32_t object_id = 0;
+  double score = 0;  // normalized evidence
+  int inliers = 0;   // 0 when not verified
+};
+
+struct Recognition {
+  std::vector<Detection> objects;  // best first; accepted ones before the rest
+  // Every view that gained evidence, by verified inliers, then score (view-level retrieval).
+  std::vector<RankedView> views;
+  bool unknown = true;
+  int num_keypoints = 0;
+  double radius = 0;                       // clustering radius used, pixels
+  std::vector<std::vector<int>> clusters;  // keypoint indices per cluster
+  Features features;                       // the query's features (for annotation)
+  StageTimes times;
+};
+
+struct View {
+  uint64_t id = 0;
+  uint32_t object_id = 0;
+  Features features;
+  std::vector<uint32_t> words;
+};
+
+struct ModelOptions {
+  FeatureOptions features;
+  VocabularyTree::Options tree;
+  InvertedIndex::Options index;
+  // At most this many descriptors train the tree (an even, deterministic subsample of all).
+  int max_training_descriptors = 2'000'000;
+  absl::Status Validate() const;
+};
+
+class Model {
+ public:
+  struct LabelledFeatures {
+    std::string label;
+    Features features;
+  };
+  // Build phases for progress: "tree" (descriptor units), then "index" (views).
+  using ProgressCallback =
+      std::function<void(const std::string& phase, uint64_t done, uint64_t total)>;
+
+  // Trains a tree on the views' descriptors and indexes every view (ids 1..N in order).
+  static absl::StatusOr<std::unique_ptr<Model>> Build(
+      std::vector<LabelledFeatures> views, const ModelOptions& options,
+      const ProgressCallback& progress = nullptr, const std::atomic<bool>* cancel = nullptr);
+  // An empty library over an existing tree (its feature hash must match `options.features`).
+  static absl::StatusOr<std::unique_ptr<Model>> Create(std::shared_ptr<const VocabularyTree> tree,
+                                                       const ModelOptions& options);
+
+  // Adds a view of `label` (created when new); the view is visible to the next Recognize.
+  // `view_id` 0 = next free id. INVALID_ARGUMENT for an empty label or no keypoints.
+  absl::StatusOr<uint64_t> AddView(const std::string& label, Features features,
+                                   uint64_t view_id = 0);
+  // AddView for features already quantized with this model's tree (loading a stored model):
+  // `words` has one word < tree().NumWords() per keypoint.
+  absl::StatusOr<uint64_t> AddQuantizedView(const std::string& label, Features features,
+                                            std::vector<uint32_t> words, uint64_t view_id);
+  absl::Status RemoveView(uint64_t view_id);
+  // Recomputes the index's IDF table now (see inverted_index.h); Build does this at its end.
+  void RefreshIdf() { index_->RefreshIdf(); }
+
+  absl::StatusOr<Recognition> Recognize(const cv::Mat& image, const RecognizerOptions& options,
+                                        const Clock* clock = nullptr) const;
+  // Recognition of already extracted features (the image step is skipped).
+  absl::StatusOr<Recognition> RecognizeFeatures(Features features,
+                                                const RecognizerOptions& options,
+                                                const Clock* clock = nullptr) const;
+
+  // A held-out query for calibration: features of an image of a catalog object that differs
+  // from what is indexed (a perspective warp of a catalog image, or a real photo).
+  struct CalibrationQuery {
+    std::string label;
+    Features features;
+    // The view the query was made from: left out of the positive run when its object has
+    // other views (leave-one-view-out), so the query must be matched by a different view.
+    uint64_t source_view = 0;
+  };
+  // Fits the confidence model by cross-validation over the catalog. Each query yields a
+  // positive sample (its own object's candidate), a negative (the best other object), and a
+  // negative from a run with every view of its object left out (any answer is then wrong,
+  // which is what an unknown object looks like). Queries of labels the model does not have are
+  // skipped. Returns the number of samples.
+  absl::StatusOr<size_t> Calibrate(const std::vector<CalibrationQuery>& queries,
+                                   const RecognizerOptions& options);
+  void SetCalibration(const ConfidenceModel& m) { calibration_ = m; }
+  const ConfidenceModel& calibration() const { return calibration_; }
+
+  const VocabularyTree& tree() const { return *tree_; }
+  std::shared_ptr<const VocabularyTree> shared_tree() const { return tree_; }
+  const InvertedIndex& index() const { return *index_; }
+  const ModelOptions& options() const { return options_; }
+  const std::map<uint64_t, View>& views() const { return views_; }
+  const std::vector<std::string>& labels() const { return labels_; }  // by object id
+  absl::StatusOr<uint32_t> ObjectId(const std::string& label) const;
+  size_t MemoryBytes() const;
+
+ private:
+  Model(std::shared_ptr<const VocabularyTree> tree, std::unique_ptr<InvertedIndex> index,
+        const ModelOptions& options);
+  uint32_t InternLabel(const std::string& label);
+  // The candidates of a recognition, scored; used by Recognize and Calibrate.
+  absl::StatusOr<Recognition> Run(Features features, const RecognizerOptions& options,
+                                  const std::function<bool(uint64_t view_id)>& view_filter,
+                                  const Clock* clock) const;
+
+  std::shared_ptr<const VocabularyTree> tree_;
+  std::unique_ptr<InvertedIndex> index_;
+  ModelOptions options_;
+  std::map<uint64_t, View> views_;
+  std::vector<std::string> labels_;
+  std::unordered_map<std::string, uint32_t> label_ids_;
+  ConfidenceModel calibration_;
+  uint64_t next_view_id_ = 1;
+};
+
+}  // namespace odu::core

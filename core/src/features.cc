@@ -1,0 +1,161 @@
+#include "odu/core/features.h"
+
+#include <algorithm>
+#include <cmath>
+#include <numeric>
+
+#include <opencv2/features2d.hpp>
+#include <opencv2/imgcodecs.hpp>
+#include <opencv2/imgproc.hpp>
+
+#include "absl/strings/str_cat.h"
+#include "byte_io.h"
+
+namespace odu::core {
+
+absl::Status FeatureOptions::Validate() const {
+  if (max_image_side < 0 || (max_image_side > 0 && max_image_side < 32)) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("max_image_side must be 0 or >= 32, got ", max_image_side));
+  }
+  if (min_image_side < 0 || min_image_side > 4096) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("min_image_side must be in [0, 4096], got ", min_image_side));
+  }
+  if (max_image_side > 0 && min_image_side > max_image_side) {
+    return absl::InvalidArgumentError(absl::StrCat("min_image_side ", min_image_side,
+                                                   " exceeds max_image_side ", max_image_side));
+  }
+  if (!(contrast_threshold > 0 && contrast_threshold < 1)) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("contrast_threshold must be in (0, 1), got ", contrast_threshold));
+  }
+  if (!(edge_threshold > 1 && edge_threshold < 100)) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("edge_threshold must be in (1, 100), got ", edge_threshold));
+  }
+  if (max_keypoints < 0) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("max_keypoints must be >= 0, got ", max_keypoints));
+  }
+  return absl::OkStatus();
+}
+
+uint64_t FeatureOptions::Hash() const {
+  internal::ByteWriter w;
+  w.String("odu-sift-v1");
+  w.I32(max_image_side);
+  w.I32(min_image_side);
+  w.U8(upsample_first_octave ? 1 : 0);
+  w.F64(contrast_threshold);
+  w.F64(edge_threshold);
+  w.I32(max_keypoints);
+  w.U8(root_sift ? 1 : 0);
+  return internal::Fnv1a64(w.data());
+}
+
+namespace {
+
+// Scales a CV_32F SIFT descriptor row to uint8: RootSIFT is sqrt of the L1-normalized
+// descriptor (unit L2 norm), scaled by 255 so its range matches plain SIFT's bytes.
+void ToBytes(const float* in, uint8_t* out, bool root_sift) {
+  if (!root_sift) {
+    for (int j = 0; j < kDescriptorSize; ++j) out[j] = cv::saturate_cast<uint8_t>(in[j]);
+    return;
+  }
+  double l1 = 0;
+  for (int j = 0; j < kDescriptorSize; ++j) l1 += std::abs(in[j]);
+  if (l1 <= 0) {
+    std::fill(out, out + kDescriptorSize, 0);
+    return;
+  }
+  for (int j = 0; j < kDescriptorSize; ++j) {
+    out[j] = cv::saturate_cast<uint8_t>(std::sqrt(std::abs(in[j]) / l1) * 255.0);
+  }
+}
+
+}  // namespace
+
+absl::StatusOr<Features> ExtractFeatures(const cv::Mat& image, const FeatureOptions& options) {
+  if (absl::Status s = options.Validate(); !s.ok()) return s;
+  if (image.empty()) return absl::InvalidArgumentError("image is empty");
+  if (image.depth() != CV_8U || (image.channels() != 1 && image.channels() != 3)) {
+    return absl::InvalidArgumentError(absl::StrCat(
+        "image must be 8-bit grayscale or BGR, got depth ", image.depth(), " with ",
+        image.channels(), " channels"));
+  }
+  Features out;
+  out.image_width = image.cols;
+  out.image_height = image.rows;
+  try {
+    cv::Mat gray;
+    if (image.channels() == 3) {
+      cv::cvtColor(image, gray, cv::COLOR_BGR2GRAY);
+    } else {
+      gray = image;
+    }
+    const int side = std::max(gray.cols, gray.rows);
+    double scale = 1.0;  // working pixels per input pixel
+    if (options.max_image_side > 0 && side > options.max_image_side) {
+      scale = static_cast<double>(options.max_image_side) / side;
+    } else if (options.min_image_side > 0 && side < options.min_image_side) {
+      scale = static_cast<double>(options.min_image_side) / side;
+    }
+    // Without first-octave upsampling, SIFT runs on a half-size copy: OpenCV's doubled octave
+    // of that copy is the original resolution, so the octaves match those of the full image
+    // minus the doubled one.
+    if (!options.upsample_first_octave) scale *= 0.5;
+    cv::Mat work = gray;
+    if (scale != 1.0) {
+      cv::resize(gray, work, cv::Size(), scale, scale,
+                 scale < 1.0 ? cv::INTER_AREA : cv::INTER_CUBIC);
+    }
+    cv::Ptr<cv::SIFT> sift =
+        cv::SIFT::create(0, 3, options.contrast_threshold, options.edge_threshold, 1.6);
+    std::vector<cv::KeyPoint> kps;
+    cv::Mat desc;
+    sift->detectAndCompute(work, cv::noArray(), kps, desc);
+    std::vector<int> order(kps.size());
+    std::iota(order.begin(), order.end(), 0);
+    // Strongest first; position breaks ties so the result does not depend on sort internals.
+    std::sort(order.begin(), order.end(), [&](int a, int b) {
+      if (kps[a].response != kps[b].response) return kps[a].response > kps[b].response;
+      if (kps[a].pt.y != kps[b].pt.y) return kps[a].pt.y < kps[b].pt.y;
+      return kps[a].pt.x < kps[b].pt.x;
+    });
+    if (options.max_keypoints > 0 && static_cast<int>(order.size()) > options.max_keypoints) {
+      order.resize(options.max_keypoints);
+    }
+    const float inv = static_cast<float>(1.0 / scale);
+    out.keypoints.reserve(order.size());
+    out.descriptors.create(static_cast<int>(order.size()), kDescriptorSize, CV_8UC1);
+    for (size_t i = 0; i < order.size(); ++i) {
+      const cv::KeyPoint& k = kps[order[i]];
+      // OpenCV's keypoint centres sit on pixel centres of the working image; map them back.
+      out.keypoints.push_back(Keypoint{(k.pt.x + 0.5f) * inv - 0.5f, (k.pt.y + 0.5f) * inv - 0.5f,
+                                       k.size * inv, k.angle, k.response});
+      ToBytes(desc.ptr<float>(order[i]), out.descriptors.ptr<uint8_t>(static_cast<int>(i)),
+              options.root_sift);
+    }
+  } catch (const cv::Exception& e) {
+    return absl::InternalError(absl::StrCat("OpenCV SIFT failed: ", e.what()));
+  }
+  return out;
+}
+
+absl::StatusOr<cv::Mat> DecodeImage(const std::vector<uint8_t>& bytes) {
+  if (bytes.empty()) return absl::InvalidArgumentError("image bytes are empty");
+  cv::Mat img;
+  try {
+    img = cv::imdecode(bytes, cv::IMREAD_COLOR);
+  } catch (const cv::Exception& e) {
+    return absl::InvalidArgumentError(absl::StrCat("image could not be decoded: ", e.what()));
+  }
+  if (img.empty()) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("image could not be decoded (", bytes.size(), " bytes)"));
+  }
+  return img;
+}
+
+}  // namespace odu::core

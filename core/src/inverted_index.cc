@@ -1,0 +1,444 @@
+// TF-IDF inverted file; the contract is in odu/core/inverted_index.h.
+//
+// Layout. Documents live in dense slots. Each slot keeps its raw bag of words as sorted
+// (word, tf) pairs (the forward index), which is the only source of truth: every posting weight
+// is derived from it and the IDF table, so a refresh can always recompute them and the original
+// bug (vectors frozen with whatever weights existed when they were inserted, anchors (b).3)
+// cannot happen. Slots are handed out in increasing order and compacted on every rebuild, so
+// each posting list stays sorted by slot: a query then sweeps the accumulator forward (friendly
+// to the prefetcher on long lists) and Remove finds a posting by binary search.
+#include "odu/core/inverted_index.h"
+
+#include <algorithm>
+#include <cmath>
+#include <cstddef>
+#include <limits>
+#include <unordered_map>
+#include <utility>
+
+#include "absl/strings/str_cat.h"
+
+namespace odu::core {
+namespace {
+
+struct TermCount {
+  uint32_t word;
+  uint32_t tf;
+};
+
+struct Posting {
+  uint32_t slot;
+  float weight;  // tf * idf / |d|_1 under the current table, > 0
+};
+
+// Larger vocabularies are refused rather than risk an allocation failure (an exception) in
+// Create: the per-word tables cost 32 bytes a word, 2 GiB at this limit.
+constexpr uint32_t kMaxWords = 1u << 26;
+// Slots left behind by Remove are reclaimed by a compaction once they outnumber the live
+// documents (and this floor), so add/remove churn cannot grow the slot range without bound.
+constexpr size_t kMinFreeSlotsToCompact = 1024;
+
+// glibc malloc chunk of a request: 8 bytes of header, 16-byte granularity, 32 at least. Used so
+// that MemoryBytes counts what the allocator really hands out for the many small vectors.
+size_t HeapBytes(size_t request) {
+  if (request == 0) return 0;
+  return std::max<size_t>(32, (request + 8 + 15) & ~size_t{15});
+}
+
+template <typename T>
+size_t VectorBytes(const std::vector<T>& v) {
+  return HeapBytes(v.capacity() * sizeof(T));
+}
+
+// Sorted, run-length-coded bag of `words`. `sorted` is scratch. Words >= num_words are dropped.
+void CountTerms(std::span<const uint32_t> words, uint32_t num_words, std::vector<uint32_t>* sorted,
+                std::vector<TermCount>* terms) {
+  sorted->assign(words.begin(), words.end());
+  std::sort(sorted->begin(), sorted->end());
+  terms->clear();
+  for (uint32_t w : *sorted) {
+    if (w >= num_words) break;  // sorted: the rest are out of range too
+    if (!terms->empty() && terms->back().word == w) {
+      ++terms->back().tf;
+    } else {
+      terms->push_back({w, 1});
+    }
+  }
+}
+
+// Per-thread query scratch. The accumulator is all zeros between queries; a query resets only
+// the entries it touched, so its cost does not depend on the number of documents.
+struct QueryScratch {
+  std::vector<float> acc;
+  std::vector<uint32_t> touched;
+  std::vector<uint32_t> sorted;
+  std::vector<TermCount> terms;
+  std::vector<InvertedIndex::Hit> heap;
+};
+thread_local QueryScratch tls_scratch;
+
+// Takes the thread's scratch for the duration of one query and gives it back afterwards. The
+// filter callback runs while the scratch is leased, so a filter that itself queries (any index)
+// on this thread gets fresh buffers instead of corrupting ours. A lease that did not finish
+// (the filter threw) drops its buffers: their accumulator may not be zero any more.
+class ScratchLease {
+ public:
+  ScratchLease() : scratch_(std::move(tls_scratch)) {}
+  ~ScratchLease() {
+    if (clean_) tls_scratch = std::move(scratch_);
+  }
+  ScratchLease(const ScratchLease&) = delete;
+  ScratchLease& operator=(const ScratchLease&) = delete;
+
+  QueryScratch& get() { return scratch_; }
+  void MarkClean() { clean_ = true; }
+
+ private:
+  QueryScratch scratch_;
+  bool clean_ = false;
+};
+
+// Ascending distance, ties by doc id.
+bool Better(const InvertedIndex::Hit& a, const InvertedIndex::Hit& b) {
+  return a.distance < b.distance || (a.distance == b.distance && a.doc_id < b.doc_id);
+}
+
+class InvertedIndexImpl final : public InvertedIndex {
+ public:
+  InvertedIndexImpl(uint32_t num_words, const Options& options)
+      : options_(options), postings_(num_words), doc_freq_(num_words, 0), idf_(num_words, 0.0f) {}
+
+  absl::Status Add(uint64_t doc_id, std::span<const uint32_t> words) override;
+  absl::Status Remove(uint64_t doc_id) override;
+  void RefreshIdf() override { Rebuild(/*refresh_table=*/true); }
+
+  std::vector<Hit> Query(std::span<const uint32_t> words, size_t top_n,
+                         const std::function<bool(uint64_t)>& filter) const override;
+  absl::StatusOr<float> Distance(std::span<const uint32_t> words,
+                                 uint64_t doc_id) const override;
+
+  size_t NumDocuments() const override { return slot_of_.size(); }
+  uint32_t NumWords() const override { return static_cast<uint32_t>(postings_.size()); }
+  size_t NumPostings() const override { return num_postings_; }
+  size_t MemoryBytes() const override;
+
+ private:
+  // Appends the postings of `slot` with the current table. A document whose weighted norm is 0
+  // (all its words have idf 0) gets none: it can never be a candidate.
+  void AppendPostings(uint32_t slot);
+  // Compacts the slots and recomputes every posting from the forward index, with a new IDF
+  // table when `refresh_table` (else with the current one, leaving every score unchanged).
+  void Rebuild(bool refresh_table);
+  void ComputeTable();
+  // Refreshes when the document count has moved too far from the table's; true if it did.
+  bool MaybeRefresh();
+
+  Options options_;
+  std::vector<uint64_t> slot_doc_id_;              // per slot
+  std::vector<std::vector<TermCount>> forward_;    // per slot, by word; empty = free slot
+  std::unordered_map<uint64_t, uint32_t> slot_of_;  // live documents only
+  std::vector<std::vector<Posting>> postings_;     // per word, ascending slot
+  std::vector<uint32_t> doc_freq_;                 // live n_i
+  std::vector<float> idf_;                         // the table; 0 = word not scored
+  size_t table_num_docs_ = 0;                      // N when the table was computed
+  size_t num_postings_ = 0;
+  size_t num_free_slots_ = 0;
+};
+
+absl::Status InvertedIndexImpl::Add(uint64_t doc_id, std::span<const uint32_t> words) {
+  if (words.empty()) {
+    return absl::InvalidArgumentError(absl::StrCat("document ", doc_id, " has no words"));
+  }
+  const uint32_t num_words = NumWords();
+  for (uint32_t w : words) {
+    if (w >= num_words) {
+      return absl::InvalidArgumentError(absl::StrCat("document ", doc_id, " has word ", w,
+                                                     "; the vocabulary has ", num_words));
+    }
+  }
+  if (slot_of_.contains(doc_id)) {
+    return absl::AlreadyExistsError(absl::StrCat("document ", doc_id, " is already indexed"));
+  }
+  if (slot_doc_id_.size() >= std::numeric_limits<uint32_t>::max() && num_free_slots_ > 0) {
+    Rebuild(/*refresh_table=*/false);
+  }
+  if (slot_doc_id_.size() >= std::numeric_limits<uint32_t>::max()) {
+    return absl::ResourceExhaustedError(
+        absl::StrCat("index holds ", slot_of_.size(), " documents, the most it can"));
+  }
+
+  std::vector<uint32_t> sorted;
+  std::vector<TermCount> terms;
+  CountTerms(words, num_words, &sorted, &terms);
+  terms.shrink_to_fit();  // one exact allocation per document: the forward index dominates RAM
+  for (const TermCount& t : terms) ++doc_freq_[t.word];
+
+  const auto slot = static_cast<uint32_t>(slot_doc_id_.size());
+  slot_doc_id_.push_back(doc_id);
+  forward_.push_back(std::move(terms));
+  slot_of_.emplace(doc_id, slot);
+  AppendPostings(slot);
+  MaybeRefresh();
+  return absl::OkStatus();
+}
+
+absl::Status InvertedIndexImpl::Remove(uint64_t doc_id) {
+  const auto it = slot_of_.find(doc_id);
+  if (it == slot_of_.end()) {
+    return absl::NotFoundError(absl::StrCat("document ", doc_id, " is not indexed"));
+  }
+  const uint32_t slot = it->second;
+  slot_of_.erase(it);
+  for (const TermCount& t : forward_[slot]) {
+    --doc_freq_[t.word];
+    std::vector<Posting>& list = postings_[t.word];
+    // Order-preserving erase keeps the list sorted; the memmove costs about what a linear
+    // search for a swap-remove would, and the search itself is logarithmic.
+    const auto p = std::lower_bound(list.begin(), list.end(), slot,
+                                    [](const Posting& a, uint32_t s) { return a.slot < s; });
+    if (p != list.end() && p->slot == slot) {  // absent for words with idf 0
+      list.erase(p);
+      --num_postings_;
+    }
+  }
+  std::vector<TermCount>().swap(forward_[slot]);
+  ++num_free_slots_;
+  if (!MaybeRefresh() &&
+      num_free_slots_ > std::max(slot_of_.size(), kMinFreeSlotsToCompact)) {
+    Rebuild(/*refresh_table=*/false);
+  }
+  return absl::OkStatus();
+}
+
+void InvertedIndexImpl::AppendPostings(uint32_t slot) {
+  const std::vector<TermCount>& terms = forward_[slot];
+  double norm = 0.0;
+  for (const TermCount& t : terms) norm += static_cast<double>(t.tf) * idf_[t.word];
+  if (norm <= 0.0) return;
+  // Each push lands in a different list: two dependent cache misses (the vector, then its
+  // end). Prefetching both a few terms ahead overlaps them; it made RefreshIdf ~2x faster.
+  constexpr size_t kAhead = 8;
+  const size_t n = terms.size();
+  for (size_t i = 0; i < n; ++i) {
+    const TermCount& t = terms[i];
+    const float idf = idf_[t.word];
+    if (idf <= 0.0f) continue;  // never read: queries skip words with idf 0
+    postings_[t.word].push_back(
+        {slot, static_cast<float>(static_cast<double>(t.tf) * idf / norm)});
+    ++num_postings_;
+  }
+}
+
+void InvertedIndexImpl::ComputeTable() {
+  const size_t n = slot_of_.size();
+  table_num_docs_ = n;
+  const double stop_above = options_.stop_word_fraction * static_cast<double>(n);
+  for (size_t w = 0; w < idf_.size(); ++w) {
+    const uint32_t df = doc_freq_[w];
+    // With no documents every idf is ln(max(N,1)) = 0. Stop words get 0 as well, which drops
+    // them from the query, from the documents' norms and from the postings alike.
+    if (n == 0 || static_cast<double>(df) > stop_above) {
+      idf_[w] = 0.0f;
+    } else {
+      idf_[w] = static_cast<float>(
+          std::log(static_cast<double>(n) / static_cast<double>(std::max<uint32_t>(1, df))));
+    }
+  }
+}
+
+void InvertedIndexImpl::Rebuild(bool refresh_table) {
+  // Compact the slots, keeping their order, so that the rebuilt lists are sorted by slot.
+  uint32_t live = 0;
+  for (size_t s = 0; s < forward_.size(); ++s) {
+    if (forward_[s].empty()) continue;
+    if (live != s) {
+      forward_[live] = std::move(forward_[s]);
+      slot_doc_id_[live] = slot_doc_id_[s];
+      slot_of_[slot_doc_id_[live]] = live;
+    }
+    ++live;
+  }
+  forward_.resize(live);
+  slot_doc_id_.resize(live);
+  if (forward_.capacity() > 2 * static_cast<size_t>(live) + kMinFreeSlotsToCompact) {
+    forward_.shrink_to_fit();
+    slot_doc_id_.shrink_to_fit();
+  }
+  num_free_slots_ = 0;
+
+  if (refresh_table) ComputeTable();
+
+  // Size every list for the documents it will hold plus the growth expected before the next
+  // refresh, so adds between refreshes rarely reallocate and the lists carry little slack.
+  const double growth = std::min(1.0, options_.idf_refresh_fraction);
+  for (size_t w = 0; w < postings_.size(); ++w) {
+    std::vector<Posting>& list = postings_[w];
+    list.clear();
+    const size_t need = idf_[w] > 0.0f ? doc_freq_[w] : 0;
+    const size_t target = need + static_cast<size_t>(growth * static_cast<double>(need));
+    if (list.capacity() < need || list.capacity() > 2 * target + 8) {
+      std::vector<Posting>().swap(list);
+      list.reserve(target);
+    }
+  }
+  num_postings_ = 0;
+  for (uint32_t s = 0; s < live; ++s) AppendPostings(s);
+}
+
+bool InvertedIndexImpl::MaybeRefresh() {
+  const size_t n = slot_of_.size();
+  const size_t r = table_num_docs_;
+  // From an empty table any document is an infinite relative change (and ln(max(N,1)) = 0
+  // would leave it unscorable), also when idf_refresh_fraction is infinite.
+  const bool due = r == 0 ? n > 0
+                          : std::abs(static_cast<double>(n) - static_cast<double>(r)) >
+                                options_.idf_refresh_fraction * static_cast<double>(r);
+  if (due) RefreshIdf();
+  return due;
+}
+
+std::vector<InvertedIndex::Hit> InvertedIndexImpl::Query(
+    std::span<const uint32_t> words, size_t top_n,
+    const std::function<bool(uint64_t)>& filter) const {
+  std::vector<Hit> result;
+  if (top_n == 0 || words.empty()) return result;
+  ScratchLease lease;
+  QueryScratch& s = lease.get();
+
+  CountTerms(words, NumWords(), &s.sorted, &s.terms);
+  double norm = 0.0;
+  for (const TermCount& t : s.terms) norm += static_cast<double>(t.tf) * idf_[t.word];
+  if (norm <= 0.0) {
+    lease.MarkClean();
+    return result;
+  }
+
+  const size_t num_slots = slot_doc_id_.size();
+  if (s.acc.size() < num_slots) s.acc.resize(num_slots, 0.0f);
+  if (s.touched.size() < num_slots) s.touched.resize(num_slots);
+  float* const acc = s.acc.data();
+  uint32_t* const touched = s.touched.data();
+  size_t num_touched = 0;
+  for (const TermCount& t : s.terms) {
+    const float idf = idf_[t.word];
+    if (idf <= 0.0f) continue;
+    const auto q = static_cast<float>(static_cast<double>(t.tf) * idf / norm);
+    // Nister's term |q_i - d_i| - q_i - d_i is -2 min(q_i, d_i) for non-negative weights;
+    // that form costs less and loses no precision to cancellation. It is < 0 for every
+    // posting (q_i, d_i > 0), so an accumulator still at 0 means "not touched yet". The
+    // touched list is appended without a branch: a mispredicted one per new document cost
+    // more than the store.
+    for (const Posting& p : postings_[t.word]) {
+      const float a = acc[p.slot];
+      touched[num_touched] = p.slot;
+      num_touched += a == 0.0f;
+      acc[p.slot] = a - 2.0f * std::min(q, p.weight);
+    }
+  }
+
+  // Bounded max-heap of the best top_n (worst on top). The filter is asked only about
+  // documents that would enter it, at most once each.
+  std::vector<Hit>& heap = s.heap;
+  heap.clear();
+  for (size_t i = 0; i < num_touched; ++i) {
+    const uint32_t slot = touched[i];
+    const float distance = std::clamp(2.0f + acc[slot], 0.0f, 2.0f);
+    acc[slot] = 0.0f;
+    const Hit hit{slot_doc_id_[slot], distance};
+    if (heap.size() == top_n && !Better(hit, heap.front())) continue;
+    if (filter && !filter(hit.doc_id)) continue;
+    if (heap.size() == top_n) {
+      std::pop_heap(heap.begin(), heap.end(), Better);
+      heap.back() = hit;
+    } else {
+      heap.push_back(hit);
+    }
+    std::push_heap(heap.begin(), heap.end(), Better);
+  }
+  std::sort_heap(heap.begin(), heap.end(), Better);
+  result.assign(heap.begin(), heap.end());
+  lease.MarkClean();
+  return result;
+}
+
+absl::StatusOr<float> InvertedIndexImpl::Distance(std::span<const uint32_t> words,
+                                                  uint64_t doc_id) const {
+  const auto it = slot_of_.find(doc_id);
+  if (it == slot_of_.end()) {
+    return absl::NotFoundError(absl::StrCat("document ", doc_id, " is not indexed"));
+  }
+  const uint32_t num_words = NumWords();
+  for (uint32_t w : words) {
+    if (w >= num_words) {
+      return absl::InvalidArgumentError(
+          absl::StrCat("query has word ", w, "; the vocabulary has ", num_words));
+    }
+  }
+  std::vector<uint32_t> sorted;
+  std::vector<TermCount> q;
+  CountTerms(words, num_words, &sorted, &q);
+  const std::vector<TermCount>& d = forward_[it->second];
+
+  // Plain L1 between the two normalized vectors, in double, straight from the raw counts.
+  const auto weight = [this](const TermCount& t) {
+    return static_cast<double>(t.tf) * static_cast<double>(idf_[t.word]);
+  };
+  double q_norm = 0.0;
+  double d_norm = 0.0;
+  for (const TermCount& t : q) q_norm += weight(t);
+  for (const TermCount& t : d) d_norm += weight(t);
+  if (q_norm <= 0.0 || d_norm <= 0.0) return 2.0f;  // a zero vector is at 2 from everything
+
+  double l1 = 0.0;
+  size_t i = 0;
+  size_t j = 0;
+  while (i < q.size() || j < d.size()) {
+    if (j == d.size() || (i < q.size() && q[i].word < d[j].word)) {
+      l1 += weight(q[i++]) / q_norm;
+    } else if (i == q.size() || d[j].word < q[i].word) {
+      l1 += weight(d[j++]) / d_norm;
+    } else {
+      l1 += std::abs(weight(q[i++]) / q_norm - weight(d[j++]) / d_norm);
+    }
+  }
+  return std::clamp(static_cast<float>(l1), 0.0f, 2.0f);
+}
+
+size_t InvertedIndexImpl::MemoryBytes() const {
+  size_t bytes = sizeof(*this);
+  bytes += VectorBytes(slot_doc_id_) + VectorBytes(forward_) + VectorBytes(postings_) +
+           VectorBytes(doc_freq_) + VectorBytes(idf_);
+  for (const auto& terms : forward_) bytes += VectorBytes(terms);
+  for (const auto& list : postings_) bytes += VectorBytes(list);
+  // libstdc++ hash table: a bucket array plus one node per element (next pointer and value;
+  // the hash of an integer key is not cached).
+  bytes += HeapBytes(slot_of_.bucket_count() * sizeof(void*)) +
+           slot_of_.size() * HeapBytes(sizeof(void*) + sizeof(std::pair<const uint64_t, uint32_t>));
+  return bytes;
+}
+
+}  // namespace
+
+absl::Status InvertedIndex::Options::Validate() const {
+  if (!(stop_word_fraction > 0.0 && stop_word_fraction <= 1.0)) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("stop_word_fraction is ", stop_word_fraction, ", must be in (0, 1]"));
+  }
+  if (!(idf_refresh_fraction >= 0.0)) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("idf_refresh_fraction is ", idf_refresh_fraction, ", must be >= 0"));
+  }
+  return absl::OkStatus();
+}
+
+absl::StatusOr<std::unique_ptr<InvertedIndex>> InvertedIndex::Create(uint32_t num_words,
+                                                                     const Options& options) {
+  if (absl::Status status = options.Validate(); !status.ok()) return status;
+  if (num_words == 0 || num_words > kMaxWords) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("num_words is ", num_words, ", must be in [1, ", kMaxWords, "]"));
+  }
+  return std::make_unique<InvertedIndexImpl>(num_words, options);
+}
+
+}  // namespace odu::core

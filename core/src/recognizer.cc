@@ -1,0 +1,420 @@
+#include "odu/core/recognizer.h"
+
+#include <algorithm>
+#include <cmath>
+#include <numeric>
+#include <unordered_map>
+
+#include "absl/strings/str_cat.h"
+
+namespace odu::core {
+
+absl::Status RecognizerOptions::Validate() const {
+  if (absl::Status s = clusters.Validate(); !s.ok()) return s;
+  if (absl::Status s = verification.Validate(); !s.ok()) return s;
+  if (votes_per_query < 1 || votes_per_query > 1000) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("votes_per_query must be in [1, 1000], got ", votes_per_query));
+  }
+  if (verify_top < 0 || verify_top > 200) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("verify_top must be in [0, 200], got ", verify_top));
+  }
+  if (!(min_confidence >= 0 && min_confidence <= 1)) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("min_confidence must be in [0, 1], got ", min_confidence));
+  }
+  if (top_n < 1 || top_n > 100) {
+    return absl::InvalidArgumentError(absl::StrCat("top_n must be in [1, 100], got ", top_n));
+  }
+  return absl::OkStatus();
+}
+
+absl::Status ModelOptions::Validate() const {
+  if (absl::Status s = features.Validate(); !s.ok()) return s;
+  if (absl::Status s = tree.Validate(); !s.ok()) return s;
+  if (absl::Status s = index.Validate(); !s.ok()) return s;
+  if (max_training_descriptors < 1000) {
+    return absl::InvalidArgumentError(absl::StrCat(
+        "max_training_descriptors must be >= 1000, got ", max_training_descriptors));
+  }
+  return absl::OkStatus();
+}
+
+Model::Model(std::shared_ptr<const VocabularyTree> tree, std::unique_ptr<InvertedIndex> index,
+             const ModelOptions& options)
+    : tree_(std::move(tree)), index_(std::move(index)), options_(options) {}
+
+absl::StatusOr<std::unique_ptr<Model>> Model::Create(std::shared_ptr<const VocabularyTree> tree,
+                                                     const ModelOptions& options) {
+  if (tree == nullptr) return absl::InvalidArgumentError("no vocabulary tree");
+  if (absl::Status s = options.Validate(); !s.ok()) return s;
+  if (tree->feature_options_hash() != options.features.Hash()) {
+    return absl::FailedPreconditionError(absl::StrCat(
+        "the vocabulary tree was built for feature options with hash ",
+        absl::Hex(tree->feature_options_hash()), ", but the model uses hash ",
+        absl::Hex(options.features.Hash()), ": rebuild the tree with these feature options"));
+  }
+  absl::StatusOr<std::unique_ptr<InvertedIndex>> index =
+      InvertedIndex::Create(tree->NumWords(), options.index);
+  if (!index.ok()) return index.status();
+  return std::unique_ptr<Model>(new Model(std::move(tree), *std::move(index), options));
+}
+
+absl::StatusOr<std::unique_ptr<Model>> Model::Build(std::vector<LabelledFeatures> views,
+                                                    const ModelOptions& options,
+                                                    const ProgressCallback& progress,
+                                                    const std::atomic<bool>* cancel) {
+  if (absl::Status s = options.Validate(); !s.ok()) return s;
+  if (views.empty()) return absl::InvalidArgumentError("cannot build a model from no views");
+  size_t total = 0;
+  for (const LabelledFeatures& v : views) total += v.features.size();
+  if (total == 0) return absl::InvalidArgumentError("the views have no keypoints at all");
+  // An even subsample keeps every view represented in training.
+  const size_t keep = std::min<size_t>(total, options.max_training_descriptors);
+  cv::Mat training(static_cast<int>(keep), kDescriptorSize, CV_8UC1);
+  size_t row = 0, seen = 0;
+  for (const LabelledFeatures& v : views) {
+    for (int i = 0; i < v.features.descriptors.rows; ++i, ++seen) {
+      // Row `seen` is kept when it crosses the next multiple of total/keep.
+      if ((seen * keep) / total != ((seen + 1) * keep) / total && row < keep) {
+        v.features.descriptors.row(i).copyTo(training.row(static_cast<int>(row++)));
+      }
+    }
+  }
+  training = training.rowRange(0, static_cast<int>(row));
+  VocabularyTree::ProgressCallback tree_progress;
+  if (progress) tree_progress = [&](uint64_t d, uint64_t t) { progress("tree", d, t); };
+  absl::StatusOr<std::unique_ptr<VocabularyTree>> tree = VocabularyTree::Build(
+      training, options.tree, options.features.Hash(), tree_progress, cancel);
+  if (!tree.ok()) return tree.status();
+  absl::StatusOr<std::unique_ptr<Model>> model =
+      Create(std::shared_ptr<const VocabularyTree>(*std::move(tree)), options);
+  if (!model.ok()) return model.status();
+  for (size_t i = 0; i < views.size(); ++i) {
+    if (cancel != nullptr && cancel->load()) return absl::CancelledError("model build cancelled");
+    if (views[i].features.size() == 0) continue;  // a view without texture adds nothing
+    absl::StatusOr<uint64_t> id =
+        (*model)->AddView(views[i].label, std::move(views[i].features), i + 1);
+    if (!id.ok()) return id.status();
+    if (progress) progress("index", i + 1, views.size());
+  }
+  (*model)->index_->RefreshIdf();
+  return model;
+}
+
+uint32_t Model::InternLabel(const std::string& label) {
+  auto [it, inserted] = label_ids_.try_emplace(label, static_cast<uint32_t>(labels_.size()));
+  if (inserted) labels_.push_back(label);
+  return it->second;
+}
+
+absl::StatusOr<uint32_t> Model::ObjectId(const std::string& label) const {
+  auto it = label_ids_.find(label);
+  if (it == label_ids_.end()) return absl::NotFoundError(absl::StrCat("no object \"", label, "\""));
+  return it->second;
+}
+
+absl::StatusOr<uint64_t> Model::AddView(const std::string& label, Features features,
+                                        uint64_t view_id) {
+  if (label.empty()) return absl::InvalidArgumentError("view label is empty");
+  if (features.size() == 0) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("view of \"", label, "\" has no keypoints (an untextured image?)"));
+  }
+  if (features.descriptors.rows != static_cast<int>(features.size()) ||
+      features.descriptors.cols != kDescriptorSize || features.descriptors.type() != CV_8UC1) {
+    return absl::InvalidArgumentError(absl::StrCat(
+        "view descriptors are ", features.descriptors.rows, "x", features.descriptors.cols,
+        " of type ", features.descriptors.type(), ", expected ", features.size(), "x128 CV_8UC1"));
+  }
+  std::vector<uint32_t> words = tree_->QuantizeAll(features.descriptors);
+  return AddQuantizedView(label, std::move(features), std::move(words), view_id);
+}
+
+absl::StatusOr<uint64_t> Model::AddQuantizedView(const std::string& label, Features features,
+                                                 std::vector<uint32_t> words, uint64_t view_id) {
+  if (label.empty()) return absl::InvalidArgumentError("view label is empty");
+  if (words.size() != features.size()) {
+    return absl::InvalidArgumentError(absl::StrCat("view has ", features.size(),
+                                                   " keypoints but ", words.size(), " words"));
+  }
+  if (view_id == 0) view_id = next_view_id_;
+  if (views_.count(view_id) != 0) {
+    return absl::AlreadyExistsError(absl::StrCat("view ", view_id, " exists"));
+  }
+  if (absl::Status s = index_->Add(view_id, words); !s.ok()) return s;
+  View v;
+  v.id = view_id;
+  v.object_id = InternLabel(label);
+  v.features = std::move(features);
+  v.words = std::move(words);
+  views_.emplace(view_id, std::move(v));
+  next_view_id_ = std::max(next_view_id_, view_id + 1);
+  return view_id;
+}
+
+absl::Status Model::RemoveView(uint64_t view_id) {
+  auto it = views_.find(view_id);
+  if (it == views_.end()) return absl::NotFoundError(absl::StrCat("no view ", view_id));
+  if (absl::Status s = index_->Remove(view_id); !s.ok()) return s;
+  views_.erase(it);
+  return absl::OkStatus();
+}
+
+size_t Model::MemoryBytes() const {
+  size_t bytes = tree_->MemoryBytes() + index_->MemoryBytes();
+  for (const auto& [id, v] : views_) {
+    bytes += sizeof(View) + v.features.keypoints.capacity() * sizeof(Keypoint) +
+             v.features.descriptors.total() + v.words.capacity() * sizeof(uint32_t);
+  }
+  return bytes;
+}
+
+absl::StatusOr<Recognition> Model::Recognize(const cv::Mat& image,
+                                             const RecognizerOptions& options,
+                                             const Clock* clock) const {
+  const double t0 = clock != nullptr ? clock->NowMs() : 0;
+  absl::StatusOr<Features> features = ExtractFeatures(image, options_.features);
+  if (!features.ok()) return features.status();
+  const double t1 = clock != nullptr ? clock->NowMs() : 0;
+  absl::StatusOr<Recognition> r = RecognizeFeatures(*std::move(features), options, clock);
+  if (r.ok()) {
+    r->times.features_ms = t1 - t0;
+    r->times.total_ms += t1 - t0;
+  }
+  return r;
+}
+
+absl::StatusOr<Recognition> Model::RecognizeFeatures(Features features,
+                                                     const RecognizerOptions& options,
+                                                     const Clock* clock) const {
+  if (absl::Status s = options.Validate(); !s.ok()) return s;
+  return Run(std::move(features), options, nullptr, clock);
+}
+
+namespace {
+
+struct ViewEvidence {
+  double sum = 0;
+  std::vector<int> clusters;
+};
+
+}  // namespace
+
+absl::StatusOr<Recognition> Model::Run(Features features, const RecognizerOptions& options,
+                                       const std::function<bool(uint64_t)>& view_filter,
+                                       const Clock* clock) const {
+  auto now = [clock] { return clock != nullptr ? clock->NowMs() : 0.0; };
+  const double t_start = now();
+  Recognition out;
+  out.num_keypoints = static_cast<int>(features.size());
+  out.features = std::move(features);
+  const Features& q = out.features;
+  if (q.size() == 0) return out;
+  if (q.descriptors.cols != kDescriptorSize || q.descriptors.type() != CV_8UC1 ||
+      q.descriptors.rows != static_cast<int>(q.size())) {
+    return absl::InvalidArgumentError("query descriptors must be Nx128 CV_8UC1");
+  }
+
+  const std::vector<uint32_t> words = tree_->QuantizeAll(q.descriptors);
+  const double t_quant = now();
+
+  if (options.use_clusters) {
+    out.radius = AdaptiveRadius(out.num_keypoints, std::hypot(q.image_width, q.image_height),
+                                options.clusters);
+    out.clusters = ClusterKeypoints(q.keypoints, out.radius, options.clusters);
+  }
+  const double t_cluster = now();
+
+  auto allowed = [&](uint64_t view_id) {
+    if (view_filter && !view_filter(view_id)) return false;
+    if (options.scope) {
+      auto it = views_.find(view_id);
+      return it != views_.end() && options.scope(it->second.object_id);
+    }
+    return true;
+  };
+  const bool filtered = view_filter != nullptr || options.scope != nullptr;
+  std::unordered_map<uint64_t, ViewEvidence> evidence;
+  int num_queries = 0;
+  auto run_query = [&](std::span<const uint32_t> query_words, int cluster) {
+    std::vector<InvertedIndex::Hit> hits = index_->Query(
+        query_words, static_cast<size_t>(options.votes_per_query),
+        filtered ? std::function<bool(uint64_t)>(allowed) : nullptr);
+    ++num_queries;
+    for (const InvertedIndex::Hit& h : hits) {
+      ViewEvidence& e = evidence[h.doc_id];
+      e.sum += 2.0 - h.distance;
+      if (cluster >= 0) e.clusters.push_back(cluster);
+    }
+  };
+  if (options.whole_image || out.clusters.empty()) run_query(words, -1);
+  std::vector<uint32_t> cluster_words;
+  for (size_t c = 0; c < out.clusters.size(); ++c) {
+    cluster_words.clear();
+    for (int i : out.clusters[c]) cluster_words.push_back(words[i]);
+    run_query(cluster_words, static_cast<int>(c));
+  }
+  const double t_query = now();
+
+  // Views by normalized evidence, best first.
+  struct Scored {
+    uint64_t view;
+    uint32_t object;
+    double score;
+  };
+  std::vector<Scored> scored;
+  scored.reserve(evidence.size());
+  for (const auto& [view_id, e] : evidence) {
+    scored.push_back({view_id, views_.at(view_id).object_id, e.sum / num_queries});
+  }
+  std::sort(scored.begin(), scored.end(), [](const Scored& a, const Scored& b) {
+    return a.score != b.score ? a.score > b.score : a.view < b.view;
+  });
+
+  // One detection per object; its score is that of its best view.
+  std::unordered_map<uint32_t, size_t> det_of;
+  for (const Scored& s : scored) {
+    if (det_of.count(s.object) != 0) continue;
+    det_of[s.object] = out.objects.size();
+    Detection d;
+    d.object_id = s.object;
+    d.label = labels_[s.object];
+    d.best_view = s.view;
+    d.score = s.score;
+    out.objects.push_back(std::move(d));
+  }
+  for (const auto& [view_id, e] : evidence) {
+    Detection& d = out.objects[det_of.at(views_.at(view_id).object_id)];
+    d.clusters.insert(d.clusters.end(), e.clusters.begin(), e.clusters.end());
+  }
+  for (Detection& d : out.objects) {
+    std::sort(d.clusters.begin(), d.clusters.end());
+    d.clusters.erase(std::unique(d.clusters.begin(), d.clusters.end()), d.clusters.end());
+  }
+
+  std::unordered_map<uint64_t, int> view_inliers;
+  if (options.verify && options.verify_top > 0) {
+    const FeatureSet query_set{q.keypoints, &q.descriptors, words, q.image_width, q.image_height};
+    std::unordered_map<uint32_t, int> per_object;
+    int verified = 0;
+    for (const Scored& s : scored) {
+      if (verified >= options.verify_top) break;
+      if (per_object[s.object]++ >= 2) continue;
+      ++verified;
+      const View& v = views_.at(s.view);
+      const FeatureSet view_set{v.features.keypoints, &v.features.descriptors, v.words,
+                                v.features.image_width, v.features.image_height};
+      VerificationResult r = VerifyView(query_set, {}, view_set, *tree_, options.verification);
+      view_inliers[s.view] = r.inliers;
+      Detection& d = out.objects[det_of.at(s.object)];
+      if (r.inliers > d.inliers || (d.inliers == 0 && r.matches > d.matches)) {
+        d.inliers = r.inliers;
+        d.matches = r.matches;
+        if (r.inliers > 0) {
+          d.best_view = s.view;
+          d.box = r.box;
+          d.outline = r.corners;
+        }
+      }
+    }
+  }
+  const double t_verify = now();
+  out.views.reserve(scored.size());
+  for (const Scored& s : scored) {
+    auto it = view_inliers.find(s.view);
+    out.views.push_back({s.view, s.object, s.score, it == view_inliers.end() ? 0 : it->second});
+  }
+  std::stable_sort(out.views.begin(), out.views.end(), [](const RankedView& a, const RankedView& b) {
+    return a.inliers > b.inliers;
+  });
+
+  // Confidence from the calibrated evidence; the margin is against the best other object.
+  double best = 0, second = 0;
+  for (const Detection& d : out.objects) {
+    if (d.score > best) {
+      second = best;
+      best = d.score;
+    } else if (d.score > second) {
+      second = d.score;
+    }
+  }
+  for (Detection& d : out.objects) {
+    const double other = d.score == best ? second : best;
+    d.confidence = calibration_.Predict({d.score, d.inliers, d.matches, d.score - other});
+    d.accepted = d.confidence >= options.min_confidence;
+  }
+  std::sort(out.objects.begin(), out.objects.end(), [](const Detection& a, const Detection& b) {
+    if (a.confidence != b.confidence) return a.confidence > b.confidence;
+    if (a.score != b.score) return a.score > b.score;
+    return a.object_id < b.object_id;
+  });
+  if (static_cast<int>(out.objects.size()) > options.top_n) out.objects.resize(options.top_n);
+  out.unknown = out.objects.empty() || !out.objects.front().accepted;
+
+  out.times.quantize_ms = t_quant - t_start;
+  out.times.cluster_ms = t_cluster - t_quant;
+  out.times.query_ms = t_query - t_cluster;
+  out.times.verify_ms = t_verify - t_query;
+  out.times.total_ms = now() - t_start;
+  return out;
+}
+
+absl::StatusOr<size_t> Model::Calibrate(const std::vector<CalibrationQuery>& queries,
+                                        const RecognizerOptions& options) {
+  if (absl::Status s = options.Validate(); !s.ok()) return s;
+  RecognizerOptions opts = options;
+  opts.top_n = 100;
+  std::unordered_map<uint32_t, int> views_per_object;
+  for (const auto& [id, v] : views_) views_per_object[v.object_id]++;
+  std::vector<ConfidenceModel::Sample> samples;
+  // The current calibration only orders the output; the samples use raw evidence.
+  for (const CalibrationQuery& cq : queries) {
+    absl::StatusOr<uint32_t> object = ObjectId(cq.label);
+    if (!object.ok()) continue;  // its views had no keypoints: nothing to calibrate against
+    const uint64_t source = cq.source_view;
+    const bool leave_one_out = source != 0 && views_.count(source) != 0 &&
+                               views_per_object[*object] >= 2;
+    std::function<bool(uint64_t)> known_filter;
+    if (leave_one_out) known_filter = [source](uint64_t v) { return v != source; };
+    absl::StatusOr<Recognition> known = Run(cq.features, opts, known_filter, nullptr);
+    if (!known.ok()) return known.status();
+    auto evidence_of = [](const Recognition& r, const Detection& d) {
+      double other = 0;
+      for (const Detection& e : r.objects) {
+        if (e.object_id != d.object_id) other = std::max(other, e.score);
+      }
+      return CandidateEvidence{d.score, d.inliers, d.matches, d.score - other};
+    };
+    bool have_wrong = false;
+    for (const Detection& d : known->objects) {
+      if (d.object_id == *object) {
+        samples.push_back({evidence_of(*known, d), true});
+      } else if (!have_wrong) {
+        samples.push_back({evidence_of(*known, d), false});
+        have_wrong = true;
+      }
+    }
+    const uint32_t excluded = *object;
+    absl::StatusOr<Recognition> unknown = Run(
+        cq.features, opts,
+        [this, excluded](uint64_t v) { return views_.at(v).object_id != excluded; }, nullptr);
+    if (!unknown.ok()) return unknown.status();
+    // Only the strongest wrong answer matters for "unknown": it is what would be returned.
+    const Detection* top = nullptr;
+    for (const Detection& d : unknown->objects) {
+      if (top == nullptr || d.inliers > top->inliers ||
+          (d.inliers == top->inliers && d.score > top->score)) {
+        top = &d;
+      }
+    }
+    if (top != nullptr) samples.push_back({evidence_of(*unknown, *top), false});
+  }
+  absl::StatusOr<ConfidenceModel> fitted = ConfidenceModel::Fit(samples);
+  if (!fitted.ok()) return fitted.status();
+  calibration_ = *fitted;
+  return samples.size();
+}
+
+}  // namespace odu::core

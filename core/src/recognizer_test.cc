@@ -1,0 +1,215 @@
+#include "odu/core/recognizer.h"
+
+#include <random>
+#include <set>
+
+#include <gtest/gtest.h>
+#include <opencv2/imgproc.hpp>
+
+#include "test_support.h"
+
+namespace odu::core {
+namespace {
+
+class RecognizerTest : public ::testing::Test {
+ protected:
+  static void SetUpTestSuite() {
+    model_ = testing::BuildSampleModel(testing::SampleCatalog(), testing::SmallModelOptions())
+                 .release();
+  }
+  static void TearDownTestSuite() {
+    delete model_;
+    model_ = nullptr;
+  }
+  void SetUp() override { ASSERT_NE(model_, nullptr); }
+  static Model* model_;
+};
+Model* RecognizerTest::model_ = nullptr;
+
+// Property: every catalog view, queried with its own image, is found first.
+TEST_F(RecognizerTest, EveryViewIsFoundFirstByItself) {
+  for (const std::string& name : testing::SampleCatalog()) {
+    absl::StatusOr<Recognition> r = model_->Recognize(testing::LoadSample(name), {});
+    ASSERT_TRUE(r.ok()) << r.status();
+    ASSERT_FALSE(r->objects.empty()) << name;
+    EXPECT_EQ(r->objects[0].label, name.substr(0, name.find('.')));
+    EXPECT_FALSE(r->unknown) << name;
+    EXPECT_GT(r->objects[0].inliers, 30) << name;
+    ASSERT_FALSE(r->views.empty());
+    EXPECT_EQ(model_->views().at(r->views[0].view_id).object_id, r->objects[0].object_id);
+  }
+}
+
+TEST_F(RecognizerTest, RecognizesWarpedViewsAndARealScene) {
+  int right = 0;
+  for (size_t i = 0; i < testing::SampleCatalog().size(); ++i) {
+    const std::string& name = testing::SampleCatalog()[i];
+    absl::StatusOr<Recognition> r =
+        model_->Recognize(testing::RandomWarp(testing::LoadSample(name), 100 + i), {});
+    ASSERT_TRUE(r.ok());
+    right += !r->unknown && r->objects[0].label == name.substr(0, name.find('.')) ? 1 : 0;
+  }
+  EXPECT_GE(right, 9);
+  absl::StatusOr<Recognition> scene = model_->Recognize(testing::LoadSample("box_in_scene.png"), {});
+  ASSERT_TRUE(scene.ok());
+  ASSERT_FALSE(scene->unknown);
+  EXPECT_EQ(scene->objects[0].label, "box");
+  EXPECT_FALSE(scene->objects[0].box.empty());
+}
+
+// Two textured objects placed apart in one image: separate clusters, and both labels.
+TEST_F(RecognizerTest, TwoObjectsApartGiveSeparateClustersAndBothLabels) {
+  cv::Mat a = testing::LoadSample("graf1.png"), b = testing::LoadSample("starry_night.jpg");
+  cv::resize(a, a, cv::Size(400, 320));
+  cv::resize(b, b, cv::Size(400, 320));
+  cv::Mat canvas(400, 1000, CV_8UC3, cv::Scalar(128, 128, 128));
+  a.copyTo(canvas(cv::Rect(20, 40, 400, 320)));
+  b.copyTo(canvas(cv::Rect(580, 40, 400, 320)));
+  absl::StatusOr<Recognition> r = model_->Recognize(canvas, {});
+  ASSERT_TRUE(r.ok());
+  std::set<std::string> accepted;
+  for (const Detection& d : r->objects) {
+    if (d.accepted) accepted.insert(d.label);
+  }
+  EXPECT_TRUE(accepted.count("graf1")) << "accepted " << accepted.size();
+  EXPECT_TRUE(accepted.count("starry_night"));
+  // The clusters do not straddle the gap between the two objects.
+  ASSERT_GE(r->clusters.size(), 2u);
+  for (const auto& c : r->clusters) {
+    int left = 0;
+    for (int i : c) left += r->features.keypoints[i].x < 500 ? 1 : 0;
+    EXPECT_TRUE(left == 0 || left == static_cast<int>(c.size()));
+  }
+  for (const Detection& d : r->objects) {
+    if (d.label == "graf1") {
+      EXPECT_LT(d.box.x + d.box.width / 2, 500);
+    }
+    if (d.label == "starry_night") {
+      EXPECT_GT(d.box.x + d.box.width / 2, 500);
+    }
+  }
+}
+
+// Random shapes have plenty of keypoints, but nothing in the catalog explains them; nor do
+// natural images of things that are not in it.
+TEST_F(RecognizerTest, RandomAndUnseenImagesAreUnknown) {
+  for (uint64_t seed = 1; seed <= 3; ++seed) {
+    cv::Mat img(480, 640, CV_8UC3, cv::Scalar(128, 128, 128));
+    cv::RNG rng(seed);
+    for (int i = 0; i < 150; ++i) {
+      const cv::Point c(rng.uniform(0, 640), rng.uniform(0, 480));
+      const cv::Scalar col(rng.uniform(0, 255), rng.uniform(0, 255), rng.uniform(0, 255));
+      if (i % 2 == 0) {
+        cv::circle(img, c, rng.uniform(3, 40), col, cv::FILLED);
+      } else {
+        cv::rectangle(img, c, c + cv::Point(rng.uniform(5, 60), rng.uniform(5, 60)), col, cv::FILLED);
+      }
+    }
+    absl::StatusOr<Recognition> r = model_->Recognize(img, {});
+    ASSERT_TRUE(r.ok());
+    EXPECT_GT(r->num_keypoints, 100);
+    EXPECT_TRUE(r->unknown) << "seed " << seed << ": " << r->objects[0].label << " "
+                            << r->objects[0].confidence;
+  }
+  for (const char* name : {"squirrel_cls.jpg", "HappyFish.jpg", "aero1.jpg"}) {
+    absl::StatusOr<Recognition> r = model_->Recognize(testing::LoadSample(name), {});
+    ASSERT_TRUE(r.ok());
+    EXPECT_TRUE(r->unknown) << name << ": " << r->objects[0].label << " "
+                            << r->objects[0].confidence << " inliers " << r->objects[0].inliers;
+  }
+}
+
+TEST_F(RecognizerTest, UntexturedImageIsUnknownWithoutError) {
+  absl::StatusOr<Recognition> r =
+      model_->Recognize(cv::Mat(300, 300, CV_8UC3, cv::Scalar(40, 80, 120)), {});
+  ASSERT_TRUE(r.ok());
+  EXPECT_TRUE(r->unknown);
+  EXPECT_TRUE(r->objects.empty());
+}
+
+TEST_F(RecognizerTest, ScopeRestrictsTheAnswer) {
+  RecognizerOptions o;
+  absl::StatusOr<uint32_t> box = model_->ObjectId("box");
+  ASSERT_TRUE(box.ok());
+  const uint32_t box_id = *box;
+  o.scope = [box_id](uint32_t id) { return id != box_id; };
+  absl::StatusOr<Recognition> r = model_->Recognize(testing::LoadSample("box.png"), o);
+  ASSERT_TRUE(r.ok());
+  for (const Detection& d : r->objects) EXPECT_NE(d.label, "box");
+  EXPECT_TRUE(r->unknown);
+}
+
+TEST(RecognizerAddViewTest, AddedViewIsVisibleWithoutRetraining) {
+  std::vector<std::string> names(testing::SampleCatalog().begin(),
+                                 testing::SampleCatalog().begin() + 6);
+  std::unique_ptr<Model> model = testing::BuildSampleModel(names, testing::SmallModelOptions());
+  ASSERT_NE(model, nullptr);
+  const cv::Mat squirrel = testing::LoadSample("squirrel_cls.jpg");
+  absl::StatusOr<Recognition> before = model->Recognize(squirrel, {});
+  ASSERT_TRUE(before.ok());
+  EXPECT_TRUE(before->unknown);
+  absl::StatusOr<Features> f = ExtractFeatures(squirrel, model->options().features);
+  ASSERT_TRUE(f.ok());
+  const uint32_t words_before = model->tree().NumWords();
+  absl::StatusOr<uint64_t> id = model->AddView("new-object", *f);
+  ASSERT_TRUE(id.ok()) << id.status();
+  EXPECT_EQ(model->tree().NumWords(), words_before);
+  absl::StatusOr<Recognition> after =
+      model->Recognize(testing::RandomWarp(squirrel, 5, 0.08), {});
+  ASSERT_TRUE(after.ok());
+  ASSERT_FALSE(after->unknown);
+  EXPECT_EQ(after->objects[0].label, "new-object");
+  ASSERT_TRUE(model->RemoveView(*id).ok());
+  absl::StatusOr<Recognition> removed = model->Recognize(squirrel, {});
+  ASSERT_TRUE(removed.ok());
+  for (const Detection& d : removed->objects) EXPECT_NE(d.best_view, *id);
+  EXPECT_EQ(model->RemoveView(*id).code(), absl::StatusCode::kNotFound);
+}
+
+TEST(RecognizerAddViewTest, BadViewsAndOptionsAreRejected) {
+  std::unique_ptr<Model> model =
+      testing::BuildSampleModel({"box.png", "graf1.png"}, testing::SmallModelOptions());
+  ASSERT_NE(model, nullptr);
+  absl::StatusOr<Features> f = ExtractFeatures(testing::LoadSample("box.png"), model->options().features);
+  ASSERT_TRUE(f.ok());
+  EXPECT_EQ(model->AddView("", *f).status().code(), absl::StatusCode::kInvalidArgument);
+  EXPECT_EQ(model->AddView("x", Features{}).status().code(), absl::StatusCode::kInvalidArgument);
+  EXPECT_EQ(model->AddView("x", *f, 1).status().code(), absl::StatusCode::kAlreadyExists);
+  RecognizerOptions o;
+  o.top_n = 0;
+  absl::Status s = model->Recognize(testing::LoadSample("box.png"), o).status();
+  EXPECT_EQ(s.code(), absl::StatusCode::kInvalidArgument);
+  EXPECT_NE(s.message().find("top_n"), std::string::npos);
+  // A tree made for other feature options is refused.
+  ModelOptions other = model->options();
+  other.features.max_keypoints = 123;
+  EXPECT_EQ(Model::Create(model->shared_tree(), other).status().code(),
+            absl::StatusCode::kFailedPrecondition);
+}
+
+TEST(RecognizerCalibrationTest, CalibrateFitsOnWarpedCatalogImages) {
+  std::unique_ptr<Model> model =
+      testing::BuildSampleModel(testing::SampleCatalog(), testing::SmallModelOptions());
+  ASSERT_NE(model, nullptr);
+  std::vector<Model::CalibrationQuery> queries;
+  for (size_t i = 0; i < testing::SampleCatalog().size(); ++i) {
+    const std::string& name = testing::SampleCatalog()[i];
+    for (uint64_t k = 0; k < 3; ++k) {
+      absl::StatusOr<Features> f = ExtractFeatures(
+          MakeCalibrationImage(testing::LoadSample(name), 10 * i + k), model->options().features);
+      ASSERT_TRUE(f.ok());
+      queries.push_back({name.substr(0, name.find('.')), *std::move(f), i + 1});
+    }
+  }
+  absl::StatusOr<size_t> n = model->Calibrate(queries, {});
+  ASSERT_TRUE(n.ok()) << n.status();
+  EXPECT_GE(*n, queries.size() * 2);
+  EXPECT_TRUE(model->calibration().calibrated());
+  absl::StatusOr<Recognition> r = model->Recognize(testing::LoadSample("box_in_scene.png"), {});
+  ASSERT_TRUE(r.ok());
+  EXPECT_FALSE(r->unknown);
+  EXPECT_EQ(r->objects[0].label, "box");
+}
+
+}  // namespace
+}  // namespace odu::core

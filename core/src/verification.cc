@@ -1,0 +1,175 @@
+#include "odu/core/verification.h"
+
+#include <algorithm>
+#include <cmath>
+#include <cstdint>
+#include <limits>
+#include <numeric>
+
+#include <opencv2/calib3d.hpp>
+#include <opencv2/imgproc.hpp>
+
+#include "absl/strings/str_cat.h"
+
+namespace odu::core {
+
+absl::Status VerificationOptions::Validate() const {
+  if (!(ratio > 0 && ratio <= 1)) {
+    return absl::InvalidArgumentError(absl::StrCat("ratio must be in (0, 1], got ", ratio));
+  }
+  if (!(max_lone_distance >= 0)) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("max_lone_distance must be >= 0, got ", max_lone_distance));
+  }
+  if (match_depth < 0) {
+    return absl::InvalidArgumentError(absl::StrCat("match_depth must be >= 0, got ", match_depth));
+  }
+  if (!(ransac_threshold > 0 && ransac_threshold < 0.2)) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("ransac_threshold must be in (0, 0.2), got ", ransac_threshold));
+  }
+  if (ransac_iterations < 10) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("ransac_iterations must be >= 10, got ", ransac_iterations));
+  }
+  if (min_inliers < 4) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("min_inliers must be >= 4, got ", min_inliers));
+  }
+  return absl::OkStatus();
+}
+
+namespace {
+
+int SquaredL2(const uint8_t* a, const uint8_t* b) {
+  int s = 0;
+  for (int j = 0; j < kDescriptorSize; ++j) {
+    const int d = static_cast<int>(a[j]) - static_cast<int>(b[j]);
+    s += d * d;
+  }
+  return s;
+}
+
+// A homography that keeps the view's outline a convex, non-flipped quadrilateral of
+// reasonable size; RANSAC on few points often returns folded or collapsed ones.
+bool PlausibleOutline(const std::array<cv::Point2f, 4>& c, double query_diag) {
+  double sign = 0;
+  for (int i = 0; i < 4; ++i) {
+    const cv::Point2f a = c[i], b = c[(i + 1) % 4], d = c[(i + 2) % 4];
+    const double cross = (b.x - a.x) * (d.y - b.y) - (b.y - a.y) * (d.x - b.x);
+    if (cross == 0) return false;
+    if (sign == 0) sign = cross;
+    if ((cross > 0) != (sign > 0)) return false;
+  }
+  std::vector<cv::Point2f> poly(c.begin(), c.end());
+  const double area = std::abs(cv::contourArea(poly));
+  const double min_side = 0.02 * query_diag;
+  if (area < min_side * min_side) return false;
+  for (int i = 0; i < 4; ++i) {
+    const cv::Point2f e = c[(i + 1) % 4] - c[i];
+    if (std::hypot(e.x, e.y) < min_side) return false;
+    if (std::hypot(e.x, e.y) > 20 * query_diag) return false;
+  }
+  return true;
+}
+
+}  // namespace
+
+VerificationResult VerifyView(const FeatureSet& query, std::span<const int> query_subset,
+                              const FeatureSet& view, const VocabularyTree& tree,
+                              const VerificationOptions& options) {
+  VerificationResult out;
+  const int depth = std::min(options.match_depth, tree.levels());
+  // View features grouped by their ancestor node: sorted (node, index) pairs.
+  std::vector<std::pair<uint32_t, int>> groups(view.keypoints.size());
+  for (size_t i = 0; i < view.keypoints.size(); ++i) {
+    groups[i] = {tree.AncestorAt(view.words[i], depth), static_cast<int>(i)};
+  }
+  std::sort(groups.begin(), groups.end());
+
+  std::vector<int> all;
+  if (query_subset.empty()) {
+    all.resize(query.keypoints.size());
+    std::iota(all.begin(), all.end(), 0);
+    query_subset = all;
+  }
+  const double ratio2 = options.ratio * options.ratio;
+  const double lone2 = options.max_lone_distance * options.max_lone_distance;
+  // best query match per view feature, to keep matches one-to-one
+  std::vector<std::pair<int, int>> best_for_view(view.keypoints.size(),
+                                                 {std::numeric_limits<int>::max(), -1});
+  for (int qi : query_subset) {
+    const uint32_t node = tree.AncestorAt(query.words[qi], depth);
+    auto lo = std::lower_bound(groups.begin(), groups.end(), std::make_pair(node, -1));
+    int best = std::numeric_limits<int>::max(), second = std::numeric_limits<int>::max();
+    int best_idx = -1;
+    const uint8_t* qd = query.descriptors->ptr<uint8_t>(qi);
+    for (auto it = lo; it != groups.end() && it->first == node; ++it) {
+      const int d = SquaredL2(qd, view.descriptors->ptr<uint8_t>(it->second));
+      if (d < best) {
+        second = best;
+        best = d;
+        best_idx = it->second;
+      } else if (d < second) {
+        second = d;
+      }
+    }
+    if (best_idx < 0) continue;
+    const bool ok = second == std::numeric_limits<int>::max()
+                        ? best <= lone2
+                        : static_cast<double>(best) <= ratio2 * second;
+    if (!ok) continue;
+    if (best < best_for_view[best_idx].first) best_for_view[best_idx] = {best, qi};
+  }
+  std::vector<cv::Point2f> vp, qp;
+  std::vector<int> qidx;
+  for (size_t vi = 0; vi < best_for_view.size(); ++vi) {
+    if (best_for_view[vi].second < 0) continue;
+    const Keypoint& a = view.keypoints[vi];
+    const Keypoint& b = query.keypoints[best_for_view[vi].second];
+    vp.emplace_back(a.x, a.y);
+    qp.emplace_back(b.x, b.y);
+    qidx.push_back(best_for_view[vi].second);
+  }
+  out.matches = static_cast<int>(vp.size());
+  if (out.matches < 4) return out;
+  const double diag = std::hypot(query.image_width, query.image_height);
+  std::vector<uchar> mask;
+  cv::Mat h;
+  try {
+    // A fixed RNG state keeps RANSAC, and so every result, reproducible.
+    cv::theRNG().state = 0x5eed;
+    h = cv::findHomography(vp, qp, cv::RANSAC, options.ransac_threshold * diag, mask,
+                           options.ransac_iterations, 0.995);
+  } catch (const cv::Exception&) {
+    return out;
+  }
+  if (h.empty()) return out;
+  h.convertTo(h, CV_64F);
+  const cv::Matx33d hm(h.ptr<double>());
+  std::vector<cv::Point2f> outline = {{0, 0},
+                                      {static_cast<float>(view.image_width), 0},
+                                      {static_cast<float>(view.image_width),
+                                       static_cast<float>(view.image_height)},
+                                      {0, static_cast<float>(view.image_height)}};
+  std::vector<cv::Point2f> projected;
+  cv::perspectiveTransform(outline, projected, cv::Mat(hm));
+  std::array<cv::Point2f, 4> corners{projected[0], projected[1], projected[2], projected[3]};
+  if (!PlausibleOutline(corners, diag)) return out;
+  out.homography = hm;
+  out.corners = corners;
+  std::vector<cv::Point2f> inlier_pts;
+  for (size_t i = 0; i < mask.size(); ++i) {
+    if (mask[i] == 0) continue;
+    out.inlier_query_indices.push_back(qidx[i]);
+    inlier_pts.push_back(qp[i]);
+  }
+  out.inliers = static_cast<int>(inlier_pts.size());
+  out.verified = out.inliers >= options.min_inliers;
+  if (!inlier_pts.empty()) {
+    out.box = cv::boundingRect(inlier_pts) & cv::Rect(0, 0, query.image_width, query.image_height);
+  }
+  return out;
+}
+
+}  // namespace odu::core

@@ -1,0 +1,20 @@
+# Shared helpers for tests: where the datasets are, synthetic images made from opencv-doc
+# samples. Integration and end-to-end tests live here; unit tests sit beside the code.
+add_library(odu_test_support STATIC test_support.cc)
+target_include_directories(odu_test_support PUBLIC ${CMAKE_CURRENT_SOURCE_DIR})
+target_link_libraries(odu_test_support PUBLIC odu_core GTest::gtest PRIVATE odu_warnings)
+target_compile_definitions(odu_test_support PRIVATE
+  ODU_DATA_DIR_DEFAULT="${ODU_DATA_DIR}" ODU_OPENCV_SAMPLES="${ODU_OPENCV_SAMPLES}")
+
+if(EXISTS ${CMAKE_CURRENT_SOURCE_DIR}/eval_test.cc)
+add_executable(eval_test eval_test.cc)
+target_link_libraries(eval_test PRIVATE odu_core odu_cli_lib odu_test_support GTest::gtest_main
+                                        odu_warnings)
+gtest_discover_tests(eval_test DISCOVERY_TIMEOUT 60 PROPERTIES TIMEOUT 1500)
+endif()
+
+if(EXISTS ${CMAKE_CURRENT_SOURCE_DIR}/cli_end_to_end.sh)
+add_test(NAME cli_end_to_end
+         COMMAND ${CMAKE_CURRENT_SOURCE_DIR}/cli_end_to_end.sh $<TARGET_FILE:odufinder>
+                 ${ODU_OPENCV_SAMPLES})
+endif()
