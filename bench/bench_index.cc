@@ -4,14 +4,16 @@
 // vector), measured in the same run on the same documents, queries and IDF table.
 //
 // Synthetic data: a vocabulary of 1M words (K=10, L=6) with Zipf-distributed word
-// frequencies (exponent --zipf, default 0.8; rank -> word id through a fixed random
-// permutation); each document draws words until it has 300..600 distinct ones (repeats are its
+// frequencies, exponent s per sweep (default 0.8 up to 1M documents, then 0.6 up to 100k; the
+// printed unbalance u = V * sum p_i^2 says how skewed each is); rank -> word id through a fixed
+// bijection. Each document draws words until it has 300..600 distinct ones (repeats are its
 // term frequencies). A query is 1000 words: 40 % of the occurrences of a random stored
 // document plus fresh draws, a noisy second view of that object, so the source document should
 // come first ("self@1"). Documents are regenerated from their index instead of being kept, so
 // the RSS growth is the index's.
 //
-// Usage: bench_index [--max_docs=1000000] [--zipf=0.8] [--linear_max=100000]
+// Usage: bench_index [--sweeps=0.8:1000000,0.6:100000] [--linear_max=100000]
+//                    [--refresh_fraction=inf]
 #include <malloc.h>
 #include <unistd.h>
 
@@ -23,6 +25,7 @@
 #include <cstdlib>
 #include <cstring>
 #include <fstream>
+#include <limits>
 #include <memory>
 #include <numeric>
 #include <string>
@@ -41,6 +44,9 @@ constexpr int kMaxDistinct = 600;
 constexpr size_t kQueryWords = 1000;
 constexpr double kQueryOverlap = 0.4;
 constexpr int kNumQueries = 10;
+// The linear scan takes ~1 s a query at 100k documents: it runs the first few queries only,
+// and its ratio is taken against the index on those same queries.
+constexpr int kNumLinearQueries = 3;
 constexpr int kRepetitions = 5;
 constexpr size_t kTopN = 10;
 constexpr int kNumRemoves = 100;
@@ -82,10 +88,10 @@ class SplitMix64 {
   uint64_t state_;
 };
 
-// Zipf over kNumWords ranks, sampled in O(1) with Vose's alias method.
+// Zipf over kNumWords ranks, sampled in O(1) with Vose's alias method (one cache miss a draw).
 class ZipfWords {
  public:
-  explicit ZipfWords(double exponent) : prob_(kNumWords), alias_(kNumWords), word_(kNumWords) {
+  explicit ZipfWords(double exponent) : table_(kNumWords) {
     std::vector<double> p(kNumWords);
     double sum = 0.0;
     for (uint32_t r = 0; r < kNumWords; ++r) sum += p[r] = std::pow(r + 1.0, -exponent);
@@ -106,62 +112,77 @@ class ZipfWords {
       const uint32_t s = small.back();
       small.pop_back();
       const uint32_t l = large.back();
-      prob_[s] = static_cast<float>(p[s]);
-      alias_[s] = l;
+      table_[s] = {static_cast<float>(p[s]), Word(l)};
       p[l] -= 1.0 - p[s];
       if (p[l] < 1.0) {
         large.pop_back();
         small.push_back(l);
       }
     }
-    for (uint32_t r : small) prob_[r] = 1.0f;
-    for (uint32_t r : large) prob_[r] = 1.0f;
-    std::iota(word_.begin(), word_.end(), 0u);
-    SplitMix64 rng(kSeed ^ 0x5eedULL);
-    for (uint32_t i = kNumWords - 1; i > 0; --i) std::swap(word_[i], word_[rng.Below(i + 1)]);
+    for (uint32_t r : small) table_[r] = {1.0f, Word(r)};
+    for (uint32_t r : large) table_[r] = {1.0f, Word(r)};
   }
   uint32_t Draw(SplitMix64& rng) const {
-    const uint32_t r = rng.Below(kNumWords);
-    return word_[rng.Uniform() < prob_[r] ? r : alias_[r]];
+    const uint64_t u = rng.Next();
+    const auto r = static_cast<uint32_t>(((u >> 32) * kNumWords) >> 32);
+    const Column& c = table_[r];
+    return static_cast<float>(u & 0xffffff) * 0x1.0p-24f < c.prob ? Word(r) : c.alias;
   }
   double unbalance() const { return unbalance_; }
   double top_probability() const { return top_probability_; }
 
  private:
-  std::vector<float> prob_;
-  std::vector<uint32_t> alias_;
-  std::vector<uint32_t> word_;  // rank -> word id
-  double unbalance_ = 0.0;      // Jegou's u = V sum p_i^2: 1 for uniform words
+  struct Column {
+    float prob;
+    uint32_t alias;  // as a word id
+  };
+  // Rank -> word id: a fixed bijection of [0, 10^6) (the multiplier is prime to 10^6), so the
+  // frequent words are spread over the id space as a tree's leaves would be.
+  static uint32_t Word(uint32_t rank) {
+    return static_cast<uint32_t>((uint64_t{rank} * 738'677 + 12'345) % kNumWords);
+  }
+  std::vector<Column> table_;
+  double unbalance_ = 0.0;  // Jegou's u = V sum p_i^2: 1 for uniform words
   double top_probability_ = 0.0;
 };
 
 // Document `k`, always the same words: draws until 300..600 distinct words.
 class DocGenerator {
  public:
-  explicit DocGenerator(const ZipfWords& zipf) : zipf_(zipf), stamp_(kNumWords, 0) {}
+  explicit DocGenerator(const ZipfWords& zipf) : zipf_(zipf), seen_(kSeenSlots) {}
   const std::vector<uint32_t>& Make(uint64_t k) {
     SplitMix64 rng(kSeed * 0x9e3779b97f4a7c15ULL + k);
-    const int distinct_target = kMinDistinct + static_cast<int>(rng.Below(kMaxDistinct -
-                                                                          kMinDistinct + 1));
-    ++generation_;
+    const int distinct_target =
+        kMinDistinct + static_cast<int>(rng.Below(kMaxDistinct - kMinDistinct + 1));
+    std::fill(seen_.begin(), seen_.end(), kEmpty);
     words_.clear();
+    distinct_.clear();
     int distinct = 0;
     while (distinct < distinct_target) {
       const uint32_t w = zipf_.Draw(rng);
       words_.push_back(w);
-      if (stamp_[w] != generation_) {
-        stamp_[w] = generation_;
+      // Small open-addressing set (fits L1): is w new in this document?
+      uint32_t h = (w * 2'654'435'761u) >> (32 - kSeenBits);
+      while (seen_[h] != kEmpty && seen_[h] != w) h = (h + 1) & (kSeenSlots - 1);
+      if (seen_[h] == kEmpty) {
+        seen_[h] = w;
+        distinct_.push_back(w);
         ++distinct;
       }
     }
     return words_;
   }
+  // The distinct words of the last document made.
+  const std::vector<uint32_t>& distinct() const { return distinct_; }
 
  private:
+  static constexpr int kSeenBits = 11;  // 2048 slots for at most 600 words
+  static constexpr uint32_t kSeenSlots = 1u << kSeenBits;
+  static constexpr uint32_t kEmpty = 0xffffffffu;
   const ZipfWords& zipf_;
-  std::vector<uint32_t> stamp_;
-  uint32_t generation_ = 0;
+  std::vector<uint32_t> seen_;
   std::vector<uint32_t> words_;
+  std::vector<uint32_t> distinct_;
 };
 
 struct TermCount {
@@ -247,10 +268,19 @@ class LinearScan {
   std::vector<size_t> offsets_;
 };
 
+struct Sweep {
+  double zipf;      // exponent of the word distribution
+  size_t max_docs;  // 1k, 10k, ... up to this
+};
+
 struct Options {
-  size_t max_docs = 1'000'000;
-  double zipf = 0.8;
+  // The stress distribution to 1M documents, a milder one to 100k: two 1M builds take
+  // longer than the ~8 minutes this benchmark may run on the shared 2-core machine.
+  std::vector<Sweep> sweeps = {{0.8, 1'000'000}, {0.6, 100'000}};
   size_t linear_max = 100'000;
+  // Bulk load by default: RefreshIdf runs once per point instead of at every 10 % of growth
+  // (which would cost ~11 refreshes of the final size; refresh_s shows one).
+  double refresh_fraction = std::numeric_limits<double>::infinity();
 };
 
 Options ParseArgs(int argc, char** argv) {
@@ -261,47 +291,49 @@ Options ParseArgs(int argc, char** argv) {
       const size_t n = std::strlen(name);
       return a.compare(0, n, name) == 0 ? a.c_str() + n : nullptr;
     };
-    if (const char* v = value("--max_docs=")) {
-      o.max_docs = std::strtoull(v, nullptr, 10);
-    } else if (const char* v2 = value("--zipf=")) {
-      o.zipf = std::strtod(v2, nullptr);
+    if (const char* v = value("--sweeps=")) {
+      o.sweeps.clear();
+      for (char* c = const_cast<char*>(v); *c != '\0';) {
+        Sweep sweep{std::strtod(c, &c), 0};
+        if (*c == ':') sweep.max_docs = std::strtoull(c + 1, &c, 10);
+        o.sweeps.push_back(sweep);
+        if (*c == ',') ++c;
+      }
     } else if (const char* v3 = value("--linear_max=")) {
       o.linear_max = std::strtoull(v3, nullptr, 10);
+    } else if (const char* v4 = value("--refresh_fraction=")) {
+      o.refresh_fraction = std::strtod(v4, nullptr);
     } else {
-      std::fprintf(stderr, "usage: %s [--max_docs=N] [--zipf=S] [--linear_max=N]\n", argv[0]);
-      std::exit(2);
+      std::fprintf(stderr,
+                   "usage: %s [--sweeps=ZIPF:MAX_DOCS[,...]] [--linear_max=N] "
+                   "[--refresh_fraction=F]\n",
+                   argv[0]);
+      std::exit(2);  // NOLINT(concurrency-mt-unsafe): single-threaded argument parsing
     }
   }
   return o;
 }
 
-}  // namespace
-
-int main(int argc, char** argv) {
-  const Options opt = ParseArgs(argc, argv);
-  const auto t_start = Clock::now();
-  const ZipfWords zipf(opt.zipf);
+// One sweep 1k..max_docs for one word distribution; prints its table. False on an error.
+bool RunSweep(const Options& opt, double exponent, size_t max_docs) {
+  const ZipfWords zipf(exponent);
   DocGenerator gen(zipf);
   DocGenerator query_gen(zipf);
   std::vector<uint32_t> doc_freq(kNumWords, 0);  // bench-side, for the baseline's table
 
-  std::printf(
-      "bench_index: %u words, Zipf s=%.2f (top word p=%.4f, unbalance u=V*sum(p^2)=%.0f), "
-      "documents of %d-%d distinct words, queries of %zu words (%.0f%% from a stored "
-      "document), top %zu.\nTimes: median over %d repetitions x %d queries. Index options: "
-      "defaults (stop_word_fraction 1, idf_refresh_fraction 0.1); RefreshIdf before each "
-      "point so the baseline uses the same table.\n\n",
-      kNumWords, opt.zipf, zipf.top_probability(), zipf.unbalance(), kMinDistinct,
-      kMaxDistinct, kQueryWords, kQueryOverlap * 100, kTopN, kRepetitions, kNumQueries);
-  std::printf(
-      "%9s %12s %8s %8s %9s %9s %10s %10s %8s %9s %9s %9s %11s %8s %6s\n", "docs", "postings",
-      "post/doc", "build_s", "refresh_s", "remove_us", "touched/q", "index_ms/q", "self@1",
-      "MemB/doc", "RSS+_MB", "RSS/doc", "linear_ms/q", "lin/idx", "agree");
+  std::printf("\nZipf s=%.2f: top word p=%.4f, unbalance u = V*sum(p_i^2) = %.0f (1 = uniform)\n",
+              exponent, zipf.top_probability(), zipf.unbalance());
+  std::printf("%9s %12s %8s %8s %9s %9s %10s %10s %7s %9s %9s %9s %11s %8s %6s\n", "docs",
+              "postings", "post/doc", "build_s", "refresh_s", "remove_us", "touched/q",
+              "index_ms/q", "self@1", "MemB/doc", "RSS+_MB", "RSS/doc", "linear_ms/q", "lin/idx",
+              "agree");
 
-  auto index = InvertedIndex::Create(kNumWords, {});
+  InvertedIndex::Options index_options;
+  index_options.idf_refresh_fraction = opt.refresh_fraction;
+  auto index = InvertedIndex::Create(kNumWords, index_options);
   if (!index.ok()) {
     std::fprintf(stderr, "%s\n", index.status().ToString().c_str());
-    return 1;
+    return false;
   }
   InvertedIndex& idx = **index;
   malloc_trim(0);
@@ -309,22 +341,22 @@ int main(int argc, char** argv) {
 
   size_t num_docs = 0;
   double build_seconds = 0.0;
-  for (size_t point = 1000; point <= opt.max_docs; point *= 10) {
-    const auto t0 = Clock::now();
+  for (size_t point = 1000; point <= max_docs; point *= 10) {
     for (; num_docs < point; ++num_docs) {
       const std::vector<uint32_t>& words = gen.Make(num_docs);
-      if (absl::Status s = idx.Add(num_docs, words); !s.ok()) {
+      const auto a = Clock::now();
+      const absl::Status s = idx.Add(num_docs, words);
+      build_seconds += Seconds(a, Clock::now());
+      if (!s.ok()) {
         std::fprintf(stderr, "%s\n", s.ToString().c_str());
-        return 1;
+        return false;
       }
-      for (const TermCount& t : CountTerms(words)) ++doc_freq[t.word];
+      for (uint32_t w : gen.distinct()) ++doc_freq[w];
     }
     const auto t1 = Clock::now();
-    build_seconds += Seconds(t0, t1);
     idx.RefreshIdf();
     const auto t2 = Clock::now();
     const size_t rss = RssBytes();
-
     // Queries: noisy views of random stored documents.
     SplitMix64 rng(kSeed + point);
     std::vector<std::vector<uint32_t>> queries;
@@ -365,7 +397,7 @@ int main(int argc, char** argv) {
     }
 
     // Remove and re-add documents that no query came from; the count moves by far less than
-    // idf_refresh_fraction, so no refresh hides in these times.
+    // idf_refresh_fraction, so no refresh hides in these times, and the table stays.
     std::vector<double> remove_us;
     for (int i = 0; i < kNumRemoves; ++i) {
       const uint64_t victim = rng.Below(static_cast<uint32_t>(point));
@@ -373,9 +405,8 @@ int main(int argc, char** argv) {
       const auto a = Clock::now();
       if (!idx.Remove(victim).ok()) continue;  // drawn twice
       remove_us.push_back(1e6 * Seconds(a, Clock::now()));
-      if (!idx.Add(victim, gen.Make(victim)).ok()) return 1;
+      if (!idx.Add(victim, gen.Make(victim)).ok()) return false;
     }
-    idx.RefreshIdf();
 
     const double memory_per_doc = static_cast<double>(idx.MemoryBytes()) / point;
     const double rss_mb = static_cast<double>(rss - rss0) / (1 << 20);
@@ -393,9 +424,12 @@ int main(int argc, char** argv) {
       DocGenerator linear_gen(zipf);
       LinearScan linear(idf, point, linear_gen);
       std::vector<double> linear_ms;
+      std::vector<double> index_subset_ms;
       int agree = 0;
       for (int rep = 0; rep < kRepetitions; ++rep) {
-        for (int i = 0; i < kNumQueries; ++i) {
+        for (int i = 0; i < kNumLinearQueries; ++i) {
+          index_subset_ms.push_back(
+              index_ms[static_cast<size_t>(rep) * kNumQueries + static_cast<size_t>(i)]);
           const auto a = Clock::now();
           const auto hits = linear.Query(queries[i]);
           linear_ms.push_back(1e3 * Seconds(a, Clock::now()));
@@ -408,25 +442,45 @@ int main(int argc, char** argv) {
       }
       const double lin = Median(linear_ms);
       std::snprintf(linear_ms_text, sizeof(linear_ms_text), "%.2f", lin);
-      std::snprintf(ratio_text, sizeof(ratio_text), "%.0fx", lin / Median(index_ms));
-      std::snprintf(agree_text, sizeof(agree_text), "%d/%d", agree, kNumQueries);
+      std::snprintf(ratio_text, sizeof(ratio_text), "%.0fx", lin / Median(index_subset_ms));
+      std::snprintf(agree_text, sizeof(agree_text), "%d/%d", agree, kNumLinearQueries);
     }
     malloc_trim(0);
 
-    std::printf("%9zu %12zu %8.0f %8.1f %9.2f %9.0f %10.0f %10.3f %5d/%-2d %9.0f %9.0f %9.0f %11s "
-                "%8s %6s\n",
-                point, idx.NumPostings(), static_cast<double>(idx.NumPostings()) / point,
-                build_seconds, Seconds(t1, t2), Median(remove_us), touched, Median(index_ms),
-                self_at_1, kNumQueries, memory_per_doc, rss_mb, rss_per_doc, linear_ms_text,
-                ratio_text, agree_text);
+    std::printf(
+        "%9zu %12zu %8.0f %8.1f %9.2f %9.0f %10.0f %10.3f %5d/%-2d %9.0f %9.0f %9.0f %11s "
+        "%8s %6s\n",
+        point, idx.NumPostings(), static_cast<double>(idx.NumPostings()) / point, build_seconds,
+        Seconds(t1, t2), Median(remove_us), touched, Median(index_ms), self_at_1, kNumQueries,
+        memory_per_doc, rss_mb, rss_per_doc, linear_ms_text, ratio_text, agree_text);
     std::fflush(stdout);
   }
+  return true;
+}
+
+}  // namespace
+
+int main(int argc, char** argv) {
+  const Options opt = ParseArgs(argc, argv);
+  const auto t_start = Clock::now();
   std::printf(
-      "\nbuild_s: cumulative Add time including the automatic refreshes; refresh_s: one "
+      "bench_index: %u words; documents of %d-%d distinct Zipf words; queries of %zu words "
+      "(%.0f%% of a stored document's, the rest fresh), top %zu.\nTimes: median of %d "
+      "repetitions x %d queries, wall clock. Index: stop_word_fraction 1, "
+      "idf_refresh_fraction %g; RefreshIdf at each point (the baseline uses the same table).\n",
+      kNumWords, kMinDistinct, kMaxDistinct, kQueryWords, kQueryOverlap * 100, kTopN, kRepetitions,
+      kNumQueries, opt.refresh_fraction);
+  for (const Sweep& sweep : opt.sweeps) {
+    if (!RunSweep(opt, sweep.zipf, sweep.max_docs)) return 1;
+    malloc_trim(0);
+  }
+  std::printf(
+      "\nbuild_s: cumulative Add time (with the automatic refreshes, if any); refresh_s: one "
       "RefreshIdf; remove_us: median Remove (order-preserving erase in each posting list);\n"
-      "touched/q: postings a query walks; RSS+: resident growth since the empty index (the "
-      "baseline's vectors are built after it is read); linear: full L1 scan over stored "
-      "vectors, %s above %zu documents.\nTotal %.0f s.\n",
-      "skipped", opt.linear_max, Seconds(t_start, Clock::now()));
+      "touched/q: postings a query walks; self@1: queries whose source document came first; "
+      "MemB/doc: MemoryBytes()/docs; RSS+: resident growth since the empty index;\nlinear: "
+      "the original full L1 scan over stored vectors (skipped above %zu documents); agree: "
+      "same top-1 document and distance (1e-4) as the index.\nTotal %.0f s.\n",
+      opt.linear_max, Seconds(t_start, Clock::now()));
   return 0;
 }

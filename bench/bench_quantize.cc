@@ -5,21 +5,22 @@
 // side by side in one process on the same descriptors; each figure is the median of --reps.
 //
 //   bench_quantize [--train 1000000] [--queries 1000000] [--k 10] [--l 6] [--reps 5]
-//                  [--bf-queries 1000] [--flann-queries 50000]
+//                  [--bf-queries 300] [--flann-queries 20000]
 //
 // Brute force over ~10^5..10^6 words is too slow for a million queries, so the baselines run
 // on the first --bf-queries / --flann-queries query rows and are normalised per descriptor.
+#include <sys/resource.h>
+
 #include <algorithm>
 #include <chrono>
 #include <cstdio>
 #include <cstdlib>
 #include <cstring>
 #include <functional>
+#include <optional>
 #include <string>
 #include <thread>
 #include <vector>
-
-#include <sys/resource.h>
 
 #include <opencv2/core.hpp>
 #include <opencv2/features2d.hpp>
@@ -38,30 +39,42 @@ struct Args {
   int k = 10;
   int l = 6;
   int reps = 5;
-  int bf_queries = 1000;
-  int flann_queries = 50000;
+  int bf_queries = 300;
+  int flann_queries = 20000;
 };
 
-Args ParseArgs(int argc, char** argv) {
+// nullopt (after a message) on a bad command line.
+std::optional<Args> ParseArgs(int argc, char** argv) {
   Args a;
   for (int i = 1; i < argc; ++i) {
     const std::string flag = argv[i];
     if (i + 1 >= argc) {
       std::fprintf(stderr, "missing value for %s\n", flag.c_str());
-      std::exit(2);
+      return std::nullopt;
     }
     const int v = std::atoi(argv[++i]);
-    if (flag == "--train") a.train = v;
-    else if (flag == "--queries") a.queries = v;
-    else if (flag == "--k") a.k = v;
-    else if (flag == "--l") a.l = v;
-    else if (flag == "--reps") a.reps = v;
-    else if (flag == "--bf-queries") a.bf_queries = v;
-    else if (flag == "--flann-queries") a.flann_queries = v;
-    else {
+    if (flag == "--train") {
+      a.train = v;
+    } else if (flag == "--queries") {
+      a.queries = v;
+    } else if (flag == "--k") {
+      a.k = v;
+    } else if (flag == "--l") {
+      a.l = v;
+    } else if (flag == "--reps") {
+      a.reps = v;
+    } else if (flag == "--bf-queries") {
+      a.bf_queries = v;
+    } else if (flag == "--flann-queries") {
+      a.flann_queries = v;
+    } else {
       std::fprintf(stderr, "unknown flag %s\n", flag.c_str());
-      std::exit(2);
+      return std::nullopt;
     }
+  }
+  if (a.train < 1 || a.queries < 1 || a.reps < 1 || a.bf_queries < 1 || a.flann_queries < 1) {
+    std::fprintf(stderr, "counts must be >= 1\n");
+    return std::nullopt;
   }
   a.bf_queries = std::min(a.bf_queries, a.queries);
   a.flann_queries = std::min(a.flann_queries, a.queries);
@@ -126,19 +139,23 @@ cv::Mat LeafCentroids(const std::string& bytes) {
 }  // namespace
 
 int main(int argc, char** argv) {
-  const Args a = ParseArgs(argc, argv);
+  const std::optional<Args> parsed = ParseArgs(argc, argv);
+  if (!parsed) return 2;
+  const Args& a = *parsed;
   const int hw = static_cast<int>(std::thread::hardware_concurrency());
   cv::setNumThreads(2);
-  std::printf("bench_quantize: K=%d L=%d, %d training and %d query descriptors, reps=%d "
-              "(median), hardware_concurrency=%d\n",
-              a.k, a.l, a.train, a.queries, a.reps, hw);
+  std::printf(
+      "bench_quantize: K=%d L=%d, %d training and %d query descriptors, reps=%d "
+      "(median), hardware_concurrency=%d\n",
+      a.k, a.l, a.train, a.queries, a.reps, hw);
   const cv::Mat all =
       odu::testing::RandomDescriptors(a.train + a.queries, std::max(1, a.train / 50), 1);
   const cv::Mat train = all.rowRange(0, a.train);
   const cv::Mat queries = all.rowRange(a.train, a.train + a.queries);
-  std::printf("data: RandomDescriptors(%d rows, %d centres, seed 1, spread 12); first %d rows "
-              "train the tree, the rest are queries from the same centres\n",
-              a.train + a.queries, std::max(1, a.train / 50), a.train);
+  std::printf(
+      "data: RandomDescriptors(%d rows, %d centres, seed 1, spread 12); first %d rows "
+      "train the tree, the rest are queries from the same centres\n",
+      a.train + a.queries, std::max(1, a.train / 50), a.train);
 
   odu::core::VocabularyTree::Options o;
   o.branching = a.k;
@@ -151,8 +168,8 @@ int main(int argc, char** argv) {
     return 1;
   }
   const odu::core::VocabularyTree& tree = **built;
-  std::printf("tree: %u words, %u nodes, %.1f MB, built in %.1f s (2 threads)\n",
-              tree.NumWords(), tree.NumNodes(), tree.MemoryBytes() / 1e6,
+  std::printf("tree: %u words, %u nodes, %.1f MB, built in %.1f s (2 threads)\n", tree.NumWords(),
+              tree.NumNodes(), tree.MemoryBytes() / 1e6,
               std::chrono::duration<double>(Clock::now() - build_start).count());
 
   // Ours.
@@ -183,8 +200,18 @@ int main(int argc, char** argv) {
   const cv::Mat flann_q = queries_f32.rowRange(0, a.flann_queries);
 
   std::vector<cv::DMatch> bf_matches, flann_matches;
+  // BFMatcher refuses train sets of 2^18 rows or more (IMGIDX_ONE), so a large vocabulary goes
+  // in as a collection of slices; the match then names the slice (imgIdx).
+  constexpr int kBfSlice = 200000;
   cv::BFMatcher bf(cv::NORM_L2);
-  const Timing bf_t = Time(a.reps, [&] { bf.match(bf_q, vocabulary, bf_matches); });
+  std::vector<int> slice_begin;
+  for (int begin = 0; begin < vocabulary.rows; begin += kBfSlice) {
+    bf.add(std::vector<cv::Mat>{
+        vocabulary.rowRange(begin, std::min(vocabulary.rows, begin + kBfSlice))});
+    slice_begin.push_back(begin);
+  }
+  const Timing bf_t = Time(a.reps, [&] { bf.match(bf_q, bf_matches); });
+  for (cv::DMatch& m : bf_matches) m.trainIdx += slice_begin[m.imgIdx];
 
   cv::FlannBasedMatcher flann;
   const auto flann_build_start = Clock::now();
@@ -226,9 +253,10 @@ int main(int argc, char** argv) {
   row("cv::BFMatcher NORM_L2 float, flat, 2 thr", a.bf_queries, bf_t, r_bf, "100.0%");
   row("cv::FlannBasedMatcher KD-tree defaults, flat", a.flann_queries, flann_t, r_flann,
       pct(flann_exact));
-  std::printf("(flat vocabulary = the tree's %u leaf centroids as float; FLANN index built in "
-              "%.1f s, not counted; exact NN measured on the first %d queries)\n",
-              vocabulary.rows, flann_build, a.bf_queries);
+  std::printf(
+      "(flat vocabulary = the tree's %u leaf centroids as float; FLANN index built in "
+      "%.1f s, not counted; exact NN measured on the first %d queries)\n",
+      vocabulary.rows, flann_build, a.bf_queries);
 
   std::printf("\nratios of throughput (wall):\n");
   std::printf("  ours %d threads / ours 1 thread          %8.2fx\n", hw, r_2t / r_1t);
@@ -236,7 +264,7 @@ int main(int argc, char** argv) {
   std::printf("  ours %d threads / BFMatcher               %8.0fx\n", hw, r_2t / r_bf);
   std::printf("  ours %d threads / FlannBasedMatcher       %8.1fx\n", hw, r_2t / r_flann);
   std::printf("  ours 1 thread / FlannBasedMatcher         %8.1fx\n", r_1t / r_flann);
-  std::printf("ours %d threads: %.2f M desc/s (target >= 3 M/s on 2 cores); %.3f ms per 1000\n",
-              hw, r_2t / 1e6, 1e3 * 1000 / r_2t);
+  std::printf("ours %d threads: %.2f M desc/s (target >= 3 M/s on 2 cores); %.3f ms per 1000\n", hw,
+              r_2t / 1e6, 1e3 * 1000 / r_2t);
   return 0;
 }

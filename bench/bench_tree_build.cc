@@ -7,16 +7,17 @@
 //
 // The cv::kmeans baseline runs on the first --subset rows (ours runs there too, for the
 // ratio); ours alone also runs on all --n rows. --full-baseline runs cv::kmeans on all rows.
+#include <sys/resource.h>
+
 #include <algorithm>
 #include <chrono>
 #include <cstdio>
 #include <cstdlib>
 #include <cstring>
 #include <functional>
+#include <optional>
 #include <string>
 #include <vector>
-
-#include <sys/resource.h>
 
 #include <opencv2/core.hpp>
 
@@ -38,29 +39,42 @@ struct Args {
   bool full_baseline = false;
 };
 
-Args ParseArgs(int argc, char** argv) {
+// nullopt (after a message) on a bad command line.
+std::optional<Args> ParseArgs(int argc, char** argv) {
   Args a;
   for (int i = 1; i < argc; ++i) {
     const std::string flag = argv[i];
-    auto value = [&]() -> int {
-      if (i + 1 >= argc) {
-        std::fprintf(stderr, "missing value for %s\n", flag.c_str());
-        std::exit(2);
-      }
-      return std::atoi(argv[++i]);
-    };
-    if (flag == "--n") a.n = value();
-    else if (flag == "--subset") a.subset = value();
-    else if (flag == "--k") a.k = value();
-    else if (flag == "--l") a.l = value();
-    else if (flag == "--iterations") a.iterations = value();
-    else if (flag == "--threads") a.threads = value();
-    else if (flag == "--reps") a.reps = value();
-    else if (flag == "--full-baseline") a.full_baseline = true;
-    else {
-      std::fprintf(stderr, "unknown flag %s\n", flag.c_str());
-      std::exit(2);
+    if (flag == "--full-baseline") {
+      a.full_baseline = true;
+      continue;
     }
+    if (i + 1 >= argc) {
+      std::fprintf(stderr, "missing value for %s\n", flag.c_str());
+      return std::nullopt;
+    }
+    const int v = std::atoi(argv[++i]);
+    if (flag == "--n") {
+      a.n = v;
+    } else if (flag == "--subset") {
+      a.subset = v;
+    } else if (flag == "--k") {
+      a.k = v;
+    } else if (flag == "--l") {
+      a.l = v;
+    } else if (flag == "--iterations") {
+      a.iterations = v;
+    } else if (flag == "--threads") {
+      a.threads = v;
+    } else if (flag == "--reps") {
+      a.reps = v;
+    } else {
+      std::fprintf(stderr, "unknown flag %s\n", flag.c_str());
+      return std::nullopt;
+    }
+  }
+  if (a.n < 1 || a.subset < 1 || a.reps < 1) {
+    std::fprintf(stderr, "--n, --subset and --reps must be >= 1\n");
+    return std::nullopt;
   }
   a.subset = std::min(a.subset, a.n);
   return a;
@@ -102,6 +116,7 @@ struct OursResult {
   uint32_t nodes = 0;
 };
 
+// words == 0 (after a message) when Build fails.
 OursResult BuildOurs(const cv::Mat& d, const Args& a) {
   odu::core::VocabularyTree::Options o;
   o.branching = a.k;
@@ -111,7 +126,7 @@ OursResult BuildOurs(const cv::Mat& d, const Args& a) {
   auto tree = odu::core::VocabularyTree::Build(d, o, 0);
   if (!tree.ok()) {
     std::fprintf(stderr, "Build failed: %s\n", tree.status().ToString().c_str());
-    std::exit(1);
+    return {};
   }
   return {(*tree)->NumWords(), (*tree)->NumNodes()};
 }
@@ -161,7 +176,9 @@ OursResult BuildCvKmeans(const cv::Mat& data_f32, const Args& a) {
 }  // namespace
 
 int main(int argc, char** argv) {
-  const Args a = ParseArgs(argc, argv);
+  const std::optional<Args> parsed = ParseArgs(argc, argv);
+  if (!parsed) return 2;
+  const Args& a = *parsed;
   cv::setNumThreads(a.threads);
   std::printf("bench_tree_build: K=%d L=%d max_iterations=%d threads=%d reps=%d (median)\n", a.k,
               a.l, a.iterations, a.threads, a.reps);
@@ -178,6 +195,7 @@ int main(int argc, char** argv) {
   const Timing t_ours_sub = Time(a.reps, [&] { ours_sub = BuildOurs(subset, a); });
   const Timing t_cv_sub = Time(a.reps, [&] { cv_sub = BuildCvKmeans(subset_f32, a); });
   const Timing t_ours_full = Time(a.reps, [&] { ours_full = BuildOurs(data, a); });
+  if (ours_sub.words == 0 || ours_full.words == 0) return 1;
 
   std::printf("%-34s %9s %10s %10s %10s %9s\n", "build", "rows", "wall s", "min wall", "cpu s",
               "words");

@@ -20,7 +20,6 @@
 #include <malloc.h>
 #include <time.h>
 
-#include <CLI/CLI.hpp>
 #include <algorithm>
 #include <atomic>
 #include <chrono>
@@ -30,19 +29,19 @@
 #include <fstream>
 #include <functional>
 #include <iostream>
-#include <map>
 #include <mutex>
+#include <set>
+#include <string>
+#include <thread>
+#include <vector>
+
+#include <CLI/CLI.hpp>
 #include <nlohmann/json.hpp>
 #include <opencv2/calib3d.hpp>
 #include <opencv2/core.hpp>
 #include <opencv2/features2d.hpp>
 #include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
-#include <optional>
-#include <set>
-#include <string>
-#include <thread>
-#include <vector>
 
 #include "absl/status/status.h"
 #include "absl/status/statusor.h"
@@ -365,9 +364,11 @@ nlohmann::json Ratio(int num, int den) {
   return static_cast<double>(num) / den;
 }
 
-nlohmann::json Round(double value, double unit) {
+// Rounds to `decimals` places (the nearest double, so JSON prints it short); NaN becomes null.
+nlohmann::json Round(double value, int decimals) {
   if (std::isnan(value)) return nullptr;
-  return std::round(value / unit) * unit;
+  const double scale = std::pow(10.0, decimals);
+  return std::round(value * scale) / scale;
 }
 
 std::string Cell(const nlohmann::json& value, int precision) {
@@ -446,15 +447,15 @@ Evaluation Evaluate(Variant variant, const std::vector<Entry>& catalog,
   s["false_accept_rate"] = Ratio(false_accepts, unknown);
   s["false_reject_rate"] = Ratio(false_rejects, known);
   if (options.metric == "ukbench") s["ukbench_score"] = ukbench_sum / queries.size();
-  s["median_ms"] = Round(Percentile(match_ms, 50), 0.01);
-  s["p95_ms"] = Round(Percentile(match_ms, 95), 0.01);
-  s["cpu_median_ms"] = Round(Percentile(match_cpu_ms, 50), 0.01);
-  s["cpu_p95_ms"] = Round(Percentile(match_cpu_ms, 95), 0.01);
-  s["sift_median_ms"] = Round(Percentile(sift_ms, 50), 0.01);
-  s["sift_p95_ms"] = Round(Percentile(sift_ms, 95), 0.01);
-  s["sift_cpu_median_ms"] = Round(Percentile(sift_cpu_ms, 50), 0.01);
-  s["sift_cpu_p95_ms"] = Round(Percentile(sift_cpu_ms, 95), 0.01);
-  s["catalog_extraction_s"] = Round(catalog_extraction_s, 0.001);
+  s["median_ms"] = Round(Percentile(match_ms, 50), 2);
+  s["p95_ms"] = Round(Percentile(match_ms, 95), 2);
+  s["cpu_median_ms"] = Round(Percentile(match_cpu_ms, 50), 2);
+  s["cpu_p95_ms"] = Round(Percentile(match_cpu_ms, 95), 2);
+  s["sift_median_ms"] = Round(Percentile(sift_ms, 50), 2);
+  s["sift_p95_ms"] = Round(Percentile(sift_ms, 95), 2);
+  s["sift_cpu_median_ms"] = Round(Percentile(sift_cpu_ms, 50), 2);
+  s["sift_cpu_p95_ms"] = Round(Percentile(sift_cpu_ms, 95), 2);
+  s["catalog_extraction_s"] = Round(catalog_extraction_s, 3);
   return eval;
 }
 
@@ -568,9 +569,9 @@ int Run(const Options& options) {
   out["catalog"] = {{"views", n_views},
                     {"labels", catalog_labels.size()},
                     {"features_per_view", static_cast<double>(catalog_features) / n_views},
-                    {"extraction_s", Round(catalog_extraction_s, 0.001)},
-                    {"sift_cpu_s", Round(catalog_sift_cpu_ms / 1000, 0.001)},
-                    {"sift_median_ms", Round(Percentile(catalog_sift_ms, 50), 0.01)}};
+                    {"extraction_s", Round(catalog_extraction_s, 3)},
+                    {"sift_cpu_s", Round(catalog_sift_cpu_ms / 1000, 3)},
+                    {"sift_median_ms", Round(Percentile(catalog_sift_ms, 50), 2)}};
   out["timing_notes"] =
       "per-query single-core times with --threads queries in flight (OpenCV threads off); "
       "median_ms/p95_ms wall, cpu_* thread CPU time: knnMatch+ratio test (match_count) or "
@@ -599,7 +600,7 @@ int Run(const Options& options) {
   }
   out["per_query"] = per_query;
   const double wall_s = MsSince(run_start) / 1000.0;
-  out["wall_s"] = Round(wall_s, 0.001);
+  out["wall_s"] = Round(wall_s, 3);
   std::printf("wall %.2f s\n", wall_s);
 
   if (!options.json.empty()) {

@@ -118,12 +118,13 @@ absl::StatusOr<std::unique_ptr<core::Model>> BuildFromManifest(
   if (settings.calibration_queries <= 0) return model;
 
   // Calibration: warped copies of an even sample of catalog images (view id = row + 1).
+  // Small catalogs get several warps per view, so the fit always sees enough samples.
   const size_t n = catalog.size();
-  const size_t k = std::min<size_t>(n, settings.calibration_queries);
+  const size_t k = static_cast<size_t>(settings.calibration_queries);
   std::vector<ManifestEntry> picked;
   std::vector<size_t> rows;
   for (size_t j = 0; j < k; ++j) {
-    rows.push_back(j * n / k);
+    rows.push_back(k <= n ? j * n / k : j % n);
     picked.push_back(catalog[rows.back()]);
   }
   std::vector<core::Model::CalibrationQuery> queries(k);

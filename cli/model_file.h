@@ -31,7 +31,8 @@ struct BuildSettings {
   core::ModelOptions model;
   core::RecognizerOptions recognizer;
   int threads = 2;
-  // Catalog images warped for calibration (MakeCalibrationImage); 0 = no calibration.
+  // Warped catalog images for calibration (MakeCalibrationImage), spread evenly over the
+  // catalog (several per view when it is small); 0 = no calibration.
   int calibration_queries = 200;
   uint64_t calibration_seed = 7;
 };

@@ -19,13 +19,13 @@ double Sigmoid(double z) { return 1.0 / (1.0 + std::exp(-z)); }
 
 ConfidenceModel::ConfidenceModel() {
   // 0.5 at 15 inliers, about 0.94 at 40: a prior, not a calibration.
-  w_ = {-3.0 * std::log1p(15.0), 0.0, 3.0, 0.0, 0.0};
+  w_ = {-3.0 * std::log1p(15.0), 3.0, 0.0};
 }
 
 std::array<double, ConfidenceModel::kNumFeatures> ConfidenceModel::Features(
     const CandidateEvidence& e) {
   const double ratio = e.matches > 0 ? static_cast<double>(e.inliers) / e.matches : 0.0;
-  return {1.0, e.score, std::log1p(std::max(0, e.inliers)), ratio, e.score_margin};
+  return {1.0, std::log1p(std::max(0, e.inliers)), ratio};
 }
 
 double ConfidenceModel::Predict(const CandidateEvidence& e) const {
@@ -146,24 +146,99 @@ cv::Mat MakeCalibrationImage(const cv::Mat& image, uint64_t seed) {
   auto uniform = [&](double lo, double hi) {
     return lo + (hi - lo) * (static_cast<double>(next() >> 11) * 0x1.0p-53);
   };
-  const float w = static_cast<float>(image.cols), h = static_cast<float>(image.rows);
+  cv::Mat src_img;
+  if (image.channels() == 1) {
+    cv::cvtColor(image, src_img, cv::COLOR_GRAY2BGR);
+  } else {
+    src_img = image;
+  }
+  const float w = static_cast<float>(src_img.cols), h = static_cast<float>(src_img.rows);
+  // The object fills part of a larger frame, as in a photo taken of it.
+  const double frame = uniform(1.1, 1.7);
+  const double s = uniform(0.4, 1.1);
+  const cv::Size size(std::max(32, static_cast<int>(w * s * frame)),
+                      std::max(32, static_cast<int>(h * s * frame)));
+  const double ox = uniform(0.0, size.width - w * s), oy = uniform(0.0, size.height - h * s);
   const cv::Point2f src[4] = {{0, 0}, {w, 0}, {w, h}, {0, h}};
-  const double s = uniform(0.6, 1.2);
   cv::Point2f dst[4];
   for (int i = 0; i < 4; ++i) {
-    dst[i] = cv::Point2f(static_cast<float>((src[i].x + uniform(-0.15, 0.15) * w) * s),
-                         static_cast<float>((src[i].y + uniform(-0.15, 0.15) * h) * s));
+    dst[i] = cv::Point2f(static_cast<float>(ox + (src[i].x + uniform(-0.2, 0.2) * w) * s),
+                         static_cast<float>(oy + (src[i].y + uniform(-0.2, 0.2) * h) * s));
   }
-  const cv::Size size(std::max(16, static_cast<int>(w * s)), std::max(16, static_cast<int>(h * s)));
-  cv::Mat warped;
-  cv::warpPerspective(image, warped, cv::getPerspectiveTransform(src, dst), size,
-                      cv::INTER_LINEAR, cv::BORDER_REPLICATE);
-  warped.convertTo(warped, -1, uniform(0.7, 1.3), uniform(-30, 30));
-  const double sigma = uniform(0.0, 1.2);
-  if (sigma > 0.3) cv::GaussianBlur(warped, warped, cv::Size(0, 0), sigma);
+  // Clutter around it: random shapes with their own keypoints.
+  cv::Mat out(size, CV_8UC3, cv::Scalar(uniform(0, 255), uniform(0, 255), uniform(0, 255)));
+  auto random_shapes = [&](cv::Mat& canvas, cv::Rect area, int count) {
+    for (int i = 0; i < count; ++i) {
+      const cv::Point c(area.x + static_cast<int>(uniform(0, area.width)),
+                        area.y + static_cast<int>(uniform(0, area.height)));
+      const cv::Scalar col(uniform(0, 255), uniform(0, 255), uniform(0, 255));
+      const int r = static_cast<int>(uniform(2, 0.08 * (area.width + area.height)));
+      if (next() % 2 == 0) {
+        cv::circle(canvas, c, r, col, cv::FILLED);
+      } else {
+        cv::rectangle(canvas, c, c + cv::Point(r, static_cast<int>(uniform(2, r + 3))), col,
+                      cv::FILLED);
+      }
+    }
+  };
+  random_shapes(out, cv::Rect(0, 0, size.width, size.height), 60);
+  cv::Mat mask(src_img.size(), CV_8UC1, cv::Scalar(255)), warped, warped_mask;
+  const cv::Mat hom = cv::getPerspectiveTransform(src, dst);
+  cv::warpPerspective(src_img, warped, hom, size, cv::INTER_LINEAR);
+  cv::warpPerspective(mask, warped_mask, hom, size, cv::INTER_NEAREST);
+  warped.copyTo(out, warped_mask);
+  // Occlusion of up to a quarter of the object.
+  if (next() % 2 == 0) {
+    const cv::Rect box = cv::boundingRect(std::vector<cv::Point2f>(dst, dst + 4)) &
+                         cv::Rect(0, 0, size.width, size.height);
+    const int ow = static_cast<int>(box.width * uniform(0.2, 0.5));
+    const int oh = static_cast<int>(box.height * uniform(0.2, 0.5));
+    const cv::Rect occ(box.x + static_cast<int>(uniform(0, box.width - ow)),
+                       box.y + static_cast<int>(uniform(0, box.height - oh)), ow, oh);
+    out(occ).setTo(cv::Scalar(uniform(0, 255), uniform(0, 255), uniform(0, 255)));
+    random_shapes(out, occ, 5);
+  }
+  // Specular glare: a bright blurred ellipse.
+  if (next() % 3 == 0) {
+    cv::Mat glare(size, CV_8UC3, cv::Scalar::all(0));
+    cv::ellipse(glare,
+                cv::Point(static_cast<int>(uniform(0, size.width)),
+                          static_cast<int>(uniform(0, size.height))),
+                cv::Size(static_cast<int>(uniform(10, size.width / 4.0)),
+                         static_cast<int>(uniform(10, size.height / 4.0))),
+                uniform(0, 180), 0, 360, cv::Scalar::all(uniform(120, 255)), cv::FILLED);
+    cv::GaussianBlur(glare, glare, cv::Size(0, 0), 8);
+    cv::add(out, glare, out);
+  }
+  out.convertTo(out, -1, uniform(0.6, 1.3), uniform(-40, 40));
+  // Resolution loss (a small, distant object in a phone photo), then focus or motion blur.
+  const double detail = uniform(0.3, 1.0);
+  if (detail < 0.9) {
+    cv::Mat low;
+    cv::resize(out, low, cv::Size(), detail, detail, cv::INTER_AREA);
+    cv::resize(low, out, size, 0, 0, cv::INTER_LINEAR);
+  }
+  if (next() % 3 == 0) {
+    const int len = 3 + static_cast<int>(next() % 7);
+    cv::Mat kernel = cv::Mat::zeros(len, len, CV_32F);
+    cv::line(kernel, cv::Point(0, static_cast<int>(next() % len)),
+             cv::Point(len - 1, static_cast<int>(next() % len)), cv::Scalar(1.0));
+    kernel /= cv::sum(kernel)[0];
+    cv::filter2D(out, out, -1, kernel);
+  } else {
+    const double sigma = uniform(0.0, 2.0);
+    if (sigma > 0.3) cv::GaussianBlur(out, out, cv::Size(0, 0), sigma);
+  }
+  cv::Mat noise(size, CV_16SC3);
+  cv::RNG rng(next());
+  rng.fill(noise, cv::RNG::NORMAL, 0, uniform(0, 8));
+  cv::Mat out16;
+  out.convertTo(out16, CV_16SC3);
+  out16 += noise;
+  out16.convertTo(out, CV_8UC3);
   std::vector<uint8_t> jpeg;
-  cv::imencode(".jpg", warped, jpeg, {cv::IMWRITE_JPEG_QUALITY, static_cast<int>(uniform(60, 90))});
-  return cv::imdecode(jpeg, cv::IMREAD_UNCHANGED);
+  cv::imencode(".jpg", out, jpeg, {cv::IMWRITE_JPEG_QUALITY, static_cast<int>(uniform(30, 85))});
+  return cv::imdecode(jpeg, cv::IMREAD_COLOR);
 }
 
 }  // namespace odu::core

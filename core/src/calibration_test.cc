@@ -19,7 +19,6 @@ std::vector<ConfidenceModel::Sample> SyntheticSamples(int n, uint64_t seed) {
     CandidateEvidence e;
     e.inliers = inl(rng);
     e.matches = e.inliers + 10;
-    e.score = 0.2 + 0.01 * e.inliers;
     const double p = 1 / (1 + std::exp(-(e.inliers - 20) / 5.0));
     out.push_back({e, u(rng) < p});
   }
@@ -32,7 +31,7 @@ TEST(ConfidenceModelTest, FitIsMonotoneAndCalibratedOnHeldOutData) {
   absl::StatusOr<ConfidenceModel> m = ConfidenceModel::Fit(train);
   ASSERT_TRUE(m.ok()) << m.status();
   EXPECT_TRUE(m->calibrated());
-  CandidateEvidence lo{0.3, 5, 15, 0}, hi{0.6, 40, 50, 0};
+  CandidateEvidence lo{5, 15}, hi{40, 50};
   EXPECT_LT(m->Predict(lo), 0.2);
   EXPECT_GT(m->Predict(hi), 0.9);
   std::vector<double> conf;

@@ -10,6 +10,7 @@
 #include "odu/core/inverted_index.h"
 
 #include <algorithm>
+#include <cassert>
 #include <cmath>
 #include <cstddef>
 #include <limits>
@@ -34,9 +35,17 @@ struct Posting {
 // Larger vocabularies are refused rather than risk an allocation failure (an exception) in
 // Create: the per-word tables cost 32 bytes a word, 2 GiB at this limit.
 constexpr uint32_t kMaxWords = 1u << 26;
+// Longest document: keeps every term frequency small enough for RefreshIdf to recover it
+// exactly from a float weight (see Rebuild). An image gives at most ~10^5 features.
+constexpr size_t kMaxDocumentWords = size_t{1} << 22;
 // Slots left behind by Remove are reclaimed by a compaction once they outnumber the live
 // documents (and this floor), so add/remove churn cannot grow the slot range without bound.
 constexpr size_t kMinFreeSlotsToCompact = 1024;
+// Room a rebuild leaves in each posting list for the adds until the next refresh, as a
+// fraction of its length (idf_refresh_fraction when smaller).
+constexpr double kMaxListGrowth = 0.5;
+// Accumulator block of a query: 64 Ki slots, 256 KiB of floats, within any L2 cache.
+constexpr size_t kQueryBlockSlots = size_t{1} << 16;
 
 // glibc malloc chunk of a request: 8 bytes of header, 16-byte granularity, 32 at least. Used so
 // that MemoryBytes counts what the allocator really hands out for the many small vectors.
@@ -48,6 +57,19 @@ size_t HeapBytes(size_t request) {
 template <typename T>
 size_t VectorBytes(const std::vector<T>& v) {
   return HeapBytes(v.capacity() * sizeof(T));
+}
+
+// The one formula for a stored weight, tf * idf / |d|_1, so that a weight rewritten by a
+// refresh is bit-identical to the one a freshly built index stores.
+float Weight(uint32_t tf, float idf, double norm) {
+  return static_cast<float>(static_cast<double>(tf) * idf / norm);
+}
+
+// |d|_1 of a document's TF-IDF vector under `idf`, always summed in word order.
+double Norm(const std::vector<TermCount>& terms, const std::vector<float>& idf) {
+  double norm = 0.0;
+  for (const TermCount& t : terms) norm += static_cast<double>(t.tf) * idf[t.word];
+  return norm;
 }
 
 // Sorted, run-length-coded bag of `words`. `sorted` is scratch. Words >= num_words are dropped.
@@ -66,10 +88,18 @@ void CountTerms(std::span<const uint32_t> words, uint32_t num_words, std::vector
   }
 }
 
+// Where a query is in one posting list, and the query's weight for that word.
+struct ListCursor {
+  const Posting* next;
+  const Posting* end;
+  float q;
+};
+
 // Per-thread query scratch. The accumulator is all zeros between queries; a query resets only
 // the entries it touched, so its cost does not depend on the number of documents.
 struct QueryScratch {
   std::vector<float> acc;
+  std::vector<ListCursor> lists;
   std::vector<uint32_t> touched;
   std::vector<uint32_t> sorted;
   std::vector<TermCount> terms;
@@ -114,8 +144,7 @@ class InvertedIndexImpl final : public InvertedIndex {
 
   std::vector<Hit> Query(std::span<const uint32_t> words, size_t top_n,
                          const std::function<bool(uint64_t)>& filter) const override;
-  absl::StatusOr<float> Distance(std::span<const uint32_t> words,
-                                 uint64_t doc_id) const override;
+  absl::StatusOr<float> Distance(std::span<const uint32_t> words, uint64_t doc_id) const override;
 
   size_t NumDocuments() const override { return slot_of_.size(); }
   uint32_t NumWords() const override { return static_cast<uint32_t>(postings_.size()); }
@@ -126,21 +155,22 @@ class InvertedIndexImpl final : public InvertedIndex {
   // Appends the postings of `slot` with the current table. A document whose weighted norm is 0
   // (all its words have idf 0) gets none: it can never be a candidate.
   void AppendPostings(uint32_t slot);
-  // Compacts the slots and recomputes every posting from the forward index, with a new IDF
-  // table when `refresh_table` (else with the current one, leaving every score unchanged).
+  // Compacts the slots (renumbering the postings) and, when `refresh_table`, computes a new IDF
+  // table and rewrites every posting weight and document norm under it. Without it, every
+  // score stays as it was.
   void Rebuild(bool refresh_table);
   void ComputeTable();
   // Refreshes when the document count has moved too far from the table's; true if it did.
   bool MaybeRefresh();
 
   Options options_;
-  std::vector<uint64_t> slot_doc_id_;              // per slot
-  std::vector<std::vector<TermCount>> forward_;    // per slot, by word; empty = free slot
+  std::vector<uint64_t> slot_doc_id_;               // per slot
+  std::vector<std::vector<TermCount>> forward_;     // per slot, by word; empty = free slot
   std::unordered_map<uint64_t, uint32_t> slot_of_;  // live documents only
-  std::vector<std::vector<Posting>> postings_;     // per word, ascending slot
-  std::vector<uint32_t> doc_freq_;                 // live n_i
-  std::vector<float> idf_;                         // the table; 0 = word not scored
-  size_t table_num_docs_ = 0;                      // N when the table was computed
+  std::vector<std::vector<Posting>> postings_;      // per word, ascending slot
+  std::vector<uint32_t> doc_freq_;                  // live n_i
+  std::vector<float> idf_;                          // the table; 0 = word not scored
+  size_t table_num_docs_ = 0;                       // N when the table was computed
   size_t num_postings_ = 0;
   size_t num_free_slots_ = 0;
 };
@@ -149,11 +179,15 @@ absl::Status InvertedIndexImpl::Add(uint64_t doc_id, std::span<const uint32_t> w
   if (words.empty()) {
     return absl::InvalidArgumentError(absl::StrCat("document ", doc_id, " has no words"));
   }
+  if (words.size() > kMaxDocumentWords) {
+    return absl::InvalidArgumentError(absl::StrCat("document ", doc_id, " has ", words.size(),
+                                                   " words, limit ", kMaxDocumentWords));
+  }
   const uint32_t num_words = NumWords();
   for (uint32_t w : words) {
     if (w >= num_words) {
-      return absl::InvalidArgumentError(absl::StrCat("document ", doc_id, " has word ", w,
-                                                     "; the vocabulary has ", num_words));
+      return absl::InvalidArgumentError(
+          absl::StrCat("document ", doc_id, " has word ", w, "; the vocabulary has ", num_words));
     }
   }
   if (slot_of_.contains(doc_id)) {
@@ -203,8 +237,7 @@ absl::Status InvertedIndexImpl::Remove(uint64_t doc_id) {
   }
   std::vector<TermCount>().swap(forward_[slot]);
   ++num_free_slots_;
-  if (!MaybeRefresh() &&
-      num_free_slots_ > std::max(slot_of_.size(), kMinFreeSlotsToCompact)) {
+  if (!MaybeRefresh() && num_free_slots_ > std::max(slot_of_.size(), kMinFreeSlotsToCompact)) {
     Rebuild(/*refresh_table=*/false);
   }
   return absl::OkStatus();
@@ -212,19 +245,16 @@ absl::Status InvertedIndexImpl::Remove(uint64_t doc_id) {
 
 void InvertedIndexImpl::AppendPostings(uint32_t slot) {
   const std::vector<TermCount>& terms = forward_[slot];
-  double norm = 0.0;
-  for (const TermCount& t : terms) norm += static_cast<double>(t.tf) * idf_[t.word];
+  const double norm = Norm(terms, idf_);
   if (norm <= 0.0) return;
-  // Each push lands in a different list: two dependent cache misses (the vector, then its
-  // end). Prefetching both a few terms ahead overlaps them; it made RefreshIdf ~2x faster.
-  constexpr size_t kAhead = 8;
-  const size_t n = terms.size();
-  for (size_t i = 0; i < n; ++i) {
-    const TermCount& t = terms[i];
+  for (const TermCount& t : terms) {
     const float idf = idf_[t.word];
     if (idf <= 0.0f) continue;  // never read: queries skip words with idf 0
-    postings_[t.word].push_back(
-        {slot, static_cast<float>(static_cast<double>(t.tf) * idf / norm)});
+    std::vector<Posting>& list = postings_[t.word];
+    // Grow by half rather than double: postings are most of the memory, and this bounds their
+    // slack to a third of the capacity at the cost of ~2 copies per posting.
+    if (list.size() == list.capacity()) list.reserve(list.size() + list.size() / 2 + 4);
+    list.push_back({slot, Weight(t.tf, idf, norm)});
     ++num_postings_;
   }
 }
@@ -247,16 +277,94 @@ void InvertedIndexImpl::ComputeTable() {
 }
 
 void InvertedIndexImpl::Rebuild(bool refresh_table) {
-  // Compact the slots, keeping their order, so that the rebuilt lists are sorted by slot.
+  // Posting lists are rewritten in place, word by word: each list is read and written
+  // sequentially, and the per-document data it needs sits in one array swept in slot order.
+  // (Rebuilding them document by document from the forward index misses the cache on every
+  // posting: 90 s instead of a few at 1M documents.) The term frequency a weight was made from
+  // is recovered exactly from the weight itself, tf = w * |d|_old / idf_old rounded, because
+  // w carries a relative error of at most 2^-24 and tf <= kMaxDocumentWords = 2^22.
+  struct SlotInfo {
+    double old_norm;
+    double new_norm;
+    uint32_t new_slot;  // after compaction; order-preserving, so lists stay sorted
+  };
+  std::vector<float> old_idf;
+  if (refresh_table) {
+    old_idf = idf_;
+    ComputeTable();
+  }
+  const std::vector<float>& before = refresh_table ? old_idf : idf_;
+  std::vector<SlotInfo> info(forward_.size());
   uint32_t live = 0;
   for (size_t s = 0; s < forward_.size(); ++s) {
     if (forward_[s].empty()) continue;
-    if (live != s) {
-      forward_[live] = std::move(forward_[s]);
-      slot_doc_id_[live] = slot_doc_id_[s];
-      slot_of_[slot_doc_id_[live]] = live;
+    const double old_norm = Norm(forward_[s], before);
+    info[s] = {old_norm, refresh_table ? Norm(forward_[s], idf_) : old_norm, live++};
+  }
+
+  const double growth = std::min(kMaxListGrowth, options_.idf_refresh_fraction);
+  std::vector<uint8_t> from_forward;  // words whose postings are made from the forward index
+  num_postings_ = 0;
+  for (size_t w = 0; w < postings_.size(); ++w) {
+    std::vector<Posting>& list = postings_[w];
+    const float was = before[w];
+    const float now = idf_[w];
+    if (now <= 0.0f || was <= 0.0f) {
+      // Not scored any more: no postings. Scored from now on (no longer a stop word, or the
+      // first refresh): the list had none; its documents come from the forward index below.
+      std::vector<Posting>().swap(list);
+      if (now > 0.0f) {
+        if (from_forward.empty()) from_forward.resize(postings_.size(), 0);
+        from_forward[w] = 1;
+      }
+      continue;
     }
-    ++live;
+    if (refresh_table) {
+      for (Posting& p : list) {
+        const SlotInfo& si = info[p.slot];
+        const double tf = std::nearbyint(static_cast<double>(p.weight) * si.old_norm / was);
+        assert(tf >= 1.0);
+        p = {si.new_slot, Weight(static_cast<uint32_t>(tf), now, si.new_norm)};
+      }
+    } else {
+      for (Posting& p : list) p.slot = info[p.slot].new_slot;
+    }
+    num_postings_ += list.size();
+    // Far more room than the adds until the next refresh need (after removals): shrink.
+    const size_t target = list.size() + static_cast<size_t>(growth * list.size());
+    if (list.capacity() > 2 * target + 8) {
+      std::vector<Posting> shrunk;
+      shrunk.reserve(target);
+      shrunk.assign(list.begin(), list.end());
+      list.swap(shrunk);
+    }
+  }
+
+  if (!from_forward.empty()) {
+    for (size_t w = 0; w < postings_.size(); ++w) {
+      if (from_forward[w]) {
+        postings_[w].reserve(doc_freq_[w] + static_cast<size_t>(growth * doc_freq_[w]));
+      }
+    }
+    for (size_t s = 0; s < forward_.size(); ++s) {  // ascending slots: sorted lists
+      const SlotInfo& si = info[s];
+      for (const TermCount& t : forward_[s]) {
+        if (!from_forward[t.word]) continue;
+        postings_[t.word].push_back({si.new_slot, Weight(t.tf, idf_[t.word], si.new_norm)});
+        ++num_postings_;
+      }
+    }
+  }
+
+  // Compact the slots to match.
+  for (size_t s = 0; s < forward_.size(); ++s) {
+    if (forward_[s].empty()) continue;
+    const uint32_t to = info[s].new_slot;
+    if (to != s) {
+      forward_[to] = std::move(forward_[s]);
+      slot_doc_id_[to] = slot_doc_id_[s];
+      slot_of_[slot_doc_id_[to]] = to;
+    }
   }
   forward_.resize(live);
   slot_doc_id_.resize(live);
@@ -265,24 +373,6 @@ void InvertedIndexImpl::Rebuild(bool refresh_table) {
     slot_doc_id_.shrink_to_fit();
   }
   num_free_slots_ = 0;
-
-  if (refresh_table) ComputeTable();
-
-  // Size every list for the documents it will hold plus the growth expected before the next
-  // refresh, so adds between refreshes rarely reallocate and the lists carry little slack.
-  const double growth = std::min(1.0, options_.idf_refresh_fraction);
-  for (size_t w = 0; w < postings_.size(); ++w) {
-    std::vector<Posting>& list = postings_[w];
-    list.clear();
-    const size_t need = idf_[w] > 0.0f ? doc_freq_[w] : 0;
-    const size_t target = need + static_cast<size_t>(growth * static_cast<double>(need));
-    if (list.capacity() < need || list.capacity() > 2 * target + 8) {
-      std::vector<Posting>().swap(list);
-      list.reserve(target);
-    }
-  }
-  num_postings_ = 0;
-  for (uint32_t s = 0; s < live; ++s) AppendPostings(s);
 }
 
 bool InvertedIndexImpl::MaybeRefresh() {
@@ -306,8 +396,7 @@ std::vector<InvertedIndex::Hit> InvertedIndexImpl::Query(
   QueryScratch& s = lease.get();
 
   CountTerms(words, NumWords(), &s.sorted, &s.terms);
-  double norm = 0.0;
-  for (const TermCount& t : s.terms) norm += static_cast<double>(t.tf) * idf_[t.word];
+  const double norm = Norm(s.terms, idf_);
   if (norm <= 0.0) {
     lease.MarkClean();
     return result;
@@ -315,25 +404,44 @@ std::vector<InvertedIndex::Hit> InvertedIndexImpl::Query(
 
   const size_t num_slots = slot_doc_id_.size();
   if (s.acc.size() < num_slots) s.acc.resize(num_slots, 0.0f);
-  if (s.touched.size() < num_slots) s.touched.resize(num_slots);
-  float* const acc = s.acc.data();
-  uint32_t* const touched = s.touched.data();
-  size_t num_touched = 0;
+  // One spare entry: the branchless append below writes one past the last touched slot.
+  if (s.touched.size() < num_slots + 1) s.touched.resize(num_slots + 1);
+  s.lists.clear();
   for (const TermCount& t : s.terms) {
     const float idf = idf_[t.word];
     if (idf <= 0.0f) continue;
-    const auto q = static_cast<float>(static_cast<double>(t.tf) * idf / norm);
-    // Nister's term |q_i - d_i| - q_i - d_i is -2 min(q_i, d_i) for non-negative weights;
-    // that form costs less and loses no precision to cancellation. It is < 0 for every
-    // posting (q_i, d_i > 0), so an accumulator still at 0 means "not touched yet". The
-    // touched list is appended without a branch: a mispredicted one per new document cost
-    // more than the store.
-    for (const Posting& p : postings_[t.word]) {
-      const float a = acc[p.slot];
-      touched[num_touched] = p.slot;
-      num_touched += a == 0.0f;
-      acc[p.slot] = a - 2.0f * std::min(q, p.weight);
+    const std::vector<Posting>& list = postings_[t.word];
+    if (list.empty()) continue;
+    s.lists.push_back({list.data(), list.data() + list.size(),
+                       static_cast<float>(static_cast<double>(t.tf) * idf / norm)});
+  }
+
+  // The accumulator is swept in blocks of slots small enough to stay in L2, every list
+  // advancing through the block before the next one starts (the lists are sorted by slot);
+  // a list-at-a-time sweep streams the whole accumulator from L3 or RAM once per frequent
+  // word, which dominated at 1M documents.
+  float* const acc = s.acc.data();
+  uint32_t* const touched = s.touched.data();
+  size_t num_touched = 0;
+  for (size_t block_end = kQueryBlockSlots;; block_end += kQueryBlockSlots) {
+    const auto limit = static_cast<uint32_t>(std::min(block_end, num_slots));
+    for (ListCursor& c : s.lists) {
+      const Posting* p = c.next;
+      const float q = c.q;
+      // Nister's term |q_i - d_i| - q_i - d_i is -2 min(q_i, d_i) for non-negative weights;
+      // that form costs less and loses no precision to cancellation. It is < 0 for every
+      // posting (q_i, d_i > 0), so an accumulator still at 0 means "not touched yet". The
+      // touched list is appended without a branch: a mispredicted one per new document
+      // cost more than the store.
+      for (; p != c.end && p->slot < limit; ++p) {
+        const float a = acc[p->slot];
+        touched[num_touched] = p->slot;
+        num_touched += a == 0.0f;
+        acc[p->slot] = a - 2.0f * std::min(q, p->weight);
+      }
+      c.next = p;
     }
+    if (limit == num_slots) break;
   }
 
   // Bounded max-heap of the best top_n (worst on top). The filter is asked only about

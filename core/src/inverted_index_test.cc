@@ -1,5 +1,7 @@
 #include "odu/core/inverted_index.h"
 
+#include <gtest/gtest.h>
+
 #include <algorithm>
 #include <cmath>
 #include <cstdint>
@@ -9,8 +11,6 @@
 #include <random>
 #include <thread>
 #include <vector>
-
-#include <gtest/gtest.h>
 
 namespace odu::core {
 namespace {
@@ -134,8 +134,7 @@ TEST(InvertedIndexOptionsTest, ValidateNamesTheBadValue) {
   EXPECT_TRUE(options.Validate().ok());
 
   options.idf_refresh_fraction = -1.0;
-  EXPECT_EQ(InvertedIndex::Create(10, options).status().code(),
-            absl::StatusCode::kInvalidArgument);
+  EXPECT_EQ(InvertedIndex::Create(10, options).status().code(), absl::StatusCode::kInvalidArgument);
   EXPECT_EQ(InvertedIndex::Create(0, {}).status().code(), absl::StatusCode::kInvalidArgument);
 }
 
@@ -177,11 +176,26 @@ TEST(InvertedIndexTest, InvertedFileEqualsBruteForce) {
         if (id == 150) index->RefreshIdf();  // later documents: added under an older table
       }
       for (int trial = 0; trial < 60; ++trial) {
-        const Doc q = trial % 2 == 0 ? gen.Make(1, 300)
-                                     : gen.Perturb(docs[(trial % 300) * 7 + 3]);
+        const Doc q = trial % 2 == 0 ? gen.Make(1, 300) : gen.Perturb(docs[(trial % 300) * 7 + 3]);
         ExpectQueryMatchesBruteForce(*index, docs, q);
       }
     }
+  }
+}
+
+// More documents than one accumulator block (64 Ki slots) of Query, with posting lists
+// spanning all of them.
+TEST(InvertedIndexTest, InvertedFileEqualsBruteForceAcrossBlocks) {
+  DocGenerator gen(400, 29);
+  auto index = MakeIndex(400, 1.0, kNever);
+  std::map<uint64_t, Doc> docs;
+  for (uint64_t id = 0; id < 140'000; ++id) {
+    docs[id] = gen.Make(2, 6);
+    ASSERT_TRUE(index->Add(id, docs[id]).ok());
+  }
+  index->RefreshIdf();
+  for (int trial = 0; trial < 4; ++trial) {
+    ExpectQueryMatchesBruteForce(*index, docs, gen.Make(5, 40));
   }
 }
 
@@ -332,14 +346,23 @@ TEST(InvertedIndexTest, ChurnCompactsWithoutChangingScores) {
     ASSERT_TRUE(index->Add(id, docs[id]).ok());
   }
   index->RefreshIdf();
-  // Far more removes than live documents: slots get compacted along the way.
+  // A sliding window of 50 live documents over 3000 adds: far more removed slots than live
+  // ones, so the slots are compacted (and the live documents moved) along the way.
   for (uint64_t id = 50; id < 3050; ++id) {
     docs[id] = gen.Make(10, 40);
     ASSERT_TRUE(index->Add(id, docs[id]).ok());
-    ASSERT_TRUE(index->Remove(id).ok());
-    docs.erase(id);
+    ASSERT_TRUE(index->Remove(id - 50).ok());
+    docs.erase(id - 50);
+    if (id % 700 == 0) {
+      for (const auto& [live_id, doc] : docs) ExpectQueryMatchesBruteForce(*index, docs, doc);
+    }
   }
-  for (const auto& [id, doc] : docs) ExpectQueryMatchesBruteForce(*index, docs, doc);
+  for (const auto& [id, doc] : docs) {
+    ExpectQueryMatchesBruteForce(*index, docs, doc);
+    const auto hits = index->Query(doc, 1);
+    ASSERT_EQ(hits.size(), 1u);
+    EXPECT_EQ(hits[0].doc_id, id);
+  }
 }
 
 TEST(InvertedIndexTest, StopWordsAreSkippedInQueryAndDocuments) {
@@ -367,6 +390,49 @@ TEST(InvertedIndexTest, StopWordsAreSkippedInQueryAndDocuments) {
   ASSERT_EQ(hits.size(), 1u);
   EXPECT_EQ(hits[0].doc_id, 1u);
   EXPECT_NEAR(hits[0].distance, 0.0f, kTolerance);
+}
+
+// Words move in and out of the scored set between refreshes (stop word or not, in every
+// document or not); each refresh must still equal a fresh build.
+TEST(InvertedIndexTest, WordsChangingStopStatusAcrossRefreshes) {
+  DocGenerator gen(300, 23);
+  auto index = MakeIndex(300, 0.4, kNever);
+  std::map<uint64_t, Doc> docs;
+  uint64_t next_id = 0;
+  for (int round = 0; round < 12; ++round) {
+    // Odd rounds add documents holding the common words 0..2, even rounds remove them, so
+    // their document frequencies swing across 40 % (and word 0 across 100 %).
+    if (round % 2 == 1) {
+      for (int i = 0; i < 15; ++i) {
+        Doc d = gen.Make(3, 20);
+        d.insert(d.end(), {0, 1, 2});
+        docs[next_id] = d;
+        ASSERT_TRUE(index->Add(next_id++, d).ok());
+      }
+    } else {
+      for (int i = 0; i < 15 && !docs.empty(); ++i) {
+        auto it = std::find_if(docs.begin(), docs.end(), [](const auto& kv) {
+          return std::count(kv.second.begin(), kv.second.end(), 1u) > 0;
+        });
+        if (it == docs.end()) it = docs.begin();
+        ASSERT_TRUE(index->Remove(it->first).ok());
+        docs.erase(it);
+      }
+      for (int i = 0; i < 10; ++i) {
+        Doc d = gen.Make(3, 20);
+        d.push_back(0);
+        docs[next_id] = d;
+        ASSERT_TRUE(index->Add(next_id++, d).ok());
+      }
+    }
+    index->RefreshIdf();
+    auto fresh = MakeIndex(300, 0.4, kNever);
+    for (const auto& [id, doc] : docs) ASSERT_TRUE(fresh->Add(id, doc).ok());
+    fresh->RefreshIdf();
+    ASSERT_EQ(index->NumPostings(), fresh->NumPostings()) << "round " << round;
+    for (const auto& [id, doc] : docs) ExpectSameResults(*index, *fresh, doc);
+    ExpectSameResults(*index, *fresh, Doc{0, 1, 2});
+  }
 }
 
 TEST(InvertedIndexTest, FilterKeepsTheBestPassingDocuments) {
@@ -463,6 +529,7 @@ TEST(InvertedIndexTest, ConcurrentAndReentrantQueries) {
     ASSERT_TRUE(index->Add(id, docs.back()).ok());
   }
   std::vector<std::vector<InvertedIndex::Hit>> expected;
+  expected.reserve(docs.size());
   for (const Doc& d : docs) expected.push_back(index->Query(d, 5));
 
   auto check = [&](size_t begin, std::vector<int>* mismatches) {

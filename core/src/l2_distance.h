@@ -77,20 +77,19 @@ __attribute__((target("avx2"))) inline uint32_t L2SqAvx2(const uint8_t* a, const
   return HorizontalSumAvx2(_mm256_add_epi32(acc0, acc1));
 }
 
-__attribute__((target("avx2"))) inline int NearestAvx2(const uint8_t* q,
-                                                       const uint8_t* centroids,
+__attribute__((target("avx2"))) inline int NearestAvx2(const uint8_t* q, const uint8_t* centroids,
                                                        const uint32_t* /*norms*/, int count,
                                                        uint32_t* best_distance) {
   // The query stays widened in registers across all centroids.
   __m256i qv[8];
-  for (int i = 0; i < 8; ++i) qv[i] = Widen16Avx2(q + 16 * i);
+  for (size_t i = 0; i < 8; ++i) qv[i] = Widen16Avx2(q + 16 * i);
   int best = 0;
   uint32_t best_d = UINT32_MAX;
   for (int k = 0; k < count; ++k) {
     const uint8_t* c = centroids + static_cast<size_t>(k) * kL2Dim;
     __m256i acc0 = _mm256_setzero_si256();
     __m256i acc1 = _mm256_setzero_si256();
-    for (int i = 0; i < 8; i += 2) {
+    for (size_t i = 0; i < 8; i += 2) {
       const __m256i d0 = _mm256_sub_epi16(qv[i], Widen16Avx2(c + 16 * i));
       const __m256i d1 = _mm256_sub_epi16(qv[i + 1], Widen16Avx2(c + 16 * i + 16));
       acc0 = _mm256_add_epi32(acc0, _mm256_madd_epi16(d0, d0));
@@ -110,7 +109,9 @@ __attribute__((target("avx2"))) inline int NearestAvx2(const uint8_t* q,
 // once inlined here (GCC bug 105593, fixed in 13); the warning is about the header, not us.
 #pragma GCC diagnostic push
 #pragma GCC diagnostic ignored "-Wuninitialized"
+#if !defined(__clang__)
 #pragma GCC diagnostic ignored "-Wmaybe-uninitialized"
+#endif
 __attribute__((target("avx512f,avx512bw"))) inline uint32_t HorizontalSumAvx512(__m512i v) {
   return static_cast<uint32_t>(_mm512_reduce_add_epi32(v));
 }
@@ -165,8 +166,10 @@ __attribute__((target("avx512f,avx512bw"))) inline int NearestAvx512(const uint8
 //   |q - c|^2 = (|q|^2 - 256 sum(q)) + |c|^2 - 2 sum(q * (c - 128))
 // The first term is the same for every centroid; the argmin needs only |c|^2 - 2 dot, which
 // costs 2 vpdpbusd per centroid. Four centroids are reduced together to share the shuffles.
-__attribute__((target("avx512f,avx512bw,avx512vnni"))) inline __m128i Reduce4Avx512(
-    __m512i a, __m512i b, __m512i c, __m512i d) {
+__attribute__((target("avx512f,avx512bw,avx512vnni"))) inline __m128i Reduce4Avx512(__m512i a,
+                                                                                    __m512i b,
+                                                                                    __m512i c,
+                                                                                    __m512i d) {
   const __m512i ab = _mm512_add_epi32(_mm512_unpacklo_epi32(a, b), _mm512_unpackhi_epi32(a, b));
   const __m512i cd = _mm512_add_epi32(_mm512_unpacklo_epi32(c, d), _mm512_unpackhi_epi32(c, d));
   const __m512i abcd =
@@ -176,8 +179,9 @@ __attribute__((target("avx512f,avx512bw,avx512vnni"))) inline __m128i Reduce4Avx
   return _mm_add_epi32(_mm256_castsi256_si128(half), _mm256_extracti128_si256(half, 1));
 }
 
-__attribute__((target("avx512f,avx512bw,avx512vnni"))) inline __m512i DotShifted(
-    __m512i q0, __m512i q1, const uint8_t* c) {
+__attribute__((target("avx512f,avx512bw,avx512vnni"))) inline __m512i DotShifted(__m512i q0,
+                                                                                 __m512i q1,
+                                                                                 const uint8_t* c) {
   const __m512i flip = _mm512_set1_epi8(static_cast<char>(0x80));
   const __m512i c0 = _mm512_xor_si512(_mm512_loadu_si512(c), flip);
   const __m512i c1 = _mm512_xor_si512(_mm512_loadu_si512(c + 64), flip);
@@ -189,11 +193,11 @@ __attribute__((target("avx512f,avx512bw,avx512vnni"))) inline __m128i ScoresOf4(
     __m512i q0, __m512i q1, const uint8_t* centroids, const uint32_t* norms, int k, int count) {
   const int k1 = std::min(k + 1, count - 1), k2 = std::min(k + 2, count - 1),
             k3 = std::min(k + 3, count - 1);
-  const __m128i dots = Reduce4Avx512(
-      DotShifted(q0, q1, centroids + static_cast<size_t>(k) * kL2Dim),
-      DotShifted(q0, q1, centroids + static_cast<size_t>(k1) * kL2Dim),
-      DotShifted(q0, q1, centroids + static_cast<size_t>(k2) * kL2Dim),
-      DotShifted(q0, q1, centroids + static_cast<size_t>(k3) * kL2Dim));
+  const __m128i dots =
+      Reduce4Avx512(DotShifted(q0, q1, centroids + static_cast<size_t>(k) * kL2Dim),
+                    DotShifted(q0, q1, centroids + static_cast<size_t>(k1) * kL2Dim),
+                    DotShifted(q0, q1, centroids + static_cast<size_t>(k2) * kL2Dim),
+                    DotShifted(q0, q1, centroids + static_cast<size_t>(k3) * kL2Dim));
   const __m128i n = _mm_setr_epi32(static_cast<int>(norms[k]), static_cast<int>(norms[k1]),
                                    static_cast<int>(norms[k2]), static_cast<int>(norms[k3]));
   return _mm_sub_epi32(n, _mm_slli_epi32(dots, 1));

@@ -330,19 +330,8 @@ absl::StatusOr<Recognition> Model::Run(Features features, const RecognizerOption
     return a.inliers > b.inliers;
   });
 
-  // Confidence from the calibrated evidence; the margin is against the best other object.
-  double best = 0, second = 0;
-  for (const Detection& d : out.objects) {
-    if (d.score > best) {
-      second = best;
-      best = d.score;
-    } else if (d.score > second) {
-      second = d.score;
-    }
-  }
   for (Detection& d : out.objects) {
-    const double other = d.score == best ? second : best;
-    d.confidence = calibration_.Predict({d.score, d.inliers, d.matches, d.score - other});
+    d.confidence = calibration_.Predict({d.inliers, d.matches});
     d.accepted = d.confidence >= options.min_confidence;
   }
   std::sort(out.objects.begin(), out.objects.end(), [](const Detection& a, const Detection& b) {
@@ -380,36 +369,29 @@ absl::StatusOr<size_t> Model::Calibrate(const std::vector<CalibrationQuery>& que
     if (leave_one_out) known_filter = [source](uint64_t v) { return v != source; };
     absl::StatusOr<Recognition> known = Run(cq.features, opts, known_filter, nullptr);
     if (!known.ok()) return known.status();
-    auto evidence_of = [](const Recognition& r, const Detection& d) {
-      double other = 0;
-      for (const Detection& e : r.objects) {
-        if (e.object_id != d.object_id) other = std::max(other, e.score);
+    auto evidence_of = [](const Detection& d) { return CandidateEvidence{d.inliers, d.matches}; };
+    // The sample is the answer that would be returned: the strongest candidate.
+    auto strongest = [](const Recognition& r) {
+      const Detection* top = nullptr;
+      for (const Detection& d : r.objects) {
+        if (top == nullptr || d.inliers > top->inliers ||
+            (d.inliers == top->inliers && d.score > top->score)) {
+          top = &d;
+        }
       }
-      return CandidateEvidence{d.score, d.inliers, d.matches, d.score - other};
+      return top;
     };
-    bool have_wrong = false;
-    for (const Detection& d : known->objects) {
-      if (d.object_id == *object) {
-        samples.push_back({evidence_of(*known, d), true});
-      } else if (!have_wrong) {
-        samples.push_back({evidence_of(*known, d), false});
-        have_wrong = true;
-      }
+    if (const Detection* top = strongest(*known); top != nullptr) {
+      samples.push_back({evidence_of(*top), top->object_id == *object});
     }
     const uint32_t excluded = *object;
     absl::StatusOr<Recognition> unknown = Run(
         cq.features, opts,
         [this, excluded](uint64_t v) { return views_.at(v).object_id != excluded; }, nullptr);
     if (!unknown.ok()) return unknown.status();
-    // Only the strongest wrong answer matters for "unknown": it is what would be returned.
-    const Detection* top = nullptr;
-    for (const Detection& d : unknown->objects) {
-      if (top == nullptr || d.inliers > top->inliers ||
-          (d.inliers == top->inliers && d.score > top->score)) {
-        top = &d;
-      }
+    if (const Detection* top = strongest(*unknown); top != nullptr) {
+      samples.push_back({evidence_of(*top), false});
     }
-    if (top != nullptr) samples.push_back({evidence_of(*unknown, *top), false});
   }
   absl::StatusOr<ConfidenceModel> fitted = ConfidenceModel::Fit(samples);
   if (!fitted.ok()) return fitted.status();

@@ -121,26 +121,62 @@ VerificationResult VerifyView(const FeatureSet& query, std::span<const int> quer
     if (!ok) continue;
     if (best < best_for_view[best_idx].first) best_for_view[best_idx] = {best, qi};
   }
+  // Matches of one rigid object agree on the rotation between view and query; a histogram of
+  // orientation differences (Pastec, anchors.md b.8) drops most false matches before RANSAC,
+  // which otherwise runs all its iterations on every wrong candidate.
+  struct Match {
+    int view;
+    int query;
+    int bin;
+  };
+  std::vector<Match> raw;
+  constexpr int kAngleBins = 36;
+  std::array<int, kAngleBins> hist{};
+  for (size_t vi = 0; vi < best_for_view.size(); ++vi) {
+    const int qi = best_for_view[vi].second;
+    if (qi < 0) continue;
+    double d = query.keypoints[qi].angle - view.keypoints[vi].angle;
+    d = std::fmod(d + 720.0, 360.0);
+    const int bin = std::min(kAngleBins - 1, static_cast<int>(d / (360.0 / kAngleBins)));
+    raw.push_back({static_cast<int>(vi), qi, bin});
+    hist[bin]++;
+  }
+  int peak = 0, peak_votes = -1;
+  for (int b = 0; b < kAngleBins; ++b) {
+    const int votes = hist[(b + kAngleBins - 1) % kAngleBins] + hist[b] + hist[(b + 1) % kAngleBins];
+    if (votes > peak_votes) {
+      peak_votes = votes;
+      peak = b;
+    }
+  }
   std::vector<cv::Point2f> vp, qp;
   std::vector<int> qidx;
-  for (size_t vi = 0; vi < best_for_view.size(); ++vi) {
-    if (best_for_view[vi].second < 0) continue;
-    const Keypoint& a = view.keypoints[vi];
-    const Keypoint& b = query.keypoints[best_for_view[vi].second];
+  for (const Match& m : raw) {
+    const int off = (m.bin - peak + kAngleBins) % kAngleBins;
+    if (options.orientation_filter && off > 1 && off < kAngleBins - 1) continue;
+    const Keypoint& a = view.keypoints[m.view];
+    const Keypoint& b = query.keypoints[m.query];
     vp.emplace_back(a.x, a.y);
     qp.emplace_back(b.x, b.y);
-    qidx.push_back(best_for_view[vi].second);
+    qidx.push_back(m.query);
   }
   out.matches = static_cast<int>(vp.size());
-  if (out.matches < 4) return out;
+  // Fewer consistent matches than min_inliers cannot verify: skip RANSAC.
+  if (out.matches < std::max(4, options.min_inliers)) return out;
   const double diag = std::hypot(query.image_width, query.image_height);
   std::vector<uchar> mask;
   cv::Mat h;
   try {
     // A fixed RNG state keeps RANSAC, and so every result, reproducible.
     cv::theRNG().state = 0x5eed;
-    h = cv::findHomography(vp, qp, cv::RANSAC, options.ransac_threshold * diag, mask,
-                           options.ransac_iterations, 0.995);
+    // A view verifies only with an inlier ratio of at least min_inliers / matches; RANSAC
+    // needs no more iterations than it takes to find such a set with 99.5 % confidence.
+    const double w = static_cast<double>(options.min_inliers) / out.matches;
+    const double needed = std::log(0.005) / std::log(std::max(1e-12, 1.0 - w * w * w * w));
+    const int iterations =
+        static_cast<int>(std::clamp(std::ceil(needed), 10.0, double{options.ransac_iterations}));
+    h = cv::findHomography(vp, qp, cv::RANSAC, options.ransac_threshold * diag, mask, iterations,
+                           0.995);
   } catch (const cv::Exception&) {
     return out;
   }

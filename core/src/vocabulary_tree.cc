@@ -46,8 +46,6 @@ constexpr int kParallelQuantizeRows = 65536;
 // Descriptors descended together: while one computes distances, the centroids the others
 // need next are on their way from memory (the deep levels of a 1M-word tree miss the cache).
 constexpr int kInterleave = 8;
-// How many points ahead k-means prefetches a descriptor.
-constexpr uint32_t kPrefetchAhead = 8;
 
 // SplitMix64 (Steele, Lea & Flood 2014): tiny, fully specified, so identical on every platform,
 // unlike the std:: distributions.
@@ -193,15 +191,17 @@ class ProgressReporter {
   uint64_t last_reported_ ABSL_GUARDED_BY(mu_) = 0;
 };
 
-// Per-worker k-means accumulators.
+// Per-worker k-means accumulators: changes to the per-centre sums and counts found by one
+// assignment pass.
 struct Accumulator {
-  std::vector<uint64_t> sums;    // [k][128] sums of the points assigned to centre k
-  std::vector<uint32_t> counts;  // [k]
+  std::vector<int64_t> sums;    // [k][128]
+  std::vector<int64_t> counts;  // [k]
   bool changed = false;
 };
 
 // Per-node buffers, reused across the nodes one worker splits.
 struct Scratch {
+  std::vector<uint8_t> rows;    // [n][128] copy of the node's descriptors
   std::vector<uint8_t> labels;  // K <= 256, so a label fits a byte
   std::vector<uint32_t> dist;   // squared distance of each point to its centre
   std::vector<uint64_t> chunk_sums;
@@ -217,8 +217,9 @@ struct Split {
 };
 
 // Hierarchical k-means on the points index[0..n) of one node (Nister & Stewenius 2006,
-// sec. 3): k-means++ seeding (Arthur & Vassilvitskii 2007) with integer D^2 weights, then
-// Lloyd iterations with rounded integer means, until no label changes.
+// sec. 3): k-means++ seeding (Arthur & Vassilvitskii 2007) with integer D^2 weights
+// (r = rng() % total, the first point whose cumulative weight exceeds r), then Lloyd
+// iterations with rounded integer means until no label changes or max_iterations.
 class NodeSplitter {
  public:
   NodeSplitter(const DescriptorView& x, const VocabularyTree::Options& options,
@@ -228,7 +229,8 @@ class NodeSplitter {
   bool Cancelled() const { return cancel_ != nullptr && cancel_->load(std::memory_order_relaxed); }
 
   // `pool` == nullptr: runs on the calling thread with accs[0]. Otherwise accs has one entry
-  // per pool worker. Returns false when cancelled.
+  // per pool worker. `index` holds the node's rows of the input (identity for the root) and is
+  // partitioned by child on success. Returns false when cancelled.
   bool SplitNode(uint32_t* index, uint32_t n, uint32_t node_id, WorkerPool* pool,
                  std::span<Accumulator> accs, Scratch& s, Split* out) const {
     out->num_children = 0;
@@ -246,6 +248,21 @@ class NodeSplitter {
       }
     };
 
+    // Below the root a node's rows are scattered over the whole input, and reading them
+    // through the index in every Lloyd iteration cost 4-5x more per point than a sequential
+    // pass (TLB and cache misses; measured at 1M descriptors). One copy per node, i.e. one pass
+    // over the data per level, makes all later passes sequential.
+    DescriptorView pts = x_;
+    if (node_id != 0) {
+      s.rows.resize(static_cast<size_t>(n) * kDim);
+      for_chunks([&](uint32_t begin, uint32_t end, int) {
+        for (uint32_t i = begin; i < end; ++i) {
+          std::memcpy(s.rows.data() + static_cast<size_t>(i) * kDim, x_.Row(index[i]), kDim);
+        }
+      });
+      pts = DescriptorView{s.rows.data(), static_cast<size_t>(kDim)};
+    }
+
     s.labels.resize(n);
     s.dist.resize(n);
     s.chunk_sums.assign(num_chunks, 0);
@@ -254,12 +271,11 @@ class NodeSplitter {
     // k-means++ seeding.
     SplitMix64 rng(NodeSeed(options_.seed, node_id));
     const uint32_t first = static_cast<uint32_t>(rng.Next() % n);
-    std::memcpy(centres.data(), x_.Row(index[first]), kDim);
+    std::memcpy(centres.data(), pts.Row(first), kDim);
     for_chunks([&](uint32_t begin, uint32_t end, int) {
       uint64_t sum = 0;
       for (uint32_t i = begin; i < end; ++i) {
-        PrefetchRow(index, i + kPrefetchAhead, end);
-        s.dist[i] = kernels_.l2sq(x_.Row(index[i]), centres.data());
+        s.dist[i] = kernels_.l2sq(pts.Row(i), centres.data());
         sum += s.dist[i];
       }
       s.chunk_sums[begin / kChunk] = sum;
@@ -278,12 +294,11 @@ class NodeSplitter {
       uint32_t pick = c * kChunk;
       while (acc + s.dist[pick] <= r) acc += s.dist[pick++];
       uint8_t* centre = centres.data() + static_cast<size_t>(num_centres) * kDim;
-      std::memcpy(centre, x_.Row(index[pick]), kDim);
+      std::memcpy(centre, pts.Row(pick), kDim);
       for_chunks([&](uint32_t begin, uint32_t end, int) {
         uint64_t sum = 0;
         for (uint32_t i = begin; i < end; ++i) {
-          PrefetchRow(index, i + kPrefetchAhead, end);
-          s.dist[i] = std::min(s.dist[i], kernels_.l2sq(x_.Row(index[i]), centre));
+          s.dist[i] = std::min(s.dist[i], kernels_.l2sq(pts.Row(i), centre));
           sum += s.dist[i];
         }
         s.chunk_sums[begin / kChunk] = sum;
@@ -291,10 +306,15 @@ class NodeSplitter {
     }
     if (num_centres < 2) return true;  // all descriptors identical
 
-    // Assigns every point to its nearest centre (lowest index on ties) and accumulates the
-    // sums for the next update. Returns whether any label changed.
+    // Per-centre sums and counts of the current labels. A full pass rebuilds them; later passes
+    // only move the points whose label changed, which after the first few iterations are few
+    // (adding 128 bytes per point was as costly as the distances themselves).
+    std::vector<uint64_t> sums;
+    std::vector<uint32_t> counts;
     uint32_t norms[kMaxBranching];
-    auto assign = [&](bool first_pass) {
+    // Assigns every point to its nearest centre (lowest index on ties) and updates sums and
+    // counts. Returns whether any label changed.
+    auto assign = [&](bool full) {
       const size_t sums_size = static_cast<size_t>(num_centres) * kDim;
       for (int k = 0; k < num_centres; ++k) {
         norms[k] = internal::SquaredNorm(centres.data() + static_cast<size_t>(k) * kDim);
@@ -302,37 +322,49 @@ class NodeSplitter {
       for (Accumulator& a : accs) {
         a.sums.assign(sums_size, 0);
         a.counts.assign(num_centres, 0);
-        a.changed = first_pass;
+        a.changed = full;
       }
       for_chunks([&](uint32_t begin, uint32_t end, int worker) {
         Accumulator& a = accs[worker];
         for (uint32_t i = begin; i < end; ++i) {
-          PrefetchRow(index, i + kPrefetchAhead, end);
-          const uint8_t* p = x_.Row(index[i]);
+          const uint8_t* p = pts.Row(i);
           uint32_t d;
           const int k = kernels_.nearest(p, centres.data(), norms, num_centres, &d);
-          if (s.labels[i] != k) a.changed = true;
-          s.labels[i] = static_cast<uint8_t>(k);
           s.dist[i] = d;
+          const int old = s.labels[i];
+          if (!full) {
+            if (old == k) continue;
+            a.changed = true;
+            --a.counts[old];
+            int64_t* sum = a.sums.data() + static_cast<size_t>(old) * kDim;
+            for (int j = 0; j < kDim; ++j) sum[j] -= p[j];
+          }
+          s.labels[i] = static_cast<uint8_t>(k);
           ++a.counts[k];
-          uint64_t* sum = a.sums.data() + static_cast<size_t>(k) * kDim;
+          int64_t* sum = a.sums.data() + static_cast<size_t>(k) * kDim;
           for (int j = 0; j < kDim; ++j) sum[j] += p[j];
         }
       });
-      // Integer sums: the merge order cannot change the result.
-      for (size_t w = 1; w < accs.size(); ++w) {
-        for (size_t j = 0; j < sums_size; ++j) accs[0].sums[j] += accs[w].sums[j];
-        for (int k = 0; k < num_centres; ++k) accs[0].counts[k] += accs[w].counts[k];
-        accs[0].changed = accs[0].changed || accs[w].changed;
+      if (full) {
+        sums.assign(sums_size, 0);
+        counts.assign(num_centres, 0);
       }
-      return accs[0].changed;
+      // Exact integers (the wrap-around of the unsigned adds cancels out), so neither the
+      // merge order nor the split into chunks can change the result.
+      bool changed = false;
+      for (const Accumulator& a : accs) {
+        for (size_t j = 0; j < sums_size; ++j) sums[j] += static_cast<uint64_t>(a.sums[j]);
+        for (int k = 0; k < num_centres; ++k) {
+          counts[k] = static_cast<uint32_t>(counts[k] + a.counts[k]);
+        }
+        changed = changed || a.changed;
+      }
+      return changed;
     };
 
     assign(true);
     for (int iteration = 0; iteration < options_.max_iterations; ++iteration) {
       if (Cancelled()) return false;
-      const std::vector<uint64_t>& sums = accs[0].sums;
-      const std::vector<uint32_t>& counts = accs[0].counts;
       bool reseeded = false;
       int kept = 0;
       for (int k = 0; k < num_centres; ++k) {
@@ -340,8 +372,8 @@ class NodeSplitter {
         if (counts[k] > 0) {
           const uint64_t count = counts[k];
           for (int j = 0; j < kDim; ++j) {
-            centre[j] = static_cast<uint8_t>((sums[static_cast<size_t>(k) * kDim + j] +
-                                              count / 2) / count);
+            centre[j] =
+                static_cast<uint8_t>((sums[static_cast<size_t>(k) * kDim + j] + count / 2) / count);
           }
           ++kept;
           continue;
@@ -354,19 +386,19 @@ class NodeSplitter {
           if (s.dist[i] > s.dist[far]) far = i;
         }
         if (s.dist[far] == 0) continue;
-        std::memcpy(centre, x_.Row(index[far]), kDim);
+        std::memcpy(centre, pts.Row(far), kDim);
         s.dist[far] = 0;
         ++kept;
       }
       num_centres = kept;
       if (num_centres < 2) return true;
-      const bool changed = assign(false);
+      // After a reseed or drop the labels no longer index the centres: count from scratch.
+      const bool changed = assign(/*full=*/reseeded);
       if (!changed && !reseeded) break;
     }
 
     // Children: the non-empty clusters of the last assignment, so that every training
     // descriptor descends into the child it was trained in.
-    const std::vector<uint32_t>& counts = accs[0].counts;
     uint8_t child_of[kMaxBranching];
     int num_children = 0;
     for (int k = 0; k < num_centres; ++k) {
@@ -386,8 +418,9 @@ class NodeSplitter {
       offset[c + 1] = counts[k];
     }
     for (int c = 0; c < num_children; ++c) offset[c + 1] += offset[c];
-    // Stable partition by label: children keep their points in ascending original order,
-    // which keeps the deeper levels' memory access monotone.
+    // Stable partition by label: children keep their points in ascending input order, so the
+    // order (which seeding and reseeding depend on) is fixed and the next level's gather reads
+    // ascending addresses.
     s.tmp_index.resize(n);
     for (uint32_t i = 0; i < n; ++i) s.tmp_index[offset[child_of[s.labels[i]]]++] = index[i];
     std::copy(s.tmp_index.begin(), s.tmp_index.begin() + n, index);
@@ -395,15 +428,6 @@ class NodeSplitter {
   }
 
  private:
-  // Below the root a node's points are scattered over the whole matrix (ascending, but with
-  // gaps the hardware prefetcher does not follow), so they are fetched ahead explicitly.
-  void PrefetchRow(const uint32_t* index, uint32_t i, uint32_t end) const {
-    if (i >= end) return;
-    const uint8_t* p = x_.Row(index[i]);
-    __builtin_prefetch(p, 0, 0);
-    __builtin_prefetch(p + 64, 0, 0);
-  }
-
   const DescriptorView x_;
   const VocabularyTree::Options& options_;
   const L2Kernels& kernels_;
@@ -492,9 +516,8 @@ class VocabularyTreeImpl final : public VocabularyTree {
       const int begin = static_cast<int>(static_cast<int64_t>(rows) * (t - 1) / num_threads);
       const int end = static_cast<int>(static_cast<int64_t>(rows) * t / num_threads);
       try {
-        threads.emplace_back([this, &x, &words, begin, end] {
-          QuantizeRange(x, begin, end, words.data());
-        });
+        threads.emplace_back(
+            [this, &x, &words, begin, end] { QuantizeRange(x, begin, end, words.data()); });
         first_own = end;
       } catch (const std::system_error&) {
         break;  // no more threads available: the calling thread does the rest
@@ -587,10 +610,10 @@ absl::Status ValidateDescriptors(const cv::Mat& descriptors) {
         "VocabularyTree::Build: descriptors are empty (0 rows); need N >= 1 rows of 128 bytes");
   }
   if (descriptors.dims != 2 || descriptors.type() != CV_8UC1 || descriptors.cols != kDim) {
-    return absl::InvalidArgumentError(absl::StrCat(
-        "VocabularyTree::Build: descriptors are ", descriptors.rows, " x ", descriptors.cols,
-        " ", cv::typeToString(descriptors.type()), " (dims ", descriptors.dims,
-        "); need N x 128 CV_8UC1"));
+    return absl::InvalidArgumentError(absl::StrCat("VocabularyTree::Build: descriptors are ",
+                                                   descriptors.rows, " x ", descriptors.cols, " ",
+                                                   cv::typeToString(descriptors.type()), " (dims ",
+                                                   descriptors.dims, "); need N x 128 CV_8UC1"));
   }
   return absl::OkStatus();
 }
@@ -672,7 +695,8 @@ absl::StatusOr<std::unique_ptr<VocabularyTree>> BuildTree(
       }
       report(small[t]);
     });
-    if (any_cancelled.load() || splitter.Cancelled()) return absl::CancelledError("VocabularyTree::Build cancelled");
+    if (any_cancelled.load() || splitter.Cancelled())
+      return absl::CancelledError("VocabularyTree::Build cancelled");
 
     std::vector<PendingNode> next;
     for (size_t i = 0; i < level.size(); ++i) {
@@ -692,29 +716,29 @@ absl::StatusOr<std::unique_ptr<VocabularyTree>> BuildTree(
     }
     level = std::move(next);
   }
-  return std::unique_ptr<VocabularyTree>(new VocabularyTreeImpl(
-      options.branching, levels, feature_options_hash, std::move(child_begin),
-      std::move(child_count), std::move(centroids)));
+  return std::unique_ptr<VocabularyTree>(
+      new VocabularyTreeImpl(options.branching, levels, feature_options_hash,
+                             std::move(child_begin), std::move(child_count), std::move(centroids)));
 }
 
 }  // namespace
 
 absl::Status VocabularyTree::Options::Validate() const {
   if (branching < 2 || branching > kMaxBranching) {
-    return absl::InvalidArgumentError(absl::StrCat(
-        "VocabularyTree::Options: branching (K) is ", branching, ", must be in 2..256"));
+    return absl::InvalidArgumentError(absl::StrCat("VocabularyTree::Options: branching (K) is ",
+                                                   branching, ", must be in 2..256"));
   }
   if (levels < 1 || levels > kMaxLevels) {
     return absl::InvalidArgumentError(
         absl::StrCat("VocabularyTree::Options: levels (L) is ", levels, ", must be in 1..10"));
   }
   if (max_iterations < 1) {
-    return absl::InvalidArgumentError(absl::StrCat(
-        "VocabularyTree::Options: max_iterations is ", max_iterations, ", must be >= 1"));
+    return absl::InvalidArgumentError(absl::StrCat("VocabularyTree::Options: max_iterations is ",
+                                                   max_iterations, ", must be >= 1"));
   }
   if (num_threads < 0) {
-    return absl::InvalidArgumentError(absl::StrCat(
-        "VocabularyTree::Options: num_threads is ", num_threads, ", must be >= 0 (0 = all cores)"));
+    return absl::InvalidArgumentError(absl::StrCat("VocabularyTree::Options: num_threads is ",
+                                                   num_threads, ", must be >= 0 (0 = all cores)"));
   }
   return absl::OkStatus();
 }
@@ -730,8 +754,8 @@ absl::StatusOr<std::unique_ptr<VocabularyTree>> VocabularyTree::Build(
   try {
     return BuildTree(descriptors, options, feature_options_hash, progress, cancel);
   } catch (const std::bad_alloc&) {
-    return absl::ResourceExhaustedError(absl::StrCat(
-        "VocabularyTree::Build: out of memory for ", descriptors.rows, " descriptors"));
+    return absl::ResourceExhaustedError(absl::StrCat("VocabularyTree::Build: out of memory for ",
+                                                     descriptors.rows, " descriptors"));
   } catch (const std::system_error& e) {
     return absl::ResourceExhaustedError(
         absl::StrCat("VocabularyTree::Build: cannot start threads: ", e.what()));
@@ -742,8 +766,8 @@ absl::StatusOr<std::unique_ptr<VocabularyTree>> VocabularyTree::Deserialize(
     std::string_view bytes) {
   constexpr std::string_view kWhat = "vocabulary tree";
   if (bytes.size() < kMagic.size() || bytes.substr(0, kMagic.size()) != kMagic) {
-    return absl::DataLossError(absl::StrCat(
-        "not a vocabulary tree: ", bytes.size(), " bytes that do not start with \"ODUVTREE\""));
+    return absl::DataLossError(absl::StrCat("not a vocabulary tree: ", bytes.size(),
+                                            " bytes that do not start with \"ODUVTREE\""));
   }
   if (absl::Status s = internal::VerifyChecksum(&bytes, kWhat); !s.ok()) return s;
   ByteReader r(bytes);
@@ -760,8 +784,8 @@ absl::StatusOr<std::unique_ptr<VocabularyTree>> VocabularyTree::Deserialize(
   }
   if (version != kFormatVersion) {
     return absl::DataLossError(absl::StrCat("vocabulary tree: format version ", version,
-                                            " is not supported (this build reads ",
-                                            kFormatVersion, ")"));
+                                            " is not supported (this build reads ", kFormatVersion,
+                                            ")"));
   }
   if (k < 2 || k > static_cast<uint32_t>(kMaxBranching)) {
     return absl::DataLossError(
@@ -811,12 +835,12 @@ absl::StatusOr<std::unique_ptr<VocabularyTree>> VocabularyTree::Deserialize(
                                               " children, more than K = ", k));
     }
     if (depth[v] >= levels) {
-      return absl::DataLossError(absl::StrCat("vocabulary tree: node ", v, " at depth ",
-                                              depth[v], " has children, but L = ", levels));
+      return absl::DataLossError(absl::StrCat("vocabulary tree: node ", v, " at depth ", depth[v],
+                                              " has children, but L = ", levels));
     }
     if (begin != next) {
-      return absl::DataLossError(absl::StrCat("vocabulary tree: children of node ", v,
-                                              " start at ", begin, ", expected ", next,
+      return absl::DataLossError(absl::StrCat("vocabulary tree: children of node ", v, " start at ",
+                                              begin, ", expected ", next,
                                               " (breadth-first order)"));
     }
     if (next + count > num_nodes) {
@@ -835,16 +859,15 @@ absl::StatusOr<std::unique_ptr<VocabularyTree>> VocabularyTree::Deserialize(
   }
   if (leaves != num_words) {
     return absl::DataLossError(absl::StrCat("vocabulary tree: header says ", num_words,
-                                            " words but the node table has ", leaves,
-                                            " leaves"));
+                                            " words but the node table has ", leaves, " leaves"));
   }
   std::vector<uint8_t> centroids(static_cast<size_t>(num_nodes) * kDim);
   if (!r.Bytes(centroids.data(), centroids.size()) || !r.ok()) {
     return absl::DataLossError("vocabulary tree: centroids truncated");
   }
-  return std::unique_ptr<VocabularyTree>(new VocabularyTreeImpl(
-      static_cast<int>(k), static_cast<int>(levels), feature_hash, std::move(child_begin),
-      std::move(child_count), std::move(centroids)));
+  return std::unique_ptr<VocabularyTree>(
+      new VocabularyTreeImpl(static_cast<int>(k), static_cast<int>(levels), feature_hash,
+                             std::move(child_begin), std::move(child_count), std::move(centroids)));
 }
 
 }  // namespace odu::core

@@ -1,5 +1,6 @@
 #include "odu/core/vocabulary_tree.h"
 
+#include <algorithm>
 #include <atomic>
 #include <cstring>
 #include <string>
@@ -29,8 +30,7 @@ Options SmallOptions(int k, int l, uint64_t seed = 42, int threads = 1) {
   return o;
 }
 
-std::unique_ptr<VocabularyTree> BuildOrDie(const cv::Mat& d, const Options& o,
-                                           uint64_t hash = 7) {
+std::unique_ptr<VocabularyTree> BuildOrDie(const cv::Mat& d, const Options& o, uint64_t hash = 7) {
   auto tree = VocabularyTree::Build(d, o, hash);
   EXPECT_TRUE(tree.ok()) << tree.status();
   return tree.ok() ? std::move(*tree) : nullptr;
@@ -151,10 +151,9 @@ TEST(VocabularyTreeOptions, ValidateNamesTheBadValue) {
     EXPECT_EQ(s.code(), absl::StatusCode::kInvalidArgument) << c.fragment;
     EXPECT_THAT(s.message(), HasSubstr(c.fragment));
     // Build refuses them too, before looking at the data.
-    EXPECT_EQ(VocabularyTree::Build(testing::RandomDescriptors(10, 2, 1), c.options, 0)
-                  .status()
-                  .code(),
-              absl::StatusCode::kInvalidArgument);
+    EXPECT_EQ(
+        VocabularyTree::Build(testing::RandomDescriptors(10, 2, 1), c.options, 0).status().code(),
+        absl::StatusCode::kInvalidArgument);
   }
   o = Options();
   o.branching = 256;
@@ -183,6 +182,15 @@ TEST(VocabularyTreeBuild, SameSeedGivesIdenticalBytes) {
   auto b = BuildOrDie(d, SmallOptions(5, 3, 123));
   ASSERT_TRUE(a && b);
   EXPECT_EQ(a->Serialize(), b->Serialize());
+
+  // A non-continuous view (128 columns of a wider matrix) is read through its row step.
+  cv::Mat wide(d.rows, 200, CV_8UC1, cv::Scalar(7));
+  d.copyTo(wide.colRange(40, 168));
+  const cv::Mat view = wide.colRange(40, 168);
+  ASSERT_FALSE(view.isContinuous());
+  auto c = BuildOrDie(view, SmallOptions(5, 3, 123));
+  ASSERT_TRUE(c);
+  EXPECT_EQ(c->Serialize(), a->Serialize());
 }
 
 TEST(VocabularyTreeBuild, DifferentSeedGivesDifferentTree) {
@@ -208,13 +216,14 @@ TEST(VocabularyTreeBuild, ThreadCountDoesNotChangeTheTree) {
 }
 
 // Pins the tree for platform-independent input: a change here means models trained before
-// it no longer reproduce (or that the result depends on the machine).
+// it no longer reproduce (or that the result depends on the machine). This input and seed
+// also empty a cluster once, so the reseeding path is pinned too.
 TEST(VocabularyTreeBuild, GoldenChecksum) {
   const cv::Mat d = PortableDescriptors(4000, 77);
-  auto tree = BuildOrDie(d, SmallOptions(6, 3, 2024, 2));
+  auto tree = BuildOrDie(d, SmallOptions(6, 3, 2, 2));
   ASSERT_TRUE(tree);
   const std::string bytes = tree->Serialize();
-  EXPECT_EQ(internal::Fnv1a64(bytes), 0xe061ae9ac570f96bULL) << "NumWords " << tree->NumWords();
+  EXPECT_EQ(internal::Fnv1a64(bytes), 0x38b6a6f0a38368fcULL) << "NumWords " << tree->NumWords();
 }
 
 TEST(VocabularyTreeBuild, WordCountsAndEarlyLeaves) {
@@ -279,8 +288,7 @@ TEST(VocabularyTreeBuild, WellSeparatedClustersShareTheirDepthOneNode) {
       ASSERT_EQ(node, expected) << "seed " << seed << " row " << i;
     }
     std::sort(node_of_cluster.begin(), node_of_cluster.end());
-    EXPECT_EQ(std::unique(node_of_cluster.begin(), node_of_cluster.end()),
-              node_of_cluster.end())
+    EXPECT_EQ(std::unique(node_of_cluster.begin(), node_of_cluster.end()), node_of_cluster.end())
         << "two clusters merged at depth 1, seed " << seed;
   }
 }
@@ -359,8 +367,8 @@ TEST(VocabularyTreeQuantize, KernelsAgreeWithScalar) {
         uint32_t d_ref, d;
         const int ref = internal::NearestScalar(data.ptr<uint8_t>(i), data.ptr<uint8_t>(2),
                                                 norms.data() + 2, count, &d_ref);
-        ASSERT_EQ(kernels[k]->nearest(data.ptr<uint8_t>(i), data.ptr<uint8_t>(2),
-                                      norms.data() + 2, count, &d),
+        ASSERT_EQ(kernels[k]->nearest(data.ptr<uint8_t>(i), data.ptr<uint8_t>(2), norms.data() + 2,
+                                      count, &d),
                   ref)
             << "row " << i << " count " << count;
         ASSERT_EQ(d, d_ref);
@@ -368,14 +376,14 @@ TEST(VocabularyTreeQuantize, KernelsAgreeWithScalar) {
     }
     EXPECT_EQ(kernels[k]->l2sq(data.ptr<uint8_t>(0), data.ptr<uint8_t>(1)), 128u * 255 * 255);
     uint32_t d;
-    EXPECT_EQ(kernels[k]->nearest(data.ptr<uint8_t>(5), data.ptr<uint8_t>(3), norms.data() + 3,
-                                  10, &d),
-              2);
+    EXPECT_EQ(
+        kernels[k]->nearest(data.ptr<uint8_t>(5), data.ptr<uint8_t>(3), norms.data() + 3, 10, &d),
+        2);
     EXPECT_EQ(d, 0u);
     // Extremes: all-0 query against the all-255 centroid and back.
-    EXPECT_EQ(kernels[k]->nearest(data.ptr<uint8_t>(0), data.ptr<uint8_t>(1), norms.data() + 1, 1,
-                                  &d),
-              0);
+    EXPECT_EQ(
+        kernels[k]->nearest(data.ptr<uint8_t>(0), data.ptr<uint8_t>(1), norms.data() + 1, 1, &d),
+        0);
     EXPECT_EQ(d, 128u * 255 * 255);
     EXPECT_EQ(kernels[k]->nearest(data.ptr<uint8_t>(1), data.ptr<uint8_t>(0), norms.data(), 1, &d),
               0);
@@ -422,8 +430,7 @@ TEST(VocabularyTreeSerialize, TruncatedOrCorruptedBytesAreRejected) {
   }
   EXPECT_THAT(VocabularyTree::Deserialize("ODUINDEX........").status().message(),
               HasSubstr("not a vocabulary tree"));
-  EXPECT_THAT(VocabularyTree::Deserialize(bytes + "x").status().message(),
-              HasSubstr("checksum"));
+  EXPECT_THAT(VocabularyTree::Deserialize(bytes + "x").status().message(), HasSubstr("checksum"));
 }
 
 // Structural damage behind a valid checksum: what a buggy writer (not a disk) would produce.
@@ -456,8 +463,8 @@ TEST(VocabularyTreeSerialize, InconsistentFieldsAreNamed) {
       {kNodes, 0xffffffffu, "nodes, must be in 1..40"},
       {kWords, tree->NumWords() + 1, "leaves"},
       {kTable, 5, "children of node 0 start at 5, expected 1"},  // root's first child
-      {kTable + 4, 4, "4 children, more than K = 3"},           // root's child count
-      {kTable + 4, 0, "child offset 1"},                          // root made a leaf
+      {kTable + 4, 4, "4 children, more than K = 3"},            // root's child count
+      {kTable + 4, 0, "child offset 1"},                         // root made a leaf
   };
   for (const Case& c : cases) {
     auto r = VocabularyTree::Deserialize(with_u32(c.offset, c.value));
@@ -473,7 +480,7 @@ TEST(VocabularyTreeSerialize, InconsistentFieldsAreNamed) {
   {
     // The last interior node made a leaf: its children belong to nobody.
     std::string b = body;
-    std::memset(&b[kTable + 8 * last_interior], 0, 8);
+    std::memset(&b[kTable + size_t{8} * last_interior], 0, 8);
     internal::ByteWriter w;
     w.Bytes(b.data(), b.size());
     auto r = VocabularyTree::Deserialize(w.FinishWithChecksum());
@@ -485,7 +492,7 @@ TEST(VocabularyTreeSerialize, InconsistentFieldsAreNamed) {
     // node's children now reach past the table.
     std::string b = body;
     b.erase(b.size() - kDim, kDim);
-    b.erase(kTable + 8 * (naive.num_nodes - 1), 8);
+    b.erase(kTable + size_t{8} * (naive.num_nodes - 1), 8);
     const uint32_t nodes = naive.num_nodes - 1, words = naive.num_words - 1;
     for (int i = 0; i < 4; ++i) b[kNodes + i] = static_cast<char>(nodes >> (8 * i));
     for (int i = 0; i < 4; ++i) b[kWords + i] = static_cast<char>(words >> (8 * i));
@@ -503,8 +510,9 @@ TEST(VocabularyTreeSerialize, InconsistentFieldsAreNamed) {
     std::string b = body;
     const int flips = 1 + trial % 4;
     for (int f = 0; f < flips; ++f) {
-      const size_t pos = kVersion + rng.uniform(0, static_cast<int>(kTable + 8 * naive.num_nodes -
-                                                                    kVersion));
+      const size_t pos =
+          kVersion +
+          rng.uniform(0, static_cast<int>(kTable + size_t{8} * naive.num_nodes - kVersion));
       b[pos] = static_cast<char>(rng.uniform(0, 256));
     }
     internal::ByteWriter w;
@@ -565,8 +573,7 @@ TEST(VocabularyTreeBuild, CancellationReturnsCancelled) {
       if (cancel.load()) ++calls_after_cancel;
       cancel = true;
     };
-    auto during =
-        VocabularyTree::Build(d, SmallOptions(10, 4, 1, threads), 0, progress, &cancel);
+    auto during = VocabularyTree::Build(d, SmallOptions(10, 4, 1, threads), 0, progress, &cancel);
     EXPECT_EQ(during.status().code(), absl::StatusCode::kCancelled) << threads;
     // Nodes already running may finish, but the build stops within the level.
     EXPECT_LT(calls_after_cancel, 1000);

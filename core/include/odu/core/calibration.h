@@ -16,17 +16,18 @@
 
 namespace odu::core {
 
-// What a candidate object is judged on. All are cheap by-products of recognition.
+// What a candidate object is judged on: the geometric evidence of its best view. The
+// retrieval score is not used: its scale shifts between clean catalog views and cluttered
+// photos (measured: calibration on warped views then overrated it), while the inlier count and
+// ratio carry over.
 struct CandidateEvidence {
-  double score = 0;         // normalized retrieval evidence in [0, 2] (Detection::score)
-  int inliers = 0;          // RANSAC inliers of its best verified view (0 when unverified)
-  int matches = 0;          // ratio-test matches of that view
-  double score_margin = 0;  // score minus the best score of any other object (may be < 0)
+  int inliers = 0;  // RANSAC inliers of its best verified view (0 when unverified)
+  int matches = 0;  // orientation-consistent ratio-test matches of that view
 };
 
 class ConfidenceModel {
  public:
-  static constexpr int kNumFeatures = 5;  // bias + 4 below
+  static constexpr int kNumFeatures = 3;  // bias, log1p(inliers), inliers / matches
   struct Sample {
     CandidateEvidence evidence;
     bool correct = false;
@@ -72,9 +73,11 @@ Reliability MeasureReliability(std::span<const double> confidence, std::span<con
 }  // namespace odu::core
 
 namespace odu::core {
-// A held-out stand-in for a real photo of a catalog image: a random perspective warp (corners
-// moved by up to 15 % of the side), scale 0.6-1.2, brightness/contrast change, slight blur and
-// JPEG re-encoding at quality 60-90; deterministic for a seed. For calibration, never for tests
-// of accuracy.
+// A held-out stand-in for a real photo of a catalog image: the image, perspective-warped
+// (corners moved by up to 20 %) and scaled 0.4-1.1, placed in a larger frame of random clutter,
+// half the time partly occluded, sometimes with a specular highlight, then changed in
+// brightness and contrast, reduced in resolution (x0.3-1), blurred (focus or motion), noised
+// and JPEG-encoded at quality 30-85. Deterministic for
+// a seed. For calibration only, never as a test of accuracy.
 cv::Mat MakeCalibrationImage(const cv::Mat& image, uint64_t seed);
 }  // namespace odu::core

@@ -13,6 +13,22 @@
 // refresh, and on demand; between refreshes added words use the current table (a word unseen
 // at the last refresh gets idf = ln(N_refresh)). Removing a document drops its postings at once.
 // After RefreshIdf, scores equal those of an index built from scratch with the same documents.
+// An empty table (no documents at the last refresh) has every idf = ln(max(N,1)) = 0, so the
+// first document added always triggers a refresh.
+//
+// Stop words: a word with n_i > stop_word_fraction * N in the table is given idf 0 by the
+// table itself, so it drops out of the query vector, of every document vector and of both L1
+// norms alike, and stays so until the next refresh.
+//
+// Zero vectors: a word with idf 0 (stop word, or in every document; with N = 1 every word)
+// weighs nothing. A query or document whose weighted norm is 0 is at distance 2 from
+// everything (the identity above gives 2 when either side is empty), and such a document is
+// never returned by Query. A document is a candidate only if it shares a word of idf > 0.
+//
+// Costs: Add O(w log w) for w words plus one posting per distinct word; Remove O(sum of the
+// lengths of its words' posting lists) (order-preserving erase); Query O(postings of its words
+// + candidates * log top_n); RefreshIdf O(postings + num_words). Queries keep per-thread
+// scratch of 8 bytes per document slot, not counted by MemoryBytes.
 //
 // Thread safety: const methods may run concurrently; mutations need exclusive access.
 #pragma once
@@ -35,7 +51,7 @@ class InvertedIndex {
     // (stop words). 1.0 = keep all.
     double stop_word_fraction = 1.0;
     // RefreshIdf runs by itself when the document count has changed by more than this
-    // fraction of the count at the last refresh.
+    // fraction of the count at the last refresh. >= 0; infinity = on demand only.
     double idf_refresh_fraction = 0.1;
     absl::Status Validate() const;
   };
@@ -45,30 +61,35 @@ class InvertedIndex {
   };
 
   virtual ~InvertedIndex() = default;
+  // INVALID_ARGUMENT for bad options or num_words outside [1, 2^26].
   static absl::StatusOr<std::unique_ptr<InvertedIndex>> Create(uint32_t num_words,
                                                                const Options& options);
 
   // Adds a document with its words (any order, repeats = term frequency). ALREADY_EXISTS for a
-  // known id, INVALID_ARGUMENT for a word >= num_words or no words.
+  // known id, INVALID_ARGUMENT for a word >= num_words, no words or more than 2^22 words.
   virtual absl::Status Add(uint64_t doc_id, std::span<const uint32_t> words) = 0;
   // NOT_FOUND for an unknown id.
   virtual absl::Status Remove(uint64_t doc_id) = 0;
   virtual void RefreshIdf() = 0;
 
   // The `top_n` nearest documents, ascending distance (ties by doc id). `filter`, when set,
-  // keeps only documents for which it returns true. Documents sharing no word with the query
-  // are never returned.
+  // keeps only documents for which it returns true; it is called on the calling thread, at
+  // most once per candidate and only for those that would enter the current top_n. Documents
+  // sharing no word with the query are never returned. Words >= NumWords() are ignored.
   virtual std::vector<Hit> Query(std::span<const uint32_t> words, size_t top_n,
                                  const std::function<bool(uint64_t)>& filter = nullptr) const = 0;
 
   // L1 distance between the query and one document, computed directly from the vectors
-  // (no inverted file); for tests and for explaining a result. NOT_FOUND for an unknown id.
+  // (no inverted file); for tests and for explaining a result. NOT_FOUND for an unknown id,
+  // INVALID_ARGUMENT for a word >= NumWords().
   virtual absl::StatusOr<float> Distance(std::span<const uint32_t> words,
                                          uint64_t doc_id) const = 0;
 
   virtual size_t NumDocuments() const = 0;
   virtual uint32_t NumWords() const = 0;
+  // Stored postings: one per (document, distinct word) with idf > 0 in the current table.
   virtual size_t NumPostings() const = 0;
+  // Allocated capacity of every container, with glibc's per-allocation overhead.
   virtual size_t MemoryBytes() const = 0;
 };
 

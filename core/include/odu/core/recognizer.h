@@ -166,10 +166,10 @@ class Model {
     // other views (leave-one-view-out), so the query must be matched by a different view.
     uint64_t source_view = 0;
   };
-  // Fits the confidence model by cross-validation over the catalog. Each query yields a
-  // positive sample (its own object's candidate), a negative (the best other object), and a
-  // negative from a run with every view of its object left out (any answer is then wrong,
-  // which is what an unknown object looks like). Queries of labels the model does not have are
+  // Fits the confidence model by cross-validation over the catalog. Each query yields two
+  // samples, both the answer that would be returned (the strongest candidate): one from a
+  // normal run (right or wrong), one from a run with every view of its object left out (any
+  // answer is then wrong, which is what an unknown object looks like). Queries of labels the model does not have are
   // skipped. Returns the number of samples.
   absl::StatusOr<size_t> Calibrate(const std::vector<CalibrationQuery>& queries,
                                    const RecognizerOptions& options);

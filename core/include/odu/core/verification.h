@@ -28,7 +28,10 @@ struct VerificationOptions {
   int match_depth = 2;          // tree depth of the candidate groups (clamped to the tree)
   // RANSAC reprojection threshold as a fraction of the query image's diagonal.
   double ransac_threshold = 0.006;
-  int ransac_iterations = 2000;
+  int ransac_iterations = 1000;
+  // Keep only matches whose orientation difference is within +-15 degrees of the dominant one
+  // (in-plane rotation is common to one rigid object).
+  bool orientation_filter = true;
   int min_inliers = 12;         // fewer inliers: the view is not verified
   absl::Status Validate() const;
 };
@@ -43,7 +46,7 @@ struct FeatureSet {
 };
 
 struct VerificationResult {
-  int matches = 0;   // ratio-test matches
+  int matches = 0;   // ratio-test matches that agree with the dominant rotation
   int inliers = 0;   // RANSAC inliers of a non-degenerate homography; 0 otherwise
   bool verified = false;  // inliers >= min_inliers
   cv::Matx33d homography = cv::Matx33d::eye();  // view pixels -> query pixels
