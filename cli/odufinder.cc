@@ -83,6 +83,11 @@ void AddRecognizerFlags(CLI::App* app, core::RecognizerOptions* r, std::string* 
       ->capture_default_str();
   app->add_option("--votes", r->votes_per_query, "top views per query that gain evidence")
       ->capture_default_str();
+  app->add_option("--match-depth", r->verification.match_depth,
+                  "tree depth that groups verification match candidates")
+      ->capture_default_str();
+  app->add_option("--ratio", r->verification.ratio, "Lowe's ratio for verification matches")
+      ->capture_default_str();
   app->add_option("--min-cluster-size", r->clusters.min_cluster_size, "S_cluster")
       ->capture_default_str();
   app->add_option("--radius-formula", *formula, "adaptive radius: code (original code) or paper (eq. 1)")

@@ -69,7 +69,7 @@ TEST(EvalOnRealData, UkbenchSample) {
   EvalReport r = BuildAndEval(*data + "/ukbench-sample/catalog.tsv",
                               *data + "/ukbench-sample/queries.tsv", true);
   EXPECT_EQ(r.queries, 56);
-  EXPECT_GE(r.ukbench_score, 3.3);
+  EXPECT_GE(r.ukbench_score, 3.7);
 }
 
 }  // namespace

@@ -280,9 +280,10 @@ void InvertedIndexImpl::Rebuild(bool refresh_table) {
   // Posting lists are rewritten in place, word by word: each list is read and written
   // sequentially, and the per-document data it needs sits in one array swept in slot order.
   // (Rebuilding them document by document from the forward index misses the cache on every
-  // posting: 90 s instead of a few at 1M documents.) The term frequency a weight was made from
-  // is recovered exactly from the weight itself, tf = w * |d|_old / idf_old rounded, because
-  // w carries a relative error of at most 2^-24 and tf <= kMaxDocumentWords = 2^22.
+  // posting: 89 s instead of 17 s at 1M documents in bench_index.) The term frequency a weight
+  // was made from is recovered exactly from the weight itself, tf = w * |d|_old / idf_old
+  // rounded, because w carries a relative error of at most 2^-24 and tf <= 2^22
+  // (kMaxDocumentWords), so the rewritten weight is the one a fresh build would store.
   struct SlotInfo {
     double old_norm;
     double new_norm;
@@ -452,8 +453,12 @@ std::vector<InvertedIndex::Hit> InvertedIndexImpl::Query(
     const uint32_t slot = touched[i];
     const float distance = std::clamp(2.0f + acc[slot], 0.0f, 2.0f);
     acc[slot] = 0.0f;
+    // Most candidates lose on distance alone; only the others pay for the (cache-missing)
+    // look-up of their id.
+    const bool full = heap.size() == top_n;
+    if (full && distance > heap.front().distance) continue;
     const Hit hit{slot_doc_id_[slot], distance};
-    if (heap.size() == top_n && !Better(hit, heap.front())) continue;
+    if (full && !Better(hit, heap.front())) continue;
     if (filter && !filter(hit.doc_id)) continue;
     if (heap.size() == top_n) {
       std::pop_heap(heap.begin(), heap.end(), Better);

@@ -326,16 +326,26 @@ absl::StatusOr<Recognition> Model::Run(Features features, const RecognizerOption
     auto it = view_inliers.find(s.view);
     out.views.push_back({s.view, s.object, s.score, it == view_inliers.end() ? 0 : it->second});
   }
-  std::stable_sort(out.views.begin(), out.views.end(), [](const RankedView& a, const RankedView& b) {
-    return a.inliers > b.inliers;
-  });
+  // Verified views first, by inliers; then the rest by retrieval score (a few chance inliers
+  // say less than a high score).
+  const int min_inliers = options.verification.min_inliers;
+  std::stable_sort(out.views.begin(), out.views.end(),
+                   [min_inliers](const RankedView& a, const RankedView& b) {
+                     const int va = a.inliers >= min_inliers ? a.inliers : 0;
+                     const int vb = b.inliers >= min_inliers ? b.inliers : 0;
+                     return va > vb;
+                   });
 
   for (Detection& d : out.objects) {
     d.confidence = calibration_.Predict({d.inliers, d.matches});
     d.accepted = d.confidence >= options.min_confidence;
   }
+  // Accepted objects by confidence; below them the rest by inliers, then retrieval score (the
+  // confidence model weighs the inlier ratio, which on a handful of chance matches says little).
   std::sort(out.objects.begin(), out.objects.end(), [](const Detection& a, const Detection& b) {
-    if (a.confidence != b.confidence) return a.confidence > b.confidence;
+    if (a.accepted != b.accepted) return a.accepted;
+    if (a.accepted && a.confidence != b.confidence) return a.confidence > b.confidence;
+    if (a.inliers != b.inliers) return a.inliers > b.inliers;
     if (a.score != b.score) return a.score > b.score;
     return a.object_id < b.object_id;
   });

@@ -174,7 +174,7 @@ VerificationResult VerifyView(const FeatureSet& query, std::span<const int> quer
     const double w = static_cast<double>(options.min_inliers) / out.matches;
     const double needed = std::log(0.005) / std::log(std::max(1e-12, 1.0 - w * w * w * w));
     const int iterations =
-        static_cast<int>(std::clamp(std::ceil(needed), 10.0, double{options.ransac_iterations}));
+        static_cast<int>(std::clamp(std::ceil(needed), 10.0, static_cast<double>(options.ransac_iterations)));
     h = cv::findHomography(vp, qp, cv::RANSAC, options.ransac_threshold * diag, mask, iterations,
                            0.995);
   } catch (const cv::Exception&) {

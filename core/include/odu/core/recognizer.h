@@ -94,7 +94,8 @@ struct RankedView {
 
 struct Recognition {
   std::vector<Detection> objects;  // best first; accepted ones before the rest
-  // Every view that gained evidence, by verified inliers, then score (view-level retrieval).
+  // Every view that gained evidence: verified ones (inliers >= min_inliers) by inliers, then
+  // the others by score (view-level retrieval).
   std::vector<RankedView> views;
   bool unknown = true;
   int num_keypoints = 0;

@@ -1,0 +1,73 @@
+// Whole recognition of a 640x480 photo divided by SIFT extraction alone, on the same image and
+// threads, measured side by side (interleaved), median of the repetitions.
+// Usage: bench_recognition [IMAGE] [REPETITIONS]
+//   default image: opencv-doc box_in_scene.png resized to 640x480; catalog: opencv-doc samples.
+#include <malloc.h>
+
+#include <algorithm>
+#include <chrono>
+#include <cstdio>
+#include <string>
+#include <vector>
+
+#include <opencv2/imgcodecs.hpp>
+#include <opencv2/imgproc.hpp>
+
+#include "odu/core/recognizer.h"
+#include "test_support.h"
+
+namespace {
+
+double NowMs() {
+  return std::chrono::duration<double, std::milli>(
+             std::chrono::steady_clock::now().time_since_epoch())
+      .count();
+}
+
+double Median(std::vector<double> v) {
+  std::sort(v.begin(), v.end());
+  return v[v.size() / 2];
+}
+
+}  // namespace
+
+int main(int argc, char** argv) {
+  mallopt(M_MMAP_THRESHOLD, 32 << 20);
+  mallopt(M_TRIM_THRESHOLD, 256 << 20);
+  cv::Mat image;
+  if (argc > 1) {
+    image = cv::imread(argv[1], cv::IMREAD_COLOR);
+  } else {
+    image = cv::imread(odu::testing::OpenCvSamplesDir() + "/box_in_scene.png", cv::IMREAD_COLOR);
+    if (!image.empty()) cv::resize(image, image, cv::Size(640, 480), 0, 0, cv::INTER_CUBIC);
+  }
+  if (image.empty()) {
+    std::fprintf(stderr, "cannot read the image\n");
+    return 2;
+  }
+  const int reps = argc > 2 ? std::max(3, std::atoi(argv[2])) : 9;
+  odu::core::ModelOptions options;  // the shipped defaults
+  std::unique_ptr<odu::core::Model> model =
+      odu::testing::BuildSampleModel(odu::testing::SampleCatalog(), options);
+  if (model == nullptr) return 2;
+  odu::core::RecognizerOptions ropts;
+  std::vector<double> sift, whole, ratio, stages[5];
+  for (int i = 0; i < reps + 1; ++i) {
+    const double t0 = NowMs();
+    absl::StatusOr<odu::core::Features> f = odu::core::ExtractFeatures(image, options.features);
+    const double t1 = NowMs();
+    absl::StatusOr<odu::core::Recognition> r = model->Recognize(image, ropts);
+    const double t2 = NowMs();
+    if (!f.ok() || !r.ok()) return 1;
+    if (i == 0) continue;  // warm-up
+    sift.push_back(t1 - t0);
+    whole.push_back(t2 - t1);
+    ratio.push_back((t2 - t1) / (t1 - t0));
+  }
+  std::printf("image %dx%d, %d repetitions (after 1 warm-up), catalog %zu views, %u words\n",
+              image.cols, image.rows, reps, model->views().size(), model->tree().NumWords());
+  std::printf("SIFT alone            median %8.2f ms\n", Median(sift));
+  std::printf("whole recognition     median %8.2f ms\n", Median(whole));
+  std::printf("ratio whole / SIFT    median %8.3f  (target <= 1.15)\n", Median(ratio));
+  return 0;
+}
