@@ -220,6 +220,16 @@ int Main(int argc, char** argv) {
   AddRecognizerFlags(ev, &settings.recognizer, &formula);
   AddFeatureFlags(ev, &settings.model.features);
 
+  // calibrate
+  CLI::App* cal = app.add_subcommand(
+      "calibrate", "fit the confidence model on labelled held-out photos (e.g. a validation set)");
+  std::string cal_model, cal_queries, cal_out;
+  cal->add_option("--model", cal_model, "model file")->required();
+  cal->add_option("--queries", cal_queries, "held-out photos (manifest; __unknown__ allowed)")
+      ->required();
+  cal->add_option("--out", cal_out, "model file to write (may be --model)")->required();
+  cal->add_option("--threads", settings.threads, "worker threads")->capture_default_str();
+
   try {
     app.parse(argc, argv);
   } catch (const CLI::ParseError& e) {
@@ -296,6 +306,29 @@ int Main(int argc, char** argv) {
                                    r->times.features_ms);
     }
     if (json) std::cout << (images.size() == 1 ? all[0] : all).dump(2) << "\n";
+    return 0;
+  }
+
+  if (*cal) {
+    absl::StatusOr<std::unique_ptr<core::Model>> model = LoadModel(cal_model);
+    if (!model.ok()) return Fail(model.status());
+    absl::StatusOr<std::vector<ManifestEntry>> queries = ReadManifest(cal_queries);
+    if (!queries.ok()) return Fail(queries.status());
+    absl::StatusOr<std::vector<core::Features>> features = ExtractAll(
+        *queries, (*model)->options().features, settings.threads,
+        [&](size_t d, size_t t) { progress("features", d, t); });
+    progress.Done();
+    if (!features.ok()) return Fail(features.status());
+    std::vector<core::Model::CalibrationQuery> cq;
+    for (size_t i = 0; i < queries->size(); ++i) {
+      const std::string& label = (*queries)[i].label;
+      cq.push_back({label == kUnknownLabel ? "" : label, std::move((*features)[i]), 0});
+    }
+    absl::StatusOr<size_t> samples = (*model)->Calibrate(cq, settings.recognizer);
+    if (!samples.ok()) return Fail(samples.status());
+    if (absl::Status s = SaveModel(**model, cal_out); !s.ok()) return Fail(s);
+    std::cout << absl::StrFormat("calibrated on %zu samples from %zu photos: %s\n", *samples,
+                                 queries->size(), cal_out);
     return 0;
   }
 

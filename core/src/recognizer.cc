@@ -340,11 +340,12 @@ absl::StatusOr<Recognition> Model::Run(Features features, const RecognizerOption
     d.confidence = calibration_.Predict({d.inliers, d.matches});
     d.accepted = d.confidence >= options.min_confidence;
   }
-  // Accepted objects by confidence; below them the rest by inliers, then retrieval score (the
-  // confidence model weighs the inlier ratio, which on a handful of chance matches says little).
+  // Accepted objects first; within each group by inliers, then retrieval score. Ordering by
+  // confidence instead gave a top-candidate recall of 0.49 against 0.60 on grocery-packages
+  // queries-val: the calibrated model weighs the inlier ratio, which on a handful of chance
+  // matches says little.
   std::sort(out.objects.begin(), out.objects.end(), [](const Detection& a, const Detection& b) {
     if (a.accepted != b.accepted) return a.accepted;
-    if (a.accepted && a.confidence != b.confidence) return a.confidence > b.confidence;
     if (a.inliers != b.inliers) return a.inliers > b.inliers;
     if (a.score != b.score) return a.score > b.score;
     return a.object_id < b.object_id;
@@ -370,6 +371,16 @@ absl::StatusOr<size_t> Model::Calibrate(const std::vector<CalibrationQuery>& que
   std::vector<ConfidenceModel::Sample> samples;
   // The current calibration only orders the output; the samples use raw evidence.
   for (const CalibrationQuery& cq : queries) {
+    if (cq.label.empty()) {  // a photo of something not in the catalog
+      absl::StatusOr<Recognition> r = Run(cq.features, opts, nullptr, nullptr);
+      if (!r.ok()) return r.status();
+      const Detection* top = nullptr;
+      for (const Detection& d : r->objects) {
+        if (top == nullptr || d.inliers > top->inliers) top = &d;
+      }
+      if (top != nullptr) samples.push_back({{top->inliers, top->matches}, false});
+      continue;
+    }
     absl::StatusOr<uint32_t> object = ObjectId(cq.label);
     if (!object.ok()) continue;  // its views had no keypoints: nothing to calibrate against
     const uint64_t source = cq.source_view;

@@ -53,7 +53,7 @@ struct RecognizerOptions {
   bool whole_image = true;       // the whole crop is one more query
   int votes_per_query = 10;      // top views per query that gain evidence
   bool verify = true;            // geometric verification of the best views
-  int verify_top = 10;           // views verified, at most 2 per object
+  int verify_top = 20;           // views verified, at most 2 per object
   VerificationOptions verification;
   double min_confidence = 0.5;   // below: not accepted; no accepted object = "unknown"
   int top_n = 10;                // objects returned, best first (1..100)
@@ -161,7 +161,7 @@ class Model {
   // A held-out query for calibration: features of an image of a catalog object that differs
   // from what is indexed (a perspective warp of a catalog image, or a real photo).
   struct CalibrationQuery {
-    std::string label;
+    std::string label;  // empty: an object not in the catalog (only a negative sample)
     Features features;
     // The view the query was made from: left out of the positive run when its object has
     // other views (leave-one-view-out), so the query must be matched by a different view.
