@@ -1,9 +1,6 @@
 # Benchmarks: each prints ratios measured side by side in one run (ours / baseline), with the
 # median of several repetitions. Figures and the commands that reproduce them: docs/BENCHMARKS.md.
 function(odu_bench name)
-  if(NOT EXISTS ${CMAKE_CURRENT_SOURCE_DIR}/${name}.cc)
-    return()
-  endif()
   add_executable(${name} ${name}.cc)
   target_link_libraries(${name} PRIVATE odu_core ${ARGN} odu_warnings)
   target_include_directories(${name} PRIVATE ${CMAKE_SOURCE_DIR}/core/src ${CMAKE_SOURCE_DIR}/tests)

@@ -10,14 +10,7 @@ set(ODU_CORE_SOURCES
   src/model_io.cc
   src/byte_io.cc
 )
-# TEMP(dev): while modules land in parallel, build the ones present.
-set(_present)
-foreach(f ${ODU_CORE_SOURCES})
-  if(EXISTS ${CMAKE_CURRENT_SOURCE_DIR}/${f})
-    list(APPEND _present ${f})
-  endif()
-endforeach()
-add_library(odu_core ${_present})
+add_library(odu_core ${ODU_CORE_SOURCES})
 add_library(odu::core ALIAS odu_core)
 target_include_directories(odu_core PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/include
                                     PRIVATE ${CMAKE_CURRENT_SOURCE_DIR}/src)
@@ -28,9 +21,6 @@ target_link_libraries(odu_core
 target_compile_options(odu_core PRIVATE -O3)
 
 function(odu_core_test name)
-  if(NOT EXISTS ${CMAKE_CURRENT_SOURCE_DIR}/src/${name}.cc)
-    return()
-  endif()
   add_executable(${name} src/${name}.cc)
   target_link_libraries(${name} PRIVATE odu_core odu_test_support GTest::gtest_main odu_warnings)
   target_include_directories(${name} PRIVATE ${CMAKE_CURRENT_SOURCE_DIR}/src)

@@ -6,15 +6,11 @@ target_link_libraries(odu_test_support PUBLIC odu_core GTest::gtest PRIVATE odu_
 target_compile_definitions(odu_test_support PRIVATE
   ODU_DATA_DIR_DEFAULT="${ODU_DATA_DIR}" ODU_OPENCV_SAMPLES="${ODU_OPENCV_SAMPLES}")
 
-if(EXISTS ${CMAKE_CURRENT_SOURCE_DIR}/eval_test.cc)
 add_executable(eval_test eval_test.cc)
 target_link_libraries(eval_test PRIVATE odu_core odu_cli_lib odu_test_support GTest::gtest_main
                                         odu_warnings)
 gtest_discover_tests(eval_test DISCOVERY_TIMEOUT 60 PROPERTIES TIMEOUT 1500)
-endif()
 
-if(EXISTS ${CMAKE_CURRENT_SOURCE_DIR}/cli_end_to_end.sh)
 add_test(NAME cli_end_to_end
          COMMAND ${CMAKE_CURRENT_SOURCE_DIR}/cli_end_to_end.sh $<TARGET_FILE:odufinder>
                  ${ODU_OPENCV_SAMPLES})
-endif()

@@ -11,10 +11,6 @@
 namespace odu::cli {
 namespace {
 
-struct Run {
-  EvalReport report;
-};
-
 EvalReport BuildAndEval(const std::string& catalog, const std::string& queries, bool ukbench) {
   absl::StatusOr<std::vector<ManifestEntry>> c = ReadManifest(catalog);
   EXPECT_TRUE(c.ok()) << c.status();
@@ -44,7 +40,7 @@ TEST(EvalOnRealData, SmvsDvdClosedSet) {
   REQUIRE_DATA(data);
   EvalReport r = BuildAndEval(*data + "/smvs-dvd/catalog.tsv", *data + "/smvs-dvd/queries.tsv", false);
   EXPECT_EQ(r.queries, 100);
-  EXPECT_GE(r.recall_at_1, 0.90);
+  EXPECT_GE(r.recall_at_1, 0.95);
 }
 
 TEST(EvalOnRealData, SmvsDvdOpenSet) {
@@ -53,7 +49,7 @@ TEST(EvalOnRealData, SmvsDvdOpenSet) {
       BuildAndEval(*data + "/smvs-dvd/catalog-open.tsv", *data + "/smvs-dvd/queries-open.tsv", false);
   EXPECT_EQ(r.unknown, 20);
   EXPECT_LE(r.false_accept_rate, 0.10);
-  EXPECT_LE(r.false_reject_rate, 0.15);
+  EXPECT_LE(r.false_reject_rate, 0.05);
 }
 
 TEST(EvalOnRealData, GroceryIconicCatalog) {
@@ -61,7 +57,7 @@ TEST(EvalOnRealData, GroceryIconicCatalog) {
   EvalReport r = BuildAndEval(*data + "/grocery-packages/catalog-iconic.tsv",
                               *data + "/grocery-packages/queries-test.tsv", false);
   EXPECT_GT(r.queries, 100);
-  EXPECT_GE(r.ranking_recall_at_1, 0.40);
+  EXPECT_GE(r.ranking_recall_at_1, 0.70);
 }
 
 TEST(EvalOnRealData, UkbenchSample) {
