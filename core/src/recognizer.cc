@@ -369,16 +369,25 @@ absl::StatusOr<size_t> Model::Calibrate(const std::vector<CalibrationQuery>& que
   std::unordered_map<uint32_t, int> views_per_object;
   for (const auto& [id, v] : views_) views_per_object[v.object_id]++;
   std::vector<ConfidenceModel::Sample> samples;
-  // The current calibration only orders the output; the samples use raw evidence.
+  // Each sample is the answer that would be returned: the candidate with the most inliers
+  // (then the best score). Raw evidence, so the current calibration plays no part.
+  auto add_strongest = [&samples](const Recognition& r, uint32_t truth, bool known) {
+    const Detection* top = nullptr;
+    for (const Detection& d : r.objects) {
+      if (top == nullptr || d.inliers > top->inliers ||
+          (d.inliers == top->inliers && d.score > top->score)) {
+        top = &d;
+      }
+    }
+    if (top != nullptr) {
+      samples.push_back({{top->inliers, top->matches}, known && top->object_id == truth});
+    }
+  };
   for (const CalibrationQuery& cq : queries) {
     if (cq.label.empty()) {  // a photo of something not in the catalog
       absl::StatusOr<Recognition> r = Run(cq.features, opts, nullptr, nullptr);
       if (!r.ok()) return r.status();
-      const Detection* top = nullptr;
-      for (const Detection& d : r->objects) {
-        if (top == nullptr || d.inliers > top->inliers) top = &d;
-      }
-      if (top != nullptr) samples.push_back({{top->inliers, top->matches}, false});
+      add_strongest(*r, 0, false);
       continue;
     }
     absl::StatusOr<uint32_t> object = ObjectId(cq.label);
@@ -390,29 +399,13 @@ absl::StatusOr<size_t> Model::Calibrate(const std::vector<CalibrationQuery>& que
     if (leave_one_out) known_filter = [source](uint64_t v) { return v != source; };
     absl::StatusOr<Recognition> known = Run(cq.features, opts, known_filter, nullptr);
     if (!known.ok()) return known.status();
-    auto evidence_of = [](const Detection& d) { return CandidateEvidence{d.inliers, d.matches}; };
-    // The sample is the answer that would be returned: the strongest candidate.
-    auto strongest = [](const Recognition& r) {
-      const Detection* top = nullptr;
-      for (const Detection& d : r.objects) {
-        if (top == nullptr || d.inliers > top->inliers ||
-            (d.inliers == top->inliers && d.score > top->score)) {
-          top = &d;
-        }
-      }
-      return top;
-    };
-    if (const Detection* top = strongest(*known); top != nullptr) {
-      samples.push_back({evidence_of(*top), top->object_id == *object});
-    }
+    add_strongest(*known, *object, true);
     const uint32_t excluded = *object;
     absl::StatusOr<Recognition> unknown = Run(
         cq.features, opts,
         [this, excluded](uint64_t v) { return views_.at(v).object_id != excluded; }, nullptr);
     if (!unknown.ok()) return unknown.status();
-    if (const Detection* top = strongest(*unknown); top != nullptr) {
-      samples.push_back({evidence_of(*top), false});
-    }
+    add_strongest(*unknown, excluded, false);
   }
   absl::StatusOr<ConfidenceModel> fitted = ConfidenceModel::Fit(samples);
   if (!fitted.ok()) return fitted.status();
