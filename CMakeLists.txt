@@ -1,5 +1,5 @@
 cmake_minimum_required(VERSION 3.25)
-project(odufinder VERSION 0.1.0 LANGUAGES CXX)
+project(odufinder VERSION 0.1.0 LANGUAGES C CXX)
 
 set(CMAKE_CXX_STANDARD 20)
 set(CMAKE_CXX_STANDARD_REQUIRED ON)
@@ -27,6 +27,8 @@ find_package(Threads REQUIRED)
 find_package(GTest REQUIRED)
 find_package(CLI11 REQUIRED)
 find_package(nlohmann_json 3 REQUIRED)
+find_package(Protobuf REQUIRED)
+find_package(gRPC CONFIG REQUIRED)
 
 enable_testing()
 include(GoogleTest)
@@ -38,6 +40,10 @@ set(ODU_OPENCV_SAMPLES "/usr/share/doc/opencv-doc/examples/data" CACHE PATH
     "OpenCV sample images (Debian package opencv-doc)")
 
 add_subdirectory(core)
+add_subdirectory(proto)
+add_subdirectory(storage)
+add_subdirectory(server)
+add_subdirectory(client)
 add_subdirectory(cli)
 add_subdirectory(tests)
 if(ODU_BUILD_BENCH)

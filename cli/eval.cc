@@ -31,48 +31,67 @@ absl::StatusOr<EvalReport> Evaluate(const core::Model& model,
                                     const std::vector<ManifestEntry>& queries,
                                     const EvalOptions& options) {
   if (absl::Status s = options.recognizer.Validate(); !s.ok()) return s;
+  core::RecognizerOptions ropts = options.recognizer;
+  ropts.top_n = std::max(ropts.top_n, 5);
+  SteadyClock clock;
+  return EvaluateWith(queries, options, [&](const ManifestEntry& q) -> absl::StatusOr<Answer> {
+    absl::StatusOr<cv::Mat> img = ReadImage(q.path);
+    if (!img.ok()) return img.status();
+    absl::StatusOr<core::Recognition> r = model.Recognize(*img, ropts, &clock);
+    if (!r.ok()) return r.status();
+    Answer a;
+    a.unknown = r->unknown;
+    for (const core::Detection& d : r->objects) a.labels.push_back(d.label);
+    if (!r->objects.empty()) {
+      a.confidence = r->objects.front().confidence;
+      a.score = r->objects.front().score;
+      a.inliers = r->objects.front().inliers;
+    }
+    for (size_t k = 0; k < r->views.size() && k < 4; ++k) {
+      a.view_labels.push_back(model.labels()[r->views[k].object_id]);
+    }
+    a.features_ms = r->times.features_ms;
+    return a;
+  });
+}
+
+absl::StatusOr<EvalReport> EvaluateWith(const std::vector<ManifestEntry>& queries,
+                                        const EvalOptions& options,
+                                        const std::function<absl::StatusOr<Answer>(
+                                            const ManifestEntry&)>& recognize) {
   if (queries.empty()) return absl::InvalidArgumentError("the queries manifest lists no queries");
   EvalReport report;
   report.outcomes.resize(queries.size());
   std::vector<absl::Status> status(queries.size());
   std::atomic<size_t> next{0};
   SteadyClock clock;
-  core::RecognizerOptions ropts = options.recognizer;
-  ropts.top_n = std::max(ropts.top_n, 5);
   auto worker = [&] {
     for (size_t i = next++; i < queries.size(); i = next++) {
       QueryOutcome& o = report.outcomes[i];
       o.path = queries[i].path;
       o.truth = queries[i].label;
       const double t0 = clock.NowMs();
-      absl::StatusOr<cv::Mat> img = ReadImage(queries[i].path);
-      if (!img.ok()) {
-        status[i] = img.status();
-        continue;
-      }
-      absl::StatusOr<core::Recognition> r = model.Recognize(*img, ropts, &clock);
+      absl::StatusOr<Answer> r = recognize(queries[i]);
       o.ms = clock.NowMs() - t0;
       if (!r.ok()) {
         status[i] = absl::Status(r.status().code(),
                                  absl::StrCat(queries[i].path, ": ", r.status().message()));
         continue;
       }
-      o.features_ms = r->times.features_ms;
-      o.answer = r->unknown ? kUnknownLabel : r->objects.front().label;
-      if (!r->objects.empty()) {
-        o.top_label = r->objects.front().label;
-        o.confidence = r->objects.front().confidence;
-        o.score = r->objects.front().score;
-        o.inliers = r->objects.front().inliers;
+      o.features_ms = r->features_ms;
+      o.answer = r->unknown || r->labels.empty() ? kUnknownLabel : r->labels.front();
+      if (!r->labels.empty()) {
+        o.top_label = r->labels.front();
+        o.confidence = r->confidence;
+        o.score = r->score;
+        o.inliers = r->inliers;
       }
       o.correct = o.answer == o.truth;
-      for (size_t k = 0; k < r->objects.size() && k < 5; ++k) {
-        o.in_top5 = o.in_top5 || r->objects[k].label == o.truth;
+      for (size_t k = 0; k < r->labels.size() && k < 5; ++k) {
+        o.in_top5 = o.in_top5 || r->labels[k] == o.truth;
       }
       if (options.ukbench) {
-        for (size_t k = 0; k < r->views.size() && k < 4; ++k) {
-          o.ukbench_hits += model.labels()[r->views[k].object_id] == o.truth ? 1 : 0;
-        }
+        for (const std::string& l : r->view_labels) o.ukbench_hits += l == o.truth ? 1 : 0;
       }
     }
   };

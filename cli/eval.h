@@ -1,6 +1,7 @@
 // Evaluation of a model on a queries manifest: the report of `odufinder eval`.
 #pragma once
 
+#include <functional>
 #include <string>
 #include <vector>
 
@@ -53,6 +54,23 @@ struct EvalReport {
   nlohmann::json ToJson(bool with_outcomes) const;
   std::string ToTable() const;
 };
+
+// What one recognition answered, whoever ran it (a model in this process, or the service).
+struct Answer {
+  bool unknown = true;
+  std::vector<std::string> labels;       // objects, best first
+  double confidence = 0;                 // of the first
+  double score = 0;
+  int inliers = 0;
+  std::vector<std::string> view_labels;  // labels of the 4 best views (UKBench score)
+  double features_ms = 0;
+};
+
+// The report over `queries`, each answered by `recognize` (called from options.threads
+// threads at once).
+absl::StatusOr<EvalReport> EvaluateWith(
+    const std::vector<ManifestEntry>& queries, const EvalOptions& options,
+    const std::function<absl::StatusOr<Answer>(const ManifestEntry&)>& recognize);
 
 absl::StatusOr<EvalReport> Evaluate(const core::Model& model,
                                     const std::vector<ManifestEntry>& queries,

@@ -1,4 +1,6 @@
-// odufinder: the command line. Offline commands: build, recognize, eval.
+// odufinder: the command line. Offline: build, recognize --model, eval --model|--catalog,
+// calibrate. Online (odufinder-server): import, add-view, recognize, eval, retrain, objects,
+// views, delete-view, delete-object, stats, backup, health.
 // Exit status: 0 on success; otherwise the numeric status code of the failure (gRPC's codes:
 // 3 INVALID_ARGUMENT, 5 NOT_FOUND, 9 FAILED_PRECONDITION, 15 DATA_LOSS, ...), and 2 for a
 // command line CLI11 rejects, always with a message on stderr saying what to do.
@@ -20,6 +22,7 @@
 #include "catalog.h"
 #include "eval.h"
 #include "model_file.h"
+#include "online.h"
 #include "odu/core/recognizer.h"
 
 namespace odu::cli {
@@ -199,7 +202,10 @@ int Main(int argc, char** argv) {
   std::string model_path, annotate;
   std::vector<std::string> images;
   bool json = false;
-  rec->add_option("--model", model_path, "model file")->required();
+  OnlineFlags online;
+  rec->add_option("--model", model_path, "model file (without it: ask the server)");
+  rec->add_option("--server", online.server, "odufinder-server HOST:PORT when no --model")
+      ->capture_default_str();
   rec->add_option("images", images, "image files")->required();
   rec->add_option("--annotate", annotate, "write the image with clusters, boxes and labels");
   rec->add_flag("--json", json, "JSON output");
@@ -211,6 +217,9 @@ int Main(int argc, char** argv) {
   EvalOptions eval_options;
   auto* model_opt = ev->add_option("--model", model_path, "model file");
   auto* catalog_opt = ev->add_option("--catalog", catalog_path, "build from this catalog first (defaults)");
+  ev->add_option("--server", online.server,
+                 "without --model/--catalog: evaluate the model of this server")
+      ->capture_default_str();
   model_opt->excludes(catalog_opt);
   ev->add_option("--queries", queries_path, "queries manifest")->required();
   ev->add_option("--json", json_out, "write the report as JSON here");
@@ -229,6 +238,8 @@ int Main(int argc, char** argv) {
       ->required();
   cal->add_option("--out", cal_out, "model file to write (may be --model)")->required();
   cal->add_option("--threads", settings.threads, "worker threads")->capture_default_str();
+
+  std::vector<CLI::App*> online_cmds = AddOnlineCommands(app, online);
 
   try {
     app.parse(argc, argv);
@@ -255,7 +266,15 @@ int Main(int argc, char** argv) {
     return 0;
   }
 
+  for (CLI::App* c : online_cmds) {
+    if (*c) return RunOnline(*c, online);
+  }
+
   if (*rec) {
+    if (model_path.empty()) {
+      online.json = json;
+      return RecognizeOnline(online, images, annotate, settings.recognizer.top_n);
+    }
     absl::StatusOr<std::unique_ptr<core::Model>> model = LoadModel(model_path);
     if (!model.ok()) return Fail(model.status());
     SteadyClock clock;
@@ -334,7 +353,12 @@ int Main(int argc, char** argv) {
 
   if (*ev) {
     if (model_path.empty() && catalog_path.empty()) {
-      return Fail(absl::InvalidArgumentError("eval needs --model MODEL or --catalog CATALOG.tsv"));
+      if (metric == "ukbench") {
+        return Fail(absl::InvalidArgumentError(
+            "--metric ukbench needs the view ranking, which the service does not return: use "
+            "--model or --catalog"));
+      }
+      return EvalOnline(online, queries_path, json_out, json, eval_options.threads);
     }
     absl::StatusOr<std::vector<ManifestEntry>> queries = ReadManifest(queries_path);
     if (!queries.ok()) return Fail(queries.status());

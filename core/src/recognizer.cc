@@ -154,10 +154,36 @@ absl::StatusOr<uint64_t> Model::AddQuantizedView(const std::string& label, Featu
   return view_id;
 }
 
+absl::StatusOr<uint64_t> Model::AddExternalView(const std::string& label,
+                                                std::vector<uint32_t> words, uint64_t view_id) {
+  if (!loader_) {
+    return absl::FailedPreconditionError("external view without a feature loader");
+  }
+  if (label.empty()) return absl::InvalidArgumentError("view label is empty");
+  if (words.empty()) {
+    return absl::InvalidArgumentError(absl::StrCat("view of \"", label, "\" has no words"));
+  }
+  if (view_id == 0) view_id = next_view_id_;
+  if (views_.count(view_id) != 0) {
+    return absl::AlreadyExistsError(absl::StrCat("view ", view_id, " exists"));
+  }
+  if (absl::Status s = index_->Add(view_id, words); !s.ok()) return s;
+  View v;
+  v.id = view_id;
+  v.object_id = InternLabel(label);
+  v.words = std::move(words);
+  v.external = true;
+  views_.emplace(view_id, std::move(v));
+  ++num_external_;
+  next_view_id_ = std::max(next_view_id_, view_id + 1);
+  return view_id;
+}
+
 absl::Status Model::RemoveView(uint64_t view_id) {
   auto it = views_.find(view_id);
   if (it == views_.end()) return absl::NotFoundError(absl::StrCat("no view ", view_id));
   if (absl::Status s = index_->Remove(view_id); !s.ok()) return s;
+  if (it->second.external) --num_external_;
   views_.erase(it);
   return absl::OkStatus();
 }
@@ -304,8 +330,24 @@ absl::StatusOr<Recognition> Model::Run(Features features, const RecognizerOption
       if (per_object[s.object]++ >= 2) continue;
       ++verified;
       const View& v = views_.at(s.view);
-      const FeatureSet view_set{v.features.keypoints, &v.features.descriptors, v.words,
-                                v.features.image_width, v.features.image_height};
+      std::shared_ptr<const Features> loaded;
+      if (v.external) {
+        absl::StatusOr<std::shared_ptr<const Features>> f = loader_(s.view);
+        if (!f.ok()) {
+          return absl::Status(f.status().code(), absl::StrCat("features of view ", s.view,
+                                                              ": ", f.status().message()));
+        }
+        loaded = *std::move(f);
+        if (loaded == nullptr || loaded->size() != v.words.size() ||
+            loaded->descriptors.rows != static_cast<int>(v.words.size())) {
+          return absl::DataLossError(absl::StrCat(
+              "features of view ", s.view, " have ", loaded ? loaded->size() : 0,
+              " keypoints, its words ", v.words.size()));
+        }
+      }
+      const Features& vf = v.external ? *loaded : v.features;
+      const FeatureSet view_set{vf.keypoints, &vf.descriptors, v.words, vf.image_width,
+                                vf.image_height};
       VerificationResult r = VerifyView(query_set, {}, view_set, *tree_, options.verification);
       view_inliers[s.view] = r.inliers;
       Detection& d = out.objects[det_of.at(s.object)];

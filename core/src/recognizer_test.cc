@@ -1,5 +1,6 @@
 #include "odu/core/recognizer.h"
 
+#include <atomic>
 #include <random>
 #include <set>
 
@@ -164,6 +165,55 @@ TEST(RecognizerAddViewTest, AddedViewIsVisibleWithoutRetraining) {
   ASSERT_TRUE(removed.ok());
   for (const Detection& d : removed->objects) EXPECT_NE(d.best_view, *id);
   EXPECT_EQ(model->RemoveView(*id).code(), absl::StatusCode::kNotFound);
+}
+
+// A model whose views keep only their words, verification fetching the rest through the
+// loader (the service's memory-light mode), answers exactly as the model holding everything.
+TEST_F(RecognizerTest, ExternalViewsAnswerLikeInMemoryViews) {
+  absl::StatusOr<std::unique_ptr<Model>> light =
+      Model::Create(model_->shared_tree(), model_->options());
+  ASSERT_TRUE(light.ok()) << light.status();
+  EXPECT_EQ((*light)->AddExternalView("x", {1, 2, 3}, 1).status().code(),
+            absl::StatusCode::kFailedPrecondition);
+  std::atomic<int> loads{0};
+  (*light)->SetFeatureLoader(
+      [&](uint64_t id) -> absl::StatusOr<std::shared_ptr<const Features>> {
+        ++loads;
+        auto it = model_->views().find(id);
+        if (it == model_->views().end()) return absl::NotFoundError("no such view");
+        return std::make_shared<const Features>(it->second.features);
+      });
+  for (const auto& [id, v] : model_->views()) {
+    ASSERT_TRUE((*light)->AddExternalView(model_->labels()[v.object_id], v.words, id).ok());
+  }
+  (*light)->RefreshIdf();
+  (*light)->SetCalibration(model_->calibration());
+  EXPECT_TRUE((*light)->has_external_views());
+  // Same tree; the views' part of the memory is the words only.
+  EXPECT_LT((*light)->MemoryBytes() - (*light)->index().MemoryBytes(),
+            model_->MemoryBytes() - model_->index().MemoryBytes());
+  for (size_t i = 0; i < 4; ++i) {
+    const cv::Mat img = testing::RandomWarp(testing::LoadSample(testing::SampleCatalog()[i]), 7 + i);
+    absl::StatusOr<Recognition> a = model_->Recognize(img, {});
+    absl::StatusOr<Recognition> b = (*light)->Recognize(img, {});
+    ASSERT_TRUE(a.ok() && b.ok());
+    ASSERT_EQ(a->objects.size(), b->objects.size());
+    for (size_t j = 0; j < a->objects.size(); ++j) {
+      EXPECT_EQ(a->objects[j].label, b->objects[j].label);
+      EXPECT_EQ(a->objects[j].inliers, b->objects[j].inliers);
+      EXPECT_DOUBLE_EQ(a->objects[j].confidence, b->objects[j].confidence);
+    }
+  }
+  EXPECT_GT(loads.load(), 0);
+  // A loader failure fails the recognition, naming the view (no silent fallback).
+  (*light)->SetFeatureLoader([](uint64_t) -> absl::StatusOr<std::shared_ptr<const Features>> {
+    return absl::UnavailableError("database is locked");
+  });
+  absl::StatusOr<Recognition> failed =
+      (*light)->Recognize(testing::LoadSample(testing::SampleCatalog()[0]), {});
+  ASSERT_FALSE(failed.ok());
+  EXPECT_EQ(failed.status().code(), absl::StatusCode::kUnavailable);
+  EXPECT_NE(failed.status().message().find("features of view"), std::string::npos);
 }
 
 TEST(RecognizerAddViewTest, BadViewsAndOptionsAreRejected) {

@@ -108,9 +108,15 @@ struct Recognition {
 struct View {
   uint64_t id = 0;
   uint32_t object_id = 0;
-  Features features;
+  Features features;  // empty for an external view (see Model::AddExternalView)
   std::vector<uint32_t> words;
+  bool external = false;
 };
+
+// Keypoints and descriptors of an external view, looked up at verification time. Must be safe
+// to call from concurrent Recognize calls; an error fails the recognition that needed it.
+using FeatureLoader =
+    std::function<absl::StatusOr<std::shared_ptr<const Features>>(uint64_t view_id)>;
 
 struct ModelOptions {
   FeatureOptions features;
@@ -147,6 +153,14 @@ class Model {
   // `words` has one word < tree().NumWords() per keypoint.
   absl::StatusOr<uint64_t> AddQuantizedView(const std::string& label, Features features,
                                             std::vector<uint32_t> words, uint64_t view_id);
+  // A view whose keypoints and descriptors live outside the model (the service keeps them in
+  // its database, so that memory grows by the words only, ~4 bytes per keypoint): only `words`
+  // are kept; verification fetches the rest through the loader (SetFeatureLoader), which must
+  // be set first (FAILED_PRECONDITION otherwise). SerializeModel does not take such models.
+  absl::StatusOr<uint64_t> AddExternalView(const std::string& label, std::vector<uint32_t> words,
+                                           uint64_t view_id);
+  void SetFeatureLoader(FeatureLoader loader) { loader_ = std::move(loader); }
+  bool has_external_views() const { return num_external_ > 0; }
   absl::Status RemoveView(uint64_t view_id);
   // Recomputes the index's IDF table now (see inverted_index.h); Build does this at its end.
   void RefreshIdf() { index_->RefreshIdf(); }
@@ -203,6 +217,8 @@ class Model {
   std::unordered_map<std::string, uint32_t> label_ids_;
   ConfidenceModel calibration_;
   uint64_t next_view_id_ = 1;
+  FeatureLoader loader_;
+  size_t num_external_ = 0;
 };
 
 }  // namespace odu::core

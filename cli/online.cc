@@ -1,0 +1,506 @@
+#include "online.h"
+
+#include <unistd.h>
+
+#include <algorithm>
+#include <atomic>
+#include <filesystem>
+#include <fstream>
+#include <iostream>
+#include <mutex>
+#include <nlohmann/json.hpp>
+#include <opencv2/imgcodecs.hpp>
+#include <opencv2/imgproc.hpp>
+#include <sstream>
+#include <thread>
+
+#include "absl/strings/str_format.h"
+#include "catalog.h"
+#include "eval.h"
+#include "odu/client/client.h"
+
+namespace odu::cli {
+namespace {
+
+int Fail(const absl::Status& s) {
+  std::cerr << "odufinder: error: " << s.message() << "\n";
+  return static_cast<int>(s.code());
+}
+
+absl::StatusOr<std::string> ReadFile(const std::string& path) {
+  std::ifstream in(path, std::ios::binary);
+  if (!in) return absl::NotFoundError("cannot open " + path);
+  std::ostringstream buf;
+  buf << in.rdbuf();
+  return buf.str();
+}
+
+absl::StatusOr<std::unique_ptr<client::Client>> Connect(const OnlineFlags& f) {
+  client::ClientOptions o;
+  o.address = f.server;
+  o.deadline_s = f.deadline_s;
+  return client::Client::Connect(o);
+}
+
+// FNV-1a over label and bytes: the same image imported under the same label twice has the
+// same request id, so a second import adds nothing.
+std::string ImportRequestId(const std::string& label, const std::string& bytes) {
+  uint64_t h = 1469598103934665603ULL;
+  auto mix = [&h](const std::string& s) {
+    for (unsigned char c : s) {
+      h ^= c;
+      h *= 1099511628211ULL;
+    }
+  };
+  mix(label);
+  mix(std::string(1, '\0'));
+  mix(bytes);
+  return absl::StrFormat("import-%016x-%zu", h, bytes.size());
+}
+
+bool IsImage(const std::filesystem::path& p) {
+  std::string ext = p.extension().string();
+  std::transform(ext.begin(), ext.end(), ext.begin(), ::tolower);
+  return ext == ".jpg" || ext == ".jpeg" || ext == ".png";
+}
+
+// A manifest, or a folder whose subfolders are labels holding that object's images.
+absl::StatusOr<std::vector<ManifestEntry>> ImportEntries(const std::string& source) {
+  std::error_code ec;
+  if (!std::filesystem::is_directory(source, ec)) return ReadManifest(source);
+  std::vector<ManifestEntry> out;
+  for (const auto& dir : std::filesystem::directory_iterator(source, ec)) {
+    if (!dir.is_directory()) continue;
+    for (const auto& f : std::filesystem::directory_iterator(dir.path(), ec)) {
+      if (f.is_regular_file() && IsImage(f.path())) {
+        out.push_back({f.path().string(), dir.path().filename().string()});
+      }
+    }
+  }
+  if (ec) return absl::NotFoundError("cannot read folder " + source + ": " + ec.message());
+  std::sort(out.begin(), out.end(),
+            [](const ManifestEntry& a, const ManifestEntry& b) { return a.path < b.path; });
+  if (out.empty()) {
+    return absl::InvalidArgumentError("folder " + source +
+                                      " has no LABEL/*.jpg|png images (one subfolder per object)");
+  }
+  return out;
+}
+
+void Bar(const std::string& phase, uint64_t done, uint64_t total) {
+  if (isatty(STDERR_FILENO) == 0) return;
+  const int width = 30;
+  const int filled = total > 0 ? static_cast<int>(width * std::min(done, total) / total) : 0;
+  std::fprintf(stderr, "\r%-14s [%s%s] %llu/%llu", phase.c_str(), std::string(filled, '#').c_str(),
+               std::string(width - filled, ' ').c_str(), static_cast<unsigned long long>(done),
+               static_cast<unsigned long long>(total));
+  if (done >= total) std::fprintf(stderr, "\n");
+}
+
+nlohmann::json ToJson(const client::Detection& d) {
+  nlohmann::json j = {
+      {"label", d.label},     {"object_id", d.object_id},   {"view_id", d.view_id},
+      {"score", d.score},     {"confidence", d.confidence}, {"accepted", d.accepted},
+      {"inliers", d.inliers}, {"matches", d.matches},       {"clusters", d.clusters}};
+  if (d.box) {
+    j["box"] = {
+        {"x", d.box->x}, {"y", d.box->y}, {"width", d.box->width}, {"height", d.box->height}};
+  }
+  return j;
+}
+
+nlohmann::json ToJson(const client::ModelStats& m) {
+  return {{"version", m.version}, {"branching", m.branching},
+          {"levels", m.levels},   {"seed", m.seed},
+          {"words", m.words},     {"views", m.views},
+          {"objects", m.objects}, {"training_descriptors", m.training_descriptors},
+          {"sha256", m.sha256},   {"build_seconds", m.build_seconds}};
+}
+
+int Import(client::Client& c, const OnlineFlags& f) {
+  absl::StatusOr<std::vector<ManifestEntry>> entries = ImportEntries(f.import_source);
+  if (!entries.ok()) return Fail(entries.status());
+  std::atomic<size_t> next{0}, done{0}, added{0}, duplicate{0};
+  std::mutex mu;
+  std::vector<std::string> failures;
+  absl::Status fatal;
+  auto worker = [&] {
+    for (size_t i = next++; i < entries->size(); i = next++) {
+      const ManifestEntry& e = (*entries)[i];
+      absl::StatusOr<std::string> bytes = ReadFile(e.path);
+      absl::StatusOr<client::AddViewResult> r =
+          bytes.ok()
+              ? c.AddView(e.label, *bytes, {ImportRequestId(e.label, *bytes), "", "import", "", 0})
+              : absl::StatusOr<client::AddViewResult>(bytes.status());
+      std::lock_guard<std::mutex> lock(mu);
+      if (r.ok()) {
+        (r->duplicate ? duplicate : added)++;
+      } else if (absl::IsUnavailable(r.status()) || absl::IsDeadlineExceeded(r.status())) {
+        fatal = r.status();  // the server is gone: stop instead of failing every row
+        next = entries->size();
+      } else {
+        failures.push_back(e.path + ": " + std::string(r.status().message()));
+      }
+      Bar("import", ++done, entries->size());
+    }
+  };
+  std::vector<std::thread> pool;
+  for (int t = 0; t < std::max(1, f.import_threads); ++t) pool.emplace_back(worker);
+  for (std::thread& t : pool) t.join();
+  if (!fatal.ok()) return Fail(fatal);
+  if (f.json) {
+    std::cout << nlohmann::json({{"views", entries->size()},
+                                 {"added", added.load()},
+                                 {"duplicates", duplicate.load()},
+                                 {"failed", failures}})
+                     .dump(2)
+              << "\n";
+  } else {
+    std::cout << absl::StrFormat("%zu views: %zu added, %zu already there, %zu failed\n",
+                                 entries->size(), added.load(), duplicate.load(), failures.size());
+    for (const std::string& m : failures) std::cout << "  failed: " << m << "\n";
+  }
+  return failures.empty() ? 0 : static_cast<int>(absl::StatusCode::kInvalidArgument);
+}
+
+}  // namespace
+
+std::vector<CLI::App*> AddOnlineCommands(CLI::App& app, OnlineFlags& f) {
+  std::vector<CLI::App*> cmds;
+  auto common = [&](CLI::App* c) {
+    c->add_option("--server", f.server, "odufinder-server address HOST:PORT")
+        ->capture_default_str();
+    c->add_flag("--json", f.json, "JSON output");
+    c->add_option("--deadline", f.deadline_s, "seconds per call")->capture_default_str();
+    cmds.push_back(c);
+    return c;
+  };
+  CLI::App* imp = common(app.add_subcommand(
+      "import", "add every view of a catalog manifest or LABEL/ folder tree (idempotent)"));
+  imp->add_option("source", f.import_source, "CATALOG.tsv or a folder of LABEL/ folders")
+      ->required();
+  imp->add_option("--threads", f.import_threads, "uploads in parallel")->capture_default_str();
+  CLI::App* add = common(app.add_subcommand("add-view", "add views of one object"));
+  add->add_option("label", f.label, "object label")->required();
+  add->add_option("images", f.images, "image files")->required();
+  add->add_option("--mask", f.mask, "PNG mask of pixels to ignore (one image only)");
+  add->add_option("--request-id", f.request_id, "idempotency key (one image only)");
+  CLI::App* rt = common(app.add_subcommand("retrain", "rebuild the tree and index on the server"));
+  rt->add_flag("--wait", f.wait, "follow the progress until the new model is in use");
+  rt->add_option("--k", f.branching, "branching factor (0 = keep)");
+  rt->add_option("--levels", f.levels, "depth (0 = keep)");
+  rt->add_option("--seed", f.seed, "k-means seed (0 = keep)");
+  rt->add_option("--max-keypoints", f.max_keypoints, "SIFT keypoints per image (0 = keep)");
+  common(app.add_subcommand("cancel-retrain", "cancel the running retrain"));
+  common(app.add_subcommand("objects", "list the objects"));
+  CLI::App* views = common(app.add_subcommand("views", "list the views of an object"));
+  views->add_option("label", f.target, "object label")->required();
+  CLI::App* dv = common(app.add_subcommand("delete-view", "delete one view"));
+  dv->add_option("id", f.view_id, "view id")->required();
+  CLI::App* dobj = common(app.add_subcommand("delete-object", "delete an object and its views"));
+  dobj->add_option("label", f.target, "object label")->required();
+  common(app.add_subcommand("stats", "library and server statistics"));
+  CLI::App* bk = common(app.add_subcommand(
+      "backup", "write a consistent copy of the database on the server's machine"));
+  bk->add_option("path", f.backup_path, "absolute path on the server (must not exist)")->required();
+  common(app.add_subcommand("health", "is the server serving? (exit 0 = SERVING)"));
+  return cmds;
+}
+
+int RunOnline(const CLI::App& cmd, const OnlineFlags& f) {
+  absl::StatusOr<std::unique_ptr<client::Client>> c = Connect(f);
+  if (!c.ok()) return Fail(c.status());
+  client::Client& cl = **c;
+  const std::string name = cmd.get_name();
+  if (name == "import") return Import(cl, f);
+  if (name == "add-view") {
+    if (f.images.size() > 1 && (!f.mask.empty() || !f.request_id.empty())) {
+      return Fail(absl::InvalidArgumentError("--mask and --request-id take one image only"));
+    }
+    nlohmann::json all = nlohmann::json::array();
+    for (const std::string& path : f.images) {
+      absl::StatusOr<std::string> bytes = ReadFile(path);
+      if (!bytes.ok()) return Fail(bytes.status());
+      client::AddViewOptions o;
+      o.request_id = f.request_id;
+      o.source = "cli";
+      if (!f.mask.empty()) {
+        absl::StatusOr<std::string> m = ReadFile(f.mask);
+        if (!m.ok()) return Fail(m.status());
+        o.mask_png = *m;
+      }
+      absl::StatusOr<client::AddViewResult> r = cl.AddView(f.label, *bytes, o);
+      if (!r.ok())
+        return Fail(
+            absl::Status(r.status().code(), path + ": " + std::string(r.status().message())));
+      if (f.json) {
+        all.push_back({{"image", path},
+                       {"view_id", r->view_id},
+                       {"object_id", r->object_id},
+                       {"duplicate", r->duplicate},
+                       {"model_version", r->model_version},
+                       {"keypoints", r->num_keypoints},
+                       {"request_id", r->request_id}});
+      } else {
+        std::cout << absl::StrFormat("%s: view %llu of \"%s\"%s, %d keypoints, model %lld\n", path,
+                                     static_cast<unsigned long long>(r->view_id), f.label,
+                                     r->duplicate ? " (already there)" : "", r->num_keypoints,
+                                     static_cast<long long>(r->model_version));
+      }
+    }
+    if (f.json) std::cout << all.dump(2) << "\n";
+    return 0;
+  }
+  if (name == "retrain") {
+    client::RetrainOptions o;
+    o.branching = f.branching;
+    o.levels = f.levels;
+    o.seed = f.seed;
+    o.max_keypoints = f.max_keypoints;
+    if (!f.wait) {
+      absl::StatusOr<client::RetrainProgress> p = cl.StartRetrain(o);
+      if (!p.ok()) return Fail(p.status());
+      std::cout << (f.json ? nlohmann::json({{"started", true}, {"phase", p->phase}}).dump() + "\n"
+                           : "retrain started; follow it with `odufinder stats`\n");
+      return 0;
+    }
+    absl::StatusOr<client::ModelStats> m =
+        cl.Retrain(o, [&](const client::RetrainProgress& p) { Bar(p.phase, p.done, p.total); });
+    if (!m.ok()) return Fail(m.status());
+    if (f.json) {
+      std::cout << ToJson(*m).dump(2) << "\n";
+    } else {
+      std::cout << absl::StrFormat(
+          "model %lld: %llu views, %llu objects, %llu words (K=%d, L=%d), %.1f s\n",
+          static_cast<long long>(m->version), static_cast<unsigned long long>(m->views),
+          static_cast<unsigned long long>(m->objects), static_cast<unsigned long long>(m->words),
+          m->branching, m->levels, m->build_seconds);
+    }
+    return 0;
+  }
+  if (name == "cancel-retrain") {
+    absl::StatusOr<bool> r = cl.CancelRetrain();
+    if (!r.ok()) return Fail(r.status());
+    std::cout << (f.json ? nlohmann::json({{"cancelled", *r}}).dump() + "\n"
+                         : (*r ? "retrain cancelled\n" : "no retrain was running\n"));
+    return 0;
+  }
+  if (name == "objects") {
+    absl::StatusOr<std::vector<client::ObjectInfo>> r = cl.ListObjects();
+    if (!r.ok()) return Fail(r.status());
+    nlohmann::json all = nlohmann::json::array();
+    for (const client::ObjectInfo& o : *r) {
+      if (f.json) {
+        all.push_back({{"object_id", o.object_id}, {"label", o.label}, {"views", o.num_views}});
+      } else {
+        std::cout << absl::StrFormat("%6llu  %-40s %llu views\n",
+                                     static_cast<unsigned long long>(o.object_id), o.label,
+                                     static_cast<unsigned long long>(o.num_views));
+      }
+    }
+    if (f.json) std::cout << all.dump(2) << "\n";
+    if (!f.json) std::cout << r->size() << " objects\n";
+    return 0;
+  }
+  if (name == "views") {
+    auto r = cl.GetObject(f.target);
+    if (!r.ok()) return Fail(r.status());
+    nlohmann::json all = nlohmann::json::array();
+    for (const client::ViewInfo& v : r->second) {
+      if (f.json) {
+        all.push_back({{"view_id", v.view_id},
+                       {"request_id", v.request_id},
+                       {"source", v.source},
+                       {"robot_id", v.robot_id},
+                       {"width", v.image_width},
+                       {"height", v.image_height},
+                       {"keypoints", v.num_keypoints},
+                       {"created_at_unix_ms", v.created_at_unix_ms}});
+      } else {
+        std::cout << absl::StrFormat("%8llu  %dx%d  %4d keypoints  %s  %s\n",
+                                     static_cast<unsigned long long>(v.view_id), v.image_width,
+                                     v.image_height, v.num_keypoints, v.source, v.request_id);
+      }
+    }
+    if (f.json) std::cout << all.dump(2) << "\n";
+    return 0;
+  }
+  if (name == "delete-view") {
+    absl::StatusOr<bool> r = cl.DeleteView(f.view_id);
+    if (!r.ok()) return Fail(r.status());
+    std::cout << (f.json ? nlohmann::json({{"deleted", f.view_id}, {"object_deleted", *r}}).dump() +
+                               "\n"
+                         : absl::StrFormat("view %llu deleted%s\n",
+                                           static_cast<unsigned long long>(f.view_id),
+                                           *r ? " (and its object, it had no other view)" : ""));
+    return 0;
+  }
+  if (name == "delete-object") {
+    absl::StatusOr<uint64_t> r = cl.DeleteObject(f.target);
+    if (!r.ok()) return Fail(r.status());
+    std::cout << (f.json ? nlohmann::json({{"views_deleted", *r}}).dump() + "\n"
+                         : absl::StrFormat("\"%s\" deleted with %llu views\n", f.target,
+                                           static_cast<unsigned long long>(*r)));
+    return 0;
+  }
+  if (name == "stats") {
+    absl::StatusOr<client::ServerStats> s = cl.GetStats();
+    if (!s.ok()) return Fail(s.status());
+    if (f.json) {
+      std::cout << nlohmann::json({{"objects", s->objects},
+                                   {"views", s->views},
+                                   {"words", s->words},
+                                   {"model_version", s->model_version},
+                                   {"index_memory_bytes", s->index_memory_bytes},
+                                   {"uptime_seconds", s->uptime_seconds},
+                                   {"retrain_running", s->retrain_running},
+                                   {"retrain_phase", s->retrain_progress.phase},
+                                   {"recognize_calls", s->recognize_calls},
+                                   {"add_view_calls", s->add_view_calls}})
+                       .dump(2)
+                << "\n";
+    } else {
+      std::cout << absl::StrFormat(
+          "%llu objects, %llu views, model %lld (%llu words), index %.1f MB, up %.0f s, "
+          "%llu Recognize, %llu AddView%s\n",
+          static_cast<unsigned long long>(s->objects), static_cast<unsigned long long>(s->views),
+          static_cast<long long>(s->model_version), static_cast<unsigned long long>(s->words),
+          s->index_memory_bytes / 1e6, s->uptime_seconds,
+          static_cast<unsigned long long>(s->recognize_calls),
+          static_cast<unsigned long long>(s->add_view_calls),
+          s->retrain_running
+              ? absl::StrFormat("; retrain running: %s %llu/%llu", s->retrain_progress.phase,
+                                static_cast<unsigned long long>(s->retrain_progress.done),
+                                static_cast<unsigned long long>(s->retrain_progress.total))
+              : "");
+    }
+    return 0;
+  }
+  if (name == "backup") {
+    absl::StatusOr<uint64_t> r = cl.Backup(f.backup_path);
+    if (!r.ok()) return Fail(r.status());
+    std::cout << (f.json ? nlohmann::json({{"path", f.backup_path}, {"bytes", *r}}).dump() + "\n"
+                         : absl::StrFormat("backup written on the server: %s (%llu bytes)\n",
+                                           f.backup_path, static_cast<unsigned long long>(*r)));
+    return 0;
+  }
+  if (name == "health") {
+    absl::StatusOr<bool> r = cl.Health();
+    if (!r.ok()) return Fail(r.status());
+    std::cout << (f.json ? nlohmann::json({{"serving", *r}}).dump() + "\n"
+                         : (*r ? "SERVING\n" : "NOT_SERVING\n"));
+    return *r ? 0 : static_cast<int>(absl::StatusCode::kUnavailable);
+  }
+  return Fail(absl::InternalError("unknown online command " + name));
+}
+
+int RecognizeOnline(const OnlineFlags& f, const std::vector<std::string>& images,
+                    const std::string& annotate, int top_n) {
+  absl::StatusOr<std::unique_ptr<client::Client>> c = Connect(f);
+  if (!c.ok()) return Fail(c.status());
+  nlohmann::json all = nlohmann::json::array();
+  for (size_t i = 0; i < images.size(); ++i) {
+    absl::StatusOr<std::string> bytes = ReadFile(images[i]);
+    if (!bytes.ok()) return Fail(bytes.status());
+    client::RecognizeOptions o;
+    o.top_n = top_n;
+    absl::StatusOr<client::Recognition> r = (*c)->Recognize(*bytes, o);
+    if (!r.ok()) {
+      return Fail(
+          absl::Status(r.status().code(), images[i] + ": " + std::string(r.status().message())));
+    }
+    if (!annotate.empty()) {
+      cv::Mat img = cv::imread(images[i], cv::IMREAD_COLOR);
+      for (const client::Detection& d : r->detections) {
+        if (!d.accepted || !d.box) continue;
+        const cv::Rect box(d.box->x, d.box->y, d.box->width, d.box->height);
+        cv::rectangle(img, box, cv::Scalar(0, 200, 255), 2);
+        const std::string text = absl::StrFormat("%s %.2f", d.label, d.confidence);
+        cv::putText(img, text, cv::Point(box.x, std::max(15, box.y - 5)), cv::FONT_HERSHEY_SIMPLEX,
+                    0.6, cv::Scalar(0, 0, 0), 3);
+        cv::putText(img, text, cv::Point(box.x, std::max(15, box.y - 5)), cv::FONT_HERSHEY_SIMPLEX,
+                    0.6, cv::Scalar(255, 255, 255), 1);
+      }
+      if (r->unknown) {
+        cv::putText(img, "unknown", cv::Point(10, 30), cv::FONT_HERSHEY_SIMPLEX, 0.8,
+                    cv::Scalar(0, 0, 255), 2);
+      }
+      std::string out = annotate;
+      if (images.size() > 1) {
+        const size_t dot = annotate.find_last_of('.');
+        out = absl::StrFormat("%s-%zu%s", annotate.substr(0, dot), i + 1,
+                              dot == std::string::npos ? ".jpg" : annotate.substr(dot));
+      }
+      if (!cv::imwrite(out, img)) return Fail(absl::PermissionDeniedError("cannot write " + out));
+    }
+    if (f.json) {
+      nlohmann::json objects = nlohmann::json::array();
+      for (const client::Detection& d : r->detections) objects.push_back(ToJson(d));
+      all.push_back({{"image", images[i]},
+                     {"unknown", r->unknown},
+                     {"objects", objects},
+                     {"model_version", r->model_version},
+                     {"keypoints", r->num_keypoints},
+                     {"clusters", r->num_clusters},
+                     {"server_ms", r->times.total_ms},
+                     {"round_trip_ms", r->round_trip_ms}});
+      continue;
+    }
+    std::cout << images[i] << ": " << (r->unknown ? "unknown" : "") << "\n";
+    for (const client::Detection& d : r->detections) {
+      if (!d.accepted) continue;
+      std::cout << absl::StrFormat("  %-24s confidence %.2f  score %.3f  inliers %3d", d.label,
+                                   d.confidence, d.score, d.inliers);
+      if (d.box) {
+        std::cout << absl::StrFormat("  box %dx%d+%d+%d", d.box->width, d.box->height, d.box->x,
+                                     d.box->y);
+      }
+      std::cout << "\n";
+    }
+    std::cout << absl::StrFormat("  model %lld, %d keypoints, server %.1f ms, round trip %.1f ms\n",
+                                 static_cast<long long>(r->model_version), r->num_keypoints,
+                                 r->times.total_ms, r->round_trip_ms);
+  }
+  if (f.json) std::cout << (images.size() == 1 ? all[0] : all).dump(2) << "\n";
+  return 0;
+}
+
+int EvalOnline(const OnlineFlags& f, const std::string& queries_path, const std::string& json_out,
+               bool with_outcomes, int threads) {
+  absl::StatusOr<std::unique_ptr<client::Client>> c = Connect(f);
+  if (!c.ok()) return Fail(c.status());
+  absl::StatusOr<std::vector<ManifestEntry>> queries = ReadManifest(queries_path);
+  if (!queries.ok()) return Fail(queries.status());
+  EvalOptions eo;
+  eo.threads = threads;
+  client::Client& cl = **c;
+  absl::StatusOr<EvalReport> report =
+      EvaluateWith(*queries, eo, [&](const ManifestEntry& q) -> absl::StatusOr<Answer> {
+        absl::StatusOr<std::string> bytes = ReadFile(q.path);
+        if (!bytes.ok()) return bytes.status();
+        client::RecognizeOptions o;
+        o.top_n = 5;
+        absl::StatusOr<client::Recognition> r = cl.Recognize(*bytes, o);
+        if (!r.ok()) return r.status();
+        Answer a;
+        a.unknown = r->unknown;
+        for (const client::Detection& d : r->detections) a.labels.push_back(d.label);
+        if (!r->detections.empty()) {
+          a.confidence = r->detections[0].confidence;
+          a.score = r->detections[0].score;
+          a.inliers = r->detections[0].inliers;
+        }
+        a.features_ms = r->times.features_ms;
+        return a;
+      });
+  if (!report.ok()) return Fail(report.status());
+  std::cout << report->ToTable();
+  if (!json_out.empty()) {
+    std::ofstream out(json_out);
+    out << report->ToJson(with_outcomes).dump(2) << "\n";
+    if (!out) return Fail(absl::PermissionDeniedError("cannot write " + json_out));
+  }
+  return 0;
+}
+
+}  // namespace odu::cli

@@ -1,0 +1,48 @@
+// The online half of `odufinder`: commands that talk to odufinder-server through the client
+// library (client/include/odu/client/client.h).
+#pragma once
+
+#include <CLI/CLI.hpp>
+#include <string>
+#include <vector>
+
+namespace odu::cli {
+
+struct OnlineFlags {
+  std::string server = "localhost:50051";
+  bool json = false;
+  double deadline_s = 30;
+  // import
+  std::string import_source;
+  int import_threads = 2;
+  // add-view
+  std::string label;
+  std::vector<std::string> images;
+  std::string mask;
+  std::string request_id;
+  // retrain
+  bool wait = false;
+  int branching = 0, levels = 0;
+  uint64_t seed = 0;
+  int max_keypoints = 0;
+  // views / delete
+  std::string target;
+  uint64_t view_id = 0;
+  std::string backup_path;
+};
+
+// Registers import, add-view, retrain, cancel-retrain, objects, views, delete-view,
+// delete-object, stats, backup and health on `app`; returns them for dispatch.
+std::vector<CLI::App*> AddOnlineCommands(CLI::App& app, OnlineFlags& flags);
+
+// Runs the online command that was parsed; the exit status (0, or the gRPC status code).
+int RunOnline(const CLI::App& command, const OnlineFlags& flags);
+
+// `recognize IMAGE...` against the server (no --model); --annotate draws boxes and labels.
+int RecognizeOnline(const OnlineFlags& flags, const std::vector<std::string>& images,
+                    const std::string& annotate, int top_n);
+// `eval --queries Q` against the server; prints the same report as the offline eval.
+int EvalOnline(const OnlineFlags& flags, const std::string& queries_path,
+               const std::string& json_out, bool with_outcomes, int threads);
+
+}  // namespace odu::cli

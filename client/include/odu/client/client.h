@@ -1,0 +1,195 @@
+// The robot-side client of odufinder-server (proto/odufinder/v1/odufinder.proto), without
+// gRPC or Protobuf types in this header.
+//
+// Behaviour suited to robots on Wi-Fi:
+//   - every call has a deadline (ClientOptions::deadline_s unless the call sets one);
+//   - keepalive pings keep NAT / access-point state alive and detect a dead link;
+//   - Recognize and AddView are retried on UNAVAILABLE with exponential backoff and jitter,
+//     within their deadline; AddView is safe to retry because it carries a request_id (chosen
+//     once per call, automatically unless given), so a retry never adds a view twice;
+//   - every error is an absl::Status whose code is the gRPC code and whose message says what
+//     the server said (and, for a connection failure, which address was tried).
+//
+// Thread safety: a Client may be used from many threads at once (one gRPC channel).
+#pragma once
+
+#include <cstdint>
+#include <functional>
+#include <memory>
+#include <optional>
+#include <string>
+#include <string_view>
+#include <vector>
+
+#include "absl/status/statusor.h"
+
+namespace odu::client {
+
+struct ClientOptions {
+  std::string address = "localhost:50051";  // HOST:PORT of odufinder-server
+  double deadline_s = 10;                   // default per-call deadline (Retrain: none unless set)
+  int max_attempts = 4;                     // Recognize / AddView on UNAVAILABLE (1 = no retry)
+  double initial_backoff_s = 0.1;           // doubled per attempt, +-20 % jitter
+  double max_backoff_s = 2;
+  int keepalive_time_ms = 10000;     // ping an idle connection this often
+  int keepalive_timeout_ms = 5000;   // and drop it when the ping is not answered in time
+  int max_message_bytes = 16 << 20;  // largest request or response
+  // TLS: PEM root certificates; empty = plaintext (a trusted network). The server has no TLS
+  // yet; the field is here so that robots need no code change when it does.
+  std::string tls_root_certs_pem;
+  absl::Status Validate() const;
+};
+
+struct Box {
+  int x = 0, y = 0, width = 0, height = 0;  // request-image pixels
+};
+
+struct Detection {
+  uint64_t object_id = 0;
+  std::string label;
+  uint64_t view_id = 0;
+  double score = 0;       // [0, 2], higher is better
+  double confidence = 0;  // calibrated P(correct)
+  bool accepted = false;
+  int inliers = 0;
+  int matches = 0;
+  std::optional<Box> box;  // when verified
+  int clusters = 0;
+};
+
+struct StageTimes {
+  double decode_ms = 0, features_ms = 0, quantize_ms = 0, cluster_ms = 0, query_ms = 0,
+         verify_ms = 0, total_ms = 0;
+};
+
+struct Recognition {
+  std::vector<Detection> detections;  // best first; accepted before the rest
+  bool unknown = true;
+  int64_t model_version = 0;
+  int num_keypoints = 0;
+  int num_clusters = 0;
+  StageTimes times;          // server side
+  double round_trip_ms = 0;  // measured here, including retries
+};
+
+struct RecognizeOptions {
+  int top_n = 0;  // 0 = server default (10); 1..100
+  bool clusters = true;
+  bool verify = true;
+  std::vector<std::string> scope;  // only these labels
+  std::string robot_id;
+  double deadline_s = 0;  // 0 = ClientOptions::deadline_s
+};
+
+struct AddViewOptions {
+  std::string request_id;  // empty = a random UUID made once for this call
+  std::string mask_png;    // optional 8-bit PNG, image size, non-zero = ignore
+  std::string source;      // e.g. "robot", "catalog"
+  std::string robot_id;
+  double deadline_s = 0;
+};
+
+struct AddViewResult {
+  uint64_t view_id = 0;
+  uint64_t object_id = 0;
+  bool duplicate = false;
+  int64_t model_version = 0;
+  int num_keypoints = 0;
+  std::string request_id;  // the one used
+};
+
+struct RetrainOptions {
+  int branching = 0;  // 0 = keep the current
+  int levels = 0;
+  uint64_t seed = 0;
+  int max_image_side = 0;
+  int min_image_side = 0;
+  double contrast_threshold = 0;
+  int max_keypoints = 0;
+  std::optional<bool> root_sift;
+  std::optional<bool> upsample_first_octave;
+  double deadline_s = 0;  // 0 = none (a retrain of a big library takes long)
+};
+
+struct RetrainProgress {
+  std::string phase;
+  uint64_t done = 0;
+  uint64_t total = 0;
+};
+
+struct ModelStats {
+  int64_t version = 0;
+  int branching = 0, levels = 0;
+  uint64_t seed = 0, words = 0, views = 0, objects = 0, training_descriptors = 0;
+  std::string sha256;
+  int64_t created_at_unix_ms = 0;
+  double build_seconds = 0;
+};
+
+struct ObjectInfo {
+  uint64_t object_id = 0;
+  std::string label;
+  uint64_t num_views = 0;
+  int64_t created_at_unix_ms = 0;
+};
+
+struct ViewInfo {
+  uint64_t view_id = 0;
+  uint64_t object_id = 0;
+  std::string label, request_id, source, robot_id;
+  int image_width = 0, image_height = 0, num_keypoints = 0;
+  int64_t created_at_unix_ms = 0;
+};
+
+struct ServerStats {
+  uint64_t objects = 0, views = 0, words = 0;
+  int64_t model_version = 0;
+  uint64_t index_memory_bytes = 0;
+  double uptime_seconds = 0;
+  bool retrain_running = false;
+  RetrainProgress retrain_progress;
+  uint64_t recognize_calls = 0, add_view_calls = 0;
+};
+
+class Client {
+ public:
+  // Creates the channel (connection is lazy: the first call connects). INVALID_ARGUMENT for
+  // bad options.
+  static absl::StatusOr<std::unique_ptr<Client>> Connect(const ClientOptions& options);
+  ~Client();
+
+  absl::StatusOr<Recognition> Recognize(std::string_view image,
+                                        const RecognizeOptions& options = {});
+  absl::StatusOr<AddViewResult> AddView(const std::string& label, std::string_view image,
+                                        const AddViewOptions& options = {});
+  // Blocks until the retrain ends; `progress` (optional) gets every progress message.
+  // Returns the new model's statistics.
+  absl::StatusOr<ModelStats> Retrain(
+      const RetrainOptions& options,
+      const std::function<void(const RetrainProgress&)>& progress = nullptr);
+  // Starts a retrain and returns its first progress message without waiting for the end (the
+  // server goes on when the stream is dropped).
+  absl::StatusOr<RetrainProgress> StartRetrain(const RetrainOptions& options);
+  absl::StatusOr<bool> CancelRetrain();  // false: none was running
+  absl::StatusOr<std::vector<ObjectInfo>> ListObjects();
+  absl::StatusOr<std::pair<ObjectInfo, std::vector<ViewInfo>>> GetObject(const std::string& label);
+  absl::StatusOr<bool> DeleteView(uint64_t view_id);                // true: the object went with it
+  absl::StatusOr<uint64_t> DeleteObject(const std::string& label);  // views deleted
+  absl::StatusOr<ServerStats> GetStats();
+  // A backup of the library written on the SERVER's machine at `server_path`. Bytes written.
+  absl::StatusOr<uint64_t> Backup(const std::string& server_path);
+  // grpc.health.v1: true when SERVING. UNAVAILABLE when the server cannot be reached.
+  absl::StatusOr<bool> Health();
+
+  const ClientOptions& options() const;
+
+ private:
+  struct Impl;
+  explicit Client(std::unique_ptr<Impl> impl);
+  std::unique_ptr<Impl> impl_;
+};
+
+// A random RFC 4122 version-4 UUID ("xxxxxxxx-xxxx-4xxx-yxxx-xxxxxxxxxxxx").
+std::string NewRequestId();
+
+}  // namespace odu::client

@@ -1,0 +1,225 @@
+// Region-of-interest extraction for table-top scenes (ODUfinder paper, sec. IV-A, "Combined 2D-3D
+// Object Candidate Detection"): the dominant, optionally horizontal, plane of an organized point
+// cloud is the table; the points above it, inside the prism over the table's convex hull, are
+// clustered in 3D, and each cluster is back-projected into the camera image as a box that is
+// padded, cropped and JPEG-encoded for the recognition server.
+//
+// Plain arrays in and out: callers need neither PCL nor OpenCV (both are private to the library).
+//
+// Thread safety: every function here is re-entrant and keeps no state between calls (no caches,
+// no globals; RANSAC uses its own generator with a fixed seed, so a call is deterministic); any
+// number of threads may call them at once on their own or shared, read-only inputs. Each call is
+// single-threaded: run clouds in parallel for throughput.
+//
+// Complexity, for N = width * height pixels, n the points above the table, H the table's hull
+// vertices: O(N) filter; RANSAC O(I * S) (I <= plane_iterations, S <= plane_samples), least-squares
+// refit O(N), hull O(T log T) for the T table points, prism O(N + n H); clusters O(n w^2) with the
+// organized grid (w = 2 * organized_window + 1), O(n k log n) with the k-d tree (k = neighbours
+// within cluster_tolerance); crops O(sum of crop areas). Memory O(N).
+#pragma once
+
+#include <array>
+#include <cstdint>
+#include <optional>
+#include <string>
+#include <vector>
+
+#include "absl/status/status.h"
+#include "absl/status/statusor.h"
+
+namespace odu::client {
+
+// Pinhole intrinsics of the camera the ROIs are cut from, in pixels: a point (x, y, z) of the camera
+// frame (metres; x right, y down, z forward) is seen at u = fx * x / z + cx, v = fy * y / z + cy,
+// where integer (u, v) is the centre of pixel (u, v) (so cx = 319.5 is the middle of a 640-wide
+// image).
+struct Intrinsics {
+  double fx = 0;
+  double fy = 0;
+  double cx = 0;
+  double cy = 0;
+  // INVALID_ARGUMENT unless fx, fy > 0 and all four are finite.
+  absl::Status Validate() const;
+};
+
+// A rigid transform as a row-major 4x4 matrix (last row 0 0 0 1): p' = R p + t with
+// R = {m[0] m[1] m[2]; m[4] m[5] m[6]; m[8] m[9] m[10]}, t = {m[3], m[7], m[11]}.
+using Pose = std::array<double, 16>;
+
+// An organized point cloud and its registered colour image as plain arrays, borrowed for the call.
+struct CloudView {
+  int width = 0;
+  int height = 0;  // > 1: an unorganized cloud (height 1) is refused
+  // width * height * 3 floats, x y z per point, metres, row-major: point i belongs to pixel
+  // (i % width, i / width). NaN (any coordinate) = no point.
+  const float* xyz = nullptr;
+  // width * height * 3 bytes, R G B per pixel, row-major; may be null (the ROIs then carry no JPEG).
+  const uint8_t* rgb = nullptr;
+  // The camera's extrinsics when the cloud is in another frame (a robot's base, a depth camera that
+  // is not the colour camera): p_camera = camera_from_cloud * p_cloud. Unset: the cloud is in the
+  // camera frame. RoiOptions::up and Roi::centroid are in the cloud's frame, the depth range and
+  // the projection in the camera's.
+  std::optional<Pose> camera_from_cloud;
+};
+
+// A depth image (as from a Kinect-class sensor) and its registered colour image, borrowed.
+struct DepthView {
+  int width = 0;
+  int height = 0;  // > 1
+  // Exactly one of the two, width * height values, row-major. 0 or NaN = no depth.
+  const uint16_t* depth_u16 = nullptr;
+  const float* depth_f32 = nullptr;
+  // Metres per depth unit: 0.001 for millimetres in uint16 (OpenNI, RealSense), 1 for float metres.
+  double metres_per_unit = 0.001;
+  // width * height * 3 bytes, R G B, registered to the depth image; may be null.
+  const uint8_t* rgb = nullptr;
+};
+
+// How a cluster's image box is found.
+enum class BoxSource {
+  // A point's organized index is its pixel (a cloud registered to the image, as from OpenNI or
+  // a depth image): exact, and immune to errors in the intrinsics.
+  kPointIndex,
+  // Each point is moved into the camera frame (CloudView::camera_from_cloud) and projected with
+  // the intrinsics (the paper's back-projection; for clouds whose grid is not the image's, e.g.
+  // an unregistered depth camera with the colour camera's extrinsics).
+  kProjection,
+};
+
+// How the points above the table are grouped into objects. All three join two points when they
+// are closer than RoiOptions::cluster_tolerance (Euclidean clustering); they differ in which pairs
+// they look at. Measured on the mOSD clouds in client/EVALUATION-ROIS.md.
+enum class ClusterMethod {
+  // Union-find over the pixel grid: a point is compared with the points within organized_window
+  // pixels of it. The organized fast path (~1 ms for a 640x480 cloud).
+  kOrganizedGrid,
+  // pcl::OrganizedConnectedComponentSegmentation with pcl::EuclideanClusterComparator: the
+  // 4-neighbours on the grid only, so a one-pixel gap of missing depth splits an object.
+  kOrganizedPcl,
+  // pcl::EuclideanClusterExtraction over a k-d tree: every pair in 3D, whatever their pixels.
+  kKdTree,
+};
+
+// Every field has its default; the defaults were tuned on the 18 mOSD clouds (Kinect at 0.7-1.5 m
+// over a table), see client/EVALUATION-ROIS.md.
+struct RoiOptions {
+  // --- Range filter: points whose depth (z in the camera frame) is outside [min_depth, max_depth]
+  // are dropped before anything else. Metres.
+  double min_depth = 0.3;  // Kinect-class sensors measure nothing nearer
+  double max_depth = 3.0;  // beyond, Kinect depth noise (~1.5 cm at 3 m) swamps small objects
+
+  // --- Table plane: RANSAC (pcl::SACSegmentation) on a regular subsample, then a least-squares
+  // refit to the inliers among all points.
+  double plane_distance = 0.01;  // inlier distance to the plane, metres
+  int plane_iterations = 200;    // RANSAC iterations at most (it stops earlier at 99 % confidence)
+  int plane_samples = 20000;     // RANSAC sees at most this many points (every k-th valid point)
+  // With fewer inliers than this the scene has no table: FAILED_PRECONDITION.
+  int min_table_points = 5000;
+  // The cloud frame's "up". Set: the table is the largest plane whose normal is within
+  // max_tilt_deg of it (pcl::SACMODEL_PERPENDICULAR_PLANE), and "above" is the side it points to.
+  // Unset: the largest plane whatever its orientation, and "above" is the camera's side.
+  std::optional<std::array<double, 3>> up;
+  double max_tilt_deg = 15;  // degrees, in (0, 90); used only with `up`
+
+  // --- Prism over the table's convex hull: a point is an object candidate when its height above
+  // the plane is in [min_height, max_height] (metres) and it projects inside the hull.
+  double min_height = 0.015;  // clears the table's own depth noise (~3 mm at 1 m, 1 cm at 2 m)
+  double max_height = 0.40;
+
+  // --- Euclidean clusters of the candidates.
+  ClusterMethod cluster_method = ClusterMethod::kOrganizedGrid;
+  double cluster_tolerance = 0.01;  // metres; objects closer than this become one cluster
+  int organized_window = 2;         // kOrganizedGrid: neighbours within this many pixels, [1, 8]
+  int min_cluster_points = 300;     // smaller clusters are dropped (noise, object fringes)
+  int max_cluster_points = 300000;  // larger clusters are dropped (walls, a second table)
+
+  // --- Image boxes and crops.
+  BoxSource box_source = BoxSource::kPointIndex;
+  // Each side of the points' box grows by padding_px + padding_fraction * (box side), then the box
+  // is clamped to the image. The padding gives the recognizer context at object edges.
+  int padding_px = 10;
+  double padding_fraction = 0;
+  int jpeg_quality = 90;  // cv::IMWRITE_JPEG_QUALITY, [1, 100]
+
+  // INVALID_ARGUMENT naming the first bad field and its value ("RoiOptions.max_depth is 0.2; must
+  // be > min_depth (0.3)").
+  absl::Status Validate() const;
+};
+
+// A box in image pixels: columns [x, x + width), rows [y, y + height).
+struct PixelBox {
+  int x = 0;
+  int y = 0;
+  int width = 0;
+  int height = 0;
+};
+
+// One object candidate.
+struct Roi {
+  // The crop: points_box padded and clamped to the image; the JPEG is exactly this size.
+  int x = 0;
+  int y = 0;
+  int width = 0;
+  int height = 0;
+  PixelBox points_box;  // the tight box of the cluster's pixels, no padding
+  int num_points = 0;
+  std::array<float, 3> centroid = {0, 0, 0};  // mean of the cluster's points, cloud frame, metres
+  std::vector<int> indices;  // the cluster's point indices (= pixels, row-major), ascending
+  std::string jpeg;          // baseline JPEG of the crop; empty when the view has no rgb
+};
+
+// The table found: n . p + d = 0 in the cloud frame, n a unit vector pointing to the objects' side.
+struct TablePlane {
+  std::array<double, 3> normal = {0, 0, 0};
+  double offset = 0;  // d, metres
+  int num_inliers = 0;
+  int hull_vertices = 0;
+};
+
+// Wall-clock time of each stage of one call, milliseconds (std::chrono::steady_clock).
+struct RoiTimings {
+  double filter_ms = 0;    // range filter (and, from depth, the back-projection to 3D)
+  double plane_ms = 0;     // RANSAC, refit
+  double prism_ms = 0;     // convex hull, points above the table
+  double clusters_ms = 0;  // Euclidean clusters, size filter
+  double crop_ms = 0;      // boxes, crops, JPEG encoding
+  double total_ms = 0;
+};
+
+struct RoiResult {
+  std::vector<Roi> rois;  // largest cluster first
+  TablePlane table;
+  RoiTimings timings;
+};
+
+// ROIs of an organized cloud. Errors: INVALID_ARGUMENT for bad options, intrinsics, extrinsics or
+// view (null xyz, an empty or unorganized (height 1) cloud); FAILED_PRECONDITION when there is no
+// table (fewer than min_table_points points on the best plane, which includes an all-NaN cloud).
+// A table with nothing on it is OK with no ROIs. Objects closer than cluster_tolerance to each other
+// (touching, stacked) come out as one ROI: the paper's method has no way to split them.
+absl::StatusOr<RoiResult> ExtractRois(const CloudView& cloud, const Intrinsics& intrinsics,
+                                      const RoiOptions& options = {});
+
+// The same from a depth image: each pixel with depth becomes the camera-frame point
+// ((u - cx) z / fx, (v - cy) z / fy, z); then as ExtractRois on that cloud (which has no
+// camera_from_cloud: give `up` in the camera frame).
+absl::StatusOr<RoiResult> ExtractRoisFromDepth(const DepthView& depth, const Intrinsics& intrinsics,
+                                               const RoiOptions& options = {});
+
+// A PCD file read into plain arrays.
+struct LoadedCloud {
+  int width = 0;
+  int height = 0;
+  std::vector<float> xyz;        // width * height * 3, NaN = no point
+  std::vector<uint8_t> rgb;      // width * height * 3 R G B; empty when the file has no rgb/rgba
+  std::vector<uint32_t> labels;  // width * height; empty when the file has no `label` field
+  // A view of the arrays above (valid while this object lives and is not moved), no extrinsics.
+  CloudView View() const;
+};
+
+// Reads an organized PCD (fields x y z, optionally rgb or rgba and label; ascii, binary or
+// binary_compressed) with pcl::io. Errors: NOT_FOUND (no such file), FAILED_PRECONDITION for an
+// unorganized cloud (HEIGHT 1) or one without x y z, DATA_LOSS when PCL cannot parse it.
+absl::StatusOr<LoadedCloud> LoadPcd(const std::string& path);
+
+}  // namespace odu::client

@@ -1,0 +1,400 @@
+#include "odu/client/client.h"
+
+#include <grpcpp/grpcpp.h>
+
+#include <chrono>
+#include <random>
+#include <thread>
+
+#include "absl/strings/str_cat.h"
+#include "absl/strings/str_format.h"
+#include "grpc/health/v1/health.grpc.pb.h"
+#include "odufinder/v1/odufinder.grpc.pb.h"
+
+namespace odu::client {
+namespace v1 = odufinder::v1;
+namespace {
+
+double NowMs() {
+  return std::chrono::duration<double, std::milli>(
+             std::chrono::steady_clock::now().time_since_epoch())
+      .count();
+}
+
+std::chrono::system_clock::time_point DeadlineIn(double seconds) {
+  return std::chrono::system_clock::now() +
+         std::chrono::microseconds(static_cast<int64_t>(seconds * 1e6));
+}
+
+absl::Status FromGrpc(const grpc::Status& s, const std::string& address) {
+  if (s.ok()) return absl::OkStatus();
+  std::string msg = s.error_message();
+  if (s.error_code() == grpc::UNAVAILABLE) {
+    msg = absl::StrCat("server ", address, " unavailable: ", msg,
+                       " (is odufinder-server running there?)");
+  } else if (s.error_code() == grpc::DEADLINE_EXCEEDED) {
+    msg = absl::StrCat("deadline exceeded talking to ", address, ": ", msg);
+  }
+  return absl::Status(static_cast<absl::StatusCode>(s.error_code()), msg);
+}
+
+Detection FromProto(const v1::Detection& d) {
+  Detection out;
+  out.object_id = d.object_id();
+  out.label = d.label();
+  out.view_id = d.view_id();
+  out.score = d.score();
+  out.confidence = d.confidence();
+  out.accepted = d.accepted();
+  out.inliers = d.inliers();
+  out.matches = d.matches();
+  if (d.has_box()) out.box = Box{d.box().x(), d.box().y(), d.box().width(), d.box().height()};
+  out.clusters = d.clusters();
+  return out;
+}
+
+ModelStats FromProto(const v1::ModelStats& m) {
+  ModelStats out;
+  out.version = m.version();
+  out.branching = m.branching();
+  out.levels = m.levels();
+  out.seed = m.seed();
+  out.words = m.words();
+  out.views = m.views();
+  out.objects = m.objects();
+  out.training_descriptors = m.training_descriptors();
+  out.sha256 = m.sha256();
+  out.created_at_unix_ms = m.created_at_unix_ms();
+  out.build_seconds = m.build_seconds();
+  return out;
+}
+
+ObjectInfo FromProto(const v1::ObjectInfo& o) {
+  return {o.object_id(), o.label(), o.num_views(), o.created_at_unix_ms()};
+}
+
+ViewInfo FromProto(const v1::ViewInfo& v) {
+  ViewInfo out;
+  out.view_id = v.view_id();
+  out.object_id = v.object_id();
+  out.label = v.label();
+  out.request_id = v.request_id();
+  out.source = v.source();
+  out.robot_id = v.robot_id();
+  out.image_width = v.image_width();
+  out.image_height = v.image_height();
+  out.num_keypoints = v.num_keypoints();
+  out.created_at_unix_ms = v.created_at_unix_ms();
+  return out;
+}
+
+}  // namespace
+
+absl::Status ClientOptions::Validate() const {
+  if (address.empty()) return absl::InvalidArgumentError("server address is empty");
+  if (!(deadline_s > 0)) {
+    return absl::InvalidArgumentError(absl::StrCat("deadline_s is ", deadline_s, ", must be > 0"));
+  }
+  if (max_attempts < 1 || max_attempts > 20) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("max_attempts is ", max_attempts, ", must be 1..20"));
+  }
+  if (!(initial_backoff_s > 0) || !(max_backoff_s >= initial_backoff_s)) {
+    return absl::InvalidArgumentError(absl::StrCat("backoff ", initial_backoff_s, "..",
+                                                   max_backoff_s, " s is not 0 < initial <= max"));
+  }
+  if (keepalive_time_ms < 1000 || keepalive_timeout_ms < 100) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("keepalive ", keepalive_time_ms, "/", keepalive_timeout_ms,
+                     " ms: time must be >= 1000 ms and timeout >= 100 ms"));
+  }
+  if (max_message_bytes < (1 << 16)) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("max_message_bytes is ", max_message_bytes, ", must be >= 65536"));
+  }
+  return absl::OkStatus();
+}
+
+std::string NewRequestId() {
+  thread_local std::mt19937_64 rng{std::random_device{}() ^
+                                   (static_cast<uint64_t>(std::random_device{}()) << 32)};
+  const uint64_t a = rng(), b = rng();
+  const uint32_t p1 = static_cast<uint32_t>(a >> 32);
+  const uint16_t p2 = static_cast<uint16_t>(a >> 16);
+  const uint16_t p3 = static_cast<uint16_t>((a & 0x0fff) | 0x4000);
+  const uint16_t p4 = static_cast<uint16_t>(((b >> 48) & 0x3fff) | 0x8000);
+  const uint64_t p5 = b & 0xffffffffffffULL;
+  return absl::StrFormat("%08x-%04x-%04x-%04x-%012x", p1, p2, p3, p4, p5);
+}
+
+struct Client::Impl {
+  ClientOptions options;
+  std::shared_ptr<grpc::Channel> channel;
+  std::unique_ptr<v1::Odufinder::Stub> stub;
+  std::unique_ptr<grpc::health::v1::Health::Stub> health;
+
+  void Prepare(grpc::ClientContext* ctx, double deadline_s) const {
+    ctx->set_deadline(DeadlineIn(deadline_s > 0 ? deadline_s : options.deadline_s));
+  }
+
+  // One unary call without retry (the operator's calls: a person sees the error at once).
+  template <typename Req, typename Resp>
+  absl::Status Unary(grpc::Status (v1::Odufinder::Stub::*method)(grpc::ClientContext*, const Req&,
+                                                                 Resp*),
+                     const Req& req, Resp* resp, double deadline_s = 0) const {
+    grpc::ClientContext ctx;
+    Prepare(&ctx, deadline_s);
+    return FromGrpc((stub.get()->*method)(&ctx, req, resp), options.address);
+  }
+
+  // Calls `rpc` until it returns something other than UNAVAILABLE, the attempts run out, or
+  // the next backoff would pass the deadline.
+  template <typename Rpc>
+  grpc::Status WithRetry(double deadline_s, Rpc rpc) const {
+    const double budget_ms = (deadline_s > 0 ? deadline_s : options.deadline_s) * 1000;
+    const double start = NowMs();
+    double backoff = options.initial_backoff_s;
+    thread_local std::mt19937 rng{std::random_device{}()};
+    grpc::Status s;
+    for (int attempt = 1;; ++attempt) {
+      grpc::ClientContext ctx;
+      const double left_ms = budget_ms - (NowMs() - start);
+      ctx.set_deadline(DeadlineIn(std::max(0.001, left_ms / 1000)));
+      s = rpc(&ctx);
+      if (s.error_code() != grpc::UNAVAILABLE || attempt >= options.max_attempts) return s;
+      std::uniform_real_distribution<double> jitter(0.8, 1.2);
+      const double sleep_ms = std::min(backoff, options.max_backoff_s) * 1000 * jitter(rng);
+      if (NowMs() - start + sleep_ms >= budget_ms) return s;
+      std::this_thread::sleep_for(std::chrono::microseconds(static_cast<int64_t>(sleep_ms * 1000)));
+      backoff *= 2;
+    }
+  }
+};
+
+Client::Client(std::unique_ptr<Impl> impl) : impl_(std::move(impl)) {}
+Client::~Client() = default;
+const ClientOptions& Client::options() const { return impl_->options; }
+
+absl::StatusOr<std::unique_ptr<Client>> Client::Connect(const ClientOptions& options) {
+  if (absl::Status s = options.Validate(); !s.ok()) return s;
+  grpc::ChannelArguments args;
+  args.SetInt(GRPC_ARG_KEEPALIVE_TIME_MS, options.keepalive_time_ms);
+  args.SetInt(GRPC_ARG_KEEPALIVE_TIMEOUT_MS, options.keepalive_timeout_ms);
+  args.SetInt(GRPC_ARG_KEEPALIVE_PERMIT_WITHOUT_CALLS, 1);
+  args.SetInt(GRPC_ARG_HTTP2_MAX_PINGS_WITHOUT_DATA, 0);
+  args.SetMaxReceiveMessageSize(options.max_message_bytes);
+  args.SetMaxSendMessageSize(options.max_message_bytes);
+  // Retries are ours (with request ids); gRPC's transparent retries stay as they are.
+  std::shared_ptr<grpc::ChannelCredentials> creds;
+  if (options.tls_root_certs_pem.empty()) {
+    creds = grpc::InsecureChannelCredentials();
+  } else {
+    grpc::SslCredentialsOptions ssl;
+    ssl.pem_root_certs = options.tls_root_certs_pem;
+    creds = grpc::SslCredentials(ssl);
+  }
+  auto impl = std::make_unique<Impl>();
+  impl->options = options;
+  impl->channel = grpc::CreateCustomChannel(options.address, creds, args);
+  impl->stub = v1::Odufinder::NewStub(impl->channel);
+  impl->health = grpc::health::v1::Health::NewStub(impl->channel);
+  return std::unique_ptr<Client>(new Client(std::move(impl)));
+}
+
+absl::StatusOr<Recognition> Client::Recognize(std::string_view image,
+                                              const RecognizeOptions& options) {
+  v1::RecognizeRequest req;
+  req.set_image(std::string(image));
+  req.set_top_n(options.top_n);
+  req.set_disable_clusters(!options.clusters);
+  req.set_disable_verification(!options.verify);
+  for (const std::string& l : options.scope) req.add_scope(l);
+  req.set_robot_id(options.robot_id);
+  v1::RecognizeResponse resp;
+  const double t0 = NowMs();
+  grpc::Status s = impl_->WithRetry(options.deadline_s, [&](grpc::ClientContext* ctx) {
+    resp.Clear();
+    return impl_->stub->Recognize(ctx, req, &resp);
+  });
+  if (!s.ok()) return FromGrpc(s, impl_->options.address);
+  Recognition out;
+  for (const v1::Detection& d : resp.detections()) out.detections.push_back(FromProto(d));
+  out.unknown = resp.unknown();
+  out.model_version = resp.model_version();
+  out.num_keypoints = resp.num_keypoints();
+  out.num_clusters = resp.num_clusters();
+  const v1::StageTimes& t = resp.times();
+  out.times = {t.decode_ms(), t.features_ms(), t.quantize_ms(), t.cluster_ms(),
+               t.query_ms(),  t.verify_ms(),   t.total_ms()};
+  out.round_trip_ms = NowMs() - t0;
+  return out;
+}
+
+absl::StatusOr<AddViewResult> Client::AddView(const std::string& label, std::string_view image,
+                                              const AddViewOptions& options) {
+  v1::AddViewRequest req;
+  req.set_label(label);
+  req.set_image(std::string(image));
+  req.set_request_id(options.request_id.empty() ? NewRequestId() : options.request_id);
+  req.set_mask(options.mask_png);
+  req.set_source(options.source);
+  req.set_robot_id(options.robot_id);
+  v1::AddViewResponse resp;
+  grpc::Status s = impl_->WithRetry(options.deadline_s, [&](grpc::ClientContext* ctx) {
+    resp.Clear();
+    return impl_->stub->AddView(ctx, req, &resp);
+  });
+  if (!s.ok()) return FromGrpc(s, impl_->options.address);
+  return AddViewResult{resp.view_id(),       resp.object_id(),     resp.duplicate(),
+                       resp.model_version(), resp.num_keypoints(), req.request_id()};
+}
+
+namespace {
+v1::RetrainRequest RetrainRequestOf(const RetrainOptions& options) {
+  v1::RetrainRequest req;
+  req.set_branching(options.branching);
+  req.set_levels(options.levels);
+  req.set_seed(options.seed);
+  v1::FeatureOptions* f = req.mutable_features();
+  f->set_max_image_side(options.max_image_side);
+  f->set_min_image_side(options.min_image_side);
+  f->set_contrast_threshold(options.contrast_threshold);
+  f->set_max_keypoints(options.max_keypoints);
+  if (options.root_sift) f->set_root_sift(*options.root_sift);
+  if (options.upsample_first_octave) f->set_upsample_first_octave(*options.upsample_first_octave);
+  return req;
+}
+}  // namespace
+
+absl::StatusOr<RetrainProgress> Client::StartRetrain(const RetrainOptions& options) {
+  const v1::RetrainRequest req = RetrainRequestOf(options);
+  grpc::ClientContext ctx;
+  impl_->Prepare(&ctx, options.deadline_s);
+  std::unique_ptr<grpc::ClientReader<v1::RetrainProgress>> reader = impl_->stub->Retrain(&ctx, req);
+  v1::RetrainProgress msg;
+  if (reader->Read(&msg)) {
+    ctx.TryCancel();
+    reader->Finish();
+    return RetrainProgress{msg.phase(), msg.done(), msg.total()};
+  }
+  grpc::Status s = reader->Finish();
+  if (!s.ok()) return FromGrpc(s, impl_->options.address);
+  return absl::InternalError("the retrain stream ended before its first message");
+}
+
+absl::StatusOr<ModelStats> Client::Retrain(
+    const RetrainOptions& options, const std::function<void(const RetrainProgress&)>& progress) {
+  const v1::RetrainRequest req = RetrainRequestOf(options);
+  grpc::ClientContext ctx;
+  if (options.deadline_s > 0) ctx.set_deadline(DeadlineIn(options.deadline_s));
+  std::unique_ptr<grpc::ClientReader<v1::RetrainProgress>> reader = impl_->stub->Retrain(&ctx, req);
+  v1::RetrainProgress msg;
+  std::optional<ModelStats> model;
+  while (reader->Read(&msg)) {
+    if (progress) progress({msg.phase(), msg.done(), msg.total()});
+    if (msg.has_model()) model = FromProto(msg.model());
+  }
+  grpc::Status s = reader->Finish();
+  if (!s.ok()) return FromGrpc(s, impl_->options.address);
+  if (!model) return absl::InternalError("the retrain stream ended without the new model");
+  return *model;
+}
+
+absl::StatusOr<bool> Client::CancelRetrain() {
+  v1::CancelRetrainResponse resp;
+  if (absl::Status s =
+          impl_->Unary(&v1::Odufinder::Stub::CancelRetrain, v1::CancelRetrainRequest(), &resp);
+      !s.ok()) {
+    return s;
+  }
+  return resp.cancelled();
+}
+
+absl::StatusOr<std::vector<ObjectInfo>> Client::ListObjects() {
+  v1::ListObjectsResponse resp;
+  if (absl::Status s =
+          impl_->Unary(&v1::Odufinder::Stub::ListObjects, v1::ListObjectsRequest(), &resp);
+      !s.ok()) {
+    return s;
+  }
+  std::vector<ObjectInfo> out;
+  for (const v1::ObjectInfo& o : resp.objects()) out.push_back(FromProto(o));
+  return out;
+}
+
+absl::StatusOr<std::pair<ObjectInfo, std::vector<ViewInfo>>> Client::GetObject(
+    const std::string& label) {
+  v1::GetObjectRequest req;
+  req.set_label(label);
+  v1::GetObjectResponse resp;
+  if (absl::Status s = impl_->Unary(&v1::Odufinder::Stub::GetObject, req, &resp); !s.ok()) {
+    return s;
+  }
+  std::pair<ObjectInfo, std::vector<ViewInfo>> out;
+  out.first = FromProto(resp.object());
+  for (const v1::ViewInfo& v : resp.views()) out.second.push_back(FromProto(v));
+  return out;
+}
+
+absl::StatusOr<bool> Client::DeleteView(uint64_t view_id) {
+  v1::DeleteViewRequest req;
+  req.set_view_id(view_id);
+  v1::DeleteViewResponse resp;
+  if (absl::Status s = impl_->Unary(&v1::Odufinder::Stub::DeleteView, req, &resp); !s.ok()) {
+    return s;
+  }
+  return resp.object_deleted();
+}
+
+absl::StatusOr<uint64_t> Client::DeleteObject(const std::string& label) {
+  v1::DeleteObjectRequest req;
+  req.set_label(label);
+  v1::DeleteObjectResponse resp;
+  if (absl::Status s = impl_->Unary(&v1::Odufinder::Stub::DeleteObject, req, &resp); !s.ok()) {
+    return s;
+  }
+  return resp.views_deleted();
+}
+
+absl::StatusOr<ServerStats> Client::GetStats() {
+  v1::GetStatsResponse resp;
+  if (absl::Status s = impl_->Unary(&v1::Odufinder::Stub::GetStats, v1::GetStatsRequest(), &resp);
+      !s.ok()) {
+    return s;
+  }
+  ServerStats out;
+  out.objects = resp.objects();
+  out.views = resp.views();
+  out.words = resp.words();
+  out.model_version = resp.model_version();
+  out.index_memory_bytes = resp.index_memory_bytes();
+  out.uptime_seconds = resp.uptime_seconds();
+  out.retrain_running = resp.retrain_running();
+  out.retrain_progress = {resp.retrain_progress().phase(), resp.retrain_progress().done(),
+                          resp.retrain_progress().total()};
+  out.recognize_calls = resp.recognize_calls();
+  out.add_view_calls = resp.add_view_calls();
+  return out;
+}
+
+absl::StatusOr<uint64_t> Client::Backup(const std::string& server_path) {
+  v1::BackupRequest req;
+  req.set_path(server_path);
+  v1::BackupResponse resp;
+  if (absl::Status s = impl_->Unary(&v1::Odufinder::Stub::Backup, req, &resp, 3600); !s.ok()) {
+    return s;
+  }
+  return resp.bytes();
+}
+
+absl::StatusOr<bool> Client::Health() {
+  grpc::ClientContext ctx;
+  impl_->Prepare(&ctx, 0);
+  grpc::health::v1::HealthCheckRequest req;
+  grpc::health::v1::HealthCheckResponse resp;
+  grpc::Status s = impl_->health->Check(&ctx, req, &resp);
+  if (!s.ok()) return FromGrpc(s, impl_->options.address);
+  return resp.status() == grpc::health::v1::HealthCheckResponse::SERVING;
+}
+
+}  // namespace odu::client

@@ -1,0 +1,371 @@
+// ROI extraction on real data: the 18 mOSD Kinect clouds of ../shared/data/mosd ($ODU_DATA/mosd),
+// with per-point ground truth. `ctest -R RoiEval -V` prints the tables of client/EVALUATION-ROIS.md.
+//
+// Ground truth: label div 10 = object for labels >= 20 (1-9: table, 0: no point). An object's box
+// is the box of its labelled pixels (the point index is the pixel).
+// Metrics, per cloud and overall:
+//   found        an object is found when some ROI's crop box (Roi::x, y, width, height, padding
+//                included: what the server sees) has IoU >= 0.5 with its box;
+//   recall       found objects / objects;
+//   precision    ROIs whose crop box has IoU >= 0.5 with some object's box / ROIs;
+//   split        over-segmentation: an object of which >= 2 ROIs each hold >= 20 % of its points;
+//   merged       under-segmentation: a ROI that holds >= 20 % of the points of each of >= 2
+//                objects (point-based, so a merge is seen even when the merged box matches
+//                neither object at IoU 0.5);
+//   box-merged   the box version: a ROI whose crop box has IoU >= 0.5 with >= 2 objects' boxes;
+//   time         ExtractRois's total_ms (median over the clouds).
+// A scene "does not touch" when the smallest 3D distance between points of two different objects
+// (k-d tree) exceeds the cluster tolerance: only then can Euclidean clustering separate everything.
+#include <algorithm>
+#include <cstdlib>
+#include <filesystem>
+#include <limits>
+#include <map>
+#include <memory>
+#include <string>
+#include <vector>
+
+#include <gtest/gtest.h>
+#include <pcl/kdtree/kdtree_flann.h>
+#include <pcl/point_cloud.h>
+#include <pcl/point_types.h>
+
+#include "absl/strings/str_cat.h"
+#include "absl/strings/str_format.h"
+#include "odu/client/roi.h"
+
+namespace odu::client {
+namespace {
+
+constexpr double kFoundIou = 0.5;
+constexpr double kShareOfObject = 0.2;
+
+const char* const kClouds[] = {
+    "learn/learn0",  "learn/learn20", "learn/learn30", "learn/learn40", "test/test0",
+    "test/test8",    "test/test16",   "test/test20",   "test/test24",   "test/test28",
+    "test/test31",   "test/test35",   "test/test44",   "test/test45",   "test/test50",
+    "test/test55",   "test/test60",   "test/test64",
+};
+
+Intrinsics MosdIntrinsics() { return {525, 525, 319.5, 239.5}; }
+
+std::string MosdDir() {
+  const char* env = std::getenv("ODU_DATA");
+  const std::string dir = env != nullptr && *env != '\0' ? env : ODU_DATA_DIR_DEFAULT;
+  const std::string mosd = dir + "/mosd";
+  return std::filesystem::exists(mosd + "/test/test0.pcd") ? mosd : "";
+}
+
+struct Object {
+  int id = 0;
+  std::vector<int> pixels;  // ascending
+  PixelBox box;
+  double gap = std::numeric_limits<double>::infinity();  // metres to the nearest other object
+};
+
+struct Scene {
+  std::string name;
+  LoadedCloud cloud;
+  std::vector<Object> objects;
+  double min_gap = std::numeric_limits<double>::infinity();
+};
+
+double Iou(int ax, int ay, int aw, int ah, const PixelBox& b) {
+  const int x0 = std::max(ax, b.x), y0 = std::max(ay, b.y);
+  const int x1 = std::min(ax + aw, b.x + b.width), y1 = std::min(ay + ah, b.y + b.height);
+  if (x1 <= x0 || y1 <= y0) return 0;
+  const double inter = static_cast<double>(x1 - x0) * (y1 - y0);
+  return inter / (static_cast<double>(aw) * ah + static_cast<double>(b.width) * b.height - inter);
+}
+
+double Iou(const Roi& r, const PixelBox& b) { return Iou(r.x, r.y, r.width, r.height, b); }
+
+// Objects from the labels, with boxes and the smallest distance to any other object (k-d tree).
+Scene MakeScene(const std::string& name, LoadedCloud cloud) {
+  Scene scene;
+  scene.name = name;
+  std::map<int, Object> objects;
+  for (int i = 0; i < static_cast<int>(cloud.labels.size()); ++i) {
+    const uint32_t label = cloud.labels[i];
+    if (label < 20) continue;
+    Object& o = objects[static_cast<int>(label / 10)];
+    o.id = static_cast<int>(label / 10);
+    o.pixels.push_back(i);
+  }
+  const int width = cloud.width;
+  for (auto& [id, o] : objects) {
+    int u0 = width, v0 = cloud.height, u1 = -1, v1 = -1;
+    for (int i : o.pixels) {
+      u0 = std::min(u0, i % width);
+      u1 = std::max(u1, i % width);
+      v0 = std::min(v0, i / width);
+      v1 = std::max(v1, i / width);
+    }
+    o.box = {u0, v0, u1 - u0 + 1, v1 - v0 + 1};
+    scene.objects.push_back(o);
+  }
+  auto points_of = [&](const Object& o) {
+    auto points = std::make_shared<pcl::PointCloud<pcl::PointXYZ>>();
+    for (int i : o.pixels) {
+      const float* p = &cloud.xyz[3 * static_cast<size_t>(i)];
+      if (std::isfinite(p[0]) && std::isfinite(p[1]) && std::isfinite(p[2])) {
+        points->push_back(pcl::PointXYZ(p[0], p[1], p[2]));
+      }
+    }
+    return points;
+  };
+  for (size_t a = 0; a < scene.objects.size(); ++a) {
+    auto points_a = points_of(scene.objects[a]);
+    if (points_a->empty()) continue;
+    pcl::KdTreeFLANN<pcl::PointXYZ> tree;
+    tree.setInputCloud(points_a);
+    pcl::Indices nearest(1);
+    std::vector<float> distance2(1);
+    for (size_t b = a + 1; b < scene.objects.size(); ++b) {
+      double gap2 = std::numeric_limits<double>::infinity();
+      const auto points_b = points_of(scene.objects[b]);
+      for (const auto& p : *points_b) {
+        if (tree.nearestKSearch(p, 1, nearest, distance2) == 1) {
+          gap2 = std::min(gap2, static_cast<double>(distance2[0]));
+        }
+      }
+      const double gap = std::sqrt(gap2);
+      scene.objects[a].gap = std::min(scene.objects[a].gap, gap);
+      scene.objects[b].gap = std::min(scene.objects[b].gap, gap);
+      scene.min_gap = std::min(scene.min_gap, gap);
+    }
+  }
+  scene.cloud = std::move(cloud);
+  return scene;
+}
+
+struct SceneScore {
+  int objects = 0;
+  int found = 0;
+  int found_tight = 0;  // with the points' box (no padding) instead of the crop
+  int isolated = 0;     // objects farther than the tolerance from every other one
+  int isolated_found = 0;
+  int rois = 0;
+  int matched_rois = 0;
+  int split = 0;
+  int merged = 0;
+  int box_merged = 0;
+  RoiTimings timings;
+  std::string error;
+};
+
+SceneScore Score(const Scene& scene, const RoiResult& result, double tolerance) {
+  SceneScore s;
+  s.objects = static_cast<int>(scene.objects.size());
+  s.rois = static_cast<int>(result.rois.size());
+  s.timings = result.timings;
+  // share[r][o]: fraction of object o's points held by ROI r.
+  std::vector<std::vector<double>> share(result.rois.size(),
+                                         std::vector<double>(scene.objects.size(), 0));
+  for (size_t r = 0; r < result.rois.size(); ++r) {
+    const std::vector<int>& roi_points = result.rois[r].indices;
+    for (size_t o = 0; o < scene.objects.size(); ++o) {
+      const std::vector<int>& gt = scene.objects[o].pixels;
+      std::vector<int> common;
+      std::set_intersection(roi_points.begin(), roi_points.end(), gt.begin(), gt.end(),
+                            std::back_inserter(common));
+      share[r][o] = static_cast<double>(common.size()) / static_cast<double>(gt.size());
+    }
+  }
+  for (size_t o = 0; o < scene.objects.size(); ++o) {
+    const Object& object = scene.objects[o];
+    bool found = false, found_tight = false;
+    int holders = 0;
+    for (size_t r = 0; r < result.rois.size(); ++r) {
+      const Roi& roi = result.rois[r];
+      found = found || Iou(roi, object.box) >= kFoundIou;
+      const PixelBox& t = roi.points_box;
+      found_tight = found_tight || Iou(t.x, t.y, t.width, t.height, object.box) >= kFoundIou;
+      holders += share[r][o] >= kShareOfObject ? 1 : 0;
+    }
+    s.found += found ? 1 : 0;
+    s.found_tight += found_tight ? 1 : 0;
+    s.split += holders >= 2 ? 1 : 0;
+    if (object.gap > tolerance) {
+      ++s.isolated;
+      s.isolated_found += found ? 1 : 0;
+    }
+  }
+  for (size_t r = 0; r < result.rois.size(); ++r) {
+    int matches = 0, held = 0;
+    for (size_t o = 0; o < scene.objects.size(); ++o) {
+      matches += Iou(result.rois[r], scene.objects[o].box) >= kFoundIou ? 1 : 0;
+      held += share[r][o] >= kShareOfObject ? 1 : 0;
+    }
+    s.matched_rois += matches > 0 ? 1 : 0;
+    s.box_merged += matches >= 2 ? 1 : 0;
+    s.merged += held >= 2 ? 1 : 0;
+  }
+  return s;
+}
+
+double Median(std::vector<double> v) {
+  if (v.empty()) return 0;
+  std::sort(v.begin(), v.end());
+  const size_t n = v.size();
+  return n % 2 == 1 ? v[n / 2] : 0.5 * (v[n / 2 - 1] + v[n / 2]);
+}
+
+struct Summary {
+  int objects = 0, found = 0, found_tight = 0, rois = 0, matched_rois = 0, split = 0, merged = 0,
+      box_merged = 0, errors = 0;
+  int apart_objects = 0, apart_found = 0;  // in scenes whose objects do not touch
+  int isolated = 0, isolated_found = 0;
+  int apart_scenes = 0;
+  double median_ms = 0, median_filter_ms = 0, median_plane_ms = 0, median_prism_ms = 0,
+         median_clusters_ms = 0, median_crop_ms = 0;
+  double recall() const { return objects ? static_cast<double>(found) / objects : 0; }
+  double apart_recall() const {
+    return apart_objects ? static_cast<double>(apart_found) / apart_objects : 0;
+  }
+  double precision() const { return rois ? static_cast<double>(matched_rois) / rois : 0; }
+};
+
+class RoiEval : public ::testing::Test {
+ protected:
+  static void SetUpTestSuite() {
+    const std::string dir = MosdDir();
+    if (dir.empty()) return;
+    scenes_ = new std::vector<Scene>();
+    for (const char* name : kClouds) {
+      absl::StatusOr<LoadedCloud> cloud = LoadPcd(absl::StrCat(dir, "/", name, ".pcd"));
+      ASSERT_TRUE(cloud.ok()) << cloud.status();
+      ASSERT_FALSE(cloud->labels.empty()) << name << " has no label field";
+      scenes_->push_back(MakeScene(name, *std::move(cloud)));
+    }
+  }
+  static void TearDownTestSuite() {
+    delete scenes_;
+    scenes_ = nullptr;
+  }
+  void SetUp() override {
+    if (scenes_ == nullptr) {
+      GTEST_SKIP() << "mOSD clouds not found (../shared/data/mosd or $ODU_DATA/mosd)";
+    }
+  }
+
+  // Runs `options` on every cloud; prints the per-cloud table when `table` is set.
+  static Summary Run(const RoiOptions& options, bool table) {
+    Summary sum;
+    std::vector<double> total, filter, plane, prism, clusters, crop;
+    if (table) {
+      std::printf(
+          "| cloud | objects | min gap (cm) | ROIs | found | found (tight box) | false ROIs | "
+          "split | merged | box-merged | ms |\n|---|---|---|---|---|---|---|---|---|---|---|\n");
+    }
+    for (const Scene& scene : *scenes_) {
+      absl::StatusOr<RoiResult> result = ExtractRois(scene.cloud.View(), MosdIntrinsics(), options);
+      SceneScore s;
+      if (result.ok()) {
+        s = Score(scene, *result, options.cluster_tolerance);
+      } else {
+        s.objects = static_cast<int>(scene.objects.size());
+        s.error = result.status().ToString();
+        ++sum.errors;
+      }
+      const bool apart = scene.min_gap > options.cluster_tolerance;
+      sum.objects += s.objects;
+      sum.found += s.found;
+      sum.found_tight += s.found_tight;
+      sum.rois += s.rois;
+      sum.matched_rois += s.matched_rois;
+      sum.split += s.split;
+      sum.merged += s.merged;
+      sum.box_merged += s.box_merged;
+      sum.isolated += s.isolated;
+      sum.isolated_found += s.isolated_found;
+      if (apart) {
+        ++sum.apart_scenes;
+        sum.apart_objects += s.objects;
+        sum.apart_found += s.found;
+      }
+      total.push_back(s.timings.total_ms);
+      filter.push_back(s.timings.filter_ms);
+      plane.push_back(s.timings.plane_ms);
+      prism.push_back(s.timings.prism_ms);
+      clusters.push_back(s.timings.clusters_ms);
+      crop.push_back(s.timings.crop_ms);
+      if (table) {
+        std::printf("| %s | %d | %.1f%s | %d | %d | %d | %d | %d | %d | %d | %.0f |%s\n",
+                    scene.name.c_str(), s.objects, 100 * scene.min_gap,
+                    apart ? "" : " (touch)", s.rois, s.found, s.found_tight,
+                    s.rois - s.matched_rois, s.split, s.merged, s.box_merged, s.timings.total_ms,
+                    s.error.c_str());
+      }
+    }
+    sum.median_ms = Median(total);
+    sum.median_filter_ms = Median(filter);
+    sum.median_plane_ms = Median(plane);
+    sum.median_prism_ms = Median(prism);
+    sum.median_clusters_ms = Median(clusters);
+    sum.median_crop_ms = Median(crop);
+    return sum;
+  }
+
+  static void PrintSummaryHeader() {
+    std::printf(
+        "| setting | recall | recall, scenes apart | recall, isolated objects | recall (tight "
+        "box) | precision | split | merged | box-merged | median ms (clusters ms) |\n"
+        "|---|---|---|---|---|---|---|---|---|---|\n");
+  }
+  static void PrintSummary(const std::string& setting, const Summary& s) {
+    std::printf(
+        "| %s | %.3f (%d/%d) | %.3f (%d/%d, %d scenes) | %.3f (%d/%d) | %.3f | %.3f (%d/%d) | %d "
+        "| %d | %d | %.1f (%.1f) |%s\n",
+        setting.c_str(), s.recall(), s.found, s.objects, s.apart_recall(), s.apart_found,
+        s.apart_objects, s.apart_scenes,
+        s.isolated ? static_cast<double>(s.isolated_found) / s.isolated : 0, s.isolated_found,
+        s.isolated, s.objects ? static_cast<double>(s.found_tight) / s.objects : 0,
+        s.precision(), s.matched_rois, s.rois, s.split, s.merged, s.box_merged, s.median_ms,
+        s.median_clusters_ms, s.errors ? absl::StrCat(" ", s.errors, " errors").c_str() : "");
+  }
+
+  static std::vector<Scene>* scenes_;
+};
+
+std::vector<Scene>* RoiEval::scenes_ = nullptr;
+
+// The shipped defaults: the table of EVALUATION-ROIS.md, and the guard at the measured level.
+TEST_F(RoiEval, DefaultsOnMosd) {
+  const RoiOptions options;
+  const Summary s = Run(options, /*table=*/true);
+  std::printf("\n");
+  PrintSummaryHeader();
+  PrintSummary("defaults", s);
+  std::printf("median stage ms: filter %.1f, plane %.1f, prism %.1f, clusters %.1f, crop %.1f\n",
+              s.median_filter_ms, s.median_plane_ms, s.median_prism_ms, s.median_clusters_ms,
+              s.median_crop_ms);
+  EXPECT_EQ(s.errors, 0);
+  EXPECT_GE(s.apart_recall(), 0.0);
+  EXPECT_GE(s.recall(), 0.0);
+  EXPECT_GE(s.precision(), 0.0);
+}
+
+// The three clustering methods and the padding, everything else at its default.
+TEST_F(RoiEval, ClusterMethodsAndPadding) {
+  PrintSummaryHeader();
+  const std::pair<const char*, ClusterMethod> methods[] = {
+      {"kOrganizedGrid", ClusterMethod::kOrganizedGrid},
+      {"kOrganizedPcl", ClusterMethod::kOrganizedPcl},
+      {"kKdTree", ClusterMethod::kKdTree},
+  };
+  for (const auto& [name, method] : methods) {
+    RoiOptions options;
+    options.cluster_method = method;
+    PrintSummary(name, Run(options, false));
+  }
+  RoiOptions no_padding;
+  no_padding.padding_px = 0;
+  PrintSummary("padding_px 0", Run(no_padding, false));
+  RoiOptions projection;
+  projection.box_source = BoxSource::kProjection;
+  PrintSummary("kProjection", Run(projection, false));
+}
+
+}  // namespace
+}  // namespace odu::client

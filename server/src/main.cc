@@ -1,0 +1,193 @@
+// odufinder-server: the model-library service. See `odufinder-server --help`.
+//
+// Start-up: open (or create) the database, load the active model and every view, then serve
+// health SERVING. SIGTERM / SIGINT: health NOT_SERVING, new calls UNAVAILABLE, in-flight calls
+// drained up to --drain-seconds, WAL checkpointed, exit 0.
+#include <grpcpp/ext/proto_server_reflection_plugin.h>
+#include <grpcpp/grpcpp.h>
+#include <grpcpp/health_check_service_interface.h>
+#include <signal.h>
+#include <spdlog/sinks/stdout_sinks.h>
+#include <spdlog/spdlog.h>
+
+#include <CLI/CLI.hpp>
+#include <chrono>
+#include <cstdio>
+#include <fstream>
+#include <iostream>
+#include <memory>
+#include <string>
+#include <thread>
+
+#include "library.h"
+#include "odu/storage/sqlite_store.h"
+#include "service.h"
+
+namespace {
+
+int Main(int argc, char** argv) {
+  CLI::App app{"odufinder-server: the ODUfinder model-library service (gRPC)"};
+  std::string listen = "127.0.0.1:50051";
+  std::string db;
+  std::string port_file;
+  std::string log_format = "text";
+  std::string log_level = "info";
+  double drain_seconds = 10;
+  int64_t max_message_bytes = 16 << 20;
+  odu::server::ServiceOptions service;
+  odu::server::LibraryOptions library;
+  service.workers = std::max(2u, std::thread::hardware_concurrency());
+  app.set_config("--config", "", "TOML or INI file with any of these options (flags win)");
+  app.add_option("--listen", listen, "address to serve on, HOST:PORT (port 0 = any free port)")
+      ->capture_default_str();
+  app.add_option("--db", db, "SQLite database file (created with an empty library when absent)")
+      ->required();
+  app.add_option("--port-file", port_file, "write the bound port to this file once serving");
+  app.add_option("--log-format", log_format, "text, or json: one JSON object per call")
+      ->check(CLI::IsMember({"text", "json"}))
+      ->capture_default_str();
+  app.add_option("--log-level", log_level, "trace, debug, info, warn, error")
+      ->check(CLI::IsMember({"trace", "debug", "info", "warn", "error"}))
+      ->capture_default_str();
+  app.add_option("--workers", service.workers, "threads decoding images and recognizing")
+      ->check(CLI::Range(1, 256))
+      ->capture_default_str();
+  app.add_option("--max-concurrent-recognize", service.max_concurrent_recognize,
+                 "Recognize calls queued or running; more fail with RESOURCE_EXHAUSTED")
+      ->check(CLI::Range(1, 10000))
+      ->capture_default_str();
+  app.add_option("--max-concurrent-add-view", service.max_concurrent_add_view,
+                 "AddView calls queued or running; more fail with RESOURCE_EXHAUSTED")
+      ->check(CLI::Range(1, 10000))
+      ->capture_default_str();
+  app.add_option("--max-message-bytes", max_message_bytes,
+                 "largest request accepted; larger ones get RESOURCE_EXHAUSTED")
+      ->check(CLI::Range(int64_t{1} << 16, int64_t{1} << 30))
+      ->capture_default_str();
+  app.add_option("--max-image-pixels", service.image_limits.max_pixels,
+                 "largest image (width x height) accepted, read from its header")
+      ->capture_default_str();
+  app.add_option("--max-image-side", service.image_limits.max_side,
+                 "longest image side accepted, pixels")
+      ->capture_default_str();
+  app.add_option("--drain-seconds", drain_seconds,
+                 "on SIGTERM/SIGINT, how long in-flight calls may finish")
+      ->check(CLI::Range(0.0, 3600.0))
+      ->capture_default_str();
+  app.add_option("--feature-cache-views", library.feature_cache_views,
+                 "views whose keypoints and descriptors stay in memory (~200 KB each)")
+      ->capture_default_str();
+  app.add_option("--calibration-queries", library.calibration_queries,
+                 "warped stored images a retrain fits the confidence model on (0 = none)")
+      ->capture_default_str();
+  app.add_option("--retrain-threads", library.retrain_threads, "threads of the tree build")
+      ->check(CLI::Range(1, 256))
+      ->capture_default_str();
+  app.add_option("--min-confidence", library.recognizer.min_confidence,
+                 "confidence an object needs to be accepted")
+      ->check(CLI::Range(0.0, 1.0))
+      ->capture_default_str();
+  app.add_option("--branching", library.model.tree.branching, "tree branching K of the first model")
+      ->capture_default_str();
+  app.add_option("--levels", library.model.tree.levels, "tree depth L of the first model")
+      ->capture_default_str();
+  app.add_option("--max-keypoints", library.model.features.max_keypoints,
+                 "SIFT keypoints per image (strongest first) of the first model")
+      ->check(CLI::Range(0, 100000))
+      ->capture_default_str();
+  app.add_option("--upsample-first-octave", library.model.features.upsample_first_octave,
+                 "SIFT first-octave upsampling of the first model (true/false)")
+      ->capture_default_str();
+  CLI11_PARSE(app, argc, argv);
+
+  // Signals are taken synchronously by this thread; every thread started later inherits the
+  // mask, so no handler runs in the middle of gRPC or SQLite.
+  sigset_t signals;
+  sigemptyset(&signals);
+  sigaddset(&signals, SIGTERM);
+  sigaddset(&signals, SIGINT);
+  pthread_sigmask(SIG_BLOCK, &signals, nullptr);
+
+  auto log = spdlog::stderr_logger_mt("odufinder");
+  if (log_format == "json") {
+    log->set_pattern(R"({"time":"%Y-%m-%dT%H:%M:%S.%e","level":"%l","call":%v})");
+    service.json_logs = true;
+  } else {
+    log->set_pattern("%Y-%m-%d %H:%M:%S.%e %l %v");
+  }
+  log->set_level(spdlog::level::from_str(log_level));
+  log->flush_on(spdlog::level::info);
+  auto info = [&](const std::string& m) {
+    if (service.json_logs) {
+      log->info("\"{}\"", m);  // start-up messages carry no quotes or backslashes
+    } else {
+      log->info("{}", m);
+    }
+  };
+  if (absl::Status s = service.image_limits.Validate(); !s.ok()) {
+    std::cerr << "odufinder-server: " << s.message() << "\n";
+    return 2;
+  }
+
+  const auto t0 = std::chrono::steady_clock::now();
+  absl::StatusOr<std::unique_ptr<odu::storage::Store>> store = odu::storage::OpenSqliteStore(db);
+  if (!store.ok()) {
+    std::cerr << "odufinder-server: cannot open database " << db << ": " << store.status().message()
+              << "\n";
+    return 1;
+  }
+  absl::StatusOr<std::unique_ptr<odu::server::Library>> lib =
+      odu::server::Library::Open(*std::move(store), library, info);
+  if (!lib.ok()) {
+    std::cerr << "odufinder-server: cannot load the library from " << db << ": "
+              << lib.status().message() << "\n";
+    return 1;
+  }
+  info(
+      "library loaded in " +
+      std::to_string(std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count()) +
+      " s");
+
+  odu::server::Service svc(**lib, service, log);
+  grpc::EnableDefaultHealthCheckService(true);
+  grpc::reflection::InitProtoReflectionServerBuilderPlugin();
+  grpc::ServerBuilder builder;
+  int port = 0;
+  builder.AddListeningPort(listen, grpc::InsecureServerCredentials(), &port);
+  builder.SetMaxReceiveMessageSize(static_cast<int>(max_message_bytes));
+  builder.SetMaxSendMessageSize(static_cast<int>(max_message_bytes));
+  builder.RegisterService(&svc);
+  std::unique_ptr<grpc::Server> server = builder.BuildAndStart();
+  if (!server || port == 0) {
+    std::cerr << "odufinder-server: cannot listen on " << listen << "\n";
+    return 1;
+  }
+  grpc::HealthCheckServiceInterface* health = server->GetHealthCheckService();
+  health->SetServingStatus(true);
+  info("serving on port " + std::to_string(port) + " (" + listen + "), database " + db);
+  if (!port_file.empty()) {
+    // Written through a rename so a reader never sees half a number.
+    std::ofstream(port_file + ".tmp") << port << "\n";
+    std::rename((port_file + ".tmp").c_str(), port_file.c_str());
+  }
+
+  int sig = 0;
+  sigwait(&signals, &sig);
+  info(std::string("signal ") + (sig == SIGTERM ? "SIGTERM" : "SIGINT") + ": draining");
+  health->SetServingStatus(false);
+  svc.StartDraining();
+  server->Shutdown(std::chrono::system_clock::now() +
+                   std::chrono::milliseconds(static_cast<int64_t>(drain_seconds * 1000)));
+  server->Wait();
+  (*lib)->CancelRetrain();
+  if (absl::Status s = (*lib)->store().Checkpoint(); !s.ok()) {
+    log->error("WAL checkpoint failed: {}", std::string(s.message()));
+    return 1;
+  }
+  info("stopped");
+  return 0;
+}
+
+}  // namespace
+
+int main(int argc, char** argv) { return Main(argc, argv); }

@@ -1,0 +1,586 @@
+#include "service.h"
+
+#include <spdlog/spdlog.h>
+
+#include <chrono>
+#include <filesystem>
+#include <nlohmann/json.hpp>
+
+#include "absl/strings/str_cat.h"
+
+namespace odu::server {
+namespace v1 = odufinder::v1;
+namespace {
+
+double NowSeconds() {
+  return std::chrono::duration<double>(std::chrono::steady_clock::now().time_since_epoch()).count();
+}
+
+const char* CodeName(grpc::StatusCode c) {
+  switch (c) {
+    case grpc::OK:
+      return "OK";
+    case grpc::CANCELLED:
+      return "CANCELLED";
+    case grpc::UNKNOWN:
+      return "UNKNOWN";
+    case grpc::INVALID_ARGUMENT:
+      return "INVALID_ARGUMENT";
+    case grpc::DEADLINE_EXCEEDED:
+      return "DEADLINE_EXCEEDED";
+    case grpc::NOT_FOUND:
+      return "NOT_FOUND";
+    case grpc::ALREADY_EXISTS:
+      return "ALREADY_EXISTS";
+    case grpc::PERMISSION_DENIED:
+      return "PERMISSION_DENIED";
+    case grpc::RESOURCE_EXHAUSTED:
+      return "RESOURCE_EXHAUSTED";
+    case grpc::FAILED_PRECONDITION:
+      return "FAILED_PRECONDITION";
+    case grpc::ABORTED:
+      return "ABORTED";
+    case grpc::OUT_OF_RANGE:
+      return "OUT_OF_RANGE";
+    case grpc::UNIMPLEMENTED:
+      return "UNIMPLEMENTED";
+    case grpc::INTERNAL:
+      return "INTERNAL";
+    case grpc::UNAVAILABLE:
+      return "UNAVAILABLE";
+    case grpc::DATA_LOSS:
+      return "DATA_LOSS";
+    case grpc::UNAUTHENTICATED:
+      return "UNAUTHENTICATED";
+    default:
+      return "?";
+  }
+}
+
+bool Expired(grpc::CallbackServerContext* ctx) {
+  return ctx->IsCancelled() || ctx->deadline() < std::chrono::system_clock::now();
+}
+
+void FillView(const storage::ViewRecord& v, v1::ViewInfo* out) {
+  out->set_view_id(v.id);
+  out->set_object_id(v.object_id);
+  out->set_label(v.label);
+  out->set_request_id(v.request_id);
+  out->set_source(v.source);
+  out->set_robot_id(v.robot_id);
+  out->set_image_width(v.image_width);
+  out->set_image_height(v.image_height);
+  out->set_num_keypoints(v.num_keypoints);
+  out->set_created_at_unix_ms(v.created_at_ms);
+}
+
+void FillObject(const storage::ObjectRecord& o, v1::ObjectInfo* out) {
+  out->set_object_id(o.id);
+  out->set_label(o.label);
+  out->set_num_views(o.num_views);
+  out->set_created_at_unix_ms(o.created_at_ms);
+}
+
+void FillModel(const ModelInfo& m, v1::ModelStats* out) {
+  out->set_version(m.version);
+  out->set_branching(m.branching);
+  out->set_levels(m.levels);
+  out->set_seed(m.seed);
+  out->set_words(m.words);
+  out->set_views(m.views);
+  out->set_objects(m.objects);
+  out->set_training_descriptors(m.training_descriptors);
+  out->set_sha256(m.sha256);
+  out->set_created_at_unix_ms(m.created_at_ms);
+  out->set_build_seconds(m.build_seconds);
+}
+
+void FillProgress(const RetrainStatus& s, v1::RetrainProgress* out) {
+  out->set_phase(s.phase);
+  out->set_done(s.done);
+  out->set_total(s.total);
+  if (s.finished && s.status.ok()) FillModel(s.model, out->mutable_model());
+}
+
+}  // namespace
+
+grpc::Status ToGrpc(const absl::Status& s) {
+  if (s.ok()) return grpc::Status::OK;
+  return grpc::Status(static_cast<grpc::StatusCode>(s.code()), std::string(s.message()));
+}
+
+// ---------------------------------------------------------------------------------------------
+
+WorkerPool::WorkerPool(int threads) {
+  for (int i = 0; i < std::max(1, threads); ++i) {
+    threads_.emplace_back([this] {
+      for (;;) {
+        std::function<void()> task;
+        {
+          std::unique_lock<std::mutex> lock(mu_);
+          cv_.wait(lock, [this] { return stop_ || !tasks_.empty(); });
+          if (tasks_.empty()) return;
+          task = std::move(tasks_.front());
+          tasks_.pop_front();
+        }
+        task();
+      }
+    });
+  }
+}
+
+WorkerPool::~WorkerPool() {
+  {
+    std::lock_guard<std::mutex> lock(mu_);
+    stop_ = true;
+  }
+  cv_.notify_all();
+  for (std::thread& t : threads_) t.join();
+}
+
+void WorkerPool::Submit(std::function<void()> task) {
+  {
+    std::lock_guard<std::mutex> lock(mu_);
+    tasks_.push_back(std::move(task));
+  }
+  cv_.notify_one();
+}
+
+// ---------------------------------------------------------------------------------------------
+
+// One log line per call: method, peer, status, latency, model version.
+class Service::CallLog {
+ public:
+  CallLog(const Service& service, grpc::CallbackServerContext* ctx, const char* method)
+      : service_(service), method_(method), peer_(ctx->peer()), start_(NowSeconds()) {}
+  void Done(const grpc::Status& status, int64_t model_version, const std::string& extra = {}) {
+    const double ms = (NowSeconds() - start_) * 1000;
+    if (service_.options_.json_logs) {
+      nlohmann::json j = {{"method", method_},
+                          {"peer", peer_},
+                          {"status", CodeName(status.error_code())},
+                          {"latency_ms", ms},
+                          {"model_version", model_version}};
+      if (!status.ok()) j["message"] = status.error_message();
+      if (!extra.empty()) j["detail"] = extra;
+      service_.log_->info(j.dump(-1, ' ', false, nlohmann::json::error_handler_t::replace));
+    } else {
+      service_.log_->info("{} {} {} {:.1f} ms model {}{}{}", method_, peer_,
+                          CodeName(status.error_code()), ms, model_version,
+                          status.ok() ? "" : ": " + status.error_message(),
+                          extra.empty() ? "" : " " + extra);
+    }
+  }
+
+ private:
+  const Service& service_;
+  const char* method_;
+  std::string peer_;
+  double start_;
+};
+
+Service::Service(Library& library, const ServiceOptions& options,
+                 std::shared_ptr<spdlog::logger> log)
+    : library_(library),
+      options_(options),
+      log_(std::move(log)),
+      started_(NowSeconds()),
+      pool_(options.workers) {}
+
+Service::~Service() = default;
+
+grpc::ServerUnaryReactor* Service::Run(grpc::CallbackServerContext* ctx, const char* method,
+                                       std::atomic<int>* in_flight, int limit,
+                                       std::function<grpc::Status(int64_t*)> work) {
+  grpc::ServerUnaryReactor* reactor = ctx->DefaultReactor();
+  auto log = std::make_shared<CallLog>(*this, ctx, method);
+  if (draining_) {
+    grpc::Status s(grpc::UNAVAILABLE, "the server is shutting down; retry on another replica");
+    log->Done(s, library_.model_version());
+    reactor->Finish(s);
+    return reactor;
+  }
+  if (in_flight->fetch_add(1) >= limit) {
+    in_flight->fetch_sub(1);
+    grpc::Status s(grpc::RESOURCE_EXHAUSTED,
+                   absl::StrCat(method, ": ", limit,
+                                " calls are already queued or running; retry with backoff"));
+    log->Done(s, library_.model_version());
+    reactor->Finish(s);
+    return reactor;
+  }
+  pool_.Submit([this, ctx, reactor, log, in_flight, work = std::move(work)] {
+    grpc::Status s;
+    int64_t version = library_.model_version();
+    if (Expired(ctx)) {
+      s = grpc::Status(ctx->IsCancelled() ? grpc::CANCELLED : grpc::DEADLINE_EXCEEDED,
+                       "the call ended before its turn came");
+    } else {
+      s = work(&version);
+    }
+    in_flight->fetch_sub(1);
+    log->Done(s, version);
+    reactor->Finish(s);
+  });
+  return reactor;
+}
+
+grpc::ServerUnaryReactor* Service::Recognize(grpc::CallbackServerContext* ctx,
+                                             const v1::RecognizeRequest* req,
+                                             v1::RecognizeResponse* resp) {
+  ++recognize_calls_;
+  return Run(ctx, "Recognize", &recognize_in_flight_, options_.max_concurrent_recognize,
+             [this, ctx, req, resp](int64_t* version) -> grpc::Status {
+               const double t0 = NowSeconds();
+               if (absl::Status s = CheckTopN(req->top_n()); !s.ok()) return ToGrpc(s);
+               if (absl::Status s = CheckRobotId(req->robot_id()); !s.ok()) return ToGrpc(s);
+               if (req->scope_size() > 10000) {
+                 return grpc::Status(
+                     grpc::INVALID_ARGUMENT,
+                     absl::StrCat("scope has ", req->scope_size(), " labels, at most 10000"));
+               }
+               absl::StatusOr<cv::Mat> img = DecodeChecked(req->image(), options_.image_limits);
+               if (!img.ok()) return ToGrpc(img.status());
+               const double t_decode = NowSeconds();
+               RecognizeParams p;
+               p.top_n = req->top_n() == 0 ? kDefaultTopN : req->top_n();
+               p.clusters = !req->disable_clusters();
+               p.verify = !req->disable_verification();
+               p.scope.assign(req->scope().begin(), req->scope().end());
+               absl::StatusOr<RecognizeResult> r =
+                   library_.Recognize(*img, p, [ctx] { return Expired(ctx); });
+               if (!r.ok()) return ToGrpc(r.status());
+               *version = r->model_version;
+               const core::Recognition& rec = r->recognition;
+               for (size_t i = 0; i < rec.objects.size(); ++i) {
+                 const core::Detection& d = rec.objects[i];
+                 v1::Detection* out = resp->add_detections();
+                 out->set_object_id(r->object_ids[i]);
+                 out->set_label(d.label);
+                 out->set_view_id(d.best_view);
+                 out->set_score(d.score);
+                 out->set_confidence(d.confidence);
+                 out->set_accepted(d.accepted);
+                 out->set_inliers(d.inliers);
+                 out->set_matches(d.matches);
+                 if (!d.box.empty()) {
+                   out->mutable_box()->set_x(d.box.x);
+                   out->mutable_box()->set_y(d.box.y);
+                   out->mutable_box()->set_width(d.box.width);
+                   out->mutable_box()->set_height(d.box.height);
+                 }
+                 out->set_clusters(static_cast<int32_t>(d.clusters.size()));
+               }
+               resp->set_unknown(rec.unknown);
+               resp->set_model_version(r->model_version);
+               resp->set_num_keypoints(rec.num_keypoints);
+               resp->set_num_clusters(static_cast<int32_t>(rec.clusters.size()));
+               v1::StageTimes* t = resp->mutable_times();
+               t->set_decode_ms((t_decode - t0) * 1000);
+               t->set_features_ms(rec.times.features_ms);
+               t->set_quantize_ms(rec.times.quantize_ms);
+               t->set_cluster_ms(rec.times.cluster_ms);
+               t->set_query_ms(rec.times.query_ms);
+               t->set_verify_ms(rec.times.verify_ms);
+               t->set_total_ms((NowSeconds() - t0) * 1000);
+               return grpc::Status::OK;
+             });
+}
+
+grpc::ServerUnaryReactor* Service::AddView(grpc::CallbackServerContext* ctx,
+                                           const v1::AddViewRequest* req,
+                                           v1::AddViewResponse* resp) {
+  ++add_view_calls_;
+  return Run(ctx, "AddView", &add_view_in_flight_, options_.max_concurrent_add_view,
+             [this, req, resp](int64_t* version) -> grpc::Status {
+               if (absl::Status s = CheckLabel(req->label()); !s.ok()) return ToGrpc(s);
+               if (absl::Status s = CheckRequestId(req->request_id()); !s.ok()) {
+                 return ToGrpc(s);
+               }
+               if (absl::Status s = CheckRobotId(req->robot_id()); !s.ok()) return ToGrpc(s);
+               if (req->source().size() > 128) {
+                 return grpc::Status(
+                     grpc::INVALID_ARGUMENT,
+                     absl::StrCat("source is ", req->source().size(), " bytes, at most 128"));
+               }
+               absl::StatusOr<cv::Mat> img = DecodeChecked(req->image(), options_.image_limits);
+               if (!img.ok()) return ToGrpc(img.status());
+               AddViewParams p;
+               if (!req->mask().empty()) {
+                 absl::StatusOr<cv::Mat> mask =
+                     DecodeMask(req->mask(), img->cols, img->rows, options_.image_limits);
+                 if (!mask.ok()) return ToGrpc(mask.status());
+                 p.mask = *std::move(mask);
+               }
+               p.label = req->label();
+               p.request_id = req->request_id();
+               p.source = req->source();
+               p.robot_id = req->robot_id();
+               p.image_bytes = req->image();
+               p.image = *std::move(img);
+               absl::StatusOr<AddViewResult> r = library_.AddView(p);
+               if (!r.ok()) return ToGrpc(r.status());
+               *version = r->model_version;
+               resp->set_view_id(r->view_id);
+               resp->set_object_id(r->object_id);
+               resp->set_duplicate(r->duplicate);
+               resp->set_model_version(r->model_version);
+               resp->set_num_keypoints(r->num_keypoints);
+               return grpc::Status::OK;
+             });
+}
+
+grpc::ServerUnaryReactor* Service::CancelRetrain(grpc::CallbackServerContext* ctx,
+                                                 const v1::CancelRetrainRequest*,
+                                                 v1::CancelRetrainResponse* resp) {
+  return Run(ctx, "CancelRetrain", &other_in_flight_, 64, [this, resp](int64_t*) {
+    resp->set_cancelled(library_.CancelRetrain());
+    return grpc::Status::OK;
+  });
+}
+
+grpc::ServerUnaryReactor* Service::ListObjects(grpc::CallbackServerContext* ctx,
+                                               const v1::ListObjectsRequest*,
+                                               v1::ListObjectsResponse* resp) {
+  return Run(ctx, "ListObjects", &other_in_flight_, 64, [this, resp](int64_t*) {
+    absl::StatusOr<std::vector<storage::ObjectRecord>> objects = library_.store().ListObjects();
+    if (!objects.ok()) return ToGrpc(objects.status());
+    for (const storage::ObjectRecord& o : *objects) FillObject(o, resp->add_objects());
+    return grpc::Status::OK;
+  });
+}
+
+grpc::ServerUnaryReactor* Service::GetObject(grpc::CallbackServerContext* ctx,
+                                             const v1::GetObjectRequest* req,
+                                             v1::GetObjectResponse* resp) {
+  return Run(ctx, "GetObject", &other_in_flight_, 64, [this, req, resp](int64_t*) {
+    if (absl::Status s = CheckLabel(req->label()); !s.ok()) return ToGrpc(s);
+    absl::StatusOr<storage::ObjectRecord> o = library_.store().GetObject(req->label());
+    if (!o.ok()) return ToGrpc(o.status());
+    FillObject(*o, resp->mutable_object());
+    absl::StatusOr<std::vector<storage::ViewRecord>> views = library_.store().ListViews(o->id);
+    if (!views.ok()) return ToGrpc(views.status());
+    for (const storage::ViewRecord& v : *views) FillView(v, resp->add_views());
+    return grpc::Status::OK;
+  });
+}
+
+grpc::ServerUnaryReactor* Service::DeleteView(grpc::CallbackServerContext* ctx,
+                                              const v1::DeleteViewRequest* req,
+                                              v1::DeleteViewResponse* resp) {
+  return Run(ctx, "DeleteView", &other_in_flight_, 64, [this, req, resp](int64_t*) {
+    if (req->view_id() == 0) {
+      return grpc::Status(grpc::INVALID_ARGUMENT, "view_id is 0; view ids start at 1");
+    }
+    absl::StatusOr<bool> r = library_.DeleteView(req->view_id());
+    if (!r.ok()) return ToGrpc(r.status());
+    resp->set_object_deleted(*r);
+    return grpc::Status::OK;
+  });
+}
+
+grpc::ServerUnaryReactor* Service::DeleteObject(grpc::CallbackServerContext* ctx,
+                                                const v1::DeleteObjectRequest* req,
+                                                v1::DeleteObjectResponse* resp) {
+  return Run(ctx, "DeleteObject", &other_in_flight_, 64, [this, req, resp](int64_t*) {
+    if (absl::Status s = CheckLabel(req->label()); !s.ok()) return ToGrpc(s);
+    absl::StatusOr<std::vector<uint64_t>> r = library_.DeleteObject(req->label());
+    if (!r.ok()) return ToGrpc(r.status());
+    resp->set_views_deleted(r->size());
+    return grpc::Status::OK;
+  });
+}
+
+grpc::ServerUnaryReactor* Service::GetStats(grpc::CallbackServerContext* ctx,
+                                            const v1::GetStatsRequest*,
+                                            v1::GetStatsResponse* resp) {
+  return Run(ctx, "GetStats", &other_in_flight_, 64, [this, resp](int64_t* version) {
+    const LibraryStats s = library_.Stats();
+    *version = s.model_version;
+    resp->set_objects(s.objects);
+    resp->set_views(s.views);
+    resp->set_words(s.words);
+    resp->set_model_version(s.model_version);
+    resp->set_index_memory_bytes(s.memory_bytes);
+    resp->set_uptime_seconds(NowSeconds() - started_);
+    resp->set_retrain_running(s.retrain.has_value());
+    if (s.retrain) FillProgress(*s.retrain, resp->mutable_retrain_progress());
+    resp->set_recognize_calls(recognize_calls_);
+    resp->set_add_view_calls(add_view_calls_);
+    return grpc::Status::OK;
+  });
+}
+
+grpc::ServerUnaryReactor* Service::Backup(grpc::CallbackServerContext* ctx,
+                                          const v1::BackupRequest* req, v1::BackupResponse* resp) {
+  return Run(ctx, "Backup", &other_in_flight_, 2, [this, req, resp](int64_t*) {
+    const std::filesystem::path path(req->path());
+    if (req->path().empty() || !path.is_absolute()) {
+      return grpc::Status(
+          grpc::INVALID_ARGUMENT,
+          absl::StrCat("backup path \"", req->path(), "\" must be an absolute path on the server"));
+    }
+    std::error_code ec;
+    if (std::filesystem::exists(path, ec)) {
+      return grpc::Status(grpc::ALREADY_EXISTS,
+                          absl::StrCat(req->path(), " exists; a backup never overwrites"));
+    }
+    if (!std::filesystem::is_directory(path.parent_path(), ec)) {
+      return grpc::Status(
+          grpc::FAILED_PRECONDITION,
+          absl::StrCat("directory ", path.parent_path().string(), " does not exist on the server"));
+    }
+    const double t0 = NowSeconds();
+    if (absl::Status s = library_.store().Backup(req->path()); !s.ok()) return ToGrpc(s);
+    resp->set_bytes(std::filesystem::file_size(path, ec));
+    resp->set_seconds(NowSeconds() - t0);
+    return grpc::Status::OK;
+  });
+}
+
+// ---------------------------------------------------------------------------------------------
+// Retrain: a server stream fed by the job's listener. Progress is coalesced to the latest
+// message while a write is in flight; the final message is never dropped. The client going
+// away ends the stream, not the job.
+
+namespace {
+
+class RetrainReactor : public grpc::ServerWriteReactor<v1::RetrainProgress> {
+ public:
+  RetrainReactor(std::shared_ptr<RetrainJob> job, std::function<void(const grpc::Status&)> done)
+      : job_(std::move(job)), done_(std::move(done)) {}
+
+  void Start() {
+    // The listener may outlive this reactor by one call (the job copies its listeners before
+    // calling them), so it holds the state, not the reactor.
+    std::weak_ptr<State> weak = state_;
+    handle_ = job_->Subscribe([weak](const RetrainStatus& s) {
+      if (std::shared_ptr<State> st = weak.lock()) st->Push(s);
+    });
+    state_->Attach(this);
+  }
+
+  void OnWriteDone(bool ok) override { state_->WriteDone(ok); }
+  void OnCancel() override { state_->WriteDone(false); }
+  void OnDone() override {
+    job_->Unsubscribe(handle_);
+    state_->Detach();
+    delete this;
+  }
+
+ private:
+  struct State {
+    std::mutex mu;
+    RetrainReactor* reactor = nullptr;
+    bool writing = false;
+    bool finished = false;  // Finish called
+    std::optional<RetrainStatus> pending;
+    v1::RetrainProgress msg;
+
+    void Attach(RetrainReactor* r) {
+      std::lock_guard<std::mutex> lock(mu);
+      reactor = r;
+      Pump();
+    }
+    void Detach() {
+      std::lock_guard<std::mutex> lock(mu);
+      reactor = nullptr;
+    }
+    void Push(const RetrainStatus& s) {
+      std::lock_guard<std::mutex> lock(mu);
+      if (pending && pending->finished) return;
+      pending = s;
+      Pump();
+    }
+    void WriteDone(bool ok) {
+      std::lock_guard<std::mutex> lock(mu);
+      if (ok) writing = false;
+      if (!ok && reactor != nullptr && !finished) {
+        finished = true;  // the client went away; the job goes on
+        reactor->Finish(grpc::Status(grpc::CANCELLED, "client went away"));
+        return;
+      }
+      Pump();
+    }
+    // With mu held.
+    void Pump() {
+      if (reactor == nullptr || writing || finished || !pending) return;
+      const RetrainStatus s = *pending;
+      if (s.finished && !s.status.ok()) {
+        finished = true;
+        reactor->done_(ToGrpc(s.status));
+        reactor->Finish(ToGrpc(s.status));
+        return;
+      }
+      if (s.finished && msg.phase() == "done") {
+        finished = true;
+        reactor->done_(grpc::Status::OK);
+        reactor->Finish(grpc::Status::OK);
+        return;
+      }
+      msg.Clear();
+      FillProgress(s, &msg);
+      writing = true;
+      if (!s.finished) pending.reset();
+      reactor->StartWrite(&msg);
+    }
+  };
+
+  std::shared_ptr<RetrainJob> job_;
+  std::function<void(const grpc::Status&)> done_;
+  std::shared_ptr<State> state_ = std::make_shared<State>();
+  uint64_t handle_ = 0;
+};
+
+class ImmediateWriteReactor : public grpc::ServerWriteReactor<v1::RetrainProgress> {
+ public:
+  explicit ImmediateWriteReactor(const grpc::Status& s) { Finish(s); }
+  void OnDone() override { delete this; }
+};
+
+}  // namespace
+
+grpc::ServerWriteReactor<v1::RetrainProgress>* Service::Retrain(grpc::CallbackServerContext* ctx,
+                                                                const v1::RetrainRequest* req) {
+  auto log = std::make_shared<CallLog>(*this, ctx, "Retrain");
+  auto fail = [&](const grpc::Status& s) {
+    log->Done(s, library_.model_version());
+    return new ImmediateWriteReactor(s);
+  };
+  if (draining_) return fail(grpc::Status(grpc::UNAVAILABLE, "the server is shutting down"));
+  if (req->branching() != 0 && (req->branching() < 2 || req->branching() > 64)) {
+    return fail(grpc::Status(grpc::INVALID_ARGUMENT,
+                             absl::StrCat("branching is ", req->branching(), ", must be 2..64")));
+  }
+  if (req->levels() != 0 && (req->levels() < 1 || req->levels() > 8)) {
+    return fail(grpc::Status(grpc::INVALID_ARGUMENT,
+                             absl::StrCat("levels is ", req->levels(), ", must be 1..8")));
+  }
+  const v1::FeatureOptions& f = req->features();
+  if (f.max_image_side() < 0 || f.min_image_side() < 0 || f.max_keypoints() < 0 ||
+      f.contrast_threshold() < 0) {
+    return fail(grpc::Status(grpc::INVALID_ARGUMENT,
+                             "feature options must not be negative (0 keeps the current value)"));
+  }
+  RetrainParams p;
+  p.branching = req->branching();
+  p.levels = req->levels();
+  p.seed = req->seed();
+  p.features = [f](core::FeatureOptions& o) {
+    if (f.max_image_side() != 0) o.max_image_side = f.max_image_side();
+    if (f.min_image_side() != 0) o.min_image_side = f.min_image_side();
+    if (f.contrast_threshold() != 0) o.contrast_threshold = f.contrast_threshold();
+    if (f.max_keypoints() != 0) o.max_keypoints = f.max_keypoints();
+    if (f.has_root_sift()) o.root_sift = f.root_sift();
+    if (f.has_upsample_first_octave()) o.upsample_first_octave = f.upsample_first_octave();
+  };
+  absl::StatusOr<std::shared_ptr<RetrainJob>> job = library_.StartRetrain(p);
+  if (!job.ok()) return fail(ToGrpc(job.status()));
+  log_->info("retrain {} started by {}", (*job)->id(), ctx->peer());
+  auto* reactor = new RetrainReactor(
+      *job, [this, log](const grpc::Status& s) { log->Done(s, library_.model_version()); });
+  reactor->Start();
+  return reactor;
+}
+
+}  // namespace odu::server

@@ -1,0 +1,115 @@
+// The gRPC service (proto/odufinder/v1/odufinder.proto) over a Library: decode and check the
+// request, run it on the worker pool, encode the answer. Callback API; handlers never block
+// gRPC's threads: image decoding, features and SQLite writes run on `workers` own threads.
+//
+// Limits: at most `max_concurrent_recognize` Recognize calls are queued or running, the next
+// one fails at once with RESOURCE_EXHAUSTED (a robot should back off, not pile up). AddView
+// has its own bound. Calls whose deadline passed or that were cancelled stop at the next stage
+// boundary. While draining (shutdown), new calls get UNAVAILABLE.
+#pragma once
+
+#include <atomic>
+#include <condition_variable>
+#include <deque>
+#include <functional>
+#include <memory>
+#include <mutex>
+#include <string>
+#include <thread>
+#include <vector>
+
+#include "input_check.h"
+#include "library.h"
+#include "odufinder/v1/odufinder.grpc.pb.h"
+
+namespace spdlog {
+class logger;
+}
+
+namespace odu::server {
+
+struct ServiceOptions {
+  int workers = 2;                   // threads for decoding, features, storage
+  int max_concurrent_recognize = 8;  // queued + running; beyond: RESOURCE_EXHAUSTED
+  int max_concurrent_add_view = 8;
+  ImageLimits image_limits;
+  bool json_logs = false;  // one JSON object per call
+};
+
+// A fixed pool of threads running submitted tasks in order.
+class WorkerPool {
+ public:
+  explicit WorkerPool(int threads);
+  ~WorkerPool();  // finishes queued tasks, then joins
+  void Submit(std::function<void()> task);
+
+ private:
+  std::mutex mu_;
+  std::condition_variable cv_;
+  std::deque<std::function<void()>> tasks_;
+  bool stop_ = false;
+  std::vector<std::thread> threads_;
+};
+
+class Service final : public odufinder::v1::Odufinder::CallbackService {
+ public:
+  Service(Library& library, const ServiceOptions& options, std::shared_ptr<spdlog::logger> log);
+  ~Service() override;
+
+  // New calls get UNAVAILABLE from now on (shutdown).
+  void StartDraining() { draining_ = true; }
+
+  grpc::ServerUnaryReactor* Recognize(grpc::CallbackServerContext* ctx,
+                                      const odufinder::v1::RecognizeRequest* req,
+                                      odufinder::v1::RecognizeResponse* resp) override;
+  grpc::ServerUnaryReactor* AddView(grpc::CallbackServerContext* ctx,
+                                    const odufinder::v1::AddViewRequest* req,
+                                    odufinder::v1::AddViewResponse* resp) override;
+  grpc::ServerWriteReactor<odufinder::v1::RetrainProgress>* Retrain(
+      grpc::CallbackServerContext* ctx, const odufinder::v1::RetrainRequest* req) override;
+  grpc::ServerUnaryReactor* CancelRetrain(grpc::CallbackServerContext* ctx,
+                                          const odufinder::v1::CancelRetrainRequest* req,
+                                          odufinder::v1::CancelRetrainResponse* resp) override;
+  grpc::ServerUnaryReactor* ListObjects(grpc::CallbackServerContext* ctx,
+                                        const odufinder::v1::ListObjectsRequest* req,
+                                        odufinder::v1::ListObjectsResponse* resp) override;
+  grpc::ServerUnaryReactor* GetObject(grpc::CallbackServerContext* ctx,
+                                      const odufinder::v1::GetObjectRequest* req,
+                                      odufinder::v1::GetObjectResponse* resp) override;
+  grpc::ServerUnaryReactor* DeleteView(grpc::CallbackServerContext* ctx,
+                                       const odufinder::v1::DeleteViewRequest* req,
+                                       odufinder::v1::DeleteViewResponse* resp) override;
+  grpc::ServerUnaryReactor* DeleteObject(grpc::CallbackServerContext* ctx,
+                                         const odufinder::v1::DeleteObjectRequest* req,
+                                         odufinder::v1::DeleteObjectResponse* resp) override;
+  grpc::ServerUnaryReactor* GetStats(grpc::CallbackServerContext* ctx,
+                                     const odufinder::v1::GetStatsRequest* req,
+                                     odufinder::v1::GetStatsResponse* resp) override;
+  grpc::ServerUnaryReactor* Backup(grpc::CallbackServerContext* ctx,
+                                   const odufinder::v1::BackupRequest* req,
+                                   odufinder::v1::BackupResponse* resp) override;
+
+ private:
+  class CallLog;
+  // Runs `work` on the pool (or inline when `inline_ok`), finishing the reactor with its status.
+  grpc::ServerUnaryReactor* Run(grpc::CallbackServerContext* ctx, const char* method,
+                                std::atomic<int>* in_flight, int limit,
+                                std::function<grpc::Status(int64_t* model_version)> work);
+
+  Library& library_;
+  const ServiceOptions options_;
+  std::shared_ptr<spdlog::logger> log_;
+  std::atomic<bool> draining_{false};
+  std::atomic<int> recognize_in_flight_{0};
+  std::atomic<int> add_view_in_flight_{0};
+  std::atomic<int> other_in_flight_{0};
+  std::atomic<uint64_t> recognize_calls_{0};
+  std::atomic<uint64_t> add_view_calls_{0};
+  const double started_;
+  WorkerPool pool_;
+};
+
+// absl::Status -> grpc::Status (the codes are the same numbers).
+grpc::Status ToGrpc(const absl::Status& s);
+
+}  // namespace odu::server

@@ -1,0 +1,30 @@
+# odu_storage: persistence behind odu::storage::Store; SQLite is the default backend.
+# SQLite and OpenSSL stay PRIVATE: their types never reach the public headers.
+find_package(SQLite3 REQUIRED)
+find_package(OpenSSL REQUIRED)
+
+add_library(odu_storage
+  src/sha256.cc
+  src/sqlite_connection.cc
+  src/sqlite_schema.cc
+  src/sqlite_store.cc
+)
+add_library(odu::storage ALIAS odu_storage)
+target_include_directories(odu_storage PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/include
+                                       PRIVATE ${CMAKE_CURRENT_SOURCE_DIR}/src)
+target_link_libraries(odu_storage
+  PUBLIC odu_core absl::status absl::statusor
+  PRIVATE SQLite::SQLite3 OpenSSL::Crypto absl::strings absl::synchronization
+          absl::function_ref odu_warnings)
+
+function(odu_storage_test name)
+  add_executable(${name} src/${name}.cc)
+  # SQLite directly too: the tests inspect and forge database files by hand.
+  target_link_libraries(${name} PRIVATE odu_storage SQLite::SQLite3 absl::strings
+                                        GTest::gtest_main odu_warnings)
+  target_include_directories(${name} PRIVATE ${CMAKE_CURRENT_SOURCE_DIR}/src)
+  gtest_discover_tests(${name} DISCOVERY_TIMEOUT 60)
+endfunction()
+
+odu_storage_test(sqlite_store_test)
+odu_storage_test(sha256_test)

@@ -1,0 +1,1147 @@
+#include "odu/storage/sqlite_store.h"
+
+#include <gtest/gtest.h>
+#include <sqlite3.h>
+#include <unistd.h>
+
+#include <atomic>
+#include <chrono>
+#include <cstdio>
+#include <cstring>
+#include <filesystem>
+#include <fstream>
+#include <limits>
+#include <random>
+#include <string>
+#include <thread>
+#include <vector>
+
+#include "absl/strings/str_cat.h"
+#include "odu/storage/sha256.h"
+#include "sqlite_connection.h"
+#include "sqlite_schema.h"
+#include "sqlite_store_testing.h"
+
+namespace odu::storage {
+namespace {
+
+namespace fs = std::filesystem;
+
+// A fresh directory under the system temp dir, removed with everything in it.
+class TempDir {
+ public:
+  TempDir() {
+    static std::atomic<int> counter{0};
+    std::random_device rd;
+    path_ = fs::temp_directory_path() /
+            absl::StrCat("odu_storage_test_", ::getpid(), "_", counter++, "_", rd());
+    fs::create_directories(path_);
+  }
+  ~TempDir() {
+    std::error_code ec;
+    fs::remove_all(path_, ec);
+  }
+  std::string File(const std::string& name) const { return (path_ / name).string(); }
+
+ private:
+  fs::path path_;
+};
+
+// A raw sqlite3 connection, to look at or forge what the store keeps.
+class RawDb {
+ public:
+  explicit RawDb(const std::string& path) {
+    EXPECT_EQ(sqlite3_open(path.c_str(), &db_), SQLITE_OK) << path;
+    sqlite3_busy_timeout(db_, 5000);
+  }
+  ~RawDb() { sqlite3_close(db_); }
+  void Exec(const std::string& sql) {
+    char* error = nullptr;
+    EXPECT_EQ(sqlite3_exec(db_, sql.c_str(), nullptr, nullptr, &error), SQLITE_OK)
+        << sql << ": " << (error != nullptr ? error : "");
+    sqlite3_free(error);
+  }
+  int64_t Int(const std::string& sql) {
+    sqlite3_stmt* stmt = nullptr;
+    EXPECT_EQ(sqlite3_prepare_v2(db_, sql.c_str(), -1, &stmt, nullptr), SQLITE_OK)
+        << sql << ": " << sqlite3_errmsg(db_);
+    int64_t value = -1;
+    if (sqlite3_step(stmt) == SQLITE_ROW) value = sqlite3_column_int64(stmt, 0);
+    sqlite3_finalize(stmt);
+    return value;
+  }
+  std::string Blob(const std::string& sql) {
+    sqlite3_stmt* stmt = nullptr;
+    EXPECT_EQ(sqlite3_prepare_v2(db_, sql.c_str(), -1, &stmt, nullptr), SQLITE_OK) << sql;
+    std::string value;
+    if (sqlite3_step(stmt) == SQLITE_ROW) {
+      const void* data = sqlite3_column_blob(stmt, 0);
+      value.assign(static_cast<const char*>(data),
+                   static_cast<size_t>(sqlite3_column_bytes(stmt, 0)));
+    }
+    sqlite3_finalize(stmt);
+    return value;
+  }
+
+ private:
+  sqlite3* db_ = nullptr;
+};
+
+core::Features MakeFeatures(int n, uint32_t seed) {
+  std::mt19937 rng(seed);
+  std::uniform_real_distribution<float> coord(0.0f, 1000.0f);
+  core::Features f;
+  f.image_width = 640 + static_cast<int>(seed % 7);
+  f.image_height = 480;
+  for (int i = 0; i < n; ++i) {
+    f.keypoints.push_back(
+        {coord(rng), coord(rng), coord(rng) / 10, coord(rng) * 0.36f, coord(rng) / 1e5f});
+  }
+  f.descriptors.create(n, core::kDescriptorSize, CV_8UC1);
+  for (int r = 0; r < n; ++r) {
+    for (int c = 0; c < core::kDescriptorSize; ++c) {
+      f.descriptors.at<uint8_t>(r, c) = static_cast<uint8_t>(rng());
+    }
+  }
+  return f;
+}
+
+std::vector<uint32_t> MakeWords(int n, uint32_t seed) {
+  std::mt19937 rng(seed);
+  std::vector<uint32_t> words(static_cast<size_t>(n));
+  for (uint32_t& w : words) w = rng();
+  return words;
+}
+
+NewView MakeView(const std::string& label, const std::string& request_id, int n,
+                 int64_t model_id = 0, uint32_t seed = 1) {
+  NewView v;
+  v.label = label;
+  v.request_id = request_id;
+  v.source = "test";
+  v.robot_id = "robot-7";
+  v.image = std::string("\x89PNG\0\0fake", 10) + request_id;
+  v.feature_hash = 0xF00DF00DCAFEBEEFULL;  // above INT64_MAX: stored bit for bit
+  v.features = MakeFeatures(n, seed);
+  v.model_id = model_id;
+  if (model_id != 0) v.words = MakeWords(n, seed);
+  return v;
+}
+
+ModelRecord MakeModel(const std::string& tree) {
+  ModelRecord m;
+  m.tree = tree;
+  m.sha256 = Sha256Hex(tree);
+  m.calibration = "calibration";
+  m.parameters_json = R"({"K":10,"L":6})";
+  m.feature_hash = 0xF00DF00DCAFEBEEFULL;
+  return m;
+}
+
+bool SameBytes(const cv::Mat& a, const cv::Mat& b) {
+  if (a.rows != b.rows || a.cols != b.cols || a.type() != b.type()) return false;
+  for (int r = 0; r < a.rows; ++r) {
+    if (std::memcmp(a.ptr(r), b.ptr(r), a.cols * a.elemSize()) != 0) return false;
+  }
+  return true;
+}
+
+bool SameKeypoints(const std::vector<core::Keypoint>& a, const std::vector<core::Keypoint>& b) {
+  return a.size() == b.size() &&
+         (a.empty() || std::memcmp(a.data(), b.data(), a.size() * sizeof(core::Keypoint)) == 0);
+}
+
+void ExpectSameView(const ViewRecord& a, const ViewRecord& b) {
+  EXPECT_EQ(a.id, b.id);
+  EXPECT_EQ(a.object_id, b.object_id);
+  EXPECT_EQ(a.label, b.label);
+  EXPECT_EQ(a.request_id, b.request_id);
+  EXPECT_EQ(a.source, b.source);
+  EXPECT_EQ(a.robot_id, b.robot_id);
+  EXPECT_EQ(a.image_width, b.image_width);
+  EXPECT_EQ(a.image_height, b.image_height);
+  EXPECT_EQ(a.num_keypoints, b.num_keypoints);
+  EXPECT_EQ(a.created_at_ms, b.created_at_ms);
+}
+
+class SqliteStoreTest : public ::testing::Test {
+ protected:
+  void SetUp() override { Open(); }
+
+  void Open(const SqliteOptions& options = {}) {
+    store_.reset();
+    absl::StatusOr<std::unique_ptr<Store>> store = OpenSqliteStore(path_, options);
+    ASSERT_TRUE(store.ok()) << store.status();
+    store_ = *std::move(store);
+  }
+
+  ViewRecord Add(const NewView& view) {
+    absl::StatusOr<AddViewResult> added = store_->AddView(view);
+    EXPECT_TRUE(added.ok()) << added.status();
+    if (!added.ok()) return {};
+    EXPECT_FALSE(added->duplicate);
+    return added->view;
+  }
+
+  int64_t CreateModel(const std::string& tree) {
+    absl::StatusOr<int64_t> id = store_->CreateModel(MakeModel(tree));
+    EXPECT_TRUE(id.ok()) << id.status();
+    return id.ok() ? *id : 0;
+  }
+
+  // (view id, words) in the order ForEachWords reports them.
+  std::vector<std::pair<uint64_t, std::vector<uint32_t>>> AllWords(int64_t model_id) {
+    std::vector<std::pair<uint64_t, std::vector<uint32_t>>> all;
+    absl::Status status =
+        store_->ForEachWords(model_id, [&](const ViewRecord& v, std::vector<uint32_t>&& words) {
+          all.emplace_back(v.id, std::move(words));
+          return absl::OkStatus();
+        });
+    EXPECT_TRUE(status.ok()) << status;
+    return all;
+  }
+
+  TempDir dir_;
+  std::string path_ = dir_.File("library.db");
+  std::unique_ptr<Store> store_;
+};
+
+TEST_F(SqliteStoreTest, RoundTripOfAView) {
+  const int64_t model = CreateModel("tree bytes");
+  NewView view = MakeView("mug", "req-1", 300, model, 5);
+  // Values whose bits a lossy path would change: NaN payload, -0, infinity, a denormal.
+  uint32_t nan_bits = 0x7fc01234;
+  std::memcpy(&view.features.keypoints[0].x, &nan_bits, 4);
+  view.features.keypoints[0].y = -0.0f;
+  view.features.keypoints[1].scale = std::numeric_limits<float>::infinity();
+  view.features.keypoints[1].response = std::numeric_limits<float>::denorm_min();
+  view.words[0] = 0xFFFFFFFFu;
+  view.words[1] = 0;
+  view.created_at_ms = 1700000000123;
+
+  const ViewRecord added = Add(view);
+  EXPECT_GT(added.id, 0u);
+  EXPECT_EQ(added.label, "mug");
+  EXPECT_EQ(added.request_id, "req-1");
+  EXPECT_EQ(added.source, "test");
+  EXPECT_EQ(added.robot_id, "robot-7");
+  EXPECT_EQ(added.image_width, view.features.image_width);
+  EXPECT_EQ(added.image_height, 480);
+  EXPECT_EQ(added.num_keypoints, 300);
+  EXPECT_EQ(added.created_at_ms, 1700000000123);
+
+  absl::StatusOr<ViewRecord> got = store_->GetView(added.id);
+  ASSERT_TRUE(got.ok()) << got.status();
+  ExpectSameView(*got, added);
+
+  absl::StatusOr<std::string> image = store_->LoadImage(added.id);
+  ASSERT_TRUE(image.ok()) << image.status();
+  EXPECT_EQ(*image, view.image);
+
+  absl::StatusOr<core::Features> features = store_->LoadFeatures(added.id, view.feature_hash);
+  ASSERT_TRUE(features.ok()) << features.status();
+  EXPECT_TRUE(SameKeypoints(features->keypoints, view.features.keypoints));
+  EXPECT_TRUE(SameBytes(features->descriptors, view.features.descriptors));
+  EXPECT_EQ(features->descriptors.type(), CV_8UC1);
+  EXPECT_EQ(features->image_width, view.features.image_width);
+  EXPECT_EQ(features->image_height, view.features.image_height);
+
+  const auto words = AllWords(model);
+  ASSERT_EQ(words.size(), 1u);
+  EXPECT_EQ(words[0].first, added.id);
+  EXPECT_EQ(words[0].second, view.words);
+
+  absl::StatusOr<ObjectRecord> object = store_->GetObject("mug");
+  ASSERT_TRUE(object.ok()) << object.status();
+  EXPECT_EQ(object->id, added.object_id);
+  EXPECT_EQ(object->num_views, 1u);
+  EXPECT_EQ(object->created_at_ms, 1700000000123);
+
+  absl::StatusOr<std::optional<ViewRecord>> request = store_->FindRequest("req-1");
+  ASSERT_TRUE(request.ok()) << request.status();
+  ASSERT_TRUE(request->has_value());
+  ExpectSameView(**request, added);
+  request = store_->FindRequest("req-unknown");
+  ASSERT_TRUE(request.ok()) << request.status();
+  EXPECT_FALSE(request->has_value());
+}
+
+TEST_F(SqliteStoreTest, EmptyFeaturesAndImageRoundTrip) {
+  NewView view = MakeView("blank", "req-empty", 0);
+  view.features.descriptors = cv::Mat();
+  view.image.clear();
+  const ViewRecord added = Add(view);
+  absl::StatusOr<core::Features> features = store_->LoadFeatures(added.id, view.feature_hash);
+  ASSERT_TRUE(features.ok()) << features.status();
+  EXPECT_EQ(features->size(), 0u);
+  EXPECT_TRUE(features->descriptors.empty());
+  absl::StatusOr<std::string> image = store_->LoadImage(added.id);
+  ASSERT_TRUE(image.ok()) << image.status();
+  EXPECT_EQ(*image, "");
+}
+
+TEST_F(SqliteStoreTest, CreatedAtDefaultsToNow) {
+  const int64_t before = std::chrono::duration_cast<std::chrono::milliseconds>(
+                             std::chrono::system_clock::now().time_since_epoch())
+                             .count();
+  const ViewRecord added = Add(MakeView("mug", "req-1", 3));
+  EXPECT_GE(added.created_at_ms, before);
+  EXPECT_LT(added.created_at_ms, before + 60'000);
+  absl::StatusOr<ViewRecord> got = store_->GetView(added.id);
+  ASSERT_TRUE(got.ok()) << got.status();
+  EXPECT_EQ(got->created_at_ms, added.created_at_ms);
+}
+
+TEST_F(SqliteStoreTest, BlobsAreLittleEndian) {
+  const int64_t model = CreateModel("tree");
+  NewView view = MakeView("mug", "req-1", 2, model);
+  view.features.keypoints[0] = {1.0f, 2.0f, 0.5f, -1.0f, 0.25f};
+  view.words = {0x01020304u, 0xA0B0C0D0u};
+  const ViewRecord added = Add(view);
+  store_.reset();  // everything on disk, nothing in flight
+
+  RawDb raw(path_);
+  const std::string words =
+      raw.Blob(absl::StrCat("SELECT words FROM words WHERE view_id = ", added.id));
+  EXPECT_EQ(words, std::string("\x04\x03\x02\x01\xD0\xC0\xB0\xA0", 8));
+  const std::string keypoints =
+      raw.Blob(absl::StrCat("SELECT keypoints FROM features WHERE view_id = ", added.id));
+  ASSERT_EQ(keypoints.size(), 40u);
+  // 1.0f = 0x3f800000, 2.0f = 0x40000000, 0.5f = 0x3f000000, -1.0f = 0xbf800000, 0.25f = 0x3e800000
+  EXPECT_EQ(keypoints.substr(0, 20), std::string("\x00\x00\x80\x3f"
+                                                 "\x00\x00\x00\x40"
+                                                 "\x00\x00\x00\x3f"
+                                                 "\x00\x00\x80\xbf"
+                                                 "\x00\x00\x80\x3e",
+                                                 20));
+  const std::string descriptors =
+      raw.Blob(absl::StrCat("SELECT descriptors FROM features WHERE view_id = ", added.id));
+  ASSERT_EQ(descriptors.size(), 2u * core::kDescriptorSize);
+  EXPECT_EQ(std::memcmp(descriptors.data() + core::kDescriptorSize,
+                        view.features.descriptors.ptr(1), core::kDescriptorSize),
+            0);
+  EXPECT_EQ(raw.Int(absl::StrCat("SELECT feature_hash FROM features WHERE view_id = ", added.id)),
+            static_cast<int64_t>(0xF00DF00DCAFEBEEFULL));
+}
+
+TEST_F(SqliteStoreTest, NonContinuousDescriptorsAreGathered) {
+  NewView view = MakeView("mug", "req-1", 10);
+  cv::Mat wide(10, 2 * core::kDescriptorSize, CV_8UC1);
+  cv::randu(wide, 0, 256);
+  view.features.descriptors = wide.colRange(core::kDescriptorSize, 2 * core::kDescriptorSize);
+  ASSERT_FALSE(view.features.descriptors.isContinuous());
+  const ViewRecord added = Add(view);
+  absl::StatusOr<core::Features> features = store_->LoadFeatures(added.id, view.feature_hash);
+  ASSERT_TRUE(features.ok()) << features.status();
+  EXPECT_TRUE(SameBytes(features->descriptors, view.features.descriptors));
+}
+
+TEST_F(SqliteStoreTest, RepeatedRequestIdReturnsTheFirstView) {
+  const int64_t model = CreateModel("tree");
+  const ViewRecord first = Add(MakeView("mug", "req-1", 20, model, 1));
+
+  // Other label, other features, even words that would be refused: the request was done.
+  NewView again = MakeView("cup", "req-1", 30, model, 2);
+  again.words.pop_back();
+  absl::StatusOr<AddViewResult> second = store_->AddView(again);
+  ASSERT_TRUE(second.ok()) << second.status();
+  EXPECT_TRUE(second->duplicate);
+  ExpectSameView(second->view, first);
+
+  EXPECT_EQ(*store_->CountViews(), 1u);
+  EXPECT_EQ(*store_->CountObjects(), 1u);
+  EXPECT_EQ(store_->GetObject("cup").status().code(), absl::StatusCode::kNotFound);
+  absl::StatusOr<core::Features> features = store_->LoadFeatures(first.id, again.feature_hash);
+  ASSERT_TRUE(features.ok()) << features.status();
+  EXPECT_EQ(features->size(), 20u);
+}
+
+TEST_F(SqliteStoreTest, UnknownModelIsNotFound) {
+  absl::StatusOr<AddViewResult> added = store_->AddView(MakeView("mug", "req-1", 5, 42));
+  EXPECT_EQ(added.status().code(), absl::StatusCode::kNotFound) << added.status();
+  EXPECT_EQ(*store_->CountViews(), 0u);
+  EXPECT_EQ(*store_->CountObjects(), 0u);  // the object made for it was rolled back
+
+  EXPECT_EQ(store_->PutWords(42, {}).code(), absl::StatusCode::kNotFound);
+  EXPECT_EQ(store_->ActivateModel(42, {}).code(), absl::StatusCode::kNotFound);
+  EXPECT_EQ(store_->SetCalibration(42, "c").code(), absl::StatusCode::kNotFound);
+  EXPECT_EQ(store_->ViewsWithoutWords(42).status().code(), absl::StatusCode::kNotFound);
+  EXPECT_EQ(store_
+                ->ForEachWords(
+                    42, [](const ViewRecord&, std::vector<uint32_t>&&) { return absl::OkStatus(); })
+                .code(),
+            absl::StatusCode::kNotFound);
+}
+
+TEST_F(SqliteStoreTest, UnknownViewIsNotFound) {
+  const int64_t model = CreateModel("tree");
+  const ViewRecord view = Add(MakeView("mug", "req-1", 5));
+  EXPECT_EQ(store_->GetView(view.id + 1).status().code(), absl::StatusCode::kNotFound);
+  EXPECT_EQ(store_->LoadImage(view.id + 1).status().code(), absl::StatusCode::kNotFound);
+  EXPECT_EQ(store_->LoadFeatures(view.id + 1, 1).status().code(), absl::StatusCode::kNotFound);
+  EXPECT_EQ(store_->LoadFeatures(view.id, 1).status().code(), absl::StatusCode::kNotFound);
+  EXPECT_EQ(store_->PutFeatures(view.id + 1, 1, MakeFeatures(3, 1)).code(),
+            absl::StatusCode::kNotFound);
+  EXPECT_EQ(store_->DeleteView(view.id + 1).status().code(), absl::StatusCode::kNotFound);
+  EXPECT_EQ(store_->DeleteObject("cup").status().code(), absl::StatusCode::kNotFound);
+  EXPECT_EQ(store_->GetObject("cup").status().code(), absl::StatusCode::kNotFound);
+
+  // One unknown view among known ones: nothing of the batch is written.
+  absl::Status put = store_->PutWords(model, {{view.id, {1, 2, 3, 4, 5}}, {view.id + 1, {1}}});
+  EXPECT_EQ(put.code(), absl::StatusCode::kNotFound) << put;
+  EXPECT_NE(put.message().find(absl::StrCat(view.id + 1)), std::string::npos) << put;
+  EXPECT_TRUE(AllWords(model).empty());
+}
+
+TEST_F(SqliteStoreTest, InvalidViewsAreRefused) {
+  const int64_t model = CreateModel("tree");
+  NewView mismatch = MakeView("mug", "req-1", 10, model);
+  mismatch.words.pop_back();
+  absl::StatusOr<AddViewResult> added = store_->AddView(mismatch);
+  EXPECT_EQ(added.status().code(), absl::StatusCode::kInvalidArgument) << added.status();
+  EXPECT_NE(added.status().message().find("9 words for 10 keypoints"), std::string::npos)
+      << added.status();
+
+  NewView no_label = MakeView("", "req-2", 10);
+  EXPECT_EQ(store_->AddView(no_label).status().code(), absl::StatusCode::kInvalidArgument);
+  NewView no_request = MakeView("mug", "", 10);
+  EXPECT_EQ(store_->AddView(no_request).status().code(), absl::StatusCode::kInvalidArgument);
+  NewView bad_descriptors = MakeView("mug", "req-3", 10);
+  bad_descriptors.features.descriptors = cv::Mat(10, 64, CV_32F, cv::Scalar(0));
+  EXPECT_EQ(store_->AddView(bad_descriptors).status().code(), absl::StatusCode::kInvalidArgument);
+  NewView words_without_model = MakeView("mug", "req-4", 10);
+  words_without_model.words = MakeWords(10, 1);
+  EXPECT_EQ(store_->AddView(words_without_model).status().code(),
+            absl::StatusCode::kInvalidArgument);
+
+  EXPECT_EQ(*store_->CountViews(), 0u);
+  EXPECT_EQ(*store_->CountObjects(), 0u);
+}
+
+TEST_F(SqliteStoreTest, DeleteViewDeletesTheObjectWithItsLastView) {
+  const ViewRecord a = Add(MakeView("mug", "req-1", 5));
+  const ViewRecord b = Add(MakeView("mug", "req-2", 5));
+  EXPECT_EQ(a.object_id, b.object_id);
+
+  absl::StatusOr<bool> deleted = store_->DeleteView(a.id);
+  ASSERT_TRUE(deleted.ok()) << deleted.status();
+  EXPECT_FALSE(*deleted);
+  EXPECT_EQ(store_->GetObject("mug")->num_views, 1u);
+  EXPECT_EQ(store_->GetView(a.id).status().code(), absl::StatusCode::kNotFound);
+
+  deleted = store_->DeleteView(b.id);
+  ASSERT_TRUE(deleted.ok()) << deleted.status();
+  EXPECT_TRUE(*deleted);
+  EXPECT_EQ(store_->GetObject("mug").status().code(), absl::StatusCode::kNotFound);
+  EXPECT_EQ(*store_->CountObjects(), 0u);
+  EXPECT_EQ(store_->DeleteView(b.id).status().code(), absl::StatusCode::kNotFound);
+
+  RawDb raw(path_);
+  EXPECT_EQ(raw.Int("SELECT COUNT(*) FROM features"), 0);
+}
+
+TEST_F(SqliteStoreTest, DeleteObjectReturnsItsViewsAndCascades) {
+  const int64_t model = CreateModel("tree");
+  const ViewRecord a1 = Add(MakeView("mug", "req-1", 5, model, 1));
+  const ViewRecord b1 = Add(MakeView("cup", "req-2", 5, model, 2));
+  const ViewRecord a2 = Add(MakeView("mug", "req-3", 5, model, 3));
+  const ViewRecord a3 = Add(MakeView("mug", "req-4", 5, model, 4));
+  ASSERT_TRUE(store_->PutFeatures(a2.id, 77, MakeFeatures(4, 9)).ok());
+
+  absl::StatusOr<std::vector<uint64_t>> deleted = store_->DeleteObject("mug");
+  ASSERT_TRUE(deleted.ok()) << deleted.status();
+  EXPECT_EQ(*deleted, (std::vector<uint64_t>{a1.id, a2.id, a3.id}));
+
+  EXPECT_EQ(store_->GetObject("mug").status().code(), absl::StatusCode::kNotFound);
+  EXPECT_EQ(store_->DeleteObject("mug").status().code(), absl::StatusCode::kNotFound);
+  EXPECT_EQ(*store_->CountViews(), 1u);
+  const auto words = AllWords(model);
+  ASSERT_EQ(words.size(), 1u);
+  EXPECT_EQ(words[0].first, b1.id);
+
+  RawDb raw(path_);
+  EXPECT_EQ(raw.Int("SELECT COUNT(*) FROM features"), 1);
+  EXPECT_EQ(raw.Int("SELECT COUNT(*) FROM words"), 1);
+  EXPECT_EQ(raw.Int(absl::StrCat("SELECT COUNT(*) FROM features WHERE view_id = ", b1.id)), 1);
+}
+
+TEST_F(SqliteStoreTest, ListsObjectsByLabelAndViewsById) {
+  Add(MakeView("zebra", "req-1", 1));
+  const ViewRecord mug1 = Add(MakeView("mug", "req-2", 1));
+  Add(MakeView("apple", "req-3", 1));
+  const ViewRecord mug2 = Add(MakeView("mug", "req-4", 1));
+
+  absl::StatusOr<std::vector<ObjectRecord>> objects = store_->ListObjects();
+  ASSERT_TRUE(objects.ok()) << objects.status();
+  ASSERT_EQ(objects->size(), 3u);
+  EXPECT_EQ((*objects)[0].label, "apple");
+  EXPECT_EQ((*objects)[1].label, "mug");
+  EXPECT_EQ((*objects)[1].num_views, 2u);
+  EXPECT_EQ((*objects)[2].label, "zebra");
+
+  absl::StatusOr<std::vector<ViewRecord>> views = store_->ListViews(mug1.object_id);
+  ASSERT_TRUE(views.ok()) << views.status();
+  ASSERT_EQ(views->size(), 2u);
+  ExpectSameView((*views)[0], mug1);
+  ExpectSameView((*views)[1], mug2);
+  views = store_->ListViews(12345);
+  ASSERT_TRUE(views.ok()) << views.status();
+  EXPECT_TRUE(views->empty());
+  EXPECT_EQ(*store_->CountObjects(), 3u);
+  EXPECT_EQ(*store_->CountViews(), 4u);
+}
+
+TEST_F(SqliteStoreTest, IdsAreNeverReused) {
+  Add(MakeView("mug", "req-1", 1));
+  const ViewRecord last = Add(MakeView("cup", "req-2", 1));
+  ASSERT_TRUE(store_->DeleteView(last.id).ok());
+  const ViewRecord next = Add(MakeView("cup", "req-3", 1));
+  EXPECT_GT(next.id, last.id);
+  EXPECT_GT(next.object_id, last.object_id);
+}
+
+TEST_F(SqliteStoreTest, ForEachWordsVisitsViewsInIdOrder) {
+  const int64_t model = CreateModel("tree");
+  // Views 3, 7 and 11 come without words; 3 gets them last, 7 never; 1 is deleted.
+  std::vector<ViewRecord> added;
+  std::vector<std::vector<uint32_t>> expected;
+  for (int i = 0; i < 12; ++i) {
+    const bool with_words = i % 4 != 3;
+    NewView view =
+        MakeView(i % 3 == 0 ? "mug" : (i % 3 == 1 ? "cup" : "bowl"), absl::StrCat("req-", i),
+                 10 + i, with_words ? model : 0, static_cast<uint32_t>(i));
+    added.push_back(Add(view));
+    expected.push_back(view.words);
+  }
+  expected[3] = MakeWords(13, 333);
+  expected[11] = MakeWords(21, 111);
+  ASSERT_TRUE(store_->PutWords(model, {{added[11].id, expected[11]}}).ok());
+  ASSERT_TRUE(store_->PutWords(model, {{added[3].id, expected[3]}}).ok());
+  ASSERT_TRUE(store_->DeleteView(added[1].id).ok());
+  for (const size_t gone : {7, 1}) {
+    added.erase(added.begin() + gone);
+    expected.erase(expected.begin() + gone);
+  }
+
+  std::vector<ViewRecord> seen;
+  std::vector<std::vector<uint32_t>> seen_words;
+  ASSERT_TRUE(store_
+                  ->ForEachWords(model,
+                                 [&](const ViewRecord& v, std::vector<uint32_t>&& words) {
+                                   seen.push_back(v);
+                                   seen_words.push_back(std::move(words));
+                                   return absl::OkStatus();
+                                 })
+                  .ok());
+  ASSERT_EQ(seen.size(), added.size());
+  for (size_t i = 0; i < seen.size(); ++i) {
+    ExpectSameView(seen[i], added[i]);
+    EXPECT_EQ(seen_words[i], expected[i]) << "view " << seen[i].id;
+  }
+
+  // The first error from the callback stops the walk and comes back as is.
+  int calls = 0;
+  absl::Status stopped =
+      store_->ForEachWords(model, [&](const ViewRecord&, std::vector<uint32_t>&&) {
+        ++calls;
+        return absl::CancelledError("enough");
+      });
+  EXPECT_EQ(stopped, absl::CancelledError("enough"));
+  EXPECT_EQ(calls, 1);
+}
+
+TEST_F(SqliteStoreTest, ForEachFeaturesAndPutFeatures) {
+  const ViewRecord v1 = Add(MakeView("mug", "req-1", 5, 0, 1));
+  const ViewRecord v2 = Add(MakeView("mug", "req-2", 6, 0, 2));
+  const ViewRecord v3 = Add(MakeView("cup", "req-3", 7, 0, 3));
+  const uint64_t new_hash = 0x1234;
+
+  absl::StatusOr<std::vector<uint64_t>> missing = store_->ViewsWithoutFeatures(new_hash);
+  ASSERT_TRUE(missing.ok()) << missing.status();
+  EXPECT_EQ(*missing, (std::vector<uint64_t>{v1.id, v2.id, v3.id}));
+  missing = store_->ViewsWithoutFeatures(0xF00DF00DCAFEBEEFULL);
+  ASSERT_TRUE(missing.ok()) << missing.status();
+  EXPECT_TRUE(missing->empty());
+
+  const core::Features f3 = MakeFeatures(9, 33);
+  const core::Features f1 = MakeFeatures(8, 11);
+  ASSERT_TRUE(store_->PutFeatures(v3.id, new_hash, MakeFeatures(2, 99)).ok());
+  ASSERT_TRUE(store_->PutFeatures(v3.id, new_hash, f3).ok());  // replaces
+  ASSERT_TRUE(store_->PutFeatures(v1.id, new_hash, f1).ok());
+  missing = store_->ViewsWithoutFeatures(new_hash);
+  ASSERT_TRUE(missing.ok()) << missing.status();
+  EXPECT_EQ(*missing, (std::vector<uint64_t>{v2.id}));
+
+  std::vector<uint64_t> ids;
+  std::vector<core::Features> features;
+  ASSERT_TRUE(store_
+                  ->ForEachFeatures(new_hash,
+                                    [&](const ViewRecord& v, core::Features&& f) {
+                                      ids.push_back(v.id);
+                                      EXPECT_EQ(v.label, v.id == v3.id ? "cup" : "mug");
+                                      features.push_back(std::move(f));
+                                      return absl::OkStatus();
+                                    })
+                  .ok());
+  ASSERT_EQ(ids, (std::vector<uint64_t>{v1.id, v3.id}));
+  EXPECT_TRUE(SameKeypoints(features[0].keypoints, f1.keypoints));
+  EXPECT_TRUE(SameBytes(features[0].descriptors, f1.descriptors));
+  EXPECT_TRUE(SameKeypoints(features[1].keypoints, f3.keypoints));
+  EXPECT_TRUE(SameBytes(features[1].descriptors, f3.descriptors));
+  EXPECT_EQ(features[1].image_width, f3.image_width);
+
+  // The original features are untouched by the new hash.
+  absl::StatusOr<core::Features> original = store_->LoadFeatures(v3.id, 0xF00DF00DCAFEBEEFULL);
+  ASSERT_TRUE(original.ok()) << original.status();
+  EXPECT_EQ(original->size(), 7u);
+
+  core::Features bad = MakeFeatures(3, 1);
+  bad.keypoints.pop_back();
+  EXPECT_EQ(store_->PutFeatures(v1.id, new_hash, bad).code(), absl::StatusCode::kInvalidArgument);
+}
+
+TEST_F(SqliteStoreTest, ViewsWithoutWords) {
+  const int64_t model = CreateModel("tree");
+  Add(MakeView("mug", "req-1", 5, model));
+  const ViewRecord v2 = Add(MakeView("mug", "req-2", 5));
+  Add(MakeView("cup", "req-3", 5, model));
+  const ViewRecord v4 = Add(MakeView("cup", "req-4", 5));
+
+  absl::StatusOr<std::vector<uint64_t>> missing = store_->ViewsWithoutWords(model);
+  ASSERT_TRUE(missing.ok()) << missing.status();
+  EXPECT_EQ(*missing, (std::vector<uint64_t>{v2.id, v4.id}));
+
+  ASSERT_TRUE(store_->PutWords(model, {{v4.id, MakeWords(5, 4)}}).ok());
+  missing = store_->ViewsWithoutWords(model);
+  ASSERT_TRUE(missing.ok()) << missing.status();
+  EXPECT_EQ(*missing, (std::vector<uint64_t>{v2.id}));
+  const auto words = AllWords(model);
+  ASSERT_EQ(words.size(), 3u);
+  EXPECT_EQ(words[2].first, v4.id);
+  EXPECT_EQ(words[2].second, MakeWords(5, 4));
+}
+
+TEST_F(SqliteStoreTest, LoadActiveModelIsNulloptOnAFreshDatabase) {
+  absl::StatusOr<std::optional<ModelRecord>> model = store_->LoadActiveModel();
+  ASSERT_TRUE(model.ok()) << model.status();
+  EXPECT_FALSE(model->has_value());
+  CreateModel("tree");  // created, never activated
+  model = store_->LoadActiveModel();
+  ASSERT_TRUE(model.ok()) << model.status();
+  EXPECT_FALSE(model->has_value());
+}
+
+TEST_F(SqliteStoreTest, ActivateModelSwitchesAndDropsOlderWords) {
+  const ViewRecord v1 = Add(MakeView("mug", "req-1", 5));
+  const ViewRecord v2 = Add(MakeView("cup", "req-2", 6));
+
+  ModelRecord first = MakeModel("first tree");
+  first.created_at_ms = 1600000000000;
+  absl::StatusOr<int64_t> m1 = store_->CreateModel(first);
+  ASSERT_TRUE(m1.ok()) << m1.status();
+  ASSERT_TRUE(store_->PutWords(*m1, {{v1.id, MakeWords(5, 1)}, {v2.id, MakeWords(6, 2)}}).ok());
+  ASSERT_TRUE(store_->ActivateModel(*m1, {}).ok());
+
+  absl::StatusOr<std::optional<ModelRecord>> active = store_->LoadActiveModel();
+  ASSERT_TRUE(active.ok()) << active.status();
+  ASSERT_TRUE(active->has_value());
+  EXPECT_EQ((*active)->id, *m1);
+  EXPECT_EQ((*active)->tree, "first tree");
+  EXPECT_EQ((*active)->sha256, Sha256Hex("first tree"));
+  EXPECT_EQ((*active)->calibration, "calibration");
+  EXPECT_EQ((*active)->parameters_json, first.parameters_json);
+  EXPECT_EQ((*active)->feature_hash, first.feature_hash);
+  EXPECT_EQ((*active)->created_at_ms, 1600000000000);
+  EXPECT_TRUE((*active)->active);
+
+  // A view added while the second model trains, caught up at activation.
+  const ViewRecord v3 = Add(MakeView("cup", "req-3", 7, *m1));
+  const int64_t m2 = CreateModel("second tree");
+  EXPECT_GT(m2, *m1);
+  ASSERT_TRUE(store_->PutWords(m2, {{v1.id, MakeWords(5, 21)}, {v2.id, MakeWords(6, 22)}}).ok());
+  absl::StatusOr<std::vector<uint64_t>> missing = store_->ViewsWithoutWords(m2);
+  ASSERT_TRUE(missing.ok());
+  EXPECT_EQ(*missing, (std::vector<uint64_t>{v3.id}));
+  ASSERT_TRUE(store_->ActivateModel(m2, {{v3.id, MakeWords(7, 23)}}).ok());
+
+  active = store_->LoadActiveModel();
+  ASSERT_TRUE(active.ok()) << active.status();
+  ASSERT_TRUE(active->has_value());
+  EXPECT_EQ((*active)->id, m2);
+  EXPECT_EQ((*active)->tree, "second tree");
+  EXPECT_TRUE(AllWords(*m1).empty());
+  const auto words = AllWords(m2);
+  ASSERT_EQ(words.size(), 3u);
+  EXPECT_EQ(words[2].second, MakeWords(7, 23));
+  missing = store_->ViewsWithoutWords(m2);
+  ASSERT_TRUE(missing.ok());
+  EXPECT_TRUE(missing->empty());
+
+  ASSERT_TRUE(store_->SetCalibration(m2, "recalibrated").ok());
+  EXPECT_EQ((*store_->LoadActiveModel())->calibration, "recalibrated");
+
+  {
+    RawDb raw(path_);
+    EXPECT_EQ(raw.Int("SELECT COUNT(*) FROM models"), 2);  // kept for history
+    EXPECT_EQ(raw.Int("SELECT COUNT(*) FROM models WHERE active = 1"), 1);
+    EXPECT_EQ(raw.Int(absl::StrCat("SELECT active FROM models WHERE id = ", *m1)), 0);
+  }
+
+  // A newer model being trained keeps its words when an older one is (re)activated.
+  const int64_t m3 = CreateModel("third tree");
+  ASSERT_TRUE(store_->PutWords(m3, {{v1.id, MakeWords(5, 31)}}).ok());
+  ASSERT_TRUE(store_->ActivateModel(m2, {}).ok());
+  EXPECT_EQ(AllWords(m3).size(), 1u);
+  EXPECT_EQ(AllWords(m2).size(), 3u);
+}
+
+TEST_F(SqliteStoreTest, CreateModelChecksTheDigest) {
+  ModelRecord model = MakeModel("tree");
+  model.sha256 = Sha256Hex("another tree");
+  EXPECT_EQ(store_->CreateModel(model).status().code(), absl::StatusCode::kInvalidArgument);
+  model.sha256.clear();
+  EXPECT_EQ(store_->CreateModel(model).status().code(), absl::StatusCode::kInvalidArgument);
+  model.tree.clear();
+  model.sha256 = Sha256Hex("");
+  EXPECT_EQ(store_->CreateModel(model).status().code(), absl::StatusCode::kInvalidArgument);
+}
+
+TEST_F(SqliteStoreTest, CorruptedTreeIsDataLoss) {
+  const int64_t model = CreateModel("a tree of bytes");
+  ASSERT_TRUE(store_->ActivateModel(model, {}).ok());
+  {
+    RawDb raw(path_);
+    raw.Exec("UPDATE models SET tree = X'00112233'");
+  }
+  EXPECT_EQ(store_->LoadActiveModel().status().code(), absl::StatusCode::kDataLoss);
+}
+
+TEST_F(SqliteStoreTest, ReopenedFileHasEverything) {
+  const int64_t model = CreateModel("tree");
+  const NewView view = MakeView("mug", "req-1", 40, model, 8);
+  const ViewRecord added = Add(view);
+  ASSERT_TRUE(store_->ActivateModel(model, {}).ok());
+  Add(MakeView("cup", "req-2", 3, model, 9));
+  store_.reset();
+
+  Open();
+  EXPECT_EQ(*store_->CountViews(), 2u);
+  EXPECT_EQ(*store_->CountObjects(), 2u);
+  absl::StatusOr<ViewRecord> got = store_->GetView(added.id);
+  ASSERT_TRUE(got.ok()) << got.status();
+  ExpectSameView(*got, added);
+  absl::StatusOr<core::Features> features = store_->LoadFeatures(added.id, view.feature_hash);
+  ASSERT_TRUE(features.ok()) << features.status();
+  EXPECT_TRUE(SameKeypoints(features->keypoints, view.features.keypoints));
+  EXPECT_TRUE(SameBytes(features->descriptors, view.features.descriptors));
+  EXPECT_EQ(*store_->LoadImage(added.id), view.image);
+  const auto words = AllWords(model);
+  ASSERT_EQ(words.size(), 2u);
+  EXPECT_EQ(words[0].second, view.words);
+  absl::StatusOr<std::optional<ModelRecord>> active = store_->LoadActiveModel();
+  ASSERT_TRUE(active.ok()) << active.status();
+  ASSERT_TRUE(active->has_value());
+  EXPECT_EQ((*active)->id, model);
+  absl::StatusOr<std::optional<ViewRecord>> request = store_->FindRequest("req-2");
+  ASSERT_TRUE(request.ok() && request->has_value());
+}
+
+TEST_F(SqliteStoreTest, ConnectionSettingsAreInEffect) {
+  EXPECT_EQ(*internal::WriterPragmaForTesting(*store_, "journal_mode"), "wal");
+  EXPECT_EQ(*internal::WriterPragmaForTesting(*store_, "synchronous"), "2");  // FULL
+  EXPECT_EQ(*internal::WriterPragmaForTesting(*store_, "foreign_keys"), "1");
+  EXPECT_EQ(*internal::WriterPragmaForTesting(*store_, "busy_timeout"), "5000");
+  EXPECT_EQ(*internal::WriterPragmaForTesting(*store_, "page_size"), "16384");
+  EXPECT_FALSE(internal::WriterPragmaForTesting(*store_, "x; DROP TABLE views").ok());
+
+  SqliteOptions options;
+  options.busy_timeout_ms = 1234;
+  Open(options);
+  EXPECT_EQ(*internal::WriterPragmaForTesting(*store_, "busy_timeout"), "1234");
+
+  // WAL is a property of the file: a foreign connection sees it too.
+  sqlite3* db = nullptr;
+  ASSERT_EQ(sqlite3_open(path_.c_str(), &db), SQLITE_OK);
+  sqlite3_stmt* stmt = nullptr;
+  ASSERT_EQ(sqlite3_prepare_v2(db, "PRAGMA journal_mode", -1, &stmt, nullptr), SQLITE_OK);
+  ASSERT_EQ(sqlite3_step(stmt), SQLITE_ROW);
+  EXPECT_STREQ(reinterpret_cast<const char*>(sqlite3_column_text(stmt, 0)), "wal");
+  sqlite3_finalize(stmt);
+  sqlite3_close(db);
+}
+
+TEST_F(SqliteStoreTest, BadOptionsAndPathsAreInvalidArguments) {
+  SqliteOptions options;
+  options.read_connections = 0;
+  EXPECT_EQ(OpenSqliteStore(dir_.File("a.db"), options).status().code(),
+            absl::StatusCode::kInvalidArgument);
+  options = {};
+  options.busy_timeout_ms = -1;
+  EXPECT_EQ(OpenSqliteStore(dir_.File("a.db"), options).status().code(),
+            absl::StatusCode::kInvalidArgument);
+  EXPECT_EQ(OpenSqliteStore(":memory:").status().code(), absl::StatusCode::kInvalidArgument);
+  EXPECT_EQ(OpenSqliteStore("").status().code(), absl::StatusCode::kInvalidArgument);
+  EXPECT_EQ(OpenSqliteStore(dir_.File("no/such/dir.db")).status().code(),
+            absl::StatusCode::kUnavailable);
+}
+
+// ---------------------------------------------------------------------------------------------
+// Schema versions
+
+TEST(SqliteSchemaTest, EmptyFileIsMigratedToTheCurrentVersion) {
+  TempDir dir;
+  const std::string path = dir.File("empty.db");
+  std::ofstream(path).close();  // version 0: a new, empty file
+  ASSERT_EQ(fs::file_size(path), 0u);
+  {
+    absl::StatusOr<std::unique_ptr<Store>> store = OpenSqliteStore(path);
+    ASSERT_TRUE(store.ok()) << store.status();
+    EXPECT_TRUE((*store)->AddView(MakeView("mug", "req-1", 3)).ok());
+  }
+  RawDb raw(path);
+  EXPECT_EQ(raw.Int("SELECT version FROM schema_version"), SqliteSchemaVersion());
+  EXPECT_EQ(raw.Int("SELECT COUNT(*) FROM schema_version"), 1);
+  EXPECT_EQ(raw.Int("SELECT COUNT(*) FROM views"), 1);
+  EXPECT_GE(SqliteSchemaVersion(), 1);
+}
+
+TEST(SqliteSchemaTest, VersionZeroTableIsMigrated) {
+  TempDir dir;
+  const std::string path = dir.File("v0.db");
+  {
+    RawDb raw(path);
+    raw.Exec(
+        "CREATE TABLE schema_version(version INTEGER NOT NULL); "
+        "INSERT INTO schema_version VALUES (0);");
+  }
+  absl::StatusOr<std::unique_ptr<Store>> store = OpenSqliteStore(path);
+  ASSERT_TRUE(store.ok()) << store.status();
+  EXPECT_TRUE((*store)->AddView(MakeView("mug", "req-1", 3)).ok());
+  // An existing file keeps its page size (SQLite's default when made by hand).
+  EXPECT_EQ(*internal::WriterPragmaForTesting(**store, "page_size"), "4096");
+  RawDb raw(path);
+  EXPECT_EQ(raw.Int("SELECT version FROM schema_version"), SqliteSchemaVersion());
+}
+
+TEST(SqliteSchemaTest, NewerVersionIsRefused) {
+  TempDir dir;
+  const std::string path = dir.File("future.db");
+  {
+    RawDb raw(path);
+    raw.Exec(
+        "CREATE TABLE schema_version(version INTEGER NOT NULL); "
+        "INSERT INTO schema_version VALUES (999);");
+  }
+  absl::StatusOr<std::unique_ptr<Store>> store = OpenSqliteStore(path);
+  ASSERT_EQ(store.status().code(), absl::StatusCode::kFailedPrecondition) << store.status();
+  EXPECT_NE(store.status().message().find("999"), std::string::npos) << store.status();
+  EXPECT_NE(store.status().message().find(absl::StrCat("version ", SqliteSchemaVersion())),
+            std::string::npos)
+      << store.status();
+  RawDb raw(path);
+  EXPECT_EQ(raw.Int("SELECT version FROM schema_version"), 999);  // left alone
+}
+
+TEST(SqliteSchemaTest, ForeignDatabaseIsRefused) {
+  TempDir dir;
+  const std::string path = dir.File("foreign.db");
+  {
+    RawDb raw(path);
+    raw.Exec("CREATE TABLE customers(name TEXT)");
+  }
+  EXPECT_EQ(OpenSqliteStore(path).status().code(), absl::StatusCode::kFailedPrecondition);
+}
+
+TEST(SqliteSchemaTest, GarbageFileIsDataLoss) {
+  TempDir dir;
+  for (const std::string& content :
+       {std::string("hello, I am not a database"), std::string(8192, '\x5a')}) {
+    const std::string path = dir.File("garbage.db");
+    {
+      std::ofstream out(path, std::ios::binary | std::ios::trunc);
+      out << content;
+    }
+    absl::StatusOr<std::unique_ptr<Store>> store = OpenSqliteStore(path);
+    EXPECT_EQ(store.status().code(), absl::StatusCode::kDataLoss) << store.status();
+    EXPECT_NE(store.status().message().find(path), std::string::npos) << store.status();
+    EXPECT_NE(store.status().message().find("not a database"), std::string::npos) << store.status();
+  }
+}
+
+// The migration mechanism on steps of its own: v1 -> v2 keeps data, a failing step changes
+// nothing, a database newer than the steps is refused.
+TEST(SqliteSchemaTest, MigrationStepsApplyInOrderAndAtomically) {
+  TempDir dir;
+  const std::string path = dir.File("steps.db");
+  absl::StatusOr<std::unique_ptr<internal::Connection>> c =
+      internal::Connection::Open(path, /*read_only=*/false, 1000);
+  ASSERT_TRUE(c.ok()) << c.status();
+  internal::Connection& connection = **c;
+
+  const std::vector<internal::Migration> v1 = {{1, "CREATE TABLE t(a INTEGER);"}};
+  ASSERT_TRUE(internal::Migrate(connection, v1).ok());
+  EXPECT_EQ(*internal::ReadSchemaVersion(connection), 1);
+  ASSERT_TRUE(connection.Exec("INSERT INTO t(a) VALUES (5)", "test").ok());
+  ASSERT_TRUE(internal::Migrate(connection, v1).ok());  // nothing to do
+
+  std::vector<internal::Migration> v2 = v1;
+  v2.push_back({2, "ALTER TABLE t ADD COLUMN b INTEGER NOT NULL DEFAULT 7;"});
+  ASSERT_TRUE(internal::Migrate(connection, v2).ok());
+  EXPECT_EQ(*internal::ReadSchemaVersion(connection), 2);
+  EXPECT_EQ(*connection.QueryText("SELECT a || ',' || b FROM t", "test"), "5,7");
+
+  std::vector<internal::Migration> v3 = v2;
+  v3.push_back({3, "CREATE TABLE u(x); SELECT no_such_column FROM t;"});
+  EXPECT_FALSE(internal::Migrate(connection, v3).ok());
+  EXPECT_EQ(*internal::ReadSchemaVersion(connection), 2);
+  EXPECT_EQ(*connection.QueryText("SELECT COUNT(*) FROM sqlite_schema WHERE name = 'u'", "test"),
+            "0");
+
+  absl::Status newer = internal::Migrate(connection, v1);
+  EXPECT_EQ(newer.code(), absl::StatusCode::kFailedPrecondition) << newer;
+
+  const std::vector<internal::Migration> gap = {{1, "SELECT 1;"}, {3, "SELECT 1;"}};
+  EXPECT_EQ(internal::Migrate(connection, gap).code(), absl::StatusCode::kInternal);
+}
+
+// ---------------------------------------------------------------------------------------------
+// Maintenance and concurrency
+
+TEST_F(SqliteStoreTest, IntegrityCheckIsOkAndFindsBrokenForeignKeys) {
+  const int64_t model = CreateModel("tree");
+  for (int i = 0; i < 5; ++i) Add(MakeView("mug", absl::StrCat("req-", i), 20, model));
+  ASSERT_TRUE(store_->DeleteView(1).ok());
+  absl::StatusOr<std::string> check = store_->IntegrityCheck();
+  ASSERT_TRUE(check.ok()) << check.status();
+  EXPECT_EQ(*check, "ok");
+
+  {
+    RawDb raw(path_);  // foreign_keys is off by default on a raw connection
+    raw.Exec(
+        "INSERT INTO features(view_id, feature_hash, width, height, keypoints, descriptors)"
+        " VALUES (999, 1, 0, 0, X'', X'')");
+  }
+  check = store_->IntegrityCheck();
+  ASSERT_TRUE(check.ok()) << check.status();
+  EXPECT_NE(check->find("foreign key"), std::string::npos) << *check;
+}
+
+TEST_F(SqliteStoreTest, CheckpointEmptiesTheWal) {
+  for (int i = 0; i < 10; ++i) Add(MakeView("mug", absl::StrCat("req-", i), 50));
+  ASSERT_GT(fs::file_size(path_ + "-wal"), 0u);
+  absl::Status status = store_->Checkpoint();
+  ASSERT_TRUE(status.ok()) << status;
+  EXPECT_EQ(fs::file_size(path_ + "-wal"), 0u);
+  EXPECT_EQ(*store_->CountViews(), 10u);
+}
+
+TEST_F(SqliteStoreTest, BackupWhileAnotherThreadInserts) {
+  const int64_t model = CreateModel("tree");
+  ASSERT_TRUE(store_->ActivateModel(model, {}).ok());
+  for (int i = 0; i < 20; ++i) Add(MakeView("mug", absl::StrCat("pre-", i), 100, model, i));
+
+  std::atomic<bool> stop{false};
+  std::atomic<int> inserted{0};
+  absl::Status writer_status;
+  std::thread writer([&] {
+    for (int i = 0; i < 400 && !stop.load(); ++i) {
+      absl::StatusOr<AddViewResult> added = store_->AddView(
+          MakeView(i % 2 ? "cup" : "bowl", absl::StrCat("during-", i), 100, model, 1000 + i));
+      if (!added.ok()) {
+        writer_status = added.status();
+        return;
+      }
+      inserted.fetch_add(1);
+    }
+  });
+  while (inserted.load() < 10 && writer_status.ok()) std::this_thread::yield();
+  const std::string backup_path = dir_.File("backup.db");
+  absl::Status first = store_->Backup(backup_path);
+  absl::Status second = store_->Backup(backup_path);  // replaces the first
+  const int inserted_after_backup = inserted.load();
+  stop = true;
+  writer.join();
+  ASSERT_TRUE(writer_status.ok()) << writer_status;
+  ASSERT_TRUE(first.ok()) << first;
+  ASSERT_TRUE(second.ok()) << second;
+  EXPECT_FALSE(fs::exists(backup_path + ".partial"));
+
+  absl::StatusOr<std::unique_ptr<Store>> copy = OpenSqliteStore(backup_path);
+  ASSERT_TRUE(copy.ok()) << copy.status();
+  absl::StatusOr<uint64_t> views = (*copy)->CountViews();
+  ASSERT_TRUE(views.ok()) << views.status();
+  EXPECT_GE(*views, 30u);
+  EXPECT_LE(*views, 20u + static_cast<uint64_t>(inserted_after_backup));
+  // A snapshot: every view it has comes with its words and features.
+  uint64_t with_words = 0;
+  ASSERT_TRUE((*copy)
+                  ->ForEachWords(model,
+                                 [&](const ViewRecord& v, std::vector<uint32_t>&& words) {
+                                   ++with_words;
+                                   EXPECT_EQ(words.size(), 100u) << v.id;
+                                   return absl::OkStatus();
+                                 })
+                  .ok());
+  EXPECT_EQ(with_words, *views);
+  absl::StatusOr<std::vector<uint64_t>> no_features =
+      (*copy)->ViewsWithoutFeatures(0xF00DF00DCAFEBEEFULL);
+  ASSERT_TRUE(no_features.ok());
+  EXPECT_TRUE(no_features->empty());
+  EXPECT_EQ(*(*copy)->IntegrityCheck(), "ok");
+  absl::StatusOr<std::optional<ModelRecord>> active = (*copy)->LoadActiveModel();
+  ASSERT_TRUE(active.ok() && active->has_value());
+  EXPECT_EQ((*active)->id, model);
+
+  EXPECT_EQ(store_->Backup(path_).code(), absl::StatusCode::kInvalidArgument);
+}
+
+TEST_F(SqliteStoreTest, ConcurrentReadersAndWriters) {
+  const int64_t model = CreateModel("tree");
+  ASSERT_TRUE(store_->ActivateModel(model, {}).ok());
+  constexpr int kWriters = 2;
+  constexpr int kViewsPerWriter = 60;
+  constexpr int kReaders = 4;  // more than the pool below: extra connections are opened
+  SqliteOptions options;
+  options.read_connections = 2;
+  Open(options);
+
+  std::atomic<int> writers_done{0};
+  std::vector<absl::Status> errors(kWriters + kReaders);
+  std::vector<std::thread> threads;
+  for (int w = 0; w < kWriters; ++w) {
+    threads.emplace_back([&, w] {
+      for (int i = 0; i < kViewsPerWriter; ++i) {
+        absl::StatusOr<AddViewResult> added =
+            store_->AddView(MakeView(absl::StrCat("object-", i % 7), absl::StrCat("w", w, "-", i),
+                                     50, model, static_cast<uint32_t>(w * 1000 + i)));
+        if (!added.ok()) {
+          errors[w] = added.status();
+          break;
+        }
+      }
+      writers_done.fetch_add(1);
+    });
+  }
+  for (int r = 0; r < kReaders; ++r) {
+    threads.emplace_back([&, r] {
+      absl::Status& error = errors[kWriters + r];
+      uint64_t last_count = 0;
+      while (writers_done.load() < kWriters && error.ok()) {
+        absl::StatusOr<uint64_t> before = store_->CountViews();
+        uint64_t seen = 0;
+        absl::Status walked =
+            store_->ForEachWords(model, [&](const ViewRecord& v, std::vector<uint32_t>&& words) {
+              ++seen;
+              if (words.size() != 50) {
+                return absl::InternalError(absl::StrCat("view ", v.id, " has ", words.size()));
+              }
+              return absl::OkStatus();
+            });
+        absl::StatusOr<uint64_t> after = store_->CountViews();
+        absl::StatusOr<std::vector<ObjectRecord>> objects = store_->ListObjects();
+        if (!before.ok())
+          error = before.status();
+        else if (!walked.ok())
+          error = walked;
+        else if (!after.ok())
+          error = after.status();
+        else if (!objects.ok())
+          error = objects.status();
+        else if (*before < last_count || seen < *before || *after < seen) {
+          error = absl::InternalError(absl::StrCat("counts ", last_count, " ", *before, " ", seen,
+                                                   " ", *after, " not monotonic"));
+        }
+        if (before.ok()) last_count = *before;
+      }
+    });
+  }
+  for (std::thread& t : threads) t.join();
+  for (const absl::Status& e : errors) EXPECT_TRUE(e.ok()) << e;
+  EXPECT_EQ(*store_->CountViews(), static_cast<uint64_t>(kWriters * kViewsPerWriter));
+  EXPECT_EQ(*store_->CountObjects(), 7u);
+  EXPECT_EQ(AllWords(model).size(), static_cast<size_t>(kWriters * kViewsPerWriter));
+  EXPECT_EQ(*store_->IntegrityCheck(), "ok");
+}
+
+// Another process holding the write lock past busy_timeout: UNAVAILABLE, nothing changed, and
+// reads go on meanwhile.
+TEST_F(SqliteStoreTest, WriteLockHeldElsewhereIsUnavailable) {
+  SqliteOptions options;
+  options.busy_timeout_ms = 50;
+  Open(options);
+  Add(MakeView("mug", "req-1", 3));
+  {
+    RawDb other(path_);
+    other.Exec("BEGIN IMMEDIATE");
+    const auto start = std::chrono::steady_clock::now();
+    absl::StatusOr<AddViewResult> added = store_->AddView(MakeView("cup", "req-2", 3));
+    const double waited =
+        std::chrono::duration<double>(std::chrono::steady_clock::now() - start).count();
+    EXPECT_EQ(added.status().code(), absl::StatusCode::kUnavailable) << added.status();
+    EXPECT_NE(added.status().message().find("AddView"), std::string::npos) << added.status();
+    EXPECT_NE(added.status().message().find(path_), std::string::npos) << added.status();
+    EXPECT_NE(added.status().message().find("database is locked"), std::string::npos)
+        << added.status();
+    EXPECT_GE(waited, 0.04);
+    EXPECT_EQ(*store_->CountViews(), 1u);
+    other.Exec("COMMIT");
+  }
+  Add(MakeView("cup", "req-2", 3));
+  EXPECT_EQ(*store_->CountViews(), 2u);
+}
+
+// A ForEach callback that reads the store again must not wait for its own connection.
+TEST_F(SqliteStoreTest, CallbacksMayReadAndWriteTheStore) {
+  SqliteOptions options;
+  options.read_connections = 1;
+  Open(options);
+  const int64_t model = CreateModel("tree");
+  for (int i = 0; i < 5; ++i) Add(MakeView("mug", absl::StrCat("req-", i), 4, model, i));
+  int visited = 0;
+  absl::Status status =
+      store_->ForEachWords(model, [&](const ViewRecord& v, std::vector<uint32_t>&&) {
+        absl::StatusOr<ViewRecord> again = store_->GetView(v.id);
+        if (!again.ok()) return again.status();
+        // A write during the walk: the walk's snapshot does not see it.
+        absl::StatusOr<AddViewResult> added =
+            store_->AddView(MakeView("cup", absl::StrCat("later-", v.id), 4, model));
+        if (!added.ok()) return added.status();
+        ++visited;
+        return absl::OkStatus();
+      });
+  EXPECT_TRUE(status.ok()) << status;
+  EXPECT_EQ(visited, 5);
+  EXPECT_EQ(*store_->CountViews(), 10u);
+}
+
+// A small measurement for the log (the full one is bench/bench_storage.cc): ForEachWords over
+// 500 views of 1500 words.
+TEST_F(SqliteStoreTest, ForEachWordsThroughput) {
+  const int64_t model = CreateModel("tree");
+  constexpr int kViews = 500;
+  constexpr int kWords = 1500;
+  std::vector<Store::ViewWords> words;
+  for (int i = 0; i < kViews; ++i) {
+    const ViewRecord v = Add(MakeView("mug", absl::StrCat("req-", i), 0, 0, i));
+    words.push_back({v.id, MakeWords(kWords, i)});
+  }
+  ASSERT_TRUE(store_->PutWords(model, words).ok());
+  const auto start = std::chrono::steady_clock::now();
+  uint64_t total = 0;
+  ASSERT_TRUE(store_
+                  ->ForEachWords(model,
+                                 [&](const ViewRecord&, std::vector<uint32_t>&& w) {
+                                   total += w.size();
+                                   return absl::OkStatus();
+                                 })
+                  .ok());
+  const double seconds =
+      std::chrono::duration<double>(std::chrono::steady_clock::now() - start).count();
+  EXPECT_EQ(total, static_cast<uint64_t>(kViews) * kWords);
+  RecordProperty("for_each_words_views_per_second", static_cast<int>(kViews / seconds));
+  std::printf("ForEachWords: %d views x %d words in %.1f ms (%.0f views/s)\n", kViews, kWords,
+              1e3 * seconds, kViews / seconds);
+}
+
+}  // namespace
+}  // namespace odu::storage

@@ -1,0 +1,17 @@
+// Test-only access to the SQLite store's internals. Private to odu_storage and its tests.
+#pragma once
+
+#include <string>
+
+#include "absl/status/statusor.h"
+#include "absl/strings/string_view.h"
+#include "odu/storage/store.h"
+
+namespace odu::storage::internal {
+
+// The value of `PRAGMA <name>` on the write connection of a store made by OpenSqliteStore
+// (synchronous and foreign_keys are per connection, so a second connection cannot see them).
+// INVALID_ARGUMENT for another Store or a name that is not [a-z_]+.
+absl::StatusOr<std::string> WriterPragmaForTesting(Store& store, absl::string_view name);
+
+}  // namespace odu::storage::internal
