@@ -5,6 +5,7 @@
 #include <list>
 #include <nlohmann/json.hpp>
 #include <opencv2/imgcodecs.hpp>
+#include <shared_mutex>
 #include <unordered_set>
 
 #include "absl/strings/str_cat.h"
@@ -115,7 +116,7 @@ absl::StatusOr<core::ModelOptions> ParseModelParameters(const std::string& text,
 // ---------------------------------------------------------------------------------------------
 
 RetrainStatus RetrainJob::status() const {
-  absl::MutexLock lock(&mu_);
+  std::lock_guard<std::mutex> lock(mu_);
   return status_;
 }
 
@@ -123,7 +124,7 @@ uint64_t RetrainJob::Subscribe(Listener listener) {
   RetrainStatus now;
   uint64_t handle;
   {
-    absl::MutexLock lock(&mu_);
+    std::lock_guard<std::mutex> lock(mu_);
     handle = next_handle_++;
     listeners_.emplace(handle, listener);
     now = status_;
@@ -133,14 +134,14 @@ uint64_t RetrainJob::Subscribe(Listener listener) {
 }
 
 void RetrainJob::Unsubscribe(uint64_t handle) {
-  absl::MutexLock lock(&mu_);
+  std::lock_guard<std::mutex> lock(mu_);
   listeners_.erase(handle);
 }
 
 void RetrainJob::Update(const RetrainStatus& s) {
   std::vector<Listener> to_call;
   {
-    absl::MutexLock lock(&mu_);
+    std::lock_guard<std::mutex> lock(mu_);
     status_ = s;
     for (const auto& [h, l] : listeners_) to_call.push_back(l);
   }
@@ -150,12 +151,12 @@ void RetrainJob::Update(const RetrainStatus& s) {
 // ---------------------------------------------------------------------------------------------
 
 struct Library::Snapshot {
-  std::unique_ptr<core::Model> model ABSL_PT_GUARDED_BY(mu);
+  std::unique_ptr<core::Model> model;  // guarded by mu
   int64_t version = 0;
   ModelInfo info;
   uint64_t feature_hash = 0;
   // Readers: Recognize. Writers: AddView's insert, deletes.
-  mutable absl::Mutex mu;
+  mutable FairSharedMutex mu;
 };
 
 // LRU of view features read from the store, keyed by (feature hash, view id).
@@ -163,7 +164,7 @@ class Library::FeatureCache {
  public:
   explicit FeatureCache(size_t capacity) : capacity_(capacity) {}
   std::shared_ptr<const core::Features> Get(uint64_t hash, uint64_t id) {
-    absl::MutexLock lock(&mu_);
+    std::lock_guard<std::mutex> lock(mu_);
     auto it = map_.find({hash, id});
     if (it == map_.end()) return nullptr;
     lru_.splice(lru_.begin(), lru_, it->second);
@@ -171,7 +172,7 @@ class Library::FeatureCache {
   }
   void Put(uint64_t hash, uint64_t id, std::shared_ptr<const core::Features> f) {
     if (capacity_ == 0) return;
-    absl::MutexLock lock(&mu_);
+    std::lock_guard<std::mutex> lock(mu_);
     auto it = map_.find({hash, id});
     if (it != map_.end()) return;
     lru_.emplace_front(std::make_pair(hash, id), std::move(f));
@@ -182,7 +183,7 @@ class Library::FeatureCache {
     }
   }
   void Erase(uint64_t id) {
-    absl::MutexLock lock(&mu_);
+    std::lock_guard<std::mutex> lock(mu_);
     for (auto it = lru_.begin(); it != lru_.end();) {
       if (it->first.second == id) {
         map_.erase(it->first);
@@ -197,9 +198,9 @@ class Library::FeatureCache {
   using Key = std::pair<uint64_t, uint64_t>;
   using Entry = std::pair<Key, std::shared_ptr<const core::Features>>;
   const size_t capacity_;
-  absl::Mutex mu_;
-  std::list<Entry> lru_ ABSL_GUARDED_BY(mu_);
-  absl::flat_hash_map<Key, std::list<Entry>::iterator> map_ ABSL_GUARDED_BY(mu_);
+  std::mutex mu_;
+  std::list<Entry> lru_;                                      // guarded by mu_
+  absl::flat_hash_map<Key, std::list<Entry>::iterator> map_;  // guarded by mu_
 };
 
 Library::Library(std::unique_ptr<storage::Store> store, const LibraryOptions& options)
@@ -210,7 +211,7 @@ Library::Library(std::unique_ptr<storage::Store> store, const LibraryOptions& op
 Library::~Library() {
   std::thread t;
   {
-    absl::MutexLock lock(&retrain_mu_);
+    std::lock_guard<std::mutex> lock(retrain_mu_);
     if (retrain_) retrain_->Cancel();
     t = std::move(retrain_thread_);
   }
@@ -244,7 +245,7 @@ absl::StatusOr<std::unique_ptr<Library>> Library::Open(
   }
   absl::StatusOr<std::shared_ptr<Snapshot>> snap = lib->LoadSnapshot(**active, log);
   if (!snap.ok()) return snap.status();
-  absl::MutexLock lock(&lib->snapshot_mu_);
+  std::lock_guard<std::mutex> lock(lib->snapshot_mu_);
   lib->snapshot_ = *std::move(snap);
   return lib;
 }
@@ -320,7 +321,7 @@ absl::StatusOr<std::shared_ptr<Library::Snapshot>> Library::LoadSnapshot(
 }
 
 std::shared_ptr<Library::Snapshot> Library::current() const {
-  absl::MutexLock lock(&snapshot_mu_);
+  std::lock_guard<std::mutex> lock(snapshot_mu_);
   return snapshot_;
 }
 
@@ -389,7 +390,7 @@ absl::StatusOr<RecognizeResult> Library::Recognize(const cv::Mat& image,
 
   RecognizeResult out;
   out.model_version = snap->version;
-  absl::ReaderMutexLock lock(&snap->mu);
+  std::shared_lock<FairSharedMutex> lock(snap->mu);
   if (!params.scope.empty()) {
     auto allowed = std::make_shared<std::unordered_set<uint32_t>>();
     for (const std::string& label : params.scope) {
@@ -440,7 +441,7 @@ absl::StatusOr<AddViewResult> Library::AddView(const AddViewParams& p) {
         " image without texture, or all masked): it could never be recognized"));
   }
 
-  absl::MutexLock write(&write_mu_);
+  std::lock_guard<std::mutex> write(write_mu_);
   // A retrain may have swapped the model since the extraction.
   std::shared_ptr<Snapshot> now = current();
   if (now != snap) {
@@ -477,7 +478,7 @@ absl::StatusOr<AddViewResult> Library::AddView(const AddViewParams& p) {
   if (stored->duplicate || !snap) return out;
   cache_->Put(nv.feature_hash, stored->view.id,
               std::make_shared<const core::Features>(std::move(nv.features)));
-  absl::MutexLock lock(&snap->mu);
+  std::unique_lock<FairSharedMutex> lock(snap->mu);
   absl::StatusOr<uint64_t> added =
       snap->model->AddExternalView(p.label, std::move(nv.words), stored->view.id);
   if (!added.ok()) {
@@ -490,12 +491,12 @@ absl::StatusOr<AddViewResult> Library::AddView(const AddViewParams& p) {
 }
 
 absl::StatusOr<bool> Library::DeleteView(uint64_t view_id) {
-  absl::MutexLock write(&write_mu_);
+  std::lock_guard<std::mutex> write(write_mu_);
   absl::StatusOr<bool> deleted = store_->DeleteView(view_id);
   if (!deleted.ok()) return deleted;
   cache_->Erase(view_id);
   if (std::shared_ptr<Snapshot> snap = current()) {
-    absl::MutexLock lock(&snap->mu);
+    std::unique_lock<FairSharedMutex> lock(snap->mu);
     if (snap->model->views().count(view_id) != 0) {
       if (absl::Status s = snap->model->RemoveView(view_id); !s.ok()) return s;
     }
@@ -504,12 +505,12 @@ absl::StatusOr<bool> Library::DeleteView(uint64_t view_id) {
 }
 
 absl::StatusOr<std::vector<uint64_t>> Library::DeleteObject(const std::string& label) {
-  absl::MutexLock write(&write_mu_);
+  std::lock_guard<std::mutex> write(write_mu_);
   absl::StatusOr<std::vector<uint64_t>> ids = store_->DeleteObject(label);
   if (!ids.ok()) return ids;
   for (uint64_t id : *ids) cache_->Erase(id);
   if (std::shared_ptr<Snapshot> snap = current()) {
-    absl::MutexLock lock(&snap->mu);
+    std::unique_lock<FairSharedMutex> lock(snap->mu);
     for (uint64_t id : *ids) {
       if (snap->model->views().count(id) == 0) continue;
       if (absl::Status s = snap->model->RemoveView(id); !s.ok()) return s;
@@ -525,7 +526,7 @@ LibraryStats Library::Stats() const {
   s.objects = objects.ok() ? *objects : 0;
   s.views = views.ok() ? *views : 0;
   if (std::shared_ptr<Snapshot> snap = current()) {
-    absl::ReaderMutexLock lock(&snap->mu);
+    std::shared_lock<FairSharedMutex> lock(snap->mu);
     s.words = snap->model->tree().NumWords();
     s.model_version = snap->version;
     s.memory_bytes = snap->model->MemoryBytes();
@@ -538,7 +539,7 @@ LibraryStats Library::Stats() const {
 // Retrain
 
 std::shared_ptr<RetrainJob> Library::running_retrain() const {
-  absl::MutexLock lock(&retrain_mu_);
+  std::lock_guard<std::mutex> lock(retrain_mu_);
   if (retrain_ && !retrain_->status().finished) return retrain_;
   return nullptr;
 }
@@ -565,7 +566,7 @@ absl::StatusOr<std::shared_ptr<RetrainJob>> Library::StartRetrain(const RetrainP
     return absl::FailedPreconditionError(
         "the library is empty: add views (AddView / odufinder import) before Retrain");
   }
-  absl::MutexLock lock(&retrain_mu_);
+  std::lock_guard<std::mutex> lock(retrain_mu_);
   if (retrain_ && !retrain_->status().finished) {
     const RetrainStatus st = retrain_->status();
     return absl::FailedPreconditionError(
@@ -736,7 +737,7 @@ absl::StatusOr<ModelInfo> Library::Retrain(RetrainJob& job, const core::ModelOpt
 
   // 5. The swap: catch up with the writes made meanwhile, activate, replace the snapshot.
   report("swap", 0, 1);
-  absl::MutexLock write(&write_mu_);
+  std::lock_guard<std::mutex> write(write_mu_);
   std::vector<storage::Store::ViewWords> catch_up;
   absl::StatusOr<std::vector<uint64_t>> missing = store_->ViewsWithoutWords(*model_id);
   if (!missing.ok()) return missing.status();
@@ -787,7 +788,7 @@ absl::StatusOr<ModelInfo> Library::Retrain(RetrainJob& job, const core::ModelOpt
   snap->info = info;
   snap->model = *std::move(model);
   {
-    absl::MutexLock lock(&snapshot_mu_);
+    std::lock_guard<std::mutex> lock(snapshot_mu_);
     snapshot_ = snap;
   }
   report("swap", 1, 1);

@@ -7,7 +7,8 @@
 // extracts and quantizes without any lock, stores the view (one fsync'ed transaction), then
 // takes the writer lock only to insert the words into the index (microseconds; about once per
 // 10 % growth of the library the IDF table is refreshed inside that lock, O(postings)).
-// absl::Mutex is writer-fair, so a steady stream of readers cannot starve AddView.
+// FairSharedMutex lets a waiting writer in first, so a steady stream of readers cannot starve
+// AddView.
 //
 // Memory: the snapshot keeps the tree, the index and each view's words; keypoints and
 // descriptors stay in the database and are read for the views being verified, through an LRU
@@ -32,6 +33,7 @@
 #include <functional>
 #include <list>
 #include <memory>
+#include <mutex>
 #include <opencv2/core.hpp>
 #include <optional>
 #include <string>
@@ -39,10 +41,9 @@
 #include <unordered_map>
 #include <vector>
 
-#include "absl/base/thread_annotations.h"
 #include "absl/container/flat_hash_map.h"
 #include "absl/status/statusor.h"
-#include "absl/synchronization/mutex.h"
+#include "fair_shared_mutex.h"
 #include "odu/core/recognizer.h"
 #include "odu/storage/store.h"
 
@@ -140,10 +141,10 @@ class RetrainJob {
   void Update(const RetrainStatus& s);
   const int64_t id_;
   std::atomic<bool> cancel_{false};
-  mutable absl::Mutex mu_;
-  RetrainStatus status_ ABSL_GUARDED_BY(mu_);
-  std::unordered_map<uint64_t, Listener> listeners_ ABSL_GUARDED_BY(mu_);
-  uint64_t next_handle_ ABSL_GUARDED_BY(mu_) = 1;
+  mutable std::mutex mu_;  // guards status_, listeners_, next_handle_
+  RetrainStatus status_;
+  std::unordered_map<uint64_t, Listener> listeners_;
+  uint64_t next_handle_ = 1;
 };
 
 struct LibraryStats {
@@ -199,16 +200,16 @@ class Library {
   const LibraryOptions options_;
   std::unique_ptr<FeatureCache> cache_;
 
-  mutable absl::Mutex snapshot_mu_;
-  std::shared_ptr<Snapshot> snapshot_ ABSL_GUARDED_BY(snapshot_mu_);
+  mutable std::mutex snapshot_mu_;  // guards snapshot_
+  std::shared_ptr<Snapshot> snapshot_;
 
   // Serializes the library's writers (AddView, deletes, the retrain swap).
-  absl::Mutex write_mu_;
+  std::mutex write_mu_;
 
-  mutable absl::Mutex retrain_mu_;
-  std::shared_ptr<RetrainJob> retrain_ ABSL_GUARDED_BY(retrain_mu_);
-  std::thread retrain_thread_ ABSL_GUARDED_BY(retrain_mu_);
-  int64_t next_job_id_ ABSL_GUARDED_BY(retrain_mu_) = 1;
+  mutable std::mutex retrain_mu_;  // guards retrain_, retrain_thread_, next_job_id_
+  std::shared_ptr<RetrainJob> retrain_;
+  std::thread retrain_thread_;
+  int64_t next_job_id_ = 1;
 };
 
 // Parameters of a model as stored in its manifest (models.parameters_json).

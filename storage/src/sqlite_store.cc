@@ -10,18 +10,17 @@
 #include <cstring>
 #include <filesystem>
 #include <limits>
+#include <mutex>
 #include <optional>
 #include <system_error>
 #include <type_traits>
 #include <utility>
 #include <vector>
 
-#include "absl/base/thread_annotations.h"
 #include "absl/functional/function_ref.h"
 #include "absl/strings/ascii.h"
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_join.h"
-#include "absl/synchronization/mutex.h"
 #include "odu/storage/sha256.h"
 #include "sqlite_connection.h"
 #include "sqlite_schema.h"
@@ -401,7 +400,7 @@ class ReadPool {
     for (size_t i = 0; i < capacity_; ++i) {
       absl::StatusOr<std::unique_ptr<Connection>> c = OpenOne();
       if (!c.ok()) return c.status();
-      absl::MutexLock lock(&mu_);
+      std::lock_guard<std::mutex> lock(mu_);
       idle_.push_back(*std::move(c));
     }
     return absl::OkStatus();
@@ -409,7 +408,7 @@ class ReadPool {
 
   absl::StatusOr<Lease> Acquire() {
     {
-      absl::MutexLock lock(&mu_);
+      std::lock_guard<std::mutex> lock(mu_);
       if (!idle_.empty()) {
         std::unique_ptr<Connection> c = std::move(idle_.back());
         idle_.pop_back();
@@ -427,15 +426,15 @@ class ReadPool {
   }
 
   void Release(std::unique_ptr<Connection> c) {
-    absl::MutexLock lock(&mu_);
+    std::lock_guard<std::mutex> lock(mu_);
     if (idle_.size() < capacity_) idle_.push_back(std::move(c));
   }
 
   const std::string path_;
   const size_t capacity_;
   const int busy_timeout_ms_;
-  absl::Mutex mu_;
-  std::vector<std::unique_ptr<Connection>> idle_ ABSL_GUARDED_BY(mu_);
+  std::mutex mu_;  // guards idle_
+  std::vector<std::unique_ptr<Connection>> idle_;
 };
 
 // ---------------------------------------------------------------------------------------------
@@ -491,10 +490,10 @@ class SqliteStore final : public Store {
 
   const std::string path_;
   const SqliteOptions options_;
-  absl::Mutex write_mu_;
+  std::mutex write_mu_;  // guards writer_
   // Declared before readers_ so that it closes last: the last connection to close checkpoints
   // and removes the WAL, which read-only connections cannot.
-  std::unique_ptr<Connection> writer_ ABSL_GUARDED_BY(write_mu_);
+  std::unique_ptr<Connection> writer_;
   ReadPool readers_;
 };
 
@@ -557,7 +556,7 @@ absl::StatusOr<std::unique_ptr<SqliteStore>> SqliteStore::Open(const std::string
 
 absl::Status SqliteStore::Write(absl::string_view op,
                                 absl::FunctionRef<absl::Status(Connection&)> body) {
-  absl::MutexLock lock(&write_mu_);
+  std::lock_guard<std::mutex> lock(write_mu_);
   Connection& c = *writer_;
   if (absl::Status begun = c.BeginImmediate(op); !begun.ok()) return begun;
   absl::Status status = body(c);
@@ -1057,7 +1056,7 @@ absl::Status SqliteStore::Backup(const std::string& path) {
 }
 
 absl::Status SqliteStore::Checkpoint() {
-  absl::MutexLock lock(&write_mu_);
+  std::lock_guard<std::mutex> lock(write_mu_);
   absl::StatusOr<Statement> s = writer_->Prepare(kCheckpoint, "Checkpoint");
   if (!s.ok()) return s.status();
   absl::StatusOr<bool> row = s->Step();
@@ -1106,7 +1105,7 @@ absl::StatusOr<std::string> SqliteStore::IntegrityCheck() {
 }
 
 absl::StatusOr<std::string> SqliteStore::WriterPragma(absl::string_view name) {
-  absl::MutexLock lock(&write_mu_);
+  std::lock_guard<std::mutex> lock(write_mu_);
   return writer_->QueryText(absl::StrCat("PRAGMA ", name), "WriterPragma");
 }
 
