@@ -1,15 +1,25 @@
-# odufinder image: builds with the same package list as scripts/install-deps.sh (the script
-# itself runs here, so the two cannot drift). No Docker engine runs on the development
-# machines, so this file is not exercised by CI.
+# odufinder-server image. Both stages install exactly scripts/install-deps.sh (the script itself
+# runs here, so the image and the README's set-up cannot drift apart). No Docker engine runs on
+# the development machines: CI checks this file's structure (tests/deploy_check.py), not a build.
 FROM debian:12 AS build
 COPY scripts/install-deps.sh /src/scripts/install-deps.sh
 RUN bash /src/scripts/install-deps.sh
 COPY . /src
-RUN cd /src && cmake --preset release -DODU_BUILD_BENCH=OFF && cmake --build --preset release
+RUN cd /src && cmake --preset release -DODU_BUILD_BENCH=OFF \
+    && cmake --build --preset release --target odufinder odufinder-server
 
 FROM debian:12
 COPY scripts/install-deps.sh /tmp/install-deps.sh
-RUN bash /tmp/install-deps.sh && useradd --system --create-home odu
+RUN bash /tmp/install-deps.sh && rm -rf /var/lib/apt/lists/* \
+    && useradd --system --uid 10001 --create-home --home-dir /var/lib/odufinder odu
+COPY --from=build /src/build/release/server/odufinder-server /usr/local/bin/odufinder-server
 COPY --from=build /src/build/release/cli/odufinder /usr/local/bin/odufinder
+COPY deploy/server.toml /etc/odufinder/server.toml
+# Pixel limit of OpenCV's own decoder guard, above the server's header check (40 MP).
+ENV OPENCV_IO_MAX_IMAGE_PIXELS=40000000
 USER odu
-ENTRYPOINT ["/usr/local/bin/odufinder"]
+VOLUME ["/var/lib/odufinder"]
+EXPOSE 50051
+HEALTHCHECK --interval=10s --timeout=3s --start-period=60s \
+  CMD ["/usr/local/bin/odufinder", "health", "--server", "localhost:50051", "--deadline", "2"]
+ENTRYPOINT ["/usr/local/bin/odufinder-server", "--config", "/etc/odufinder/server.toml"]

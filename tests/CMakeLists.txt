@@ -14,3 +14,9 @@ gtest_discover_tests(eval_test DISCOVERY_TIMEOUT 60 PROPERTIES TIMEOUT 1500)
 add_test(NAME cli_end_to_end
          COMMAND ${CMAKE_CURRENT_SOURCE_DIR}/cli_end_to_end.sh $<TARGET_FILE:odufinder>
                  ${ODU_OPENCV_SAMPLES})
+
+# Deployment files: YAML structure, probes, and that the server accepts the shipped configs.
+find_package(Python3 REQUIRED COMPONENTS Interpreter)
+add_test(NAME deploy_check
+         COMMAND ${Python3_EXECUTABLE} ${CMAKE_CURRENT_SOURCE_DIR}/deploy_check.py
+                 ${CMAKE_SOURCE_DIR} $<TARGET_FILE:odufinder-server>)

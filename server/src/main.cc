@@ -38,6 +38,7 @@ int Main(int argc, char** argv) {
   odu::server::LibraryOptions library;
   service.workers = std::max(2u, std::thread::hardware_concurrency());
   app.set_config("--config", "", "TOML or INI file with any of these options (flags win)");
+  app.allow_config_extras(false);  // a misspelt key is an error, not a silent default
   app.add_option("--listen", listen, "address to serve on, HOST:PORT (port 0 = any free port)")
       ->capture_default_str();
   app.add_option("--db", db, "SQLite database file (created with an empty library when absent)")

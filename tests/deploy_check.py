@@ -1,0 +1,123 @@
+#!/usr/bin/env python3
+"""Checks the deployment files (no Docker engine or cluster here): every YAML parses, the
+Kubernetes objects have what a fleet needs (gRPC probes on the serving port, PVC, resources,
+non-root), compose and systemd match, the Dockerfile installs what the set-up script installs,
+and odufinder-server really accepts the shipped configuration files.
+Usage: deploy_check.py REPO_ROOT ODUFINDER_SERVER_BINARY"""
+import os
+import re
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+import tomllib
+
+import yaml
+
+root, server = sys.argv[1], sys.argv[2]
+errors = []
+
+
+def check(cond, msg):
+    if not cond:
+        errors.append(msg)
+
+
+def load(path):
+    with open(os.path.join(root, path)) as f:
+        return list(yaml.safe_load_all(f))
+
+
+# Every YAML file parses.
+docs = {}
+for dirpath, _, files in os.walk(os.path.join(root, "deploy")):
+    for name in files:
+        if name.endswith((".yaml", ".yml")):
+            rel = os.path.relpath(os.path.join(dirpath, name), root)
+            try:
+                docs[rel] = load(rel)
+            except yaml.YAMLError as e:
+                errors.append(f"{rel}: {e}")
+
+k8s = {d["kind"]: d for rel, ds in docs.items() if rel.startswith("deploy/k8s/") for d in ds}
+for kind in ("StatefulSet", "Service", "ConfigMap"):
+    check(kind in k8s, f"deploy/k8s has no {kind}")
+
+flag_help = subprocess.run([server, "--help"], capture_output=True, text=True).stdout
+flags = set(re.findall(r"--([a-z][a-z0-9-]+)", flag_help))
+
+if "StatefulSet" in k8s:
+    ss = k8s["StatefulSet"]["spec"]
+    pod = ss["template"]["spec"]
+    c = pod["containers"][0]
+    port = next(p["containerPort"] for p in c["ports"] if p["name"] == "grpc")
+    for probe in ("readinessProbe", "livenessProbe"):
+        check(c.get(probe, {}).get("grpc", {}).get("port") == port,
+              f"StatefulSet {probe} is not a gRPC probe on port {port}")
+    check("requests" in c.get("resources", {}), "StatefulSet container has no resource requests")
+    check(pod.get("securityContext", {}).get("runAsNonRoot") is True, "pod may run as root")
+    check(ss.get("volumeClaimTemplates"), "StatefulSet has no volumeClaimTemplates (PVC)")
+    mounts = {m["name"]: m["mountPath"] for m in c["volumeMounts"]}
+    check(mounts.get("library") == "/var/lib/odufinder", "library volume not at /var/lib/odufinder")
+    check(any(e["name"] == "OPENCV_IO_MAX_IMAGE_PIXELS" for e in c.get("env", [])),
+          "StatefulSet lacks OPENCV_IO_MAX_IMAGE_PIXELS")
+    check(k8s["StatefulSet"]["spec"]["serviceName"] == k8s.get("Service", {}).get("metadata", {}).get("name"),
+          "StatefulSet serviceName does not name the Service")
+if "Service" in k8s:
+    sp = k8s["Service"]["spec"]["ports"][0]
+    check(sp["port"] == 50051 and sp["targetPort"] == "grpc", "Service does not expose grpc:50051")
+
+configs = {"deploy/server.toml": open(os.path.join(root, "deploy/server.toml")).read()}
+if "ConfigMap" in k8s:
+    configs["ConfigMap server.toml"] = k8s["ConfigMap"]["data"]["server.toml"]
+for name, text in configs.items():
+    cfg = tomllib.loads(text)
+    for key in cfg:
+        check(key in flags, f"{name}: key '{key}' is not an odufinder-server option")
+
+compose = docs.get("deploy/compose.yaml", [{}])[0]
+svc = compose.get("services", {}).get("odufinder", {})
+check("healthcheck" in svc, "compose service has no healthcheck")
+check(any(str(v).endswith(":/var/lib/odufinder") for v in svc.get("volumes", [])),
+      "compose does not put the database on a volume")
+
+unit = open(os.path.join(root, "deploy/systemd/odufinder.service")).read()
+check("ExecStart=/usr/local/bin/odufinder-server" in unit, "systemd unit does not start the server")
+check("OPENCV_IO_MAX_IMAGE_PIXELS" in unit, "systemd unit lacks the OpenCV image-size limit")
+check(re.search(r"^User=(?!root)\w+", unit, re.M), "systemd unit runs as root")
+
+docker = open(os.path.join(root, "Dockerfile")).read()
+check(len(re.findall(r"^FROM debian:12", docker, re.M)) == 2, "Dockerfile is not two Debian 12 stages")
+check(docker.count("install-deps.sh") >= 4, "Dockerfile stages do not both run scripts/install-deps.sh")
+check(re.search(r"^USER (?!root)\w+", docker, re.M), "Dockerfile runs as root")
+check("HEALTHCHECK" in docker and "odufinder-server" in docker, "Dockerfile: healthcheck or server entrypoint missing")
+
+# The server starts with each shipped configuration (db and listen overridden) and stops on SIGTERM.
+for name, text in configs.items():
+    with tempfile.TemporaryDirectory() as tmp:
+        cfg = os.path.join(tmp, "server.toml")
+        open(cfg, "w").write(text)
+        port_file = os.path.join(tmp, "port")
+        p = subprocess.Popen([server, "--config", cfg, "--db", os.path.join(tmp, "l.db"),
+                              "--listen", "127.0.0.1:0", "--port-file", port_file],
+                             stderr=subprocess.PIPE, text=True)
+        for _ in range(200):
+            if os.path.exists(port_file) or p.poll() is not None:
+                break
+            time.sleep(0.05)
+        if p.poll() is not None:
+            errors.append(f"server refused {name}: {p.stderr.read()}")
+            continue
+        p.send_signal(signal.SIGTERM)
+        try:
+            rc = p.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            rc = "timeout"
+        check(rc == 0, f"server with {name} exited {rc} on SIGTERM")
+
+if errors:
+    print("deploy check FAILED:\n  " + "\n  ".join(errors))
+    sys.exit(1)
+print(f"deploy check ok: {len(docs)} YAML files, {len(configs)} configs, Dockerfile, systemd unit")
