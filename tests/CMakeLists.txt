@@ -15,6 +15,20 @@ add_test(NAME cli_end_to_end
          COMMAND ${CMAKE_CURRENT_SOURCE_DIR}/cli_end_to_end.sh $<TARGET_FILE:odufinder>
                  ${ODU_OPENCV_SAMPLES})
 
+# ---------------------------------------------------------------------------------------------
+# gRPC server integration tests: server_test starts the real odufinder-server binary as a child
+# process (server_harness.h) and drives it through the generated stubs; it reads the database
+# with SQLite directly after a SIGKILL.
+find_package(SQLite3 REQUIRED)
+add_executable(server_test server_harness.cc server_test.cc)
+target_link_libraries(server_test PRIVATE odu_proto odu_test_support odu_core GTest::gtest_main
+                                          gRPC::grpc++ ${OpenCV_LIBS} SQLite::SQLite3
+                                          Threads::Threads odu_warnings)
+target_compile_definitions(server_test PRIVATE
+  ODU_SERVER_BIN="$<TARGET_FILE:odufinder-server>")
+add_dependencies(server_test odufinder-server)
+gtest_discover_tests(server_test DISCOVERY_TIMEOUT 60 PROPERTIES TIMEOUT 900)
+
 # Deployment files: YAML structure, probes, and that the server accepts the shipped configs.
 find_package(Python3 REQUIRED COMPONENTS Interpreter)
 add_test(NAME deploy_check

@@ -679,6 +679,10 @@ absl::StatusOr<ModelInfo> Library::Retrain(RetrainJob& job, const core::ModelOpt
   (*model)->SetFeatureLoader(LoaderFor(hash));
   std::vector<storage::Store::ViewWords> batch;
   uint64_t indexed = 0;
+  // Views added since the tree pass are indexed too: count them in the total, and never let
+  // done pass it (more may arrive during this pass).
+  absl::StatusOr<uint64_t> index_total = store_->CountViews();
+  if (!index_total.ok()) return index_total.status();
   s = store_->ForEachFeatures(hash, [&](const storage::ViewRecord& v, core::Features&& f) {
     ++indexed;
     if (f.size() > 0) {
@@ -693,7 +697,7 @@ absl::StatusOr<ModelInfo> Library::Retrain(RetrainJob& job, const core::ModelOpt
       if (absl::Status p = store_->PutWords(*model_id, batch); !p.ok()) return p;
       batch.clear();
     }
-    report("index", indexed, num_views);
+    report("index", indexed, std::max(*index_total, indexed));
     return cancelled() ? absl::CancelledError("retrain cancelled") : absl::OkStatus();
   });
   if (!s.ok()) return s;

@@ -177,10 +177,12 @@ int Main(int argc, char** argv) {
   info(std::string("signal ") + (sig == SIGTERM ? "SIGTERM" : "SIGINT") + ": draining");
   health->SetServingStatus(false);
   svc.StartDraining();
+  // A running retrain is abandoned (its model is never activated; the old one stays), so that
+  // its progress streams end now instead of holding the drain to its deadline.
+  (*lib)->CancelRetrain();
   server->Shutdown(std::chrono::system_clock::now() +
                    std::chrono::milliseconds(static_cast<int64_t>(drain_seconds * 1000)));
   server->Wait();
-  (*lib)->CancelRetrain();
   if (absl::Status s = (*lib)->store().Checkpoint(); !s.ok()) {
     log->error("WAL checkpoint failed: {}", std::string(s.message()));
     return 1;
