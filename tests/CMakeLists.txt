@@ -34,3 +34,9 @@ find_package(Python3 REQUIRED COMPONENTS Interpreter)
 add_test(NAME deploy_check
          COMMAND ${Python3_EXECUTABLE} ${CMAKE_CURRENT_SOURCE_DIR}/deploy_check.py
                  ${CMAKE_SOURCE_DIR} $<TARGET_FILE:odufinder-server>)
+
+# The online commands of odufinder against a real server (smvs-dvd subset when the data is there).
+add_test(NAME cli_online_end_to_end
+         COMMAND ${CMAKE_CURRENT_SOURCE_DIR}/cli_online_end_to_end.sh $<TARGET_FILE:odufinder>
+                 $<TARGET_FILE:odufinder-server> ${ODU_OPENCV_SAMPLES} ${ODU_DATA_DIR})
+set_tests_properties(cli_online_end_to_end PROPERTIES TIMEOUT 900)

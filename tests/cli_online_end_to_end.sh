@@ -1,0 +1,125 @@
+#!/usr/bin/env bash
+# The online odufinder commands end to end against a real odufinder-server on a free port:
+# import (twice: the second adds nothing), retrain --wait, recognize --json, eval, objects,
+# views, stats, backup, delete-view, delete-object, health; the exit codes and messages on bad
+# input and on a stopped server. With ../shared/data (or $ODU_DATA): the same on a smvs-dvd
+# subset (first 30 DVDs and their queries).
+# Usage: cli_online_end_to_end.sh ODUFINDER ODUFINDER_SERVER OPENCV_SAMPLES [DATA_DIR]
+set -euo pipefail
+cli="$1"; srv="$2"; samples="$3"; data="${ODU_DATA:-${4:-}}"
+work=$(mktemp -d)
+pid=""
+cleanup() { [ -n "$pid" ] && kill -9 "$pid" 2>/dev/null; rm -rf "$work"; }
+trap cleanup EXIT
+fail() { echo "FAIL: $*" >&2; [ -f "$work/server.log" ] && tail -20 "$work/server.log" >&2; exit 1; }
+
+start_server() {
+  rm -f "$work/port"
+  "$srv" --listen 127.0.0.1:0 --db "$work/$1" --port-file "$work/port" --branching 8 --levels 4 \
+    --max-keypoints 600 --upsample-first-octave false --calibration-queries 40 \
+    2>> "$work/server.log" &
+  pid=$!
+  for _ in $(seq 300); do [ -s "$work/port" ] && break; sleep 0.1; done
+  [ -s "$work/port" ] || fail "server did not start"
+  S="127.0.0.1:$(cat "$work/port")"
+}
+stop_server() { kill -TERM "$pid"; wait "$pid" || fail "server exited $? on SIGTERM"; pid=""; }
+
+start_server lib.db
+"$cli" health --server "$S" | grep -q SERVING || fail "health"
+# Before the first retrain: recognize says what to do, exit 9 (FAILED_PRECONDITION).
+set +e
+"$cli" recognize --server "$S" "$samples/box_in_scene.png" 2> "$work/err"; rc=$?
+set -e
+[ "$rc" = 9 ] || fail "recognize before retrain exited $rc"
+grep -q "Retrain" "$work/err" || fail "no hint to retrain: $(cat "$work/err")"
+
+{
+  printf 'path\tlabel\n'
+  for f in graf1.png box.png baboon.jpg building.jpg starry_night.jpg leuvenA.jpg; do
+    printf '%s\t%s\n' "$samples/$f" "${f%%.*}"
+  done
+} > "$work/catalog.tsv"
+"$cli" import "$work/catalog.tsv" --server "$S" --json > "$work/imp1.json"
+grep -q '"added": 6' "$work/imp1.json" || fail "first import: $(cat "$work/imp1.json")"
+"$cli" import "$work/catalog.tsv" --server "$S" --json > "$work/imp2.json"
+grep -q '"added": 0' "$work/imp2.json" && grep -q '"duplicates": 6' "$work/imp2.json" ||
+  fail "second import added again: $(cat "$work/imp2.json")"
+"$cli" retrain --wait --server "$S" > "$work/retrain.txt" || fail "retrain exited $?"
+grep -q "model 1: 6 views, 6 objects" "$work/retrain.txt" || fail "retrain: $(cat "$work/retrain.txt")"
+
+"$cli" recognize --server "$S" "$samples/box_in_scene.png" --json --annotate "$work/a.jpg" \
+  > "$work/r.json" || fail "recognize exited $?"
+grep -q '"label": "box"' "$work/r.json" || fail "box not recognized: $(head -c 500 "$work/r.json")"
+grep -q '"unknown": false' "$work/r.json" || fail "box_in_scene called unknown"
+grep -q '"model_version": 1' "$work/r.json" || fail "no model version"
+[ -s "$work/a.jpg" ] || fail "no annotated image"
+
+{
+  printf 'path\tlabel\n'
+  printf '%s\tbox\n' "$samples/box_in_scene.png"
+  printf '%s\tgraf1\n' "$samples/graf3.png"
+  printf '%s\tleuvenA\n' "$samples/leuvenB.jpg"
+} > "$work/queries.tsv"
+"$cli" eval --server "$S" --queries "$work/queries.tsv" --json "$work/eval.json" > "$work/eval.txt" \
+  || fail "eval exited $?"
+grep -q '"recall_at_1": 1' "$work/eval.json" || fail "online eval: $(cat "$work/eval.txt")"
+
+"$cli" objects --server "$S" --json | grep -q '"label": "starry_night"' || fail "objects"
+"$cli" views box --server "$S" --json > "$work/views.json"
+view=$(grep -o '"view_id": [0-9]*' "$work/views.json" | head -1 | grep -o '[0-9]*')
+[ -n "$view" ] || fail "views box: $(cat "$work/views.json")"
+"$cli" stats --server "$S" --json | grep -q '"views": 6' || fail "stats"
+"$cli" backup "$work/backup.db" --server "$S" --json | grep -q '"bytes"' || fail "backup"
+[ -s "$work/backup.db" ] || fail "backup file missing"
+set +e
+"$cli" backup "$work/backup.db" --server "$S" 2> "$work/err"; rc=$?
+set -e
+[ "$rc" = 6 ] || fail "backup over an existing file exited $rc (want 6 ALREADY_EXISTS)"
+"$cli" delete-view "$view" --server "$S" | grep -q "and its object" || fail "delete-view"
+"$cli" delete-object baboon --server "$S" --json | grep -qE '"views_deleted": ?1' || fail "delete-object"
+
+# Bad input: exit code = gRPC status, message says what was wrong.
+head -c 3000 /dev/urandom > "$work/garbage.jpg"
+set +e
+"$cli" add-view thing "$work/garbage.jpg" --server "$S" 2> "$work/err"; rc=$?
+set -e
+[ "$rc" = 3 ] || fail "garbage image exited $rc (want 3)"
+grep -q "neither JPEG nor PNG" "$work/err" || fail "garbage message: $(cat "$work/err")"
+set +e
+"$cli" add-view "" "$samples/box.png" --server "$S" 2> "$work/err"; rc=$?
+set -e
+[ "$rc" = 3 ] || fail "empty label exited $rc"
+set +e
+"$cli" views no-such-object --server "$S" 2> "$work/err"; rc=$?
+set -e
+[ "$rc" = 5 ] || fail "unknown object exited $rc (want 5)"
+
+stop_server
+# A stopped server: UNAVAILABLE (14) with the address in the message.
+set +e
+"$cli" stats --server "$S" --deadline 2 2> "$work/err"; rc=$?
+set -e
+[ "$rc" = 14 ] || fail "stopped server exited $rc (want 14)"
+grep -q "$S" "$work/err" || fail "message does not name the address: $(cat "$work/err")"
+
+if [ -n "$data" ] && [ -f "$data/smvs-dvd/catalog.tsv" ]; then
+  d="$data/smvs-dvd"
+  { head -1 "$d/catalog.tsv"; sed -n '2,31p' "$d/catalog.tsv" | sed "s|^|$d/|"; } > "$work/smvs-cat.tsv"
+  labels=$(sed -n '2,31p' "$d/catalog.tsv" | cut -f2 | paste -sd'|')
+  { head -1 "$d/queries.tsv"; tail -n +2 "$d/queries.tsv" | grep -E "	($labels)\$" | sed "s|^|$d/|"; } \
+    > "$work/smvs-q.tsv"
+  start_server smvs.db
+  "$cli" import "$work/smvs-cat.tsv" --server "$S" > /dev/null || fail "smvs import"
+  "$cli" retrain --wait --server "$S" > /dev/null || fail "smvs retrain"
+  q1=$(sed -n 2p "$work/smvs-q.tsv" | cut -f1)
+  "$cli" recognize --server "$S" "$q1" --json | grep -q '"label": "dvd-001"' || fail "smvs recognize"
+  "$cli" eval --server "$S" --queries "$work/smvs-q.tsv" --json "$work/smvs.json" > "$work/smvs.txt"
+  cat "$work/smvs.txt"
+  python3 -c "import json,sys; r=json.load(open('$work/smvs.json'))['recall_at_1']; sys.exit(0 if r>=0.9 else 1)" \
+    || fail "smvs subset recall@1 below 0.9: $(cat "$work/smvs.txt")"
+  stop_server
+else
+  echo "smvs-dvd part skipped: no ../shared/data (or \$ODU_DATA)"
+fi
+echo "cli online end to end: ok"
