@@ -40,3 +40,12 @@ add_test(NAME cli_online_end_to_end
          COMMAND ${CMAKE_CURRENT_SOURCE_DIR}/cli_online_end_to_end.sh $<TARGET_FILE:odufinder>
                  $<TARGET_FILE:odufinder-server> ${ODU_OPENCV_SAMPLES} ${ODU_DATA_DIR})
 set_tests_properties(cli_online_end_to_end PROPERTIES TIMEOUT 900)
+
+# The robot client library against a real server (and several robot processes at once).
+add_executable(client_test server_harness.cc client_test.cc)
+target_link_libraries(client_test PRIVATE odu_client odu_proto odu_test_support odu_core
+                                          GTest::gtest_main gRPC::grpc++ odu_warnings)
+target_compile_definitions(client_test PRIVATE ODU_SERVER_BIN="$<TARGET_FILE:odufinder-server>"
+                                               ODU_CLI_BIN="$<TARGET_FILE:odufinder>")
+add_dependencies(client_test odufinder-server odufinder)
+gtest_discover_tests(client_test DISCOVERY_TIMEOUT 60 PROPERTIES TIMEOUT 900)

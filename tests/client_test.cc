@@ -1,0 +1,274 @@
+// The robot client library (client/include/odu/client/*.h) against a real odufinder-server:
+// the API end to end, automatic request ids, retries on UNAVAILABLE, learning an object in
+// hand, and several robot processes sharing one library.
+#include "odu/client/client.h"
+
+#include <gtest/gtest.h>
+#include <signal.h>
+#include <sys/wait.h>
+#include <unistd.h>
+
+#include <chrono>
+#include <opencv2/imgcodecs.hpp>
+#include <set>
+#include <string>
+#include <thread>
+#include <vector>
+
+#include "odu/client/learn.h"
+#include "server_harness.h"
+#include "test_support.h"
+
+namespace odu::testing {
+namespace {
+
+std::string Jpeg(const cv::Mat& img) {
+  std::vector<uint8_t> buf;
+  cv::imencode(".jpg", img, buf, {cv::IMWRITE_JPEG_QUALITY, 95});
+  return std::string(buf.begin(), buf.end());
+}
+
+std::string Stem(const std::string& name) { return name.substr(0, name.find('.')); }
+
+std::unique_ptr<client::Client> Connect(const ServerProcess& s, int attempts = 4) {
+  client::ClientOptions o;
+  o.address = "127.0.0.1:" + std::to_string(s.port());
+  o.deadline_s = 60;
+  o.max_attempts = attempts;
+  absl::StatusOr<std::unique_ptr<client::Client>> c = client::Client::Connect(o);
+  EXPECT_TRUE(c.ok()) << c.status();
+  return c.ok() ? *std::move(c) : nullptr;
+}
+
+// A server with the first six sample images as a trained library, through the client.
+std::unique_ptr<ServerProcess> TrainedServer(std::unique_ptr<client::Client>* c) {
+  auto server = std::make_unique<ServerProcess>();
+  if (!server->Start()) return nullptr;
+  *c = Connect(*server);
+  for (size_t i = 0; i < 6; ++i) {
+    const std::string& name = SampleCatalog()[i];
+    absl::StatusOr<client::AddViewResult> r = (*c)->AddView(Stem(name), Jpeg(LoadSample(name)));
+    EXPECT_TRUE(r.ok()) << r.status();
+  }
+  std::vector<std::string> phases;
+  absl::StatusOr<client::ModelStats> m =
+      (*c)->Retrain({}, [&](const client::RetrainProgress& p) { phases.push_back(p.phase); });
+  EXPECT_TRUE(m.ok()) << m.status();
+  if (!m.ok()) return nullptr;
+  EXPECT_EQ(m->views, 6u);
+  EXPECT_FALSE(phases.empty());
+  return server;
+}
+
+TEST(ClientTest, OptionsAreValidated) {
+  client::ClientOptions o;
+  o.address = "";
+  EXPECT_EQ(client::Client::Connect(o).status().code(), absl::StatusCode::kInvalidArgument);
+  o.address = "localhost:1";
+  o.max_attempts = 0;
+  EXPECT_EQ(client::Client::Connect(o).status().code(), absl::StatusCode::kInvalidArgument);
+  o.max_attempts = 3;
+  o.deadline_s = -1;
+  EXPECT_EQ(client::Client::Connect(o).status().code(), absl::StatusCode::kInvalidArgument);
+}
+
+TEST(ClientTest, RequestIdsAreUuidV4AndDistinct) {
+  std::set<std::string> ids;
+  for (int i = 0; i < 1000; ++i) {
+    const std::string id = client::NewRequestId();
+    ASSERT_EQ(id.size(), 36u);
+    EXPECT_EQ(id[14], '4');
+    EXPECT_TRUE(id[19] == '8' || id[19] == '9' || id[19] == 'a' || id[19] == 'b') << id;
+    ids.insert(id);
+  }
+  EXPECT_EQ(ids.size(), 1000u);
+}
+
+// Retries give up within the deadline and say which address failed.
+TEST(ClientTest, UnreachableServerIsUnavailableAfterBackoff) {
+  client::ClientOptions o;
+  o.address = "127.0.0.1:1";  // nothing listens on port 1
+  o.deadline_s = 5;
+  o.max_attempts = 3;
+  o.initial_backoff_s = 0.1;
+  absl::StatusOr<std::unique_ptr<client::Client>> c = client::Client::Connect(o);
+  ASSERT_TRUE(c.ok());
+  const auto t0 = std::chrono::steady_clock::now();
+  absl::StatusOr<client::Recognition> r = (*c)->Recognize(Jpeg(LoadSample("box.png")));
+  const double s = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+  ASSERT_FALSE(r.ok());
+  EXPECT_EQ(r.status().code(), absl::StatusCode::kUnavailable);
+  EXPECT_NE(r.status().message().find("127.0.0.1:1"), std::string::npos) << r.status();
+  EXPECT_GE(s, 0.2);  // two backoffs of ~0.1 and ~0.2 s
+  EXPECT_LT(s, 5.5);
+}
+
+// Starts `command` under /bin/sh in a child; the strings are made before fork(), so the child
+// only execs (the parent has gRPC threads: nothing else is safe between fork and exec).
+pid_t Spawn(const std::string& command) {
+  const char* argv[] = {"/bin/sh", "-c", command.c_str(), nullptr};
+  pid_t pid = fork();
+  if (pid == 0) {
+    execv("/bin/sh", const_cast<char* const*>(argv));
+    _exit(127);
+  }
+  return pid;
+}
+
+int ExitCode(pid_t pid) {
+  int st = 0;
+  if (waitpid(pid, &st, 0) != pid) return -1;
+  return WIFEXITED(st) ? WEXITSTATUS(st) : 128 + WTERMSIG(st);
+}
+
+// A Recognize issued while the server is down succeeds once it is back (retry on UNAVAILABLE).
+TEST(ClientTest, RecognizeRetriesUntilTheServerIsBack) {
+  std::unique_ptr<client::Client> c;
+  std::unique_ptr<ServerProcess> server = TrainedServer(&c);
+  ASSERT_NE(server, nullptr);
+  const int port = server->port();
+  ASSERT_EQ(server->Stop(), 0);
+  // The same database comes back on the same port 1.5 s later, while the client retries.
+  const pid_t back = Spawn("sleep 1.5; exec " + std::string(ODU_SERVER_BIN) +
+                           " --listen 127.0.0.1:" + std::to_string(port) + " --db " +
+                           server->db_path() + " 2>/dev/null");
+  client::ClientOptions co;
+  co.address = "127.0.0.1:" + std::to_string(port);
+  co.deadline_s = 30;
+  co.max_attempts = 12;
+  co.initial_backoff_s = 0.2;
+  co.max_backoff_s = 1;
+  absl::StatusOr<std::unique_ptr<client::Client>> retrying = client::Client::Connect(co);
+  ASSERT_TRUE(retrying.ok());
+  absl::StatusOr<client::Recognition> r =
+      (*retrying)->Recognize(Jpeg(LoadSample("box_in_scene.png")));
+  kill(back, SIGTERM);
+  ExitCode(back);
+  ASSERT_TRUE(r.ok()) << r.status();
+  ASSERT_FALSE(r->detections.empty());
+  EXPECT_EQ(r->detections[0].label, "box");
+}
+
+TEST(ClientTest, ApiEndToEnd) {
+  std::unique_ptr<client::Client> c;
+  std::unique_ptr<ServerProcess> server = TrainedServer(&c);
+  ASSERT_NE(server, nullptr);
+  absl::StatusOr<bool> health = c->Health();
+  ASSERT_TRUE(health.ok() && *health);
+  absl::StatusOr<client::Recognition> r = c->Recognize(Jpeg(LoadSample("box_in_scene.png")));
+  ASSERT_TRUE(r.ok()) << r.status();
+  ASSERT_FALSE(r->unknown);
+  EXPECT_EQ(r->detections[0].label, "box");
+  EXPECT_TRUE(r->detections[0].box.has_value());
+  EXPECT_GT(r->model_version, 0);
+  EXPECT_GT(r->round_trip_ms, 0);
+  client::RecognizeOptions scoped;
+  scoped.scope = {"graf1"};
+  absl::StatusOr<client::Recognition> s =
+      c->Recognize(Jpeg(LoadSample("box_in_scene.png")), scoped);
+  ASSERT_TRUE(s.ok());
+  for (const client::Detection& d : s->detections) EXPECT_EQ(d.label, "graf1");
+  // Automatic request id: one view per call; the same explicit id twice is one view.
+  client::AddViewOptions same;
+  same.request_id = "robot-7-view-1";
+  absl::StatusOr<client::AddViewResult> a1 =
+      c->AddView("box", Jpeg(RandomWarp(LoadSample("box.png"), 3)), same);
+  absl::StatusOr<client::AddViewResult> a2 =
+      c->AddView("box", Jpeg(RandomWarp(LoadSample("box.png"), 3)), same);
+  ASSERT_TRUE(a1.ok() && a2.ok());
+  EXPECT_EQ(a1->view_id, a2->view_id);
+  EXPECT_TRUE(a2->duplicate);
+  absl::StatusOr<client::AddViewResult> a3 =
+      c->AddView("box", Jpeg(RandomWarp(LoadSample("box.png"), 4)));
+  ASSERT_TRUE(a3.ok());
+  EXPECT_NE(a3->view_id, a1->view_id);
+  EXPECT_EQ(a3->request_id.size(), 36u);
+  auto obj = c->GetObject("box");
+  ASSERT_TRUE(obj.ok());
+  EXPECT_EQ(obj->first.num_views, 3u);
+  absl::StatusOr<std::vector<client::ObjectInfo>> objects = c->ListObjects();
+  ASSERT_TRUE(objects.ok());
+  EXPECT_EQ(objects->size(), 6u);
+  absl::StatusOr<client::ServerStats> st = c->GetStats();
+  ASSERT_TRUE(st.ok());
+  EXPECT_EQ(st->views, 8u);
+  absl::StatusOr<bool> dv = c->DeleteView(a3->view_id);
+  ASSERT_TRUE(dv.ok());
+  EXPECT_FALSE(*dv);
+  absl::StatusOr<uint64_t> dobj = c->DeleteObject("baboon");
+  ASSERT_TRUE(dobj.ok());
+  EXPECT_EQ(*dobj, 1u);
+  EXPECT_EQ(c->DeleteObject("baboon").status().code(), absl::StatusCode::kNotFound);
+  // A bad request comes back with the server's code and message.
+  absl::StatusOr<client::AddViewResult> bad = c->AddView("", Jpeg(LoadSample("box.png")));
+  EXPECT_EQ(bad.status().code(), absl::StatusCode::kInvalidArgument);
+  absl::StatusOr<bool> cancelled = c->CancelRetrain();
+  ASSERT_TRUE(cancelled.ok());
+  EXPECT_FALSE(*cancelled);
+}
+
+TEST(ClientTest, LearnObjectInHandExtendsAnExistingObjectOrAddsANewOne) {
+  std::unique_ptr<client::Client> c;
+  std::unique_ptr<ServerProcess> server = TrainedServer(&c);
+  ASSERT_NE(server, nullptr);
+  // The robot turns the box in its hand: warped views; the library knows "box".
+  std::vector<client::CapturedView> box_views;
+  for (int i = 0; i < 3; ++i)
+    box_views.push_back({Jpeg(RandomWarp(LoadSample("box.png"), 20 + i)), ""});
+  absl::StatusOr<client::LearnReport> known = client::LearnObjectInHand(*c, box_views, "new-thing");
+  ASSERT_TRUE(known.ok()) << known.status();
+  EXPECT_TRUE(known->existing_object);
+  EXPECT_EQ(known->label, "box");
+  EXPECT_EQ(known->added(), 3u);
+  // An object the library has never seen goes under the new label, gripper mask and all.
+  const cv::Mat fruit = LoadSample("fruits.jpg");
+  cv::Mat mask(fruit.rows, fruit.cols, CV_8UC1, cv::Scalar(0));
+  mask(cv::Rect(0, fruit.rows * 3 / 4, fruit.cols, fruit.rows / 4)).setTo(255);  // the gripper
+  std::vector<uint8_t> png;
+  cv::imencode(".png", mask, png);
+  std::vector<client::CapturedView> fruit_views = {
+      {Jpeg(fruit), std::string(png.begin(), png.end())}, {Jpeg(RandomWarp(fruit, 5)), ""}};
+  absl::StatusOr<client::LearnReport> fresh =
+      client::LearnObjectInHand(*c, fruit_views, "fruit-bowl");
+  ASSERT_TRUE(fresh.ok()) << fresh.status();
+  EXPECT_FALSE(fresh->existing_object) << fresh->reason;
+  EXPECT_EQ(fresh->label, "fruit-bowl");
+  ASSERT_EQ(fresh->views.size(), 2u);
+  for (const client::LearnedView& v : fresh->views) EXPECT_TRUE(v.status.ok()) << v.status;
+  // No label for a new object: refused before anything is added.
+  absl::StatusOr<client::LearnReport> unnamed =
+      client::LearnObjectInHand(*c, {{Jpeg(LoadSample("home.jpg")), ""}}, "");
+  EXPECT_EQ(unnamed.status().code(), absl::StatusCode::kInvalidArgument);
+}
+
+// Several robot processes share one library: while two of them recognize in a loop, a third
+// adds an object; the next Recognize of it from another process finds it.
+TEST(ClientTest, SeveralRobotProcessesShareOneLibrary) {
+  std::unique_ptr<client::Client> c;
+  std::unique_ptr<ServerProcess> server = TrainedServer(&c);
+  ASSERT_NE(server, nullptr);
+  const std::string address = "127.0.0.1:" + std::to_string(server->port());
+  const std::string scene = server->dir() + "/scene.png";
+  const std::string aero = server->dir() + "/aero1.jpg";
+  ASSERT_TRUE(cv::imwrite(scene, LoadSample("box_in_scene.png")));
+  ASSERT_TRUE(cv::imwrite(aero, LoadSample("aero1.jpg")));
+  const std::string cli = std::string(ODU_CLI_BIN) + " ";
+  const std::string at = " --server " + address;
+  // Before: aero1 is not in the library.
+  absl::StatusOr<client::Recognition> before = c->Recognize(Jpeg(LoadSample("aero1.jpg")));
+  ASSERT_TRUE(before.ok());
+  ASSERT_TRUE(before->unknown || before->detections[0].label != "aero1");
+  // Each robot is its own process (the odufinder command, over the same client library).
+  const std::string loop = "for i in 1 2 3 4 5; do " + cli + "recognize " + scene + at +
+                           " --json | grep -q '\"label\": \"box\"' || exit 11; done";
+  std::vector<pid_t> loopers = {Spawn(loop), Spawn(loop)};
+  EXPECT_EQ(ExitCode(Spawn(cli + "add-view aero1 " + aero + at + " > /dev/null")), 0);
+  EXPECT_EQ(
+      ExitCode(Spawn(cli + "recognize " + aero + at + " --json | grep -q '\"label\": \"aero1\"'")),
+      0)
+      << "the view added by one robot is not recognized by another";
+  for (pid_t p : loopers) EXPECT_EQ(ExitCode(p), 0) << "a looping robot failed";
+}
+
+}  // namespace
+}  // namespace odu::testing
