@@ -82,9 +82,9 @@ absl::Status ValidatePose(const Pose& m) {
     }
   }
   if (m[12] != 0 || m[13] != 0 || m[14] != 0 || m[15] != 1) {
-    return absl::InvalidArgumentError(absl::StrCat(
-        "CloudView.camera_from_cloud's last row is (", m[12], ", ", m[13], ", ", m[14], ", ",
-        m[15], "); must be (0, 0, 0, 1)"));
+    return absl::InvalidArgumentError(absl::StrCat("CloudView.camera_from_cloud's last row is (",
+                                                   m[12], ", ", m[13], ", ", m[14], ", ", m[15],
+                                                   "); must be (0, 0, 0, 1)"));
   }
   const Rigid rigid = ToRigid(m);
   const double orthogonality =
@@ -105,9 +105,10 @@ absl::Status ValidateGrid(absl::string_view what, int width, int height) {
         absl::StrCat(what, " is ", width, "x", height, "; it must have points"));
   }
   if (height == 1) {
-    return absl::InvalidArgumentError(absl::StrCat(
-        what, " is ", width, "x1, an unorganized cloud (height 1); ROI extraction needs an "
-        "organized one (point index = pixel)"));
+    return absl::InvalidArgumentError(
+        absl::StrCat(what, " is ", width,
+                     "x1, an unorganized cloud (height 1); ROI extraction needs an "
+                     "organized one (point index = pixel)"));
   }
   if (static_cast<int64_t>(width) * height > std::numeric_limits<int>::max() / 3) {
     return absl::InvalidArgumentError(
@@ -120,7 +121,9 @@ absl::Status ValidateGrid(absl::string_view what, int width, int height) {
 struct Plane {
   Eigen::Vector3d n = Eigen::Vector3d::UnitZ();
   double d = 0;
-  double Height(const pcl::PointXYZ& p) const { return n.x() * p.x + n.y() * p.y + n.z() * p.z + d; }
+  double Height(const pcl::PointXYZ& p) const {
+    return n.x() * p.x + n.y() * p.y + n.z() * p.z + d;
+  }
 };
 
 std::vector<int> PlaneInliers(const Cloud& cloud, const std::vector<int>& valid, const Plane& plane,
@@ -155,6 +158,46 @@ double AngleDeg(const Eigen::Vector3d& a, const Eigen::Vector3d& b) {
   return std::acos(c) * 180.0 / std::numbers::pi;
 }
 
+// A convex polygon as the intersection of its edges' inner half-planes: a point is inside with a
+// margin when it is at least that far inside every edge. O(vertices), exits at the first edge.
+class ConvexPolygon {
+ public:
+  explicit ConvexPolygon(const std::vector<cv::Point2f>& vertices) {
+    const size_t n = vertices.size();
+    double area2 = 0;
+    for (size_t k = 0; k < n; ++k) {
+      const cv::Point2f& a = vertices[k];
+      const cv::Point2f& b = vertices[(k + 1) % n];
+      area2 += static_cast<double>(a.x) * b.y - static_cast<double>(b.x) * a.y;
+    }
+    const double sign = area2 >= 0 ? 1 : -1;  // counter-clockwise: the inside is on the left
+    for (size_t k = 0; k < n && n >= 3; ++k) {
+      const cv::Point2f& a = vertices[k];
+      const cv::Point2f& b = vertices[(k + 1) % n];
+      const double dx = b.x - a.x, dy = b.y - a.y, length = std::hypot(dx, dy);
+      if (length == 0) continue;
+      Edge e;
+      e.nx = -sign * dy / length;  // unit normal pointing inside
+      e.ny = sign * dx / length;
+      e.c = e.nx * a.x + e.ny * a.y;
+      edges_.push_back(e);
+    }
+  }
+  bool Inside(const cv::Point2f& p, double margin) const {
+    if (edges_.empty()) return false;
+    for (const Edge& e : edges_) {
+      if (e.nx * p.x + e.ny * p.y - e.c < margin) return false;
+    }
+    return true;
+  }
+
+ private:
+  struct Edge {
+    double nx, ny, c;
+  };
+  std::vector<Edge> edges_;
+};
+
 // Union-find with path halving, over point indices.
 int FindRoot(std::vector<int>& parent, int i) {
   while (parent[i] != i) {
@@ -174,8 +217,9 @@ void Unite(std::vector<int>& parent, int a, int b) {
 
 // kOrganizedGrid: a candidate joins the candidates within `window` pixels (half the window is
 // scanned; the other half scans it) that are closer than the tolerance in 3D.
-std::vector<std::vector<int>> GridClusters(const Cloud& cloud, const std::vector<uint8_t>& candidate,
-                                           double tolerance, int window) {
+std::vector<std::vector<int>> GridClusters(const Cloud& cloud,
+                                           const std::vector<uint8_t>& candidate, double tolerance,
+                                           int window) {
   const int width = static_cast<int>(cloud.width);
   const int height = static_cast<int>(cloud.height);
   const float tol2 = static_cast<float>(tolerance * tolerance);
@@ -223,8 +267,7 @@ std::vector<std::vector<int>> PclOrganizedClusters(const Cloud& cloud,
   nan_point.x = nan_point.y = nan_point.z = kNaN;
   auto masked = std::make_shared<Cloud>(cloud.width, cloud.height, nan_point);
   for (int i : candidates) (*masked)[i] = cloud[i];
-  auto comparator =
-      std::make_shared<pcl::EuclideanClusterComparator<pcl::PointXYZ, pcl::Label>>();
+  auto comparator = std::make_shared<pcl::EuclideanClusterComparator<pcl::PointXYZ, pcl::Label>>();
   comparator->setInputCloud(masked);
   comparator->setDistanceThreshold(static_cast<float>(tolerance), /*depth_dependent=*/false);
   pcl::OrganizedConnectedComponentSegmentation<pcl::PointXYZ, pcl::Label> segmentation(comparator);
@@ -302,7 +345,8 @@ absl::StatusOr<RoiResult> ExtractRoisUnchecked(const CloudView& view, const Intr
   for (int i = 0; i < num_pixels; ++i) {
     const float* p = view.xyz + 3 * static_cast<std::ptrdiff_t>(i);
     if (!std::isfinite(p[0]) || !std::isfinite(p[1]) || !std::isfinite(p[2])) continue;
-    const double z = depth_row.x() * p[0] + depth_row.y() * p[1] + depth_row.z() * p[2] + depth_offset;
+    const double z =
+        depth_row.x() * p[0] + depth_row.y() * p[1] + depth_row.z() * p[2] + depth_offset;
     if (!(z > 0) || z < options.min_depth || z > options.max_depth) continue;
     pcl::PointXYZ& q = (*cloud)[i];
     q.x = p[0];
@@ -324,7 +368,8 @@ absl::StatusOr<RoiResult> ExtractRoisUnchecked(const CloudView& view, const Intr
   const int stride = (num_valid + options.plane_samples - 1) / options.plane_samples;
   for (int k = 0; k < num_valid; k += stride) sample->push_back(valid[k]);
   Eigen::Vector3d up = Eigen::Vector3d::Zero();
-  if (options.up) up = Eigen::Vector3d((*options.up)[0], (*options.up)[1], (*options.up)[2]).normalized();
+  if (options.up)
+    up = Eigen::Vector3d((*options.up)[0], (*options.up)[1], (*options.up)[2]).normalized();
 
   pcl::SACSegmentation<pcl::PointXYZ> ransac;
   ransac.setOptimizeCoefficients(false);  // refit below on all points, not on the sample
@@ -388,18 +433,35 @@ absl::StatusOr<RoiResult> ExtractRoisUnchecked(const CloudView& view, const Intr
     const Eigen::Vector3d q = p.getVector3fMap().cast<double>() - origin;
     return cv::Point2f(static_cast<float>(q.dot(e1)), static_cast<float>(q.dot(e2)));
   };
-  std::vector<cv::Point2f> table_2d;
-  table_2d.reserve(table.size());
-  for (int i : table) table_2d.push_back(to_plane((*cloud)[i]));
+  // Only the first and last table point of every grid row and column can be a hull vertex: the
+  // table is (nearly) a plane seen through a perspective camera, a projective map of the plane
+  // that keeps it convex, so a vertex of its hull is extreme along its row. This gives the hull
+  // of <= 2 (width + height) points instead of all of them (~150k).
+  std::vector<int> row_first(height, -1), row_last(height, -1);
+  std::vector<int> col_first(width, -1), col_last(width, -1);
+  for (int i : table) {  // ascending: row-major order
+    const int u = i % width, v = i / width;
+    if (row_first[v] < 0) row_first[v] = i;
+    row_last[v] = i;
+    if (col_first[u] < 0) col_first[u] = i;
+    col_last[u] = i;
+  }
+  std::vector<cv::Point2f> extremes;
+  for (const std::vector<int>* side : {&row_first, &row_last, &col_first, &col_last}) {
+    for (int i : *side) {
+      if (i >= 0) extremes.push_back(to_plane((*cloud)[i]));
+    }
+  }
   std::vector<cv::Point2f> hull;
-  cv::convexHull(table_2d, hull);
+  cv::convexHull(extremes, hull);
   result.table.hull_vertices = static_cast<int>(hull.size());
+  const ConvexPolygon hull_test(hull);
   std::vector<uint8_t> candidate(num_pixels, 0);
   std::vector<int> candidates;
   for (int i : valid) {
     const double h = plane.Height((*cloud)[i]);
     if (h < options.min_height || h > options.max_height) continue;
-    if (cv::pointPolygonTest(hull, to_plane((*cloud)[i]), /*measureDist=*/false) < 0) continue;
+    if (!hull_test.Inside(to_plane((*cloud)[i]), options.hull_margin)) continue;
     candidate[i] = 1;
     candidates.push_back(i);
   }
@@ -410,7 +472,8 @@ absl::StatusOr<RoiResult> ExtractRoisUnchecked(const CloudView& view, const Intr
   std::vector<std::vector<int>> clusters;
   switch (options.cluster_method) {
     case ClusterMethod::kOrganizedGrid:
-      clusters = GridClusters(*cloud, candidate, options.cluster_tolerance, options.organized_window);
+      clusters =
+          GridClusters(*cloud, candidate, options.cluster_tolerance, options.organized_window);
       break;
     case ClusterMethod::kOrganizedPcl:
       clusters = PclOrganizedClusters(*cloud, candidates, options.cluster_tolerance);
@@ -471,8 +534,8 @@ absl::StatusOr<RoiResult> ExtractRoisUnchecked(const CloudView& view, const Intr
                     static_cast<float>(centroid.z())};
     roi.indices = std::move(cluster);
     if (view.rgb != nullptr) {
-      absl::StatusOr<std::string> jpeg = EncodeCrop(
-          view, cv::Rect(roi.x, roi.y, roi.width, roi.height), options.jpeg_quality);
+      absl::StatusOr<std::string> jpeg =
+          EncodeCrop(view, cv::Rect(roi.x, roi.y, roi.width, roi.height), options.jpeg_quality);
       if (!jpeg.ok()) return jpeg.status();
       roi.jpeg = *std::move(jpeg);
     }
@@ -505,17 +568,31 @@ absl::Status ReadLabels(const pcl::PCLPointCloud2& blob, std::vector<uint32_t>& 
     }
   };
   switch (field->datatype) {
-    case pcl::PCLPointField::UINT8: read(uint8_t{}); break;
-    case pcl::PCLPointField::UINT16: read(uint16_t{}); break;
-    case pcl::PCLPointField::UINT32: read(uint32_t{}); break;
-    case pcl::PCLPointField::INT8: read(int8_t{}); break;
-    case pcl::PCLPointField::INT16: read(int16_t{}); break;
-    case pcl::PCLPointField::INT32: read(int32_t{}); break;
-    case pcl::PCLPointField::FLOAT32: read(float{}); break;
+    case pcl::PCLPointField::UINT8:
+      read(uint8_t{});
+      break;
+    case pcl::PCLPointField::UINT16:
+      read(uint16_t{});
+      break;
+    case pcl::PCLPointField::UINT32:
+      read(uint32_t{});
+      break;
+    case pcl::PCLPointField::INT8:
+      read(int8_t{});
+      break;
+    case pcl::PCLPointField::INT16:
+      read(int16_t{});
+      break;
+    case pcl::PCLPointField::INT32:
+      read(int32_t{});
+      break;
+    case pcl::PCLPointField::FLOAT32:
+      read(float{});
+      break;
     default:
-      return absl::InvalidArgumentError(
-          absl::StrCat("the label field has PCL datatype ", static_cast<int>(field->datatype),
-                       "; expected an integer or float32"));
+      return absl::InvalidArgumentError(absl::StrCat("the label field has PCL datatype ",
+                                                     static_cast<int>(field->datatype),
+                                                     "; expected an integer or float32"));
   }
   return absl::OkStatus();
 }
@@ -526,12 +603,14 @@ absl::Status Intrinsics::Validate() const {
   const std::pair<const char*, double> fields[] = {{"fx", fx}, {"fy", fy}, {"cx", cx}, {"cy", cy}};
   for (const auto& [name, value] : fields) {
     if (!Finite(value)) {
-      return absl::InvalidArgumentError(absl::StrCat("Intrinsics.", name, " is ", value,
-                                                     "; must be finite"));
+      return absl::InvalidArgumentError(
+          absl::StrCat("Intrinsics.", name, " is ", value, "; must be finite"));
     }
   }
-  if (!(fx > 0)) return absl::InvalidArgumentError(absl::StrCat("Intrinsics.fx is ", fx, "; must be > 0"));
-  if (!(fy > 0)) return absl::InvalidArgumentError(absl::StrCat("Intrinsics.fy is ", fy, "; must be > 0"));
+  if (!(fx > 0))
+    return absl::InvalidArgumentError(absl::StrCat("Intrinsics.fx is ", fx, "; must be > 0"));
+  if (!(fy > 0))
+    return absl::InvalidArgumentError(absl::StrCat("Intrinsics.fy is ", fy, "; must be > 0"));
   return absl::OkStatus();
 }
 
@@ -546,6 +625,7 @@ absl::Status RoiOptions::Validate() const {
   if (plane_iterations < 1) return BadOption("plane_iterations", plane_iterations, ">= 1");
   if (plane_samples < 3) return BadOption("plane_samples", plane_samples, ">= 3");
   if (min_table_points < 3) return BadOption("min_table_points", min_table_points, ">= 3");
+
   if (up) {
     const auto& u = *up;
     const double norm2 = u[0] * u[0] + u[1] * u[1] + u[2] * u[2];
@@ -561,6 +641,8 @@ absl::Status RoiOptions::Validate() const {
   if (!(Finite(max_height) && max_height > min_height)) {
     return BadOption("max_height", max_height, absl::StrCat("> min_height (", min_height, ")"));
   }
+  if (!(Finite(hull_margin) && hull_margin >= 0))
+    return BadOption("hull_margin", hull_margin, ">= 0");
   switch (cluster_method) {
     case ClusterMethod::kOrganizedGrid:
     case ClusterMethod::kOrganizedPcl:
@@ -624,8 +706,8 @@ absl::StatusOr<RoiResult> ExtractRoisFromDepth(const DepthView& depth, const Int
         "DepthView needs exactly one of depth_u16 and depth_f32 (both are null or both are set)");
   }
   if (!(Finite(depth.metres_per_unit) && depth.metres_per_unit > 0)) {
-    return absl::InvalidArgumentError(absl::StrCat("DepthView.metres_per_unit is ",
-                                                   depth.metres_per_unit, "; must be > 0"));
+    return absl::InvalidArgumentError(
+        absl::StrCat("DepthView.metres_per_unit is ", depth.metres_per_unit, "; must be > 0"));
   }
   std::vector<float> xyz;
   try {
@@ -637,7 +719,7 @@ absl::StatusOr<RoiResult> ExtractRoisFromDepth(const DepthView& depth, const Int
   for (int v = 0; v < depth.height; ++v) {
     const double y_per_z = (v - intrinsics.cy) / intrinsics.fy;
     for (int u = 0; u < depth.width; ++u) {
-      const int i = v * depth.width + u;
+      const size_t i = static_cast<size_t>(v) * depth.width + u;
       const double raw = depth.depth_u16 != nullptr ? depth.depth_u16[i] : depth.depth_f32[i];
       if (!(raw > 0) || !Finite(raw)) continue;
       const double z = raw * depth.metres_per_unit;
@@ -685,7 +767,12 @@ absl::StatusOr<LoadedCloud> LoadPcd(const std::string& path) {
     if (reader.readHeader(path, header, origin, orientation, version, data_type, data_index) < 0) {
       return absl::DataLossError(absl::StrCat(path, ": not a readable PCD header"));
     }
-    if (header.height <= 1) {
+    if (header.fields.empty() || header.width == 0 || header.height == 0) {
+      return absl::DataLossError(absl::StrCat(path, ": no fields or no points in the PCD header (",
+                                              header.fields.size(), " fields, WIDTH ", header.width,
+                                              " HEIGHT ", header.height, ")"));
+    }
+    if (header.height == 1) {
       return absl::FailedPreconditionError(absl::StrCat(
           path, " is unorganized (WIDTH ", header.width, " HEIGHT ", header.height,
           "): ROI extraction needs an organized cloud, whose point index is its pixel"));

@@ -1,5 +1,6 @@
 // ROI extraction on real data: the 18 mOSD Kinect clouds of ../shared/data/mosd ($ODU_DATA/mosd),
-// with per-point ground truth. `ctest -R RoiEval -V` prints the tables of client/EVALUATION-ROIS.md.
+// with per-point ground truth. `ctest -R RoiEval -V` prints the tables of
+// client/EVALUATION-ROIS.md.
 //
 // Ground truth: label div 10 = object for labels >= 20 (1-9: table, 0: no point). An object's box
 // is the box of its labelled pixels (the point index is the pixel).
@@ -17,6 +18,8 @@
 // A scene "does not touch" when the smallest 3D distance between points of two different objects
 // (k-d tree) exceeds the cluster tolerance: only then can Euclidean clustering separate everything.
 #include <algorithm>
+#include <cmath>
+#include <cstdio>
 #include <cstdlib>
 #include <filesystem>
 #include <limits>
@@ -26,6 +29,9 @@
 #include <vector>
 
 #include <gtest/gtest.h>
+#include <opencv2/core.hpp>
+#include <opencv2/imgcodecs.hpp>
+#include <opencv2/imgproc.hpp>
 #include <pcl/kdtree/kdtree_flann.h>
 #include <pcl/point_cloud.h>
 #include <pcl/point_types.h>
@@ -41,18 +47,21 @@ constexpr double kFoundIou = 0.5;
 constexpr double kShareOfObject = 0.2;
 
 const char* const kClouds[] = {
-    "learn/learn0",  "learn/learn20", "learn/learn30", "learn/learn40", "test/test0",
-    "test/test8",    "test/test16",   "test/test20",   "test/test24",   "test/test28",
-    "test/test31",   "test/test35",   "test/test44",   "test/test45",   "test/test50",
-    "test/test55",   "test/test60",   "test/test64",
+    "learn/learn0", "learn/learn20", "learn/learn30", "learn/learn40", "test/test0",  "test/test8",
+    "test/test16",  "test/test20",   "test/test24",   "test/test28",   "test/test31", "test/test35",
+    "test/test44",  "test/test45",   "test/test50",   "test/test55",   "test/test60", "test/test64",
 };
 
 Intrinsics MosdIntrinsics() { return {525, 525, 319.5, 239.5}; }
 
+// $ODU_DATA, else ODU_DATA_DIR_DEFAULT (../shared/data of the source tree).
+std::string DataDir() {
+  const char* env = std::getenv("ODU_DATA");  // NOLINT(concurrency-mt-unsafe): no setenv here
+  return env != nullptr && *env != '\0' ? env : ODU_DATA_DIR_DEFAULT;
+}
+
 std::string MosdDir() {
-  const char* env = std::getenv("ODU_DATA");
-  const std::string dir = env != nullptr && *env != '\0' ? env : ODU_DATA_DIR_DEFAULT;
-  const std::string mosd = dir + "/mosd";
+  const std::string mosd = DataDir() + "/mosd";
   return std::filesystem::exists(mosd + "/test/test0.pcd") ? mosd : "";
 }
 
@@ -292,10 +301,9 @@ class RoiEval : public ::testing::Test {
       crop.push_back(s.timings.crop_ms);
       if (table) {
         std::printf("| %s | %d | %.1f%s | %d | %d | %d | %d | %d | %d | %d | %.0f |%s\n",
-                    scene.name.c_str(), s.objects, 100 * scene.min_gap,
-                    apart ? "" : " (touch)", s.rois, s.found, s.found_tight,
-                    s.rois - s.matched_rois, s.split, s.merged, s.box_merged, s.timings.total_ms,
-                    s.error.c_str());
+                    scene.name.c_str(), s.objects, 100 * scene.min_gap, apart ? "" : " (touch)",
+                    s.rois, s.found, s.found_tight, s.rois - s.matched_rois, s.split, s.merged,
+                    s.box_merged, s.timings.total_ms, s.error.c_str());
       }
     }
     sum.median_ms = Median(total);
@@ -320,9 +328,9 @@ class RoiEval : public ::testing::Test {
         setting.c_str(), s.recall(), s.found, s.objects, s.apart_recall(), s.apart_found,
         s.apart_objects, s.apart_scenes,
         s.isolated ? static_cast<double>(s.isolated_found) / s.isolated : 0, s.isolated_found,
-        s.isolated, s.objects ? static_cast<double>(s.found_tight) / s.objects : 0,
-        s.precision(), s.matched_rois, s.rois, s.split, s.merged, s.box_merged, s.median_ms,
-        s.median_clusters_ms, s.errors ? absl::StrCat(" ", s.errors, " errors").c_str() : "");
+        s.isolated, s.objects ? static_cast<double>(s.found_tight) / s.objects : 0, s.precision(),
+        s.matched_rois, s.rois, s.split, s.merged, s.box_merged, s.median_ms, s.median_clusters_ms,
+        s.errors ? absl::StrCat(" ", s.errors, " errors").c_str() : "");
   }
 
   static std::vector<Scene>* scenes_;
@@ -340,10 +348,13 @@ TEST_F(RoiEval, DefaultsOnMosd) {
   std::printf("median stage ms: filter %.1f, plane %.1f, prism %.1f, clusters %.1f, crop %.1f\n",
               s.median_filter_ms, s.median_plane_ms, s.median_prism_ms, s.median_clusters_ms,
               s.median_crop_ms);
+  // Guards at the measured levels (deterministic: RANSAC has a fixed seed), less about one or
+  // two objects: 13/15 apart, 37/40 isolated, 49/92 found and 51/68 ROIs right when written.
   EXPECT_EQ(s.errors, 0);
-  EXPECT_GE(s.apart_recall(), 0.0);
-  EXPECT_GE(s.recall(), 0.0);
-  EXPECT_GE(s.precision(), 0.0);
+  EXPECT_GE(s.apart_recall(), 0.80);
+  EXPECT_GE(s.isolated ? static_cast<double>(s.isolated_found) / s.isolated : 0, 0.875);
+  EXPECT_GE(s.recall(), 0.51);
+  EXPECT_GE(s.precision(), 0.70);
 }
 
 // The three clustering methods and the padding, everything else at its default.
@@ -354,17 +365,111 @@ TEST_F(RoiEval, ClusterMethodsAndPadding) {
       {"kOrganizedPcl", ClusterMethod::kOrganizedPcl},
       {"kKdTree", ClusterMethod::kKdTree},
   };
+  std::vector<Summary> by_method;
   for (const auto& [name, method] : methods) {
     RoiOptions options;
     options.cluster_method = method;
-    PrintSummary(name, Run(options, false));
+    by_method.push_back(Run(options, false));
+    PrintSummary(name, by_method.back());
   }
+  // The organized fast paths find what the k-d tree finds (within an object).
+  EXPECT_GE(by_method[0].found, by_method[2].found - 1);
+  EXPECT_GE(by_method[1].found, by_method[2].found - 1);
   RoiOptions no_padding;
   no_padding.padding_px = 0;
   PrintSummary("padding_px 0", Run(no_padding, false));
   RoiOptions projection;
   projection.box_source = BoxSource::kProjection;
   PrintSummary("kProjection", Run(projection, false));
+}
+
+// One Kinect frame stored twice by PCL's grabber tests: as an organized PCD and as 16-bit depth
+// (mm) + RGB TIFFs. Both entry points must give the same ROIs.
+TEST(RoiRealData, DepthImageGivesTheCloudsRoisOnAKinectFrame) {
+  const std::string dir = DataDir() + "/pcl-clouds/grabber_sequences/";
+  const std::string stem = "frame_20121214T142255.814212";
+  if (!std::filesystem::exists(dir + "pcd/" + stem + ".pcd")) {
+    GTEST_SKIP() << "pcl-clouds/grabber_sequences not found (../shared/data or $ODU_DATA)";
+  }
+  absl::StatusOr<LoadedCloud> cloud = LoadPcd(dir + "pcd/" + stem + ".pcd");
+  ASSERT_TRUE(cloud.ok()) << cloud.status();
+  const cv::Mat depth = cv::imread(dir + "tiff/" + stem + "_depth.tiff", cv::IMREAD_ANYDEPTH);
+  const cv::Mat bgr = cv::imread(dir + "tiff/" + stem + "_rgb.tiff", cv::IMREAD_COLOR);
+  ASSERT_EQ(depth.type(), CV_16UC1);
+  ASSERT_EQ(bgr.type(), CV_8UC3);
+  cv::Mat rgb;
+  cv::cvtColor(bgr, rgb, cv::COLOR_BGR2RGB);
+  const Intrinsics intrinsics = {525, 525, 320, 240};  // pclzf/*.xml
+  absl::StatusOr<RoiResult> from_cloud = ExtractRois(cloud->View(), intrinsics, {});
+  ASSERT_TRUE(from_cloud.ok()) << from_cloud.status();
+  DepthView view;
+  view.width = depth.cols;
+  view.height = depth.rows;
+  view.depth_u16 = depth.ptr<uint16_t>();
+  view.metres_per_unit = 0.001;
+  view.rgb = rgb.ptr<uint8_t>();
+  absl::StatusOr<RoiResult> from_depth = ExtractRoisFromDepth(view, intrinsics, {});
+  ASSERT_TRUE(from_depth.ok()) << from_depth.status();
+  ASSERT_GE(from_cloud->rois.size(), 2u);  // the laptop and the box, at least
+  ASSERT_EQ(from_depth->rois.size(), from_cloud->rois.size());
+  for (size_t k = 0; k < from_cloud->rois.size(); ++k) {
+    const Roi& a = from_cloud->rois[k];
+    const Roi& b = from_depth->rois[k];
+    EXPECT_EQ(a.indices, b.indices) << k;
+    EXPECT_EQ(a.x, b.x);
+    EXPECT_EQ(a.y, b.y);
+    EXPECT_EQ(a.width, b.width);
+    EXPECT_EQ(a.height, b.height);
+  }
+  std::printf("grabber frame: %zu ROIs; %.1f ms from the cloud, %.1f ms from the depth image\n",
+              from_cloud->rois.size(), from_cloud->timings.total_ms, from_depth->timings.total_ms);
+}
+
+// PCL's milk.pcd is unorganized (HEIGHT 1), as mOSD's test43/56/58 are.
+TEST(RoiRealData, LoadPcdRefusesARealUnorganizedCloud) {
+  const std::string path = DataDir() + "/pcl-clouds/milk.pcd";
+  if (!std::filesystem::exists(path)) {
+    GTEST_SKIP() << "pcl-clouds/milk.pcd not found (../shared/data or $ODU_DATA)";
+  }
+  const absl::Status s = LoadPcd(path).status();
+  EXPECT_EQ(s.code(), absl::StatusCode::kFailedPrecondition);
+  EXPECT_NE(s.message().find("HEIGHT 1"), std::string::npos) << s;
+}
+
+// How the defaults were chosen: one parameter at a time around the defaults, on the same 18
+// clouds (there is no held-out set). Slow; run with --gtest_also_run_disabled_tests.
+TEST_F(RoiEval, DISABLED_Sweep) {
+  PrintSummaryHeader();
+  auto run = [&](const std::string& name, auto set) {
+    RoiOptions options;
+    set(options);
+    PrintSummary(name, Run(options, false));
+  };
+  for (double v : {0.005, 0.0075, 0.01, 0.015, 0.02, 0.03}) {
+    run(absl::StrCat("cluster_tolerance ", v), [&](RoiOptions& o) { o.cluster_tolerance = v; });
+  }
+  for (double v : {0.005, 0.01, 0.015, 0.02, 0.03}) {
+    run(absl::StrCat("min_height ", v), [&](RoiOptions& o) { o.min_height = v; });
+  }
+  for (double v : {0.0, 0.01, 0.02}) {
+    run(absl::StrCat("hull_margin ", v), [&](RoiOptions& o) { o.hull_margin = v; });
+  }
+  for (int v : {1, 2, 3, 4}) {
+    run(absl::StrCat("organized_window ", v), [&](RoiOptions& o) { o.organized_window = v; });
+  }
+  for (int v : {50, 100, 300, 1000, 2000}) {
+    run(absl::StrCat("min_cluster_points ", v), [&](RoiOptions& o) { o.min_cluster_points = v; });
+  }
+  for (double v : {0.005, 0.01, 0.015, 0.02, 0.03}) {
+    run(absl::StrCat("plane_distance ", v), [&](RoiOptions& o) { o.plane_distance = v; });
+  }
+  for (int v : {0, 5, 10, 20}) {
+    run(absl::StrCat("padding_px ", v), [&](RoiOptions& o) { o.padding_px = v; });
+  }
+  run("padding_px 0, padding_fraction 0.1", [&](RoiOptions& o) {
+    o.padding_px = 0;
+    o.padding_fraction = 0.1;
+  });
 }
 
 }  // namespace

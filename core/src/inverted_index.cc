@@ -141,6 +141,7 @@ class InvertedIndexImpl final : public InvertedIndex {
   absl::Status Add(uint64_t doc_id, std::span<const uint32_t> words) override;
   absl::Status Remove(uint64_t doc_id) override;
   void RefreshIdf() override { Rebuild(/*refresh_table=*/true); }
+  void SetIdfRefreshFraction(double fraction) override;
 
   std::vector<Hit> Query(std::span<const uint32_t> words, size_t top_n,
                          const std::function<bool(uint64_t)>& filter) const override;
@@ -374,6 +375,10 @@ void InvertedIndexImpl::Rebuild(bool refresh_table) {
     slot_doc_id_.shrink_to_fit();
   }
   num_free_slots_ = 0;
+}
+
+void InvertedIndexImpl::SetIdfRefreshFraction(double fraction) {
+  options_.idf_refresh_fraction = std::max(0.0, fraction);
 }
 
 bool InvertedIndexImpl::MaybeRefresh() {

@@ -282,6 +282,35 @@ TEST(InvertedIndexTest, AfterRefreshEqualsFreshBuild) {
   }
 }
 
+// A bulk load with refreshes off and one RefreshIdf at the end (the server's start-up) scores
+// exactly as an index that refreshed as it grew; and the fraction can be set back afterwards.
+TEST(InvertedIndexTest, BulkLoadWithoutRefreshesEqualsGrownIndex) {
+  DocGenerator gen(2000, 5);
+  auto grown = MakeIndex(2000);
+  auto bulk = MakeIndex(2000);
+  bulk->SetIdfRefreshFraction(std::numeric_limits<double>::infinity());
+  std::vector<Doc> docs;
+  for (uint64_t id = 0; id < 300; ++id) {
+    docs.push_back(gen.Make(10, 120));
+    ASSERT_TRUE(grown->Add(id, docs.back()).ok());
+    ASSERT_TRUE(bulk->Add(id, docs.back()).ok());
+  }
+  grown->RefreshIdf();
+  bulk->RefreshIdf();
+  for (int trial = 0; trial < 30; ++trial) {
+    ExpectSameResults(*grown, *bulk, trial % 2 ? gen.Make(1, 200) : gen.Perturb(docs[trial]));
+  }
+  bulk->SetIdfRefreshFraction(0.1);
+  for (uint64_t id = 300; id < 340; ++id) {  // +13 %: both refresh by themselves again
+    docs.push_back(gen.Make(10, 120));
+    ASSERT_TRUE(grown->Add(id, docs.back()).ok());
+    ASSERT_TRUE(bulk->Add(id, docs.back()).ok());
+  }
+  for (int trial = 0; trial < 30; ++trial) {
+    ExpectSameResults(*grown, *bulk, gen.Perturb(docs[300 + trial]));
+  }
+}
+
 // The refresh is automatic once the count has moved by more than idf_refresh_fraction, and
 // not before.
 TEST(InvertedIndexTest, RefreshesAutomaticallyPastTheFraction) {

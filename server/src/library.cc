@@ -2,6 +2,7 @@
 
 #include <algorithm>
 #include <chrono>
+#include <limits>
 #include <list>
 #include <nlohmann/json.hpp>
 #include <opencv2/imgcodecs.hpp>
@@ -276,6 +277,9 @@ absl::StatusOr<std::shared_ptr<Library::Snapshot>> Library::LoadSnapshot(
     (*model)->SetCalibration(*cal);
   }
   core::Model& m = **model;
+  // One IDF refresh at the end instead of one per 10 % of growth (bench_startup: the repeated
+  // refreshes were half of the start-up time).
+  m.SetIdfRefreshFraction(std::numeric_limits<double>::infinity());
   absl::Status s = store_->ForEachWords(
       record.id, [&](const storage::ViewRecord& v, std::vector<uint32_t>&& words) {
         return m.AddExternalView(v.label, std::move(words), v.id).status();
@@ -312,6 +316,7 @@ absl::StatusOr<std::shared_ptr<Library::Snapshot>> Library::LoadSnapshot(
     if (absl::Status p = store_->PutWords(record.id, fixed); !p.ok()) return p;
   }
   m.RefreshIdf();
+  m.SetIdfRefreshFraction(mo->index.idf_refresh_fraction);
   snap->model = *std::move(model);
   if (log) {
     log(absl::StrCat("model ", record.id, ": ", m.views().size(), " views, ", m.labels().size(),
@@ -677,6 +682,7 @@ absl::StatusOr<ModelInfo> Library::Retrain(RetrainJob& job, const core::ModelOpt
   absl::StatusOr<std::unique_ptr<core::Model>> model = core::Model::Create(shared_tree, mo);
   if (!model.ok()) return model.status();
   (*model)->SetFeatureLoader(LoaderFor(hash));
+  (*model)->SetIdfRefreshFraction(std::numeric_limits<double>::infinity());
   std::vector<storage::Store::ViewWords> batch;
   uint64_t indexed = 0;
   // Views added since the tree pass are indexed too: count them in the total, and never let
@@ -706,6 +712,7 @@ absl::StatusOr<ModelInfo> Library::Retrain(RetrainJob& job, const core::ModelOpt
     batch.clear();
   }
   (*model)->RefreshIdf();
+  (*model)->SetIdfRefreshFraction(mo.index.idf_refresh_fraction);
 
   // 4. Calibration on warped copies of stored images (as `odufinder build` does offline).
   const std::map<uint64_t, core::View>& views = (*model)->views();

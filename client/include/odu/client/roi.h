@@ -6,16 +6,24 @@
 //
 // Plain arrays in and out: callers need neither PCL nor OpenCV (both are private to the library).
 //
-// Thread safety: every function here is re-entrant and keeps no state between calls (no caches,
-// no globals; RANSAC uses its own generator with a fixed seed, so a call is deterministic); any
-// number of threads may call them at once on their own or shared, read-only inputs. Each call is
-// single-threaded: run clouds in parallel for throughput.
+// Thread safety: the functions are re-entrant and keep no state between calls (no caches, no
+// globals; RANSAC uses its own generator with a fixed seed, so a call is deterministic): any number
+// of threads may call them at once, on their own or on shared read-only inputs. A call runs on the
+// calling thread only; run clouds in parallel for throughput. PCL may print to stderr (e.g.
+// "RANSAC found no model" when there is no table).
 //
-// Complexity, for N = width * height pixels, n the points above the table, H the table's hull
-// vertices: O(N) filter; RANSAC O(I * S) (I <= plane_iterations, S <= plane_samples), least-squares
-// refit O(N), hull O(T log T) for the T table points, prism O(N + n H); clusters O(n w^2) with the
-// organized grid (w = 2 * organized_window + 1), O(n k log n) with the k-d tree (k = neighbours
-// within cluster_tolerance); crops O(sum of crop areas). Memory O(N).
+// Complexity, N = width * height, V the valid points, n the points above the table, H the hull's
+// vertices (~30): filter O(N); RANSAC O(I * S) (I <= plane_iterations, S <= plane_samples) and the
+// refit O(V); hull O(V + (width + height) log(width + height)); prism O(V + n H); clusters
+// O(n (2 w + 1)^2) on the grid (w = organized_window), O(n k log n) with the k-d tree (k points
+// within cluster_tolerance, ~300 at 1 m); crops O(crop area). Memory O(N). A 640x480 Kinect cloud
+// takes ~10 ms (median of the mOSD clouds, 8-40 ms) with the defaults (client/EVALUATION-ROIS.md).
+//
+// What the method cannot do (the paper's 2D-3D extraction is meant for objects standing apart):
+// objects closer than cluster_tolerance (touching, stacked) come out as one ROI; an object cut in
+// two by a nearer one in front of it comes out as two; an object whose footprint is outside the
+// visible table (cut by the image's bottom edge) or that stands beyond the table's edge is dropped.
+
 #pragma once
 
 #include <array>
@@ -29,10 +37,10 @@
 
 namespace odu::client {
 
-// Pinhole intrinsics of the camera the ROIs are cut from, in pixels: a point (x, y, z) of the camera
-// frame (metres; x right, y down, z forward) is seen at u = fx * x / z + cx, v = fy * y / z + cy,
-// where integer (u, v) is the centre of pixel (u, v) (so cx = 319.5 is the middle of a 640-wide
-// image).
+// Pinhole intrinsics of the camera the ROIs are cut from, in pixels: a point (x, y, z) of the
+// camera frame (metres; x right, y down, z forward) is seen at u = fx * x / z + cx, v = fy * y / z
+// + cy, where integer (u, v) is the centre of pixel (u, v) (so cx = 319.5 is the middle of a
+// 640-wide image).
 struct Intrinsics {
   double fx = 0;
   double fy = 0;
@@ -53,7 +61,8 @@ struct CloudView {
   // width * height * 3 floats, x y z per point, metres, row-major: point i belongs to pixel
   // (i % width, i / width). NaN (any coordinate) = no point.
   const float* xyz = nullptr;
-  // width * height * 3 bytes, R G B per pixel, row-major; may be null (the ROIs then carry no JPEG).
+  // width * height * 3 bytes, R G B per pixel, row-major; may be null (the ROIs then carry no
+  // JPEG).
   const uint8_t* rgb = nullptr;
   // The camera's extrinsics when the cloud is in another frame (a robot's base, a depth camera that
   // is not the colour camera): p_camera = camera_from_cloud * p_cloud. Unset: the cloud is in the
@@ -91,7 +100,7 @@ enum class BoxSource {
 // they look at. Measured on the mOSD clouds in client/EVALUATION-ROIS.md.
 enum class ClusterMethod {
   // Union-find over the pixel grid: a point is compared with the points within organized_window
-  // pixels of it. The organized fast path (~1 ms for a 640x480 cloud).
+  // pixels of it. The organized fast path (~2 ms for a 640x480 Kinect cloud).
   kOrganizedGrid,
   // pcl::OrganizedConnectedComponentSegmentation with pcl::EuclideanClusterComparator: the
   // 4-neighbours on the grid only, so a one-pixel gap of missing depth splits an object.
@@ -100,19 +109,19 @@ enum class ClusterMethod {
   kKdTree,
 };
 
-// Every field has its default; the defaults were tuned on the 18 mOSD clouds (Kinect at 0.7-1.5 m
-// over a table), see client/EVALUATION-ROIS.md.
+// Every field has its default, tuned on the 18 mOSD clouds (Kinect, objects on a table 0.6-1.2 m
+// away; no held-out set): client/EVALUATION-ROIS.md.
 struct RoiOptions {
   // --- Range filter: points whose depth (z in the camera frame) is outside [min_depth, max_depth]
   // are dropped before anything else. Metres.
-  double min_depth = 0.3;  // Kinect-class sensors measure nothing nearer
-  double max_depth = 3.0;  // beyond, Kinect depth noise (~1.5 cm at 3 m) swamps small objects
+  double min_depth = 0.3;  // below every Kinect-class sensor's minimum range
+  double max_depth = 3.0;  // Kinect's depth step (2.85e-3 z^2 m) is 2.6 cm at 3 m
 
   // --- Table plane: RANSAC (pcl::SACSegmentation) on a regular subsample, then a least-squares
   // refit to the inliers among all points.
-  double plane_distance = 0.01;  // inlier distance to the plane, metres
-  int plane_iterations = 200;    // RANSAC iterations at most (it stops earlier at 99 % confidence)
-  int plane_samples = 20000;     // RANSAC sees at most this many points (every k-th valid point)
+  double plane_distance = 0.015;  // inlier distance to the plane, metres
+  int plane_iterations = 200;     // at most (RANSAC stops earlier, at 99 % confidence)
+  int plane_samples = 20000;      // RANSAC sees at most this many points (every k-th valid one)
   // With fewer inliers than this the scene has no table: FAILED_PRECONDITION.
   int min_table_points = 5000;
   // The cloud frame's "up". Set: the table is the largest plane whose normal is within
@@ -123,12 +132,18 @@ struct RoiOptions {
 
   // --- Prism over the table's convex hull: a point is an object candidate when its height above
   // the plane is in [min_height, max_height] (metres) and it projects inside the hull.
-  double min_height = 0.015;  // clears the table's own depth noise (~3 mm at 1 m, 1 cm at 2 m)
+  double min_height = 0.015;  // clears the table's depth noise and steps (3 mm at 1 m, 1 cm at 2 m)
   double max_height = 0.40;
+  // ... and is at least this far inside the hull (metres): a wall flush with the table's far edge
+  // projects onto the hull's border, half of it inside.
+  double hull_margin = 0.01;
 
   // --- Euclidean clusters of the candidates.
   ClusterMethod cluster_method = ClusterMethod::kOrganizedGrid;
-  double cluster_tolerance = 0.01;  // metres; objects closer than this become one cluster
+  // Metres; objects closer than this become one cluster. Keep it above the depth step between
+  // neighbouring pixels (2.85e-3 z^2 m for a Kinect: 6.4 mm at 1.5 m, 11 mm at 2 m) or sloped
+  // surfaces fall apart.
+  double cluster_tolerance = 0.01;
   int organized_window = 2;         // kOrganizedGrid: neighbours within this many pixels, [1, 8]
   int min_cluster_points = 300;     // smaller clusters are dropped (noise, object fringes)
   int max_cluster_points = 300000;  // larger clusters are dropped (walls, a second table)
@@ -195,8 +210,8 @@ struct RoiResult {
 // ROIs of an organized cloud. Errors: INVALID_ARGUMENT for bad options, intrinsics, extrinsics or
 // view (null xyz, an empty or unorganized (height 1) cloud); FAILED_PRECONDITION when there is no
 // table (fewer than min_table_points points on the best plane, which includes an all-NaN cloud).
-// A table with nothing on it is OK with no ROIs. Objects closer than cluster_tolerance to each other
-// (touching, stacked) come out as one ROI: the paper's method has no way to split them.
+// A table with nothing on it is OK with no ROIs. Objects closer than cluster_tolerance to each
+// other (touching, stacked) come out as one ROI: the paper's method has no way to split them.
 absl::StatusOr<RoiResult> ExtractRois(const CloudView& cloud, const Intrinsics& intrinsics,
                                       const RoiOptions& options = {});
 

@@ -71,6 +71,10 @@ class InvertedIndex {
   // NOT_FOUND for an unknown id.
   virtual absl::Status Remove(uint64_t doc_id) = 0;
   virtual void RefreshIdf() = 0;
+  // Changes Options::idf_refresh_fraction (>= 0; infinity = on demand only). Bulk loads set
+  // infinity, add every document, then RefreshIdf once: one pass over the postings instead of
+  // one per 10 % of growth.
+  virtual void SetIdfRefreshFraction(double fraction) = 0;
 
   // The `top_n` nearest documents, ascending distance (ties by doc id). `filter`, when set,
   // keeps only documents for which it returns true; it is called on the calling thread, at

@@ -154,7 +154,8 @@ class Model {
   absl::StatusOr<uint64_t> AddQuantizedView(const std::string& label, Features features,
                                             std::vector<uint32_t> words, uint64_t view_id);
   // A view whose keypoints and descriptors live outside the model (the service keeps them in
-  // its database, so that memory grows by the words only, ~4 bytes per keypoint): only `words`
+  // its database; memory per view is then its words and postings, measured 20-30 bytes per
+  // keypoint by bench_startup, instead of ~150 with descriptors): only `words`
   // are kept; verification fetches the rest through the loader (SetFeatureLoader), which must
   // be set first (FAILED_PRECONDITION otherwise). SerializeModel does not take such models.
   absl::StatusOr<uint64_t> AddExternalView(const std::string& label, std::vector<uint32_t> words,
@@ -164,6 +165,8 @@ class Model {
   absl::Status RemoveView(uint64_t view_id);
   // Recomputes the index's IDF table now (see inverted_index.h); Build does this at its end.
   void RefreshIdf() { index_->RefreshIdf(); }
+  // See InvertedIndex::SetIdfRefreshFraction (bulk loads). Needs exclusive access.
+  void SetIdfRefreshFraction(double fraction) { index_->SetIdfRefreshFraction(fraction); }
 
   absl::StatusOr<Recognition> Recognize(const cv::Mat& image, const RecognizerOptions& options,
                                         const Clock* clock = nullptr) const;

@@ -1,0 +1,557 @@
+// The gRPC service against the library it serves, side by side in one process
+// (docs/BENCHMARKS.md, "Service"):
+//   (a) Library::Recognize of one ~100 KB JPEG in-process (DecodeChecked + Recognize, what the
+//       service's handler runs) vs (b) the same bytes through a real gRPC server on
+//       127.0.0.1:0 (odu::server::Service + grpc::ServerBuilder in this process, a synchronous
+//       stub), with (a') the in-process call handed to a WorkerPool(2) like the service's, so
+//       that the thread hop and the worker thread are told apart from gRPC itself. Rotating
+//       triples, differences within a triple, per-round medians, the median of the rounds. The
+//       service reports its own time (times.total_ms), so "wall - stages" is each call's cost
+//       outside decode + recognition, measured directly; and a Recognize the service refuses at
+//       its first check (top_n 101) times the bare round trip with and without the image.
+//   (c) throughput with 1 vs 2 client threads (gRPC, and in-process as the baseline), a fixed
+//       number of calls per configuration, median of the rounds.
+//   (d) Recognize latency p50 / p99 (in-process) alone, next to a thread that loops
+//       ExtractFeatures on the images AddView gets (the CPU-sharing control), and next to a
+//       thread that loops Library::AddView with new request ids (CPU sharing + the store write +
+//       the writer lock): the "reader stall" is the AddView row beyond the control row. With 1
+//       and with 2 Recognize threads: with 2, a writer queued behind one reader's locked stage
+//       (query + verification) also holds up the other reader (absl::Mutex lets a waiting
+//       writer go before new readers). Interleaved blocks.
+//
+// The library: the 10 opencv-doc SampleCatalog images plus `--warps` warped copies of each as
+// extra views, added through odu::server::Library in a temporary SQLite database, then one
+// Retrain (shipped defaults: K=10, L=6, 1500 keypoints, 200 calibration queries).
+//
+// Usage: bench_server [--rounds=7] [--calls=30] [--throughput-rounds=5]
+//                     [--throughput-calls=40] [--latency-calls=120] [--warps=2]
+//                     [--query=graf1.png] [--jpeg-target-kb=100] [--dir=/tmp]
+#include <stdlib.h>
+#include <unistd.h>
+
+#include <algorithm>
+#include <atomic>
+#include <chrono>
+#include <cmath>
+#include <cstdio>
+#include <filesystem>
+#include <fstream>
+#include <future>
+#include <iterator>
+#include <memory>
+#include <mutex>
+#include <string>
+#include <thread>
+#include <vector>
+
+#include <CLI/CLI.hpp>
+#include <grpcpp/grpcpp.h>
+#include <opencv2/core/utility.hpp>
+#include <opencv2/imgcodecs.hpp>
+#include <opencv2/imgproc.hpp>
+#include <spdlog/sinks/basic_file_sink.h>
+#include <spdlog/spdlog.h>
+
+#include "input_check.h"
+#include "library.h"
+#include "odu/storage/sqlite_store.h"
+#include "odufinder/v1/odufinder.grpc.pb.h"
+#include "service.h"
+#include "test_support.h"
+
+namespace {
+
+namespace v1 = odufinder::v1;
+using odu::server::Library;
+
+double NowMs() {
+  return std::chrono::duration<double, std::milli>(
+             std::chrono::steady_clock::now().time_since_epoch())
+      .count();
+}
+
+double Median(std::vector<double> v) {
+  if (v.empty()) return NAN;
+  std::sort(v.begin(), v.end());
+  const size_t n = v.size();
+  return n % 2 == 1 ? v[n / 2] : 0.5 * (v[n / 2 - 1] + v[n / 2]);
+}
+
+// Nearest rank: the smallest sample with at least p of the samples at or below it.
+double Percentile(std::vector<double> v, double p) {
+  if (v.empty()) return NAN;
+  std::sort(v.begin(), v.end());
+  const size_t rank = static_cast<size_t>(std::ceil(p * static_cast<double>(v.size())));
+  return v[std::clamp<size_t>(rank, 1, v.size()) - 1];
+}
+
+[[noreturn]] void Die(const std::string& what) {
+  std::fprintf(stderr, "bench_server: %s\n", what.c_str());
+  std::exit(1);
+}
+
+std::string ReadFile(const std::string& path) {
+  std::ifstream in(path, std::ios::binary);
+  return std::string(std::istreambuf_iterator<char>(in), std::istreambuf_iterator<char>());
+}
+
+std::string EncodeJpeg(const cv::Mat& image, int quality) {
+  std::vector<uint8_t> buf;
+  cv::imencode(".jpg", image, buf, {cv::IMWRITE_JPEG_QUALITY, quality});
+  return std::string(buf.begin(), buf.end());
+}
+
+// The JPEG quality whose size is closest to `target` bytes (size grows with quality).
+std::string JpegNear(const cv::Mat& image, size_t target, int* quality) {
+  std::string best;
+  for (int q = 5; q <= 100; ++q) {
+    std::string b = EncodeJpeg(image, q);
+    const auto dist = [target](const std::string& s) {
+      return s.size() > target ? s.size() - target : target - s.size();
+    };
+    if (best.empty() || dist(b) < dist(best)) {
+      best = std::move(b);
+      *quality = q;
+    }
+  }
+  return best;
+}
+
+// One in-process call: what the service handler does between parse and encode.
+struct Call {
+  double wall_ms = 0;
+  double server_ms = 0;  // decode + Recognize stages (the service's times.total_ms)
+  std::string label;
+};
+
+Call InProcess(const Library& lib, const std::string& jpeg) {
+  const double t0 = NowMs();
+  absl::StatusOr<cv::Mat> img = odu::server::DecodeChecked(jpeg, odu::server::ImageLimits{});
+  if (!img.ok()) Die("decode: " + std::string(img.status().message()));
+  const double t1 = NowMs();
+  absl::StatusOr<odu::server::RecognizeResult> r =
+      lib.Recognize(*img, odu::server::RecognizeParams{}, nullptr);
+  const double t2 = NowMs();
+  if (!r.ok()) Die("Recognize: " + std::string(r.status().message()));
+  Call c;
+  c.wall_ms = t2 - t0;
+  c.server_ms = (t1 - t0) + r->recognition.times.total_ms;
+  if (!r->recognition.objects.empty()) c.label = r->recognition.objects[0].label;
+  return c;
+}
+
+Call OverGrpc(v1::Odufinder::Stub& stub, const v1::RecognizeRequest& req) {
+  grpc::ClientContext ctx;
+  ctx.set_deadline(std::chrono::system_clock::now() + std::chrono::seconds(120));
+  v1::RecognizeResponse resp;
+  const double t0 = NowMs();
+  grpc::Status s = stub.Recognize(&ctx, req, &resp);
+  const double t1 = NowMs();
+  if (!s.ok()) Die("gRPC Recognize: " + s.error_message());
+  Call c;
+  c.wall_ms = t1 - t0;
+  c.server_ms = resp.times().total_ms();
+  if (resp.detections_size() > 0) c.label = resp.detections(0).label();
+  return c;
+}
+
+// A Recognize the service refuses at its first check (top_n 101), after the full transport and
+// the hop to its worker pool: the round trip without the recognition.
+double Refused(v1::Odufinder::Stub& stub, const v1::RecognizeRequest& req) {
+  grpc::ClientContext ctx;
+  ctx.set_deadline(std::chrono::system_clock::now() + std::chrono::seconds(120));
+  v1::RecognizeResponse resp;
+  const double t0 = NowMs();
+  grpc::Status s = stub.Recognize(&ctx, req, &resp);
+  const double t1 = NowMs();
+  if (s.error_code() != grpc::INVALID_ARGUMENT)
+    Die("expected INVALID_ARGUMENT: " + s.error_message());
+  return t1 - t0;
+}
+
+std::string Stem(const std::string& name) { return name.substr(0, name.find('.')); }
+
+}  // namespace
+
+int main(int argc, char** argv) {
+  std::setvbuf(stdout, nullptr, _IOLBF, 0);  // progress shows when the output is a file
+  CLI::App app{"bench_server: gRPC service vs in-process library, throughput, reader stall"};
+  int rounds = 7, calls = 30, tp_rounds = 5, tp_calls = 40, latency_calls = 120, warps = 2;
+  int jpeg_target_kb = 100;
+  std::string query_name = "graf1.png";
+  std::string dir = std::filesystem::temp_directory_path().string();
+  app.add_option("--rounds", rounds, "(a)/(b) rounds")->capture_default_str();
+  app.add_option("--calls", calls, "calls of each of (a) and (b) per round")->capture_default_str();
+  app.add_option("--throughput-rounds", tp_rounds, "(c) rounds")->capture_default_str();
+  app.add_option("--throughput-calls", tp_calls,
+                 "(c) calls per configuration and round (split "
+                 "over the client threads)")
+      ->capture_default_str();
+  app.add_option("--latency-calls", latency_calls, "(d) Recognize calls per condition")
+      ->capture_default_str();
+  app.add_option("--warps", warps, "warped extra views per catalog image")->capture_default_str();
+  app.add_option("--query", query_name, "opencv-doc sample the query is warped from")
+      ->capture_default_str();
+  app.add_option("--jpeg-target-kb", jpeg_target_kb, "query JPEG size to aim at")
+      ->capture_default_str();
+  app.add_option("--dir", dir, "where the temporary database goes")->capture_default_str();
+  CLI11_PARSE(app, argc, argv);
+
+  std::string tmpl = dir + "/bench_server.XXXXXX";
+  if (mkdtemp(tmpl.data()) == nullptr) Die("cannot create a directory in " + dir);
+  const std::string work = tmpl;
+  const std::string db = work + "/library.db";
+
+  // --- The library ---------------------------------------------------------------------------
+  absl::StatusOr<std::unique_ptr<odu::storage::Store>> store = odu::storage::OpenSqliteStore(db);
+  if (!store.ok()) Die(std::string(store.status().message()));
+  odu::server::LibraryOptions lib_options;  // the server's defaults
+  absl::StatusOr<std::unique_ptr<Library>> opened =
+      Library::Open(*std::move(store), lib_options, nullptr);
+  if (!opened.ok()) Die(std::string(opened.status().message()));
+  Library& lib = **opened;
+
+  const std::string samples = odu::testing::OpenCvSamplesDir();
+  int added = 0;
+  auto add = [&](const std::string& label, const std::string& request_id, const std::string& bytes,
+                 const cv::Mat& image) {
+    odu::server::AddViewParams p;
+    p.label = label;
+    p.request_id = request_id;
+    p.source = "bench";
+    p.image_bytes = bytes;
+    p.image = image;
+    absl::StatusOr<odu::server::AddViewResult> r = lib.AddView(p);
+    if (!r.ok()) Die("AddView " + request_id + ": " + std::string(r.status().message()));
+    ++added;
+  };
+  const double t_build = NowMs();
+  for (const std::string& name : odu::testing::SampleCatalog()) {
+    cv::Mat img = cv::imread(samples + "/" + name, cv::IMREAD_COLOR);
+    if (img.empty()) Die("missing sample " + samples + "/" + name + " (install opencv-doc)");
+    add(Stem(name), "catalog-" + name, ReadFile(samples + "/" + name), img);
+    for (int k = 0; k < warps; ++k) {
+      cv::Mat w = odu::testing::RandomWarp(img, 100 + k);
+      add(Stem(name), "warp-" + std::to_string(k) + "-" + name, EncodeJpeg(w, 90), w);
+    }
+  }
+  absl::StatusOr<std::shared_ptr<odu::server::RetrainJob>> job = lib.StartRetrain({});
+  if (!job.ok()) Die(std::string(job.status().message()));
+  odu::server::RetrainStatus st;
+  while (!(st = (*job)->status()).finished) {
+    std::this_thread::sleep_for(std::chrono::milliseconds(100));
+  }
+  if (!st.status.ok()) Die("retrain: " + std::string(st.status.message()));
+  std::printf(
+      "library: %d views (%zu catalog images + %d warps each), %zu objects, model %lld, "
+      "%llu words; built and trained in %.1f s\n",
+      added, odu::testing::SampleCatalog().size(), warps, static_cast<size_t>(st.model.objects),
+      static_cast<long long>(st.model.version), static_cast<unsigned long long>(st.model.words),
+      (NowMs() - t_build) / 1000);
+
+  // --- The query: a 640x480 warped catalog image, JPEG of about the target size --------------
+  cv::Mat query_img = cv::imread(samples + "/" + query_name, cv::IMREAD_COLOR);
+  if (query_img.empty()) Die("missing sample " + query_name);
+  query_img = odu::testing::RandomWarp(query_img, 1001);
+  cv::resize(query_img, query_img, cv::Size(640, 480), 0, 0, cv::INTER_AREA);
+  int quality = 0;
+  const std::string jpeg =
+      JpegNear(query_img, static_cast<size_t>(jpeg_target_kb) * 1000, &quality);
+  std::printf("query: %s warped (seed 1001), 640x480, JPEG quality %d, %zu bytes\n",
+              query_name.c_str(), quality, jpeg.size());
+
+  // --- The server, in this process --------------------------------------------------------------
+  // Logged as odufinder-server logs (one line per call, flushed), into /dev/null.
+  auto log = spdlog::basic_logger_mt("bench", "/dev/null");
+  log->set_pattern("%Y-%m-%d %H:%M:%S.%e %l %v");
+  log->flush_on(spdlog::level::info);
+  odu::server::ServiceOptions svc_options;
+  svc_options.workers = static_cast<int>(std::max(2u, std::thread::hardware_concurrency()));
+  odu::server::Service service(lib, svc_options, log);
+  grpc::ServerBuilder builder;
+  int port = 0;
+  builder.AddListeningPort("127.0.0.1:0", grpc::InsecureServerCredentials(), &port);
+  builder.SetMaxReceiveMessageSize(16 << 20);
+  builder.SetMaxSendMessageSize(16 << 20);
+  builder.RegisterService(&service);
+  std::unique_ptr<grpc::Server> server = builder.BuildAndStart();
+  if (!server || port == 0) Die("cannot listen on 127.0.0.1:0");
+  std::shared_ptr<grpc::Channel> channel =
+      grpc::CreateChannel("127.0.0.1:" + std::to_string(port), grpc::InsecureChannelCredentials());
+  std::unique_ptr<v1::Odufinder::Stub> stub = v1::Odufinder::NewStub(channel);
+  v1::RecognizeRequest req;
+  req.set_image(jpeg);
+  req.set_robot_id("bench");
+  std::printf("server: 127.0.0.1:%d, %d workers; OpenCV threads %d; %u hardware threads\n", port,
+              svc_options.workers, cv::getNumThreads(), std::thread::hardware_concurrency());
+
+  v1::RecognizeRequest refused_empty;
+  refused_empty.set_top_n(101);
+  v1::RecognizeRequest refused_payload = req;
+  refused_payload.set_top_n(101);
+
+  // Warm-up, and the answers must agree.
+  const Call wa = InProcess(lib, jpeg);
+  const Call wb = OverGrpc(*stub, req);
+  std::printf("answer: in-process \"%s\", gRPC \"%s\" (expected \"%s\")\n\n", wa.label.c_str(),
+              wb.label.c_str(), Stem(query_name).c_str());
+  if (wa.label != wb.label) Die("the two paths disagree");
+
+  // --- (a) vs (b) ------------------------------------------------------------------------------
+  // Calls go in triples: (a) in-process on this thread, (a') in-process handed to a
+  // WorkerPool(2) and waited for (the thread hop the service makes, without gRPC), (b) gRPC; the
+  // order rotates from triple to triple, and differences are taken within a triple, so that the
+  // machine's load drifting between calls cancels out.
+  odu::server::WorkerPool hop_pool(2);
+  auto in_pool = [&]() {
+    std::promise<Call> done;
+    std::future<Call> result = done.get_future();
+    const double t0 = NowMs();
+    hop_pool.Submit([&] { done.set_value(InProcess(lib, jpeg)); });
+    Call c = result.get();
+    c.wall_ms = NowMs() - t0;
+    return c;
+  };
+  std::printf(
+      "(a) in-process vs (b) gRPC: %d rounds x %d calls of each, in rotating triples with (a') "
+      "in-process through a 2-thread pool; per-round medians\n",
+      rounds, calls);
+  std::printf(
+      "round |   a ms |  a' ms |   b ms | b - a ms | a' - a ms | b - a' ms | wall - stages: a, "
+      "a', b ms | refused: no image, %zu B ms\n",
+      jpeg.size());
+  std::vector<double> ma, mh, mb, dba, dha, dbh, oa, oh, ob, r0, r1;
+  for (int r = 0; r < rounds; ++r) {
+    std::vector<double> a, h, b, ba, ha, bh, ga, gh, gb, x0, x1;
+    for (int i = 0; i < calls; ++i) {
+      x0.push_back(Refused(*stub, refused_empty));
+      x1.push_back(Refused(*stub, refused_payload));
+    }
+    for (int i = 0; i < calls; ++i) {
+      Call c[3];
+      for (int j = 0; j < 3; ++j) {
+        const int which = (i + j) % 3;
+        c[which] = which == 0   ? InProcess(lib, jpeg)
+                   : which == 1 ? in_pool()
+                                : OverGrpc(*stub, req);
+      }
+      a.push_back(c[0].wall_ms), h.push_back(c[1].wall_ms), b.push_back(c[2].wall_ms);
+      ba.push_back(c[2].wall_ms - c[0].wall_ms);
+      ha.push_back(c[1].wall_ms - c[0].wall_ms);
+      bh.push_back(c[2].wall_ms - c[1].wall_ms);
+      ga.push_back(c[0].wall_ms - c[0].server_ms);
+      gh.push_back(c[1].wall_ms - c[1].server_ms);
+      gb.push_back(c[2].wall_ms - c[2].server_ms);
+    }
+    ma.push_back(Median(a)), mh.push_back(Median(h)), mb.push_back(Median(b));
+    dba.push_back(Median(ba)), dha.push_back(Median(ha)), dbh.push_back(Median(bh));
+    oa.push_back(Median(ga)), oh.push_back(Median(gh)), ob.push_back(Median(gb));
+    r0.push_back(Median(x0)), r1.push_back(Median(x1));
+    std::printf(
+        "%5d | %6.1f | %6.1f | %6.1f | %8.3f | %9.3f | %9.3f | %7.3f, %6.3f, %6.3f   "
+        "| %6.3f, %6.3f\n",
+        r + 1, ma.back(), mh.back(), mb.back(), dba.back(), dha.back(), dbh.back(), oa.back(),
+        oh.back(), ob.back(), r0.back(), r1.back());
+  }
+  std::printf(
+      "median| %6.1f | %6.1f | %6.1f | %8.3f | %9.3f | %9.3f | %7.3f, %6.3f, %6.3f   "
+      "| %6.3f, %6.3f\n",
+      Median(ma), Median(mh), Median(mb), Median(dba), Median(dha), Median(dbh), Median(oa),
+      Median(oh), Median(ob), Median(r0), Median(r1));
+  std::printf(
+      "(wall - stages: the call's wall time minus the decode and recognition stages the library "
+      "timed; for b the stages are the service's times.total_ms)\n");
+  std::printf(
+      "=> gRPC - in-process (median of the per-round medians of b - a within a triple): %.3f ms "
+      "(target <= 0.5 ms); of which the pool hop (a' - a) %.3f ms and gRPC proper (b - a') %.3f "
+      "ms; outside the stages: b %.3f ms vs a %.3f ms; a refused call's round trip %.3f ms with "
+      "the image\n\n",
+      Median(dba), Median(dha), Median(dbh), Median(ob), Median(oa), Median(r1));
+
+  // --- (c) throughput ---------------------------------------------------------------------------
+  std::printf("(c) throughput: %d calls per configuration, %d rounds, order alternating\n",
+              tp_calls, tp_rounds);
+  // Runs `tp_calls` calls split over `threads` threads; returns calls/s.
+  auto throughput = [&](int threads, bool grpc_path) {
+    std::atomic<int> next{0};
+    std::vector<std::thread> pool;
+    const double t0 = NowMs();
+    for (int t = 0; t < threads; ++t) {
+      pool.emplace_back([&] {
+        std::unique_ptr<v1::Odufinder::Stub> own = v1::Odufinder::NewStub(channel);
+        while (next.fetch_add(1) < tp_calls) {
+          if (grpc_path) {
+            OverGrpc(*own, req);
+          } else {
+            InProcess(lib, jpeg);
+          }
+        }
+      });
+    }
+    for (std::thread& t : pool) t.join();
+    return tp_calls / ((NowMs() - t0) / 1000);
+  };
+  // With OpenCV's default threads one SIFT already runs on every core, so a second client can
+  // only fill the gaps between parallel sections; with cv::setNumThreads(1) each call keeps to
+  // one core and the second client shows what the server's concurrency itself gives.
+  const int cv_threads = cv::getNumThreads();
+  std::string framework = "?";
+  {
+    const std::string info = cv::getBuildInformation();
+    const size_t at = info.find("Parallel framework:");
+    if (at != std::string::npos) {
+      const size_t from = info.find_first_not_of(' ', at + 19);
+      framework = info.substr(from, info.find('\n', from) - from);
+    }
+  }
+  std::printf(
+      "OpenCV parallel framework \"%s\", %d threads by default\n"
+      "round | OpenCV %d threads: gRPC 1 client /s, 2 clients /s, ratio | in-process 1, 2 /s, "
+      "ratio | OpenCV 1 thread: gRPC 1, 2 /s, ratio\n",
+      framework.c_str(), cv_threads, cv_threads);
+  std::vector<double> g1, g2, gr, p1, p2, pr, s1, s2, sr;
+  for (int r = 0; r < tp_rounds; ++r) {
+    double x1 = 0, x2 = 0, y1 = 0, y2 = 0, z1 = 0, z2 = 0;
+    auto run = [&](int which) {
+      switch (which) {
+        case 0:
+          x1 = throughput(1, true);
+          break;
+        case 1:
+          x2 = throughput(2, true);
+          break;
+        case 2:
+          y1 = throughput(1, false);
+          break;
+        case 3:
+          y2 = throughput(2, false);
+          break;
+        case 4:
+          cv::setNumThreads(1);
+          z1 = throughput(1, true);
+          cv::setNumThreads(cv_threads);
+          break;
+        case 5:
+          cv::setNumThreads(1);
+          z2 = throughput(2, true);
+          cv::setNumThreads(cv_threads);
+          break;
+      }
+    };
+    for (int k = 0; k < 6; ++k) run(r % 2 == 0 ? k : 5 - k);
+    g1.push_back(x1), g2.push_back(x2), gr.push_back(x2 / x1);
+    p1.push_back(y1), p2.push_back(y2), pr.push_back(y2 / y1);
+    s1.push_back(z1), s2.push_back(z2), sr.push_back(z2 / z1);
+    std::printf("%5d | %30.2f, %10.2f, %5.2f | %15.2f, %5.2f, %5.2f | %20.2f, %5.2f, %5.2f\n",
+                r + 1, x1, x2, x2 / x1, y1, y2, y2 / y1, z1, z2, z2 / z1);
+  }
+  std::printf("median| %30.2f, %10.2f, %5.2f | %15.2f, %5.2f, %5.2f | %20.2f, %5.2f, %5.2f\n",
+              Median(g1), Median(g2), Median(gr), Median(p1), Median(p2), Median(pr), Median(s1),
+              Median(s2), Median(sr));
+  std::printf(
+      "=> gRPC 2 clients / 1 client: %.2fx (target >= 1.7x) with OpenCV's %d threads "
+      "(in-process: %.2fx); %.2fx with 1 OpenCV thread\n\n",
+      Median(gr), cv_threads, Median(pr), Median(sr));
+
+  // --- (d) reader stall -------------------------------------------------------------------------
+  // Images the background thread adds: warps of the catalog not used as views so far.
+  struct Pending {
+    std::string label, bytes;
+    cv::Mat image;
+  };
+  std::vector<Pending> extra;
+  for (const std::string& name : odu::testing::SampleCatalog()) {
+    cv::Mat img = cv::imread(samples + "/" + name, cv::IMREAD_COLOR);
+    cv::Mat w = odu::testing::RandomWarp(img, 5000 + extra.size());
+    extra.push_back({Stem(name), EncodeJpeg(w, 90), w});
+  }
+  const odu::core::FeatureOptions features = lib_options.model.features;
+  // Condition c: c / 3 + 1 Recognize threads, background c % 3.
+  enum Background { kNone, kExtract, kAddView };
+  const char* bg_names[] = {"alone", "beside ExtractFeatures loop", "beside AddView loop"};
+  constexpr int kConditions = 6;
+  std::vector<double> lat[kConditions], gap[kConditions], bg_op_ms[kConditions];
+  double bg_wall_ms[kConditions] = {};
+  const int blocks = 5;
+  const int per_block = std::max(1, latency_calls / blocks);
+  uint64_t request_seq = 0;
+  std::printf(
+      "(d) Recognize latency (in-process), %d blocks x %d calls per condition, interleaved "
+      "(order reversed every other block)\n",
+      blocks, per_block);
+  for (int b = 0; b < blocks; ++b) {
+    for (int k = 0; k < kConditions; ++k) {
+      const int cond = (b % 2 == 0) ? k : kConditions - 1 - k;
+      const int readers = cond / 3 + 1;
+      const int background = cond % 3;
+      std::atomic<bool> stop{false};
+      std::thread bg;
+      const double t_bg0 = NowMs();
+      if (background != kNone) {
+        bg = std::thread([&, cond, background] {
+          size_t i = 0;
+          while (!stop) {
+            const Pending& p = extra[i++ % extra.size()];
+            const double t0 = NowMs();
+            if (background == kExtract) {
+              absl::StatusOr<odu::core::Features> f = odu::core::ExtractFeatures(p.image, features);
+              if (!f.ok()) Die("ExtractFeatures failed");
+            } else {
+              odu::server::AddViewParams ap;
+              ap.label = p.label;
+              ap.request_id = "stall-" + std::to_string(request_seq++);
+              ap.source = "bench";
+              ap.image_bytes = p.bytes;
+              ap.image = p.image;
+              absl::StatusOr<odu::server::AddViewResult> r = lib.AddView(ap);
+              if (!r.ok()) Die("AddView: " + std::string(r.status().message()));
+            }
+            bg_op_ms[cond].push_back(NowMs() - t0);
+          }
+        });
+      }
+      std::atomic<int> next{0};
+      std::mutex results_mu;
+      std::vector<std::thread> clients;
+      for (int t = 0; t < readers; ++t) {
+        clients.emplace_back([&, cond] {
+          while (next.fetch_add(1) < per_block) {
+            const Call c = InProcess(lib, jpeg);
+            std::lock_guard<std::mutex> lock(results_mu);
+            lat[cond].push_back(c.wall_ms);
+            gap[cond].push_back(c.wall_ms - c.server_ms);
+          }
+        });
+      }
+      for (std::thread& t : clients) t.join();
+      stop = true;
+      if (bg.joinable()) bg.join();
+      bg_wall_ms[cond] += NowMs() - t_bg0;
+    }
+  }
+  std::printf(
+      "readers | condition                     | calls |  p50 ms |  p99 ms |  max ms | "
+      "outside stages p50 / p99 / max ms | background ops/s, median op ms\n");
+  for (int c = 0; c < kConditions; ++c) {
+    std::printf("%7d | %-29s | %5zu | %7.2f | %7.2f | %7.2f | %7.3f / %7.3f / %7.3f | ", c / 3 + 1,
+                bg_names[c % 3], lat[c].size(), Percentile(lat[c], 0.5), Percentile(lat[c], 0.99),
+                Percentile(lat[c], 1.0), Percentile(gap[c], 0.5), Percentile(gap[c], 0.99),
+                Percentile(gap[c], 1.0));
+    if (c % 3 == kNone) {
+      std::printf("-\n");
+    } else {
+      std::printf("%.2f, %.1f\n", bg_op_ms[c].size() / (bg_wall_ms[c] / 1000), Median(bg_op_ms[c]));
+    }
+  }
+  std::printf(
+      "(\"outside stages\" = wall - decode - the recognition's stage times: the wait for the "
+      "snapshot's reader lock, plus the scope and object-id lookups)\n");
+  std::printf("library after (d): %llu views\n",
+              static_cast<unsigned long long>(lib.Stats().views));
+
+  server->Shutdown(std::chrono::system_clock::now() + std::chrono::seconds(5));
+  server->Wait();
+  std::error_code ec;
+  std::filesystem::remove_all(work, ec);
+  return 0;
+}
