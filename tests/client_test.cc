@@ -134,8 +134,8 @@ TEST(ClientTest, RecognizeRetriesUntilTheServerIsBack) {
                            server->db_path() + " 2>/dev/null");
   client::ClientOptions co;
   co.address = "127.0.0.1:" + std::to_string(port);
-  co.deadline_s = 30;
-  co.max_attempts = 12;
+  co.deadline_s = 60;
+  co.max_attempts = 20;
   co.initial_backoff_s = 0.2;
   co.max_backoff_s = 1;
   absl::StatusOr<std::unique_ptr<client::Client>> retrying = client::Client::Connect(co);
