@@ -21,6 +21,7 @@
 #include "absl/strings/str_format.h"
 #include "catalog.h"
 #include "eval.h"
+#include "cloud.h"
 #include "model_file.h"
 #include "online.h"
 #include "odu/core/recognizer.h"
@@ -241,6 +242,21 @@ int Main(int argc, char** argv) {
 
   std::vector<CLI::App*> online_cmds = AddOnlineCommands(app, online);
 
+  // rois, recognize-cloud: regions of interest from an organized RGB-D cloud (paper IV-A).
+  CloudFlags cloud;
+  CLI::App* rois = app.add_subcommand("rois", "print the object regions of an organized PCD");
+  CLI::App* rcloud = app.add_subcommand(
+      "recognize-cloud", "extract the regions of a PCD and recognize each on the server");
+  for (CLI::App* c : {rois, rcloud}) {
+    c->add_option("cloud", cloud.cloud, "organized XYZRGB(A) PCD file")->required();
+    c->add_option("--intrinsics", cloud.intrinsics, "fx,fy,cx,cy of the camera")
+        ->capture_default_str();
+    c->add_option("--annotate", cloud.annotate, "write the image with the boxes (and labels)");
+    c->add_flag("--json", cloud.json, "JSON output");
+  }
+  rcloud->add_option("--server", online.server, "odufinder-server HOST:PORT")
+      ->capture_default_str();
+
   try {
     app.parse(argc, argv);
   } catch (const CLI::ParseError& e) {
@@ -269,6 +285,8 @@ int Main(int argc, char** argv) {
   for (CLI::App* c : online_cmds) {
     if (*c) return RunOnline(*c, online);
   }
+  if (*rois) return RoisCommand(cloud);
+  if (*rcloud) return RecognizeCloudCommand(cloud, online);
 
   if (*rec) {
     if (model_path.empty()) {

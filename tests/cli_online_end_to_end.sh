@@ -103,6 +103,17 @@ set -e
 [ "$rc" = 14 ] || fail "stopped server exited $rc (want 14)"
 grep -q "$S" "$work/err" || fail "message does not name the address: $(cat "$work/err")"
 
+if [ -n "$data" ] && [ -f "$data/mosd/test/test0.pcd" ]; then
+  "$cli" rois "$data/mosd/test/test0.pcd" --json --annotate "$work/rois.jpg" > "$work/rois.json" ||
+    fail "rois exited $?"
+  grep -q '"width"' "$work/rois.json" || fail "rois found nothing: $(head -c 300 "$work/rois.json")"
+  [ -s "$work/rois.jpg" ] || fail "rois: no annotated image"
+  set +e
+  "$cli" rois "$data/mosd/test/test0.pcd" --intrinsics 1,2,3 2> "$work/err"; rc=$?
+  set -e
+  [ "$rc" = 3 ] && grep -q "fx,fy,cx,cy" "$work/err" || fail "bad intrinsics exited $rc"
+fi
+
 if [ -n "$data" ] && [ -f "$data/smvs-dvd/catalog.tsv" ]; then
   d="$data/smvs-dvd"
   { head -1 "$d/catalog.tsv"; sed -n '2,31p' "$d/catalog.tsv" | sed "s|^|$d/|"; } > "$work/smvs-cat.tsv"

@@ -1,0 +1,23 @@
+// Point-cloud commands of `odufinder`: `rois` (offline) and `recognize-cloud` (through the
+// server), over the client library's ROI extraction (client/include/odu/client/roi.h).
+#pragma once
+
+#include <string>
+
+#include "online.h"
+
+namespace odu::cli {
+
+struct CloudFlags {
+  std::string cloud;
+  std::string intrinsics = "525,525,319.5,239.5";  // fx,fy,cx,cy (Kinect / mOSD)
+  std::string annotate;
+  bool json = false;
+};
+
+// Prints the ROI boxes of an organized PCD (JSON: {"rois": [{"x","y","width","height",...}]}).
+int RoisCommand(const CloudFlags& flags);
+// Extracts the ROIs, recognizes each crop on the server, prints a label per ROI.
+int RecognizeCloudCommand(const CloudFlags& flags, const OnlineFlags& online);
+
+}  // namespace odu::cli
