@@ -57,9 +57,13 @@
 #include "odu/storage/sqlite_store.h"
 #include "odufinder/v1/odufinder.grpc.pb.h"
 #include "service.h"
+#include "bench_stats.h"
 #include "test_support.h"
 
 namespace {
+
+using odu::bench::Median;
+using odu::bench::Percentile;
 
 namespace v1 = odufinder::v1;
 using odu::server::Library;
@@ -68,21 +72,6 @@ double NowMs() {
   return std::chrono::duration<double, std::milli>(
              std::chrono::steady_clock::now().time_since_epoch())
       .count();
-}
-
-double Median(std::vector<double> v) {
-  if (v.empty()) return NAN;
-  std::sort(v.begin(), v.end());
-  const size_t n = v.size();
-  return n % 2 == 1 ? v[n / 2] : 0.5 * (v[n / 2 - 1] + v[n / 2]);
-}
-
-// Nearest rank: the smallest sample with at least p of the samples at or below it.
-double Percentile(std::vector<double> v, double p) {
-  if (v.empty()) return NAN;
-  std::sort(v.begin(), v.end());
-  const size_t rank = static_cast<size_t>(std::ceil(p * static_cast<double>(v.size())));
-  return v[std::clamp<size_t>(rank, 1, v.size()) - 1];
 }
 
 [[noreturn]] void Die(const std::string& what) {

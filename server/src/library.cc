@@ -417,6 +417,9 @@ absl::StatusOr<RecognizeResult> Library::Recognize(const cv::Mat& image,
   r->times.features_ms = features_ms;
   r->times.total_ms += features_ms;
   out.recognition = *std::move(r);
+  // The storage lookups need nothing of the model: off the reader lock, so an AddView waiting
+  // for it is not held up by SQLite reads.
+  lock.unlock();
   for (const core::Detection& d : out.recognition.objects) {
     absl::StatusOr<storage::ObjectRecord> o = store_->GetObject(d.label);
     out.object_ids.push_back(o.ok() ? o->id : 0);
