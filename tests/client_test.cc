@@ -3,11 +3,16 @@
 // hand, and several robot processes sharing one library.
 #include "odu/client/client.h"
 
+#include <arpa/inet.h>
 #include <gtest/gtest.h>
+#include <netinet/in.h>
+#include <poll.h>
 #include <signal.h>
+#include <sys/socket.h>
 #include <sys/wait.h>
 #include <unistd.h>
 
+#include <atomic>
 #include <chrono>
 #include <opencv2/imgcodecs.hpp>
 #include <set>
@@ -101,6 +106,108 @@ TEST(ClientTest, UnreachableServerIsUnavailableAfterBackoff) {
   EXPECT_NE(r.status().message().find("127.0.0.1:1"), std::string::npos) << r.status();
   EXPECT_GE(s, 0.2);  // two backoffs of ~0.1 and ~0.2 s
   EXPECT_LT(s, 5.5);
+}
+
+// A TCP proxy on 127.0.0.1 that holds every new connection for `delay` before it connects
+// to the upstream port and forwards bytes both ways: a server slow to answer the HTTP/2
+// handshake, as on a loaded machine or a bad Wi-Fi link.
+class SlowHandshakeProxy {
+ public:
+  SlowHandshakeProxy(int upstream_port, std::chrono::milliseconds delay)
+      : upstream_port_(upstream_port), delay_(delay) {
+    listen_fd_ = socket(AF_INET, SOCK_STREAM, 0);
+    sockaddr_in a{};
+    a.sin_family = AF_INET;
+    a.sin_addr.s_addr = htonl(INADDR_LOOPBACK);
+    socklen_t len = sizeof(a);
+    if (bind(listen_fd_, reinterpret_cast<sockaddr*>(&a), len) != 0 || listen(listen_fd_, 8) != 0 ||
+        getsockname(listen_fd_, reinterpret_cast<sockaddr*>(&a), &len) != 0) {
+      ADD_FAILURE() << "proxy: cannot listen";
+      return;
+    }
+    port_ = ntohs(a.sin_port);
+    accept_thread_ = std::thread([this] { AcceptLoop(); });
+  }
+  ~SlowHandshakeProxy() {
+    stop_ = true;
+    shutdown(listen_fd_, SHUT_RDWR);
+    if (accept_thread_.joinable()) accept_thread_.join();
+    for (std::thread& t : pumps_) t.join();
+    close(listen_fd_);
+  }
+  int port() const { return port_; }
+  int connections() const { return connections_; }
+
+ private:
+  void AcceptLoop() {
+    while (!stop_) {
+      const int fd = accept(listen_fd_, nullptr, nullptr);
+      if (fd < 0) return;
+      ++connections_;
+      pumps_.emplace_back([this, fd] { Pump(fd); });
+    }
+  }
+  void Pump(int down) {
+    std::this_thread::sleep_for(delay_);
+    const int up = socket(AF_INET, SOCK_STREAM, 0);
+    sockaddr_in a{};
+    a.sin_family = AF_INET;
+    a.sin_addr.s_addr = htonl(INADDR_LOOPBACK);
+    a.sin_port = htons(static_cast<uint16_t>(upstream_port_));
+    if (connect(up, reinterpret_cast<sockaddr*>(&a), sizeof(a)) == 0) {
+      pollfd p[2] = {{down, POLLIN, 0}, {up, POLLIN, 0}};
+      char buf[16384];
+      while (!stop_) {
+        if (poll(p, 2, 100) < 0) break;
+        bool closed = false;
+        for (int i = 0; i < 2 && !closed; ++i) {
+          if (!(p[i].revents & (POLLIN | POLLHUP | POLLERR))) continue;
+          const ssize_t n = read(p[i].fd, buf, sizeof(buf));
+          closed = n <= 0 || write(p[1 - i].fd, buf, static_cast<size_t>(n)) != n;
+        }
+        if (closed) break;
+      }
+    }
+    close(up);
+    close(down);
+  }
+  int upstream_port_;
+  std::chrono::milliseconds delay_;
+  int listen_fd_ = -1;
+  int port_ = 0;
+  std::atomic<bool> stop_{false};
+  std::atomic<int> connections_{0};
+  std::thread accept_thread_;
+  std::vector<std::thread> pumps_;  // touched by the accept thread only, joined after it
+};
+
+// A handshake slower than the retry backoff still connects: the connection attempt has its own
+// timeout (CI found health failing on a loaded machine when gRPC's minimum connect timeout
+// was set to the 0.1 s backoff).
+TEST(ClientTest, SlowHandshakeStillConnects) {
+  ServerProcess server;
+  ASSERT_TRUE(server.Start());
+  SlowHandshakeProxy proxy(server.port(), std::chrono::milliseconds(800));
+  client::ClientOptions o;
+  o.address = "127.0.0.1:" + std::to_string(proxy.port());
+  o.deadline_s = 10;
+  o.initial_backoff_s = 0.1;
+  absl::StatusOr<std::unique_ptr<client::Client>> c = client::Client::Connect(o);
+  ASSERT_TRUE(c.ok()) << c.status();
+  absl::StatusOr<bool> h = (*c)->Health();
+  ASSERT_TRUE(h.ok()) << h.status();
+  EXPECT_TRUE(*h);
+  EXPECT_EQ(proxy.connections(), 1);  // one patient attempt, not a series of abandoned ones
+  c->reset();  // close the channel before the proxy and the server go
+}
+
+// A connect timeout outside 0.1..300 s is refused with the value.
+TEST(ClientTest, ConnectTimeoutIsValidated) {
+  client::ClientOptions o;
+  o.connect_timeout_s = 0;
+  absl::StatusOr<std::unique_ptr<client::Client>> c = client::Client::Connect(o);
+  ASSERT_EQ(c.status().code(), absl::StatusCode::kInvalidArgument);
+  EXPECT_NE(c.status().message().find("connect_timeout_s is 0"), std::string::npos) << c.status();
 }
 
 // Starts `command` under /bin/sh in a child; the strings are made before fork(), so the child

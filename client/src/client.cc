@@ -103,6 +103,10 @@ absl::Status ClientOptions::Validate() const {
     return absl::InvalidArgumentError(absl::StrCat("backoff ", initial_backoff_s, "..",
                                                    max_backoff_s, " s is not 0 < initial <= max"));
   }
+  if (!(connect_timeout_s >= 0.1) || connect_timeout_s > 300) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("connect_timeout_s is ", connect_timeout_s, ", must be 0.1..300"));
+  }
   if (keepalive_time_ms < 1000 || keepalive_timeout_ms < 100) {
     return absl::InvalidArgumentError(
         absl::StrCat("keepalive ", keepalive_time_ms, "/", keepalive_timeout_ms,
@@ -184,11 +188,13 @@ absl::StatusOr<std::unique_ptr<Client>> Client::Connect(const ClientOptions& opt
   args.SetInt(GRPC_ARG_HTTP2_MAX_PINGS_WITHOUT_DATA, 0);
   // gRPC's own reconnect backoff (1 s growing x1.6 up to 120 s by default) makes every call
   // fail fast while it waits, so after a server restart our retries would keep failing long
-  // after the server is back. Reconnect on our retry schedule instead.
+  // after the server is back. Reconnect on our retry schedule instead. gRPC's "min reconnect
+  // backoff" is its minimum connect timeout (doc/connection-backoff.md, MIN_CONNECT_TIMEOUT):
+  // setting it to the short retry backoff abandoned handshakes on a loaded server.
   args.SetInt(GRPC_ARG_INITIAL_RECONNECT_BACKOFF_MS,
               static_cast<int>(options.initial_backoff_s * 1000));
   args.SetInt(GRPC_ARG_MIN_RECONNECT_BACKOFF_MS,
-              static_cast<int>(options.initial_backoff_s * 1000));
+              static_cast<int>(options.connect_timeout_s * 1000));
   args.SetInt(GRPC_ARG_MAX_RECONNECT_BACKOFF_MS, static_cast<int>(options.max_backoff_s * 1000));
   args.SetMaxReceiveMessageSize(options.max_message_bytes);
   args.SetMaxSendMessageSize(options.max_message_bytes);

@@ -31,6 +31,9 @@ struct ClientOptions {
   int max_attempts = 4;                     // Recognize / AddView on UNAVAILABLE (1 = no retry)
   double initial_backoff_s = 0.1;           // doubled per attempt, +-20 % jitter
   double max_backoff_s = 2;
+  // How long one connection attempt (TCP + HTTP/2 handshake) may take before it is abandoned.
+  // A loaded server or a slow Wi-Fi link needs more than the retry backoff.
+  double connect_timeout_s = 5;
   int keepalive_time_ms = 10000;     // ping an idle connection this often
   int keepalive_timeout_ms = 5000;   // and drop it when the ping is not answered in time
   int max_message_bytes = 16 << 20;  // largest request or response
