@@ -49,3 +49,14 @@ target_compile_definitions(client_test PRIVATE ODU_SERVER_BIN="$<TARGET_FILE:odu
                                                ODU_CLI_BIN="$<TARGET_FILE:odufinder>")
 add_dependencies(client_test odufinder-server odufinder)
 gtest_discover_tests(client_test DISCOVERY_TIMEOUT 60 PROPERTIES TIMEOUT 900)
+
+# The robot's side end to end: RGB-D frame -> ROIs -> Recognize per ROI on a real server, and
+# the same through `odufinder recognize-cloud`.
+add_executable(robot_pipeline_test server_harness.cc robot_pipeline_test.cc)
+target_link_libraries(robot_pipeline_test PRIVATE odu_client odu_client_roi odu_proto odu_test_support
+                                                  odu_core nlohmann_json::nlohmann_json
+                                                  GTest::gtest_main gRPC::grpc++ odu_warnings)
+target_compile_definitions(robot_pipeline_test PRIVATE ODU_SERVER_BIN="$<TARGET_FILE:odufinder-server>"
+                                                       ODU_CLI_BIN="$<TARGET_FILE:odufinder>")
+add_dependencies(robot_pipeline_test odufinder-server odufinder)
+gtest_discover_tests(robot_pipeline_test DISCOVERY_TIMEOUT 60 PROPERTIES TIMEOUT 900)
