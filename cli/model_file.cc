@@ -12,6 +12,7 @@
 
 #include "absl/strings/str_cat.h"
 #include "odu/core/model_io.h"
+#include "odu/core/training_sample.h"
 
 namespace odu::cli {
 
@@ -107,6 +108,9 @@ absl::StatusOr<std::unique_ptr<core::Model>> BuildFromManifest(
         if (progress) progress("features", d, t);
       });
   if (!features.ok()) return features.status();
+  std::vector<uint64_t> keys;  // the views' canonical order, for the calibration sample
+  for (const core::Features& f : *features) keys.push_back(core::DescriptorKey(f.descriptors));
+  const std::vector<size_t> canonical = core::CanonicalOrder(keys);
   std::vector<core::Model::LabelledFeatures> views;
   views.reserve(catalog.size());
   for (size_t i = 0; i < catalog.size(); ++i) {
@@ -117,14 +121,15 @@ absl::StatusOr<std::unique_ptr<core::Model>> BuildFromManifest(
   if (!model.ok()) return model.status();
   if (settings.calibration_queries <= 0) return model;
 
-  // Calibration: warped copies of an even sample of catalog images (view id = row + 1).
+  // Calibration: warped copies of an even sample of catalog images (view id = row + 1), taken
+  // in the canonical order, so that a reordered catalog calibrates the same.
   // Small catalogs get several warps per view, so the fit always sees enough samples.
   const size_t n = catalog.size();
   const size_t k = static_cast<size_t>(settings.calibration_queries);
   std::vector<ManifestEntry> picked;
   std::vector<size_t> rows;
   for (size_t j = 0; j < k; ++j) {
-    rows.push_back(k <= n ? j * n / k : j % n);
+    rows.push_back(canonical[k <= n ? j * n / k : j % n]);
     picked.push_back(catalog[rows.back()]);
   }
   std::vector<core::Model::CalibrationQuery> queries(k);

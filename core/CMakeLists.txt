@@ -7,6 +7,7 @@ set(ODU_CORE_SOURCES
   src/verification.cc
   src/calibration.cc
   src/recognizer.cc
+  src/training_sample.cc
   src/model_io.cc
   src/byte_io.cc
 )
@@ -35,3 +36,4 @@ odu_core_test(verification_test)
 odu_core_test(calibration_test)
 odu_core_test(recognizer_test)
 odu_core_test(model_io_test)
+odu_core_test(training_sample_test)

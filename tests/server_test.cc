@@ -282,6 +282,7 @@ struct TrainedLibrary {
   std::string db;  // empty when building it failed
   int64_t version = 0;
   uint64_t training_descriptors = 0;
+  std::string sha256;  // of the model's tree
 };
 
 const TrainedLibrary& Trained() {
@@ -307,6 +308,7 @@ const TrainedLibrary& Trained() {
     }
     out.version = run.model().version();
     out.training_descriptors = run.model().training_descriptors();
+    out.sha256 = run.model().sha256();
     const Clock::time_point t_stop = Clock::now();
     if (int code = holder->Stop(); code != 0) {
       ADD_FAILURE() << "template server exited with " << code;
@@ -546,6 +548,38 @@ TEST(Server, AddViewAfterRetrainIsRecognizedAtOnce) {
   EXPECT_EQ(st.views(), 11u);
   EXPECT_EQ(st.objects(), 11u);
   EXPECT_EQ(st.model_version(), Trained().version);
+}
+
+// The same views added in the reverse order train the same model: the same tree (sha256), the
+// same calibration and the same answers. (Robots add views in whatever order they come.)
+TEST(Server, RetrainDoesNotDependOnTheOrderViewsWereAdded) {
+  std::unique_ptr<ServerProcess> trained = StartTrained();
+  ASSERT_NE(trained, nullptr);
+  ServerProcess reversed;
+  ASSERT_TRUE(reversed.Start());
+  for (auto it = Catalog().rbegin(); it != Catalog().rend(); ++it) {
+    v1::AddViewResponse resp;
+    grpc::Status st = AddView(reversed.stub(), it->label, it->jpeg, "catalog-" + it->label, &resp);
+    ASSERT_TRUE(st.ok()) << it->label << ": " << st.error_message();
+  }
+  RetrainRun run = Retrain(reversed.stub());
+  ASSERT_TRUE(run.status.ok()) << run.status.error_message();
+  ASSERT_TRUE(ValidProgress(run.progress, true));
+  EXPECT_EQ(run.model().sha256(), Trained().sha256);
+  EXPECT_EQ(run.model().training_descriptors(), Trained().training_descriptors);
+  for (const Sample& s : Catalog()) {
+    v1::RecognizeResponse a, b;
+    ASSERT_TRUE(Recognize(trained->stub(), s.query, &a).ok());
+    ASSERT_TRUE(Recognize(reversed.stub(), s.query, &b).ok());
+    ASSERT_EQ(a.detections_size(), b.detections_size()) << s.label;
+    EXPECT_EQ(a.unknown(), b.unknown()) << s.label;
+    for (int k = 0; k < a.detections_size(); ++k) {
+      EXPECT_EQ(a.detections(k).label(), b.detections(k).label()) << s.label << " " << k;
+      EXPECT_NEAR(a.detections(k).score(), b.detections(k).score(), 1e-6) << s.label;
+      EXPECT_NEAR(a.detections(k).confidence(), b.detections(k).confidence(), 1e-6) << s.label;
+      EXPECT_EQ(a.detections(k).inliers(), b.detections(k).inliers()) << s.label;
+    }
+  }
 }
 
 TEST(Server, AddViewIsIdempotentPerRequestId) {

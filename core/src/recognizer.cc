@@ -6,6 +6,7 @@
 #include <unordered_map>
 
 #include "absl/strings/str_cat.h"
+#include "odu/core/training_sample.h"
 
 namespace odu::core {
 
@@ -70,19 +71,23 @@ absl::StatusOr<std::unique_ptr<Model>> Model::Build(std::vector<LabelledFeatures
   size_t total = 0;
   for (const LabelledFeatures& v : views) total += v.features.size();
   if (total == 0) return absl::InvalidArgumentError("the views have no keypoints at all");
-  // An even subsample keeps every view represented in training.
-  const size_t keep = std::min<size_t>(total, options.max_training_descriptors);
-  cv::Mat training(static_cast<int>(keep), kDescriptorSize, CV_8UC1);
-  size_t row = 0, seen = 0;
+  // An even subsample, in the views' canonical order: the same views in another order train
+  // the same tree (training_sample.h).
+  std::vector<uint64_t> keys;
+  std::vector<int> rows;
+  keys.reserve(views.size());
+  rows.reserve(views.size());
   for (const LabelledFeatures& v : views) {
-    for (int i = 0; i < v.features.descriptors.rows; ++i, ++seen) {
-      // Row `seen` is kept when it crosses the next multiple of total/keep.
-      if ((seen * keep) / total != ((seen + 1) * keep) / total && row < keep) {
-        v.features.descriptors.row(i).copyTo(training.row(static_cast<int>(row++)));
-      }
-    }
+    keys.push_back(DescriptorKey(v.features.descriptors));
+    rows.push_back(v.features.descriptors.rows);
   }
-  training = training.rowRange(0, static_cast<int>(row));
+  absl::StatusOr<TrainingSample> sample = TrainingSample::Create(
+      keys, rows, static_cast<size_t>(options.max_training_descriptors));
+  if (!sample.ok()) return sample.status();
+  for (size_t i = 0; i < views.size(); ++i) {
+    if (absl::Status s = sample->Take(i, views[i].features.descriptors); !s.ok()) return s;
+  }
+  cv::Mat training = sample->Finish();
   VocabularyTree::ProgressCallback tree_progress;
   if (progress) tree_progress = [&](uint64_t d, uint64_t t) { progress("tree", d, t); };
   absl::StatusOr<std::unique_ptr<VocabularyTree>> tree = VocabularyTree::Build(

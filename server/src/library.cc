@@ -7,11 +7,13 @@
 #include <nlohmann/json.hpp>
 #include <opencv2/imgcodecs.hpp>
 #include <shared_mutex>
+#include <unordered_map>
 #include <unordered_set>
 
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_join.h"
 #include "odu/core/calibration.h"
+#include "odu/core/training_sample.h"
 #include "odu/storage/sha256.h"
 
 namespace odu::server {
@@ -623,33 +625,40 @@ absl::StatusOr<ModelInfo> Library::Retrain(RetrainJob& job, const core::ModelOpt
     report("features", i + 1, todo->size());
   }
 
-  // 2. The tree, on an even subsample of at most max_training_descriptors (two streaming
-  // passes: count, then copy), so memory stays bounded by the sample, not the library.
-  uint64_t total_rows = 0, num_views = 0;
+  // 2. The tree, on an even subsample of at most max_training_descriptors in the views'
+  // canonical order (core/training_sample.h: the same views train the same tree whatever order
+  // the robots added them in). Two streaming passes, count then copy, so memory stays bounded
+  // by the sample, not the library. Views added between the passes are not in the sample;
+  // views deleted between them leave it.
+  std::unordered_map<uint64_t, size_t> sample_index;  // view id -> index into keys / rows
+  std::vector<uint64_t> keys, key_view_ids;
+  std::vector<int> row_counts;
   absl::Status s =
-      store_->ForEachFeatures(hash, [&](const storage::ViewRecord&, core::Features&& f) {
-        total_rows += f.size();
-        ++num_views;
+      store_->ForEachFeatures(hash, [&](const storage::ViewRecord& v, core::Features&& f) {
+        sample_index.emplace(v.id, keys.size());
+        keys.push_back(core::DescriptorKey(f.descriptors));
+        key_view_ids.push_back(v.id);
+        row_counts.push_back(f.descriptors.rows);
         return cancelled() ? absl::CancelledError("retrain cancelled") : absl::OkStatus();
       });
   if (!s.ok()) return s;
+  absl::StatusOr<core::TrainingSample> sample = core::TrainingSample::Create(
+      keys, row_counts, static_cast<size_t>(mo.max_training_descriptors));
+  if (!sample.ok()) return sample.status();
+  const uint64_t total_rows = sample->total_rows();
   if (total_rows == 0) return absl::FailedPreconditionError("no view has keypoints to train on");
-  const uint64_t cap = static_cast<uint64_t>(mo.max_training_descriptors);
-  const uint64_t rows = std::min(total_rows, cap);
-  cv::Mat training(static_cast<int>(rows), core::kDescriptorSize, CV_8UC1);
-  uint64_t seen = 0, taken = 0;
-  s = store_->ForEachFeatures(hash, [&](const storage::ViewRecord&, core::Features&& f) {
-    for (int r = 0; r < f.descriptors.rows; ++r, ++seen) {
-      // Row `seen` is taken when it crosses the next multiple of total/rows.
-      if (taken < rows && seen * rows / total_rows >= taken) {
-        f.descriptors.row(r).copyTo(training.row(static_cast<int>(taken++)));
-      }
-    }
+  uint64_t seen = 0;
+  s = store_->ForEachFeatures(hash, [&](const storage::ViewRecord& v, core::Features&& f) {
+    const auto it = sample_index.find(v.id);
+    if (it == sample_index.end()) return absl::OkStatus();  // added after the counting pass
+    if (absl::Status t = sample->Take(it->second, f.descriptors); !t.ok()) return t;
+    seen += static_cast<uint64_t>(f.descriptors.rows);
     report("tree-sample", seen, total_rows);
     return cancelled() ? absl::CancelledError("retrain cancelled") : absl::OkStatus();
   });
   if (!s.ok()) return s;
-  training = training.rowRange(0, static_cast<int>(taken));
+  cv::Mat training = sample->Finish();
+  const uint64_t taken = static_cast<uint64_t>(training.rows);
   std::atomic<bool> cancel_flag{false};
   std::atomic<bool> stop_watch{false};
   // The tree builder polls a flag; mirror the job's cancel into it.
@@ -720,8 +729,15 @@ absl::StatusOr<ModelInfo> Library::Retrain(RetrainJob& job, const core::ModelOpt
   // 4. Calibration on warped copies of stored images (as `odufinder build` does offline).
   const std::map<uint64_t, core::View>& views = (*model)->views();
   if (options_.calibration_queries > 0 && views.size() >= 2) {
+    // In the canonical order of the training sample (reproducible whatever the order the
+    // views were added in); views added during this retrain go last, by id.
     std::vector<uint64_t> ids;
-    for (const auto& [id, v] : views) ids.push_back(id);
+    for (size_t i : sample->order()) {
+      if (views.contains(key_view_ids[i])) ids.push_back(key_view_ids[i]);
+    }
+    for (const auto& [id, v] : views) {
+      if (!sample_index.contains(id)) ids.push_back(id);
+    }
     const size_t k = static_cast<size_t>(options_.calibration_queries);
     std::vector<core::Model::CalibrationQuery> queries;
     for (size_t j = 0; j < k; ++j) {
