@@ -12,8 +12,10 @@
 #include <algorithm>
 #include <cassert>
 #include <cmath>
+#include <atomic>
 #include <cstddef>
 #include <limits>
+#include <thread>
 #include <unordered_map>
 #include <utility>
 
@@ -72,20 +74,82 @@ double Norm(const std::vector<TermCount>& terms, const std::vector<float>& idf) 
   return norm;
 }
 
-// Sorted, run-length-coded bag of `words`. `sorted` is scratch. Words >= num_words are dropped.
+// Sorts `v` ascending; every value < num_words. LSD radix sort (at most 11 bits a pass, as few
+// passes as num_words needs) for long inputs: 4-8x faster than std::sort on a view's
+// 1500 words, which was a fifth of a bulk load (bench_startup). `tmp` is scratch.
+void SortWords(std::vector<uint32_t>* v, uint32_t num_words, std::vector<uint32_t>* tmp) {
+  const size_t n = v->size();
+  if (n < 256) {
+    std::sort(v->begin(), v->end());
+    return;
+  }
+  int bits = 1;
+  while (bits < 32 && (uint64_t{1} << bits) < num_words) ++bits;
+  const int passes = (bits + 10) / 11;
+  const int digit = (bits + passes - 1) / passes;
+  const uint32_t mask = (uint32_t{1} << digit) - 1;
+  tmp->resize(n);
+  uint32_t count[1u << 11];
+  uint32_t* from = v->data();
+  uint32_t* to = tmp->data();
+  for (int pass = 0; pass < passes; ++pass) {
+    const int shift = pass * digit;
+    std::fill(count, count + mask + 1, 0u);
+    for (size_t i = 0; i < n; ++i) ++count[(from[i] >> shift) & mask];
+    uint32_t sum = 0;
+    for (uint32_t d = 0; d <= mask; ++d) {
+      const uint32_t c = count[d];
+      count[d] = sum;
+      sum += c;
+    }
+    for (size_t i = 0; i < n; ++i) to[count[(from[i] >> shift) & mask]++] = from[i];
+    std::swap(from, to);
+  }
+  if (from != v->data()) v->swap(*tmp);
+}
+
+// Sorted, run-length-coded bag of `words`; words >= num_words are dropped. `sorted` and `tmp`
+// are scratch. A `terms` without capacity gets exactly one allocation of the right
+// size (the forward index dominates memory; no shrink_to_fit copy).
 void CountTerms(std::span<const uint32_t> words, uint32_t num_words, std::vector<uint32_t>* sorted,
-                std::vector<TermCount>* terms) {
-  sorted->assign(words.begin(), words.end());
-  std::sort(sorted->begin(), sorted->end());
+                std::vector<uint32_t>* tmp, std::vector<TermCount>* terms) {
+  sorted->clear();
+  sorted->reserve(words.size());
+  for (uint32_t w : words) {
+    if (w < num_words) sorted->push_back(w);
+  }
+  SortWords(sorted, num_words, tmp);
+  size_t distinct = 0;
+  for (size_t i = 0; i < sorted->size(); ++i) {
+    distinct += i == 0 || (*sorted)[i] != (*sorted)[i - 1];
+  }
   terms->clear();
+  terms->reserve(distinct);
   for (uint32_t w : *sorted) {
-    if (w >= num_words) break;  // sorted: the rest are out of range too
     if (!terms->empty() && terms->back().word == w) {
       ++terms->back().tf;
     } else {
       terms->push_back({w, 1});
     }
   }
+}
+
+// Runs fn(task) for task in [0, num_tasks) on up to `threads` threads (the caller's among
+// them), handing tasks out in order.
+void ParallelFor(size_t num_tasks, int threads, const std::function<void(size_t)>& fn) {
+  const size_t n = std::min<size_t>(num_tasks, static_cast<size_t>(std::max(1, threads)));
+  if (n <= 1) {
+    for (size_t t = 0; t < num_tasks; ++t) fn(t);
+    return;
+  }
+  std::atomic<size_t> next{0};
+  auto work = [&] {
+    for (size_t t = next++; t < num_tasks; t = next++) fn(t);
+  };
+  std::vector<std::thread> pool;
+  for (size_t i = 1; i < n; ++i) pool.emplace_back(work);
+  work();
+  for (std::thread& t : pool) t.join();
 }
 
 // Where a query is in one posting list, and the query's weight for that word.
@@ -102,6 +166,7 @@ struct QueryScratch {
   std::vector<ListCursor> lists;
   std::vector<uint32_t> touched;
   std::vector<uint32_t> sorted;
+  std::vector<uint32_t> tmp;
   std::vector<TermCount> terms;
   std::vector<InvertedIndex::Hit> heap;
 };
@@ -139,6 +204,8 @@ class InvertedIndexImpl final : public InvertedIndex {
       : options_(options), postings_(num_words), doc_freq_(num_words, 0), idf_(num_words, 0.0f) {}
 
   absl::Status Add(uint64_t doc_id, std::span<const uint32_t> words) override;
+  absl::Status AddBatch(std::span<const Document> documents) override;
+  void SetThreads(int threads) override { threads_ = std::max(1, threads); }
   absl::Status Remove(uint64_t doc_id) override;
   void RefreshIdf() override { Rebuild(/*refresh_table=*/true); }
   void SetIdfRefreshFraction(double fraction) override;
@@ -153,6 +220,10 @@ class InvertedIndexImpl final : public InvertedIndex {
   size_t MemoryBytes() const override;
 
  private:
+  // The checks of Add, before anything changes.
+  absl::Status Check(uint64_t doc_id, std::span<const uint32_t> words) const;
+  // Add after Check, with the document's terms already counted.
+  void Insert(uint64_t doc_id, std::vector<TermCount> terms);
   // Appends the postings of `slot` with the current table. A document whose weighted norm is 0
   // (all its words have idf 0) gets none: it can never be a candidate.
   void AppendPostings(uint32_t slot);
@@ -174,9 +245,10 @@ class InvertedIndexImpl final : public InvertedIndex {
   size_t table_num_docs_ = 0;                       // N when the table was computed
   size_t num_postings_ = 0;
   size_t num_free_slots_ = 0;
+  int threads_ = 1;
 };
 
-absl::Status InvertedIndexImpl::Add(uint64_t doc_id, std::span<const uint32_t> words) {
+absl::Status InvertedIndexImpl::Check(uint64_t doc_id, std::span<const uint32_t> words) const {
   if (words.empty()) {
     return absl::InvalidArgumentError(absl::StrCat("document ", doc_id, " has no words"));
   }
@@ -194,6 +266,11 @@ absl::Status InvertedIndexImpl::Add(uint64_t doc_id, std::span<const uint32_t> w
   if (slot_of_.contains(doc_id)) {
     return absl::AlreadyExistsError(absl::StrCat("document ", doc_id, " is already indexed"));
   }
+  return absl::OkStatus();
+}
+
+absl::Status InvertedIndexImpl::Add(uint64_t doc_id, std::span<const uint32_t> words) {
+  if (absl::Status s = Check(doc_id, words); !s.ok()) return s;
   if (slot_doc_id_.size() >= std::numeric_limits<uint32_t>::max() && num_free_slots_ > 0) {
     Rebuild(/*refresh_table=*/false);
   }
@@ -201,20 +278,56 @@ absl::Status InvertedIndexImpl::Add(uint64_t doc_id, std::span<const uint32_t> w
     return absl::ResourceExhaustedError(
         absl::StrCat("index holds ", slot_of_.size(), " documents, the most it can"));
   }
-
-  std::vector<uint32_t> sorted;
+  std::vector<uint32_t> sorted, tmp;
   std::vector<TermCount> terms;
-  CountTerms(words, num_words, &sorted, &terms);
-  terms.shrink_to_fit();  // one exact allocation per document: the forward index dominates RAM
-  for (const TermCount& t : terms) ++doc_freq_[t.word];
+  CountTerms(words, NumWords(), &sorted, &tmp, &terms);
+  Insert(doc_id, std::move(terms));
+  return absl::OkStatus();
+}
 
+absl::Status InvertedIndexImpl::AddBatch(std::span<const Document> documents) {
+  std::unordered_map<uint64_t, size_t> in_batch;
+  in_batch.reserve(documents.size());
+  for (size_t i = 0; i < documents.size(); ++i) {
+    const Document& d = documents[i];
+    if (absl::Status s = Check(d.doc_id, d.words); !s.ok()) return s;
+    if (!in_batch.emplace(d.doc_id, i).second) {
+      return absl::AlreadyExistsError(
+          absl::StrCat("document ", d.doc_id, " is twice in the batch"));
+    }
+  }
+  if (num_free_slots_ > 0 &&
+      slot_doc_id_.size() + documents.size() >= std::numeric_limits<uint32_t>::max()) {
+    Rebuild(/*refresh_table=*/false);
+  }
+  if (slot_doc_id_.size() + documents.size() >= std::numeric_limits<uint32_t>::max()) {
+    return absl::ResourceExhaustedError(absl::StrCat("index holds ", slot_of_.size(),
+                                                     " documents; ", documents.size(),
+                                                     " more would pass the most it can"));
+  }
+  // Terms counted in parallel, in chunks of documents (each thread its own scratch).
+  std::vector<std::vector<TermCount>> terms(documents.size());
+  constexpr size_t kChunk = 64;
+  const uint32_t num_words = NumWords();
+  ParallelFor((documents.size() + kChunk - 1) / kChunk, threads_, [&](size_t chunk) {
+    std::vector<uint32_t> sorted, tmp;
+    const size_t end = std::min(documents.size(), (chunk + 1) * kChunk);
+    for (size_t i = chunk * kChunk; i < end; ++i) {
+      CountTerms(documents[i].words, num_words, &sorted, &tmp, &terms[i]);
+    }
+  });
+  for (size_t i = 0; i < documents.size(); ++i) Insert(documents[i].doc_id, std::move(terms[i]));
+  return absl::OkStatus();
+}
+
+void InvertedIndexImpl::Insert(uint64_t doc_id, std::vector<TermCount> terms) {
+  for (const TermCount& t : terms) ++doc_freq_[t.word];
   const auto slot = static_cast<uint32_t>(slot_doc_id_.size());
   slot_doc_id_.push_back(doc_id);
   forward_.push_back(std::move(terms));
   slot_of_.emplace(doc_id, slot);
   AppendPostings(slot);
   MaybeRefresh();
-  return absl::OkStatus();
 }
 
 absl::Status InvertedIndexImpl::Remove(uint64_t doc_id) {
@@ -296,67 +409,97 @@ void InvertedIndexImpl::Rebuild(bool refresh_table) {
     ComputeTable();
   }
   const std::vector<float>& before = refresh_table ? old_idf : idf_;
-  std::vector<SlotInfo> info(forward_.size());
+  const size_t num_slots = forward_.size();
+  const size_t num_words = postings_.size();
+  // Work is split into tasks of slots or of words, run on threads_ threads; every task writes
+  // only its own slots or words, so the result does not depend on the thread count.
+  constexpr size_t kSlotsPerTask = 1024;
+  constexpr size_t kWordsPerTask = 8192;  // a task's list tails stay in L2 while it fills them
+  std::vector<SlotInfo> info(num_slots);
+  ParallelFor((num_slots + kSlotsPerTask - 1) / kSlotsPerTask, threads_, [&](size_t task) {
+    const size_t end = std::min(num_slots, (task + 1) * kSlotsPerTask);
+    for (size_t s = task * kSlotsPerTask; s < end; ++s) {
+      if (forward_[s].empty()) continue;
+      const double old_norm = Norm(forward_[s], before);
+      info[s] = {old_norm, refresh_table ? Norm(forward_[s], idf_) : old_norm, 0};
+    }
+  });
   uint32_t live = 0;
-  for (size_t s = 0; s < forward_.size(); ++s) {
-    if (forward_[s].empty()) continue;
-    const double old_norm = Norm(forward_[s], before);
-    info[s] = {old_norm, refresh_table ? Norm(forward_[s], idf_) : old_norm, live++};
+  for (size_t s = 0; s < num_slots; ++s) {
+    if (!forward_[s].empty()) info[s].new_slot = live++;
   }
 
   const double growth = std::min(kMaxListGrowth, options_.idf_refresh_fraction);
-  std::vector<uint8_t> from_forward;  // words whose postings are made from the forward index
-  num_postings_ = 0;
-  for (size_t w = 0; w < postings_.size(); ++w) {
-    std::vector<Posting>& list = postings_[w];
-    const float was = before[w];
-    const float now = idf_[w];
-    if (now <= 0.0f || was <= 0.0f) {
-      // Not scored any more: no postings. Scored from now on (no longer a stop word, or the
-      // first refresh): the list had none; its documents come from the forward index below.
-      std::vector<Posting>().swap(list);
-      if (now > 0.0f) {
-        if (from_forward.empty()) from_forward.resize(postings_.size(), 0);
-        from_forward[w] = 1;
+  const size_t num_word_tasks = (num_words + kWordsPerTask - 1) / kWordsPerTask;
+  // Words whose postings are made from the forward index, and postings kept per task.
+  std::vector<uint8_t> from_forward(num_words, 0);
+  std::vector<size_t> task_postings(num_word_tasks, 0);
+  std::atomic<bool> any_from_forward{false};
+  ParallelFor(num_word_tasks, threads_, [&](size_t task) {
+    const size_t end = std::min(num_words, (task + 1) * kWordsPerTask);
+    for (size_t w = task * kWordsPerTask; w < end; ++w) {
+      std::vector<Posting>& list = postings_[w];
+      const float was = before[w];
+      const float now = idf_[w];
+      if (now <= 0.0f || was <= 0.0f) {
+        // Not scored any more: no postings. Scored from now on (no longer a stop word, or the
+        // first refresh): the list had none; its documents come from the forward index below.
+        std::vector<Posting>().swap(list);
+        if (now > 0.0f) {
+          from_forward[w] = 1;
+          any_from_forward = true;
+          list.reserve(doc_freq_[w] + static_cast<size_t>(growth * doc_freq_[w]));
+        }
+        continue;
       }
-      continue;
-    }
-    if (refresh_table) {
-      for (Posting& p : list) {
-        const SlotInfo& si = info[p.slot];
-        const double tf = std::nearbyint(static_cast<double>(p.weight) * si.old_norm / was);
-        assert(tf >= 1.0);
-        p = {si.new_slot, Weight(static_cast<uint32_t>(tf), now, si.new_norm)};
+      if (refresh_table) {
+        for (Posting& p : list) {
+          const SlotInfo& si = info[p.slot];
+          const double tf = std::nearbyint(static_cast<double>(p.weight) * si.old_norm / was);
+          assert(tf >= 1.0);
+          p = {si.new_slot, Weight(static_cast<uint32_t>(tf), now, si.new_norm)};
+        }
+      } else {
+        for (Posting& p : list) p.slot = info[p.slot].new_slot;
       }
-    } else {
-      for (Posting& p : list) p.slot = info[p.slot].new_slot;
+      task_postings[task] += list.size();
+      // Far more room than the adds until the next refresh need (after removals): shrink.
+      const size_t target = list.size() + static_cast<size_t>(growth * list.size());
+      if (list.capacity() > 2 * target + 8) {
+        std::vector<Posting> shrunk;
+        shrunk.reserve(target);
+        shrunk.assign(list.begin(), list.end());
+        list.swap(shrunk);
+      }
     }
-    num_postings_ += list.size();
-    // Far more room than the adds until the next refresh need (after removals): shrink.
-    const size_t target = list.size() + static_cast<size_t>(growth * list.size());
-    if (list.capacity() > 2 * target + 8) {
-      std::vector<Posting> shrunk;
-      shrunk.reserve(target);
-      shrunk.assign(list.begin(), list.end());
-      list.swap(shrunk);
-    }
-  }
+  });
 
-  if (!from_forward.empty()) {
-    for (size_t w = 0; w < postings_.size(); ++w) {
-      if (from_forward[w]) {
-        postings_[w].reserve(doc_freq_[w] + static_cast<size_t>(growth * doc_freq_[w]));
+  if (any_from_forward) {
+    // Each task fills the lists of its own word range, sweeping the slots in ascending order
+    // (sorted lists); each slot's terms are sorted by word, so the range is found by binary
+    // search. Filling all lists in one sweep of the slots instead scatters every posting over
+    // the tails of all lists, a cache miss each.
+    ParallelFor(num_word_tasks, threads_, [&](size_t task) {
+      const uint32_t lo = static_cast<uint32_t>(task * kWordsPerTask);
+      const uint32_t hi = static_cast<uint32_t>(std::min(num_words, (task + 1) * kWordsPerTask));
+      size_t added = 0;
+      for (size_t s = 0; s < num_slots; ++s) {
+        const std::vector<TermCount>& terms = forward_[s];
+        if (terms.empty()) continue;
+        const SlotInfo& si = info[s];
+        auto t = std::lower_bound(terms.begin(), terms.end(), lo,
+                                  [](const TermCount& a, uint32_t w) { return a.word < w; });
+        for (; t != terms.end() && t->word < hi; ++t) {
+          if (!from_forward[t->word]) continue;
+          postings_[t->word].push_back({si.new_slot, Weight(t->tf, idf_[t->word], si.new_norm)});
+          ++added;
+        }
       }
-    }
-    for (size_t s = 0; s < forward_.size(); ++s) {  // ascending slots: sorted lists
-      const SlotInfo& si = info[s];
-      for (const TermCount& t : forward_[s]) {
-        if (!from_forward[t.word]) continue;
-        postings_[t.word].push_back({si.new_slot, Weight(t.tf, idf_[t.word], si.new_norm)});
-        ++num_postings_;
-      }
-    }
+      task_postings[task] += added;
+    });
   }
+  num_postings_ = 0;
+  for (size_t n : task_postings) num_postings_ += n;
 
   // Compact the slots to match.
   for (size_t s = 0; s < forward_.size(); ++s) {
@@ -401,7 +544,7 @@ std::vector<InvertedIndex::Hit> InvertedIndexImpl::Query(
   ScratchLease lease;
   QueryScratch& s = lease.get();
 
-  CountTerms(words, NumWords(), &s.sorted, &s.terms);
+  CountTerms(words, NumWords(), &s.sorted, &s.tmp, &s.terms);
   const double norm = Norm(s.terms, idf_);
   if (norm <= 0.0) {
     lease.MarkClean();
@@ -492,9 +635,9 @@ absl::StatusOr<float> InvertedIndexImpl::Distance(std::span<const uint32_t> word
           absl::StrCat("query has word ", w, "; the vocabulary has ", num_words));
     }
   }
-  std::vector<uint32_t> sorted;
+  std::vector<uint32_t> sorted, tmp;
   std::vector<TermCount> q;
-  CountTerms(words, num_words, &sorted, &q);
+  CountTerms(words, num_words, &sorted, &tmp, &q);
   const std::vector<TermCount>& d = forward_[it->second];
 
   // Plain L1 between the two normalized vectors, in double, straight from the raw counts.

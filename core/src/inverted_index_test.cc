@@ -9,6 +9,7 @@
 #include <map>
 #include <memory>
 #include <random>
+#include <span>
 #include <thread>
 #include <vector>
 
@@ -309,6 +310,74 @@ TEST(InvertedIndexTest, BulkLoadWithoutRefreshesEqualsGrownIndex) {
   for (int trial = 0; trial < 30; ++trial) {
     ExpectSameResults(*grown, *bulk, gen.Perturb(docs[300 + trial]));
   }
+}
+
+// AddBatch on several threads, then a threaded refresh, scores exactly as Add one by one on
+// one thread; long documents (the radix-sorted path) and a vocabulary needing 3 sort passes.
+TEST(InvertedIndexTest, AddBatchOnThreadsEqualsAddOneByOne) {
+  for (uint32_t num_words : {3000u, (1u << 22) + 1}) {  // 12 and 23 bits: 2 and 3 passes
+    DocGenerator gen(num_words, 17);
+    auto single = MakeIndex(num_words);
+    auto batched = MakeIndex(num_words);
+    batched->SetIdfRefreshFraction(kNever);
+    batched->SetThreads(3);
+    std::vector<Doc> docs;
+    std::vector<InvertedIndex::Document> batch;
+    for (uint64_t id = 0; id < 400; ++id) docs.push_back(gen.Make(id % 2 ? 10 : 600, 2500));
+    // Words far apart in the vocabulary as well (Zipf favours the low ones).
+    for (Doc& d : docs) {
+      for (size_t i = 0; i < d.size(); i += 7) d[i] = num_words - 1 - d[i];
+    }
+    for (uint64_t id = 0; id < docs.size(); ++id) {
+      ASSERT_TRUE(single->Add(id, docs[id]).ok());
+      batch.push_back({id, docs[id]});
+    }
+    ASSERT_TRUE(batched->AddBatch(std::span(batch).first(150)).ok());
+    ASSERT_TRUE(batched->AddBatch(std::span(batch).subspan(150)).ok());
+    single->RefreshIdf();
+    batched->SetIdfRefreshFraction(0.1);
+    batched->RefreshIdf();
+    EXPECT_EQ(single->NumPostings(), batched->NumPostings());
+    EXPECT_EQ(single->NumDocuments(), batched->NumDocuments());
+    std::map<uint64_t, Doc> by_id;
+    for (uint64_t id = 0; id < docs.size(); ++id) by_id[id] = docs[id];
+    for (int trial = 0; trial < 20; ++trial) {
+      const Doc q = trial % 2 ? gen.Make(300, 2000) : gen.Perturb(docs[trial * 7]);
+      const auto a = QueryAll(*single, q);
+      const auto b = QueryAll(*batched, q);
+      ASSERT_EQ(a.size(), b.size());
+      for (size_t i = 0; i < a.size(); ++i) {
+        EXPECT_EQ(a[i].doc_id, b[i].doc_id) << "rank " << i;
+        EXPECT_EQ(a[i].distance, b[i].distance) << "rank " << i;  // bit for bit
+      }
+      if (trial < 4) ExpectQueryMatchesBruteForce(*batched, by_id, q);
+    }
+  }
+}
+
+// A batch with one bad document adds none of them.
+TEST(InvertedIndexTest, AddBatchIsAllOrNothing) {
+  auto index = MakeIndex(100);
+  ASSERT_TRUE(index->Add(7, Doc{1, 2, 3}).ok());
+  const Doc good = {4, 5, 6};
+  const Doc out_of_range = {4, 100};
+  const Doc empty;
+  struct Case {
+    std::vector<InvertedIndex::Document> batch;
+    absl::StatusCode code;
+  };
+  const std::vector<Case> cases = {
+      {{{1, good}, {2, out_of_range}}, absl::StatusCode::kInvalidArgument},
+      {{{1, good}, {2, empty}}, absl::StatusCode::kInvalidArgument},
+      {{{1, good}, {7, good}}, absl::StatusCode::kAlreadyExists},  // already indexed
+      {{{1, good}, {1, good}}, absl::StatusCode::kAlreadyExists},  // twice in the batch
+  };
+  for (const Case& c : cases) {
+    EXPECT_EQ(index->AddBatch(c.batch).code(), c.code);
+    EXPECT_EQ(index->NumDocuments(), 1u);
+    EXPECT_TRUE(absl::IsNotFound(index->Distance(good, 1).status()));
+  }
+  EXPECT_TRUE(index->AddBatch({}).ok());
 }
 
 // The refresh is automatic once the count has moved by more than idf_refresh_fraction, and

@@ -184,6 +184,37 @@ absl::StatusOr<uint64_t> Model::AddExternalView(const std::string& label,
   return view_id;
 }
 
+absl::Status Model::AddExternalViews(std::vector<ExternalView>& views) {
+  if (!loader_) {
+    return absl::FailedPreconditionError("external views without a feature loader");
+  }
+  std::vector<InvertedIndex::Document> docs;
+  docs.reserve(views.size());
+  for (const ExternalView& v : views) {
+    if (v.label.empty()) return absl::InvalidArgumentError("view label is empty");
+    if (v.view_id == 0) {
+      return absl::InvalidArgumentError(absl::StrCat("view of \"", v.label, "\" has id 0"));
+    }
+    if (views_.count(v.view_id) != 0) {
+      return absl::AlreadyExistsError(absl::StrCat("view ", v.view_id, " exists"));
+    }
+    // Empty words, out-of-range words and ids twice in the batch: the index says so.
+    docs.push_back({v.view_id, v.words});
+  }
+  if (absl::Status s = index_->AddBatch(docs); !s.ok()) return s;
+  for (ExternalView& ev : views) {
+    View v;
+    v.id = ev.view_id;
+    v.object_id = InternLabel(ev.label);
+    v.words = std::move(ev.words);
+    v.external = true;
+    views_.emplace(v.id, std::move(v));
+    ++num_external_;
+    next_view_id_ = std::max(next_view_id_, ev.view_id + 1);
+  }
+  return absl::OkStatus();
+}
+
 absl::Status Model::RemoveView(uint64_t view_id) {
   auto it = views_.find(view_id);
   if (it == views_.end()) return absl::NotFoundError(absl::StrCat("no view ", view_id));

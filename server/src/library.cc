@@ -45,6 +45,10 @@ absl::Status LibraryOptions::Validate() const {
     return absl::InvalidArgumentError(
         absl::StrCat("calibration_queries is ", calibration_queries, ", must be >= 0"));
   }
+  if (load_threads < 1) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("load_threads is ", load_threads, ", must be >= 1"));
+  }
   if (retrain_threads < 1) {
     return absl::InvalidArgumentError(
         absl::StrCat("retrain_threads is ", retrain_threads, ", must be >= 1"));
@@ -282,10 +286,21 @@ absl::StatusOr<std::shared_ptr<Library::Snapshot>> Library::LoadSnapshot(
   // One IDF refresh at the end instead of one per 10 % of growth (bench_startup: the repeated
   // refreshes were half of the start-up time).
   m.SetIdfRefreshFraction(std::numeric_limits<double>::infinity());
+  m.SetIndexThreads(options_.load_threads);
+  // In batches: the index counts each batch's terms on load_threads threads.
+  constexpr size_t kBatch = 1024;
+  std::vector<core::Model::ExternalView> batch;
+  batch.reserve(kBatch);
   absl::Status s = store_->ForEachWords(
       record.id, [&](const storage::ViewRecord& v, std::vector<uint32_t>&& words) {
-        return m.AddExternalView(v.label, std::move(words), v.id).status();
+        batch.push_back({v.label, std::move(words), v.id});
+        if (batch.size() < kBatch) return absl::OkStatus();
+        absl::Status a = m.AddExternalViews(batch);
+        batch.clear();
+        return a;
       });
+  if (s.ok() && !batch.empty()) s = m.AddExternalViews(batch);
+  batch.clear();
   if (!s.ok()) return Annotate(s, absl::StrCat("loading the views of model ", record.id));
   // Views without words under this model (a crash between a retrain's phases cannot cause
   // this: activation and catch-up are one transaction; but a restore or manual edit can).
@@ -317,8 +332,11 @@ absl::StatusOr<std::shared_ptr<Library::Snapshot>> Library::LoadSnapshot(
   if (!fixed.empty()) {
     if (absl::Status p = store_->PutWords(record.id, fixed); !p.ok()) return p;
   }
-  m.RefreshIdf();
+  // The model's own fraction first: the lists are given room for the adds until its next
+  // refresh (10 % by default), not the 50 % an unbounded fraction would leave.
   m.SetIdfRefreshFraction(mo->index.idf_refresh_fraction);
+  m.RefreshIdf();
+  m.SetIndexThreads(1);  // an AddView's occasional refresh stays on its own thread
   snap->model = *std::move(model);
   if (log) {
     log(absl::StrCat("model ", record.id, ": ", m.views().size(), " views, ", m.labels().size(),
@@ -723,8 +741,10 @@ absl::StatusOr<ModelInfo> Library::Retrain(RetrainJob& job, const core::ModelOpt
     if (absl::Status p = store_->PutWords(*model_id, batch); !p.ok()) return p;
     batch.clear();
   }
-  (*model)->RefreshIdf();
   (*model)->SetIdfRefreshFraction(mo.index.idf_refresh_fraction);
+  (*model)->SetIndexThreads(options_.load_threads);
+  (*model)->RefreshIdf();
+  (*model)->SetIndexThreads(1);
 
   // 4. Calibration on warped copies of stored images (as `odufinder build` does offline).
   const std::map<uint64_t, core::View>& views = (*model)->views();

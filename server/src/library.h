@@ -57,6 +57,8 @@ struct LibraryOptions {
   uint64_t calibration_seed = 7;
   size_t feature_cache_views = 256;  // views whose keypoints/descriptors stay cached (~200 KB each)
   int retrain_threads = 2;
+  // Threads indexing the views at start-up and at the end of a retrain's index pass.
+  int load_threads = 2;
   absl::Status Validate() const;
 };
 

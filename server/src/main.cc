@@ -84,6 +84,10 @@ int Main(int argc, char** argv) {
   app.add_option("--retrain-threads", library.retrain_threads, "threads of the tree build")
       ->check(CLI::Range(1, 256))
       ->capture_default_str();
+  app.add_option("--load-threads", library.load_threads,
+                 "threads indexing the views at start-up and after a retrain's index pass")
+      ->check(CLI::Range(1, 256))
+      ->capture_default_str();
   app.add_option("--min-confidence", library.recognizer.min_confidence,
                  "confidence an object needs to be accepted")
       ->check(CLI::Range(0.0, 1.0))

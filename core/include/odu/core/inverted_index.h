@@ -68,6 +68,15 @@ class InvertedIndex {
   // Adds a document with its words (any order, repeats = term frequency). ALREADY_EXISTS for a
   // known id, INVALID_ARGUMENT for a word >= num_words, no words or more than 2^22 words.
   virtual absl::Status Add(uint64_t doc_id, std::span<const uint32_t> words) = 0;
+  struct Document {
+    uint64_t doc_id = 0;
+    std::span<const uint32_t> words;
+  };
+  // Add for each document in order, with the per-document work (sorting and counting its words)
+  // spread over the SetThreads threads. All or nothing: every document is checked first (the
+  // errors of Add, and a doc id twice in the batch: ALREADY_EXISTS), and on an error nothing
+  // is added.
+  virtual absl::Status AddBatch(std::span<const Document> documents) = 0;
   // NOT_FOUND for an unknown id.
   virtual absl::Status Remove(uint64_t doc_id) = 0;
   virtual void RefreshIdf() = 0;
@@ -75,6 +84,9 @@ class InvertedIndex {
   // infinity, add every document, then RefreshIdf once: one pass over the postings instead of
   // one per 10 % of growth.
   virtual void SetIdfRefreshFraction(double fraction) = 0;
+  // Threads for AddBatch and RefreshIdf (1 by default; values < 1 mean 1). Results do not
+  // depend on it. Not for concurrent use with other mutations (as any mutation).
+  virtual void SetThreads(int threads) = 0;
 
   // The `top_n` nearest documents, ascending distance (ties by doc id). `filter`, when set,
   // keeps only documents for which it returns true; it is called on the calling thread, at

@@ -160,6 +160,15 @@ class Model {
   // be set first (FAILED_PRECONDITION otherwise). SerializeModel does not take such models.
   absl::StatusOr<uint64_t> AddExternalView(const std::string& label, std::vector<uint32_t> words,
                                            uint64_t view_id);
+  struct ExternalView {
+    std::string label;
+    std::vector<uint32_t> words;
+    uint64_t view_id = 0;  // > 0
+  };
+  // AddExternalView for many views at once (loading a library), the index's share on the
+  // SetIndexThreads threads (InvertedIndex::AddBatch). All or nothing: on an error (those of
+  // AddExternalView; a view id 0 or twice) nothing is added. The words are moved from `views`.
+  absl::Status AddExternalViews(std::vector<ExternalView>& views);
   void SetFeatureLoader(FeatureLoader loader) { loader_ = std::move(loader); }
   bool has_external_views() const { return num_external_ > 0; }
   absl::Status RemoveView(uint64_t view_id);
@@ -167,6 +176,8 @@ class Model {
   void RefreshIdf() { index_->RefreshIdf(); }
   // See InvertedIndex::SetIdfRefreshFraction (bulk loads). Needs exclusive access.
   void SetIdfRefreshFraction(double fraction) { index_->SetIdfRefreshFraction(fraction); }
+  // See InvertedIndex::SetThreads (AddExternalViews, RefreshIdf). Needs exclusive access.
+  void SetIndexThreads(int threads) { index_->SetThreads(threads); }
 
   absl::StatusOr<Recognition> Recognize(const cv::Mat& image, const RecognizerOptions& options,
                                         const Clock* clock = nullptr) const;
