@@ -475,27 +475,59 @@ void InvertedIndexImpl::Rebuild(bool refresh_table) {
   });
 
   if (any_from_forward) {
-    // Each task fills the lists of its own word range, sweeping the slots in ascending order
-    // (sorted lists); each slot's terms are sorted by word, so the range is found by binary
-    // search. Filling all lists in one sweep of the slots instead scatters every posting over
-    // the tails of all lists, a cache miss each.
-    ParallelFor(num_word_tasks, threads_, [&](size_t task) {
-      const uint32_t lo = static_cast<uint32_t>(task * kWordsPerTask);
-      const uint32_t hi = static_cast<uint32_t>(std::min(num_words, (task + 1) * kWordsPerTask));
-      size_t added = 0;
+    // The lists are filled word range by word range (kWordsPerTask words), each range in one
+    // sweep of the slots in ascending order (sorted lists): the range's list tails stay in
+    // cache. (One sweep filling all lists at once scatters every posting over the tails of all
+    // lists, a cache miss each.) Each thread takes a contiguous run of ranges holding about
+    // its share of the postings and keeps a cursor per slot into the slot's terms (sorted by
+    // word), so a slot's terms are read once, in order, over the whole run.
+    std::vector<size_t> range_postings(num_word_tasks, 0);
+    for (size_t w = 0; w < num_words; ++w) {
+      if (from_forward[w]) range_postings[w / kWordsPerTask] += doc_freq_[w];
+    }
+    size_t total = 0;
+    for (size_t n : range_postings) total += n;
+    const size_t runs = static_cast<size_t>(std::max(1, threads_));
+    std::vector<size_t> run_begin = {0};  // first range of each run, then num_word_tasks
+    size_t sum = 0;
+    for (size_t r = 0; r < num_word_tasks; ++r) {
+      sum += range_postings[r];
+      if (run_begin.size() < runs && sum * runs >= total * run_begin.size()) {
+        run_begin.push_back(r + 1);
+      }
+    }
+    run_begin.push_back(num_word_tasks);
+    ParallelFor(run_begin.size() - 1, threads_, [&](size_t run) {
+      const size_t first = run_begin[run], last = run_begin[run + 1];
+      if (first >= last) return;
+      std::vector<uint32_t> cursor(num_slots);
+      const auto lo = static_cast<uint32_t>(first * kWordsPerTask);
       for (size_t s = 0; s < num_slots; ++s) {
         const std::vector<TermCount>& terms = forward_[s];
-        if (terms.empty()) continue;
-        const SlotInfo& si = info[s];
-        auto t = std::lower_bound(terms.begin(), terms.end(), lo,
-                                  [](const TermCount& a, uint32_t w) { return a.word < w; });
-        for (; t != terms.end() && t->word < hi; ++t) {
-          if (!from_forward[t->word]) continue;
-          postings_[t->word].push_back({si.new_slot, Weight(t->tf, idf_[t->word], si.new_norm)});
-          ++added;
-        }
+        cursor[s] = static_cast<uint32_t>(
+            std::lower_bound(terms.begin(), terms.end(), lo,
+                             [](const TermCount& a, uint32_t w) { return a.word < w; }) -
+            terms.begin());
       }
-      task_postings[task] += added;
+      for (size_t range = first; range < last; ++range) {
+        const auto hi = static_cast<uint32_t>(std::min(num_words, (range + 1) * kWordsPerTask));
+        size_t added = 0;
+        for (size_t s = 0; s < num_slots; ++s) {
+          const std::vector<TermCount>& terms = forward_[s];
+          const TermCount* t = terms.data() + cursor[s];
+          const TermCount* const end = terms.data() + terms.size();
+          if (t == end || t->word >= hi) continue;
+          const SlotInfo& si = info[s];
+          for (; t != end && t->word < hi; ++t) {
+            if (!from_forward[t->word]) continue;
+            postings_[t->word].push_back(
+                {si.new_slot, Weight(t->tf, idf_[t->word], si.new_norm)});
+            ++added;
+          }
+          cursor[s] = static_cast<uint32_t>(t - terms.data());
+        }
+        task_postings[range] += added;
+      }
     });
   }
   num_postings_ = 0;

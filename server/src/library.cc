@@ -11,6 +11,7 @@
 #include <unordered_set>
 
 #include "absl/strings/str_cat.h"
+#include "absl/strings/str_format.h"
 #include "absl/strings/str_join.h"
 #include "odu/core/calibration.h"
 #include "odu/core/training_sample.h"
@@ -289,6 +290,7 @@ absl::StatusOr<std::shared_ptr<Library::Snapshot>> Library::LoadSnapshot(
   m.SetIndexThreads(options_.load_threads);
   // In batches: the index counts each batch's terms on load_threads threads.
   constexpr size_t kBatch = 1024;
+  const double t_views = NowSeconds();
   std::vector<core::Model::ExternalView> batch;
   batch.reserve(kBatch);
   absl::Status s = store_->ForEachWords(
@@ -335,12 +337,15 @@ absl::StatusOr<std::shared_ptr<Library::Snapshot>> Library::LoadSnapshot(
   // The model's own fraction first: the lists are given room for the adds until its next
   // refresh (10 % by default), not the 50 % an unbounded fraction would leave.
   m.SetIdfRefreshFraction(mo->index.idf_refresh_fraction);
+  const double t_refresh = NowSeconds();
   m.RefreshIdf();
   m.SetIndexThreads(1);  // an AddView's occasional refresh stays on its own thread
   snap->model = *std::move(model);
   if (log) {
-    log(absl::StrCat("model ", record.id, ": ", m.views().size(), " views, ", m.labels().size(),
-                     " objects, ", m.tree().NumWords(), " words"));
+    log(absl::StrFormat("model %d: %zu views, %zu objects, %u words (views read and counted in "
+                        "%.2f s, index built in %.2f s)",
+                        record.id, m.views().size(), m.labels().size(), m.tree().NumWords(),
+                        t_refresh - t_views, NowSeconds() - t_refresh));
   }
   return snap;
 }
