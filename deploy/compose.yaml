@@ -13,6 +13,7 @@ services:
       - library:/var/lib/odufinder
     environment:
       OPENCV_IO_MAX_IMAGE_PIXELS: "40000000"
+      GLIBC_TUNABLES: "glibc.malloc.hugetlb=1"  # heap on huge pages: faster start-up
     stop_signal: SIGTERM
     stop_grace_period: 30s
     restart: unless-stopped

@@ -20,8 +20,24 @@ add_test(NAME cli_end_to_end
 # process (server_harness.h) and drives it through the generated stubs; it reads the database
 # with SQLite directly after a SIGKILL.
 find_package(SQLite3 REQUIRED)
+# The reflection protocol's client side, for server_test only (see the .proto's header).
+set(odu_refl_out ${CMAKE_CURRENT_BINARY_DIR}/proto/grpc/reflection/v1alpha/reflection)
+add_custom_command(
+  OUTPUT ${odu_refl_out}.pb.cc ${odu_refl_out}.pb.h ${odu_refl_out}.grpc.pb.cc
+         ${odu_refl_out}.grpc.pb.h
+  COMMAND ${CMAKE_COMMAND} -E make_directory ${CMAKE_CURRENT_BINARY_DIR}/proto
+  COMMAND ${Protobuf_PROTOC_EXECUTABLE} --proto_path=${CMAKE_CURRENT_SOURCE_DIR}/proto
+          --cpp_out=${CMAKE_CURRENT_BINARY_DIR}/proto --grpc_out=${CMAKE_CURRENT_BINARY_DIR}/proto
+          --plugin=protoc-gen-grpc=${ODU_GRPC_CPP_PLUGIN} grpc/reflection/v1alpha/reflection.proto
+  DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/proto/grpc/reflection/v1alpha/reflection.proto
+  COMMENT "protoc reflection.proto (tests)")
+add_library(odu_test_reflection_proto STATIC ${odu_refl_out}.pb.cc ${odu_refl_out}.grpc.pb.cc)
+target_include_directories(odu_test_reflection_proto SYSTEM PUBLIC ${CMAKE_CURRENT_BINARY_DIR}/proto)
+target_link_libraries(odu_test_reflection_proto PUBLIC protobuf::libprotobuf gRPC::grpc++)
+
 add_executable(server_test server_harness.cc server_test.cc)
-target_link_libraries(server_test PRIVATE odu_proto odu_test_support odu_core GTest::gtest_main
+target_link_libraries(server_test PRIVATE odu_proto odu_test_reflection_proto odu_test_support
+                                          odu_core nlohmann_json::nlohmann_json GTest::gtest_main
                                           gRPC::grpc++ ${OpenCV_LIBS} SQLite::SQLite3
                                           Threads::Threads odu_warnings)
 target_compile_definitions(server_test PRIVATE

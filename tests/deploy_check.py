@@ -62,6 +62,8 @@ if "StatefulSet" in k8s:
     check(mounts.get("library") == "/var/lib/odufinder", "library volume not at /var/lib/odufinder")
     check(any(e["name"] == "OPENCV_IO_MAX_IMAGE_PIXELS" for e in c.get("env", [])),
           "StatefulSet lacks OPENCV_IO_MAX_IMAGE_PIXELS")
+    check(any(e["name"] == "GLIBC_TUNABLES" and "glibc.malloc.hugetlb=1" in e["value"]
+              for e in c.get("env", [])), "StatefulSet lacks GLIBC_TUNABLES=glibc.malloc.hugetlb=1")
     check(k8s["StatefulSet"]["spec"]["serviceName"] == k8s.get("Service", {}).get("metadata", {}).get("name"),
           "StatefulSet serviceName does not name the Service")
 if "Service" in k8s:
@@ -85,12 +87,16 @@ check(any(str(v).endswith(":/var/lib/odufinder") for v in svc.get("volumes", [])
 unit = open(os.path.join(root, "deploy/systemd/odufinder.service")).read()
 check("ExecStart=/usr/local/bin/odufinder-server" in unit, "systemd unit does not start the server")
 check("OPENCV_IO_MAX_IMAGE_PIXELS" in unit, "systemd unit lacks the OpenCV image-size limit")
+check("Environment=GLIBC_TUNABLES=glibc.malloc.hugetlb=1" in unit, "systemd unit lacks the huge-page tunable")
 check(re.search(r"^User=(?!root)\w+", unit, re.M), "systemd unit runs as root")
 
 docker = open(os.path.join(root, "Dockerfile")).read()
 check(len(re.findall(r"^FROM debian:12", docker, re.M)) == 2, "Dockerfile is not two Debian 12 stages")
 check(docker.count("install-deps.sh") >= 4, "Dockerfile stages do not both run scripts/install-deps.sh")
 check(re.search(r"^USER (?!root)\w+", docker, re.M), "Dockerfile runs as root")
+check("ENV GLIBC_TUNABLES=glibc.malloc.hugetlb=1" in docker, "Dockerfile lacks the huge-page tunable")
+check(svc.get("environment", {}).get("GLIBC_TUNABLES") == "glibc.malloc.hugetlb=1",
+      "compose lacks the huge-page tunable")
 check("HEALTHCHECK" in docker and "odufinder-server" in docker, "Dockerfile: healthcheck or server entrypoint missing")
 
 # The server starts with each shipped configuration (db and listen overridden) and stops on SIGTERM.

@@ -20,12 +20,16 @@
 #include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
 #include <random>
+#include <regex>
 #include <set>
 #include <sstream>
 #include <string>
 #include <thread>
 #include <vector>
 
+#include "google/protobuf/descriptor.pb.h"
+#include "grpc/reflection/v1alpha/reflection.grpc.pb.h"
+#include "nlohmann/json.hpp"
 #include "server_harness.h"
 #include "test_support.h"
 
@@ -580,6 +584,104 @@ TEST(Server, RetrainDoesNotDependOnTheOrderViewsWereAdded) {
       EXPECT_EQ(a.detections(k).inliers(), b.detections(k).inliers()) << s.label;
     }
   }
+}
+
+// --log-format json: every line the server writes through its logger is one JSON object. A
+// call's line has method, peer, status, latency and model version (and the error message);
+// free text (start-up, "retrain N started by PEER", shutdown) is an escaped "message".
+TEST(Server, JsonLogsAreOneObjectPerLine) {
+  std::unique_ptr<ServerProcess> server = StartEmpty({"--log-format", "json"});
+  ASSERT_NE(server, nullptr);
+  ASSERT_TRUE(AddCatalog(server->stub()));
+  v1::AddViewResponse added;
+  const std::string bad_label = "say \"cheese\"\x01";  // quotes and a control character
+  EXPECT_EQ(AddView(server->stub(), bad_label, Catalog()[0].jpeg, "bad-label", &added).error_code(),
+            grpc::INVALID_ARGUMENT);
+  RetrainRun run = Retrain(server->stub());
+  ASSERT_TRUE(run.status.ok()) << run.status.error_message();
+  v1::RecognizeResponse r;
+  ASSERT_TRUE(Recognize(server->stub(), Catalog()[1].query, &r).ok());
+  ASSERT_EQ(server->Stop(), 0);
+
+  std::map<std::string, int> calls;  // method -> lines
+  bool saw_bad_label = false, saw_retrain_started = false, saw_stopped = false;
+  std::istringstream lines(server->Log());
+  std::string line;
+  const std::regex text_format(R"(^\d{4}-\d\d-\d\d \d\d:\d\d:\d\d)");
+  while (std::getline(lines, line)) {
+    EXPECT_FALSE(std::regex_search(line, text_format)) << "a text-format line: " << line;
+    if (line.empty() || line[0] != '{') continue;  // gRPC's or OpenCV's own stderr, if any
+    const nlohmann::json j = nlohmann::json::parse(line, nullptr, /*allow_exceptions=*/false);
+    ASSERT_TRUE(j.is_object()) << "not one JSON object: " << line;
+    EXPECT_TRUE(j.contains("time") && j.contains("level")) << line;
+    if (j.contains("call")) {
+      const nlohmann::json& c = j["call"];
+      ASSERT_TRUE(c.is_object()) << line;
+      EXPECT_TRUE(c["method"].is_string()) << line;
+      EXPECT_EQ(c["peer"].get<std::string>().rfind("ipv4:127.0.0.1:", 0), 0u) << line;
+      EXPECT_TRUE(c["status"].is_string()) << line;
+      EXPECT_TRUE(c["latency_ms"].is_number() && c["latency_ms"].get<double>() >= 0) << line;
+      EXPECT_TRUE(c["model_version"].is_number_integer()) << line;
+      ++calls[c["method"].get<std::string>()];
+      if (c["status"] == "INVALID_ARGUMENT" && c["method"] == "AddView") {
+        saw_bad_label = c["message"].get<std::string>().find("cheese") != std::string::npos;
+      }
+    } else {
+      ASSERT_TRUE(j["message"].is_string()) << line;
+      const std::string m = j["message"].get<std::string>();
+      saw_retrain_started |= m.rfind("retrain 1 started by ipv4:127.0.0.1:", 0) == 0;
+      saw_stopped |= m == "stopped";
+    }
+  }
+  EXPECT_EQ(calls["AddView"], static_cast<int>(Catalog().size()) + 1);
+  EXPECT_EQ(calls["Retrain"], 1);
+  EXPECT_EQ(calls["Recognize"], 1);
+  EXPECT_TRUE(saw_bad_label) << "the refused AddView's line names the label";
+  EXPECT_TRUE(saw_retrain_started);
+  EXPECT_TRUE(saw_stopped);
+}
+
+// Server reflection lists our API and the health service, and serves the API's descriptor (what
+// grpcurl needs).
+TEST(Server, ReflectionDescribesTheApi) {
+  std::unique_ptr<ServerProcess> server = StartEmpty();
+  ASSERT_NE(server, nullptr);
+  namespace refl = grpc::reflection::v1alpha;
+  std::unique_ptr<refl::ServerReflection::Stub> stub =
+      refl::ServerReflection::NewStub(server->channel());
+  std::unique_ptr<grpc::ClientContext> ctx = ContextWithTimeout(kCallTimeout);
+  auto stream = stub->ServerReflectionInfo(ctx.get());
+  refl::ServerReflectionRequest req;
+  req.set_list_services("");
+  ASSERT_TRUE(stream->Write(req));
+  refl::ServerReflectionResponse resp;
+  ASSERT_TRUE(stream->Read(&resp));
+  std::set<std::string> services;
+  for (const refl::ServiceResponse& s : resp.list_services_response().service()) {
+    services.insert(s.name());
+  }
+  EXPECT_TRUE(services.contains("odufinder.v1.Odufinder")) << resp.ShortDebugString();
+  EXPECT_TRUE(services.contains("grpc.health.v1.Health")) << resp.ShortDebugString();
+
+  req.set_file_containing_symbol("odufinder.v1.Odufinder");
+  ASSERT_TRUE(stream->Write(req));
+  ASSERT_TRUE(stream->Read(&resp));
+  ASSERT_GE(resp.file_descriptor_response().file_descriptor_proto_size(), 1)
+      << resp.ShortDebugString();
+  std::set<std::string> methods;
+  for (const std::string& bytes : resp.file_descriptor_response().file_descriptor_proto()) {
+    google::protobuf::FileDescriptorProto file;
+    ASSERT_TRUE(file.ParseFromString(bytes));
+    for (const auto& service : file.service()) {
+      if (service.name() != "Odufinder") continue;
+      for (const auto& m : service.method()) methods.insert(m.name());
+    }
+  }
+  for (const char* m : {"Recognize", "AddView", "Retrain", "CancelRetrain", "GetStats"}) {
+    EXPECT_TRUE(methods.contains(m)) << m;
+  }
+  stream->WritesDone();
+  EXPECT_TRUE(stream->Finish().ok());
 }
 
 TEST(Server, AddViewIsIdempotentPerRequestId) {

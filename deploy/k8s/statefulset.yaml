@@ -32,6 +32,9 @@ spec:
           env:
             - name: OPENCV_IO_MAX_IMAGE_PIXELS
               value: "40000000"
+            # glibc's heap on transparent huge pages: faster start-up (docs/BENCHMARKS.md)
+            - name: GLIBC_TUNABLES
+              value: "glibc.malloc.hugetlb=1"
           resources:
             requests:
               cpu: "2"

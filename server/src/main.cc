@@ -13,6 +13,8 @@
 #include <CLI/CLI.hpp>
 #include <chrono>
 #include <cstdio>
+#include <cstdlib>
+#include <cstring>
 #include <fstream>
 #include <iostream>
 #include <memory>
@@ -20,10 +22,31 @@
 #include <thread>
 
 #include "library.h"
+#include "log_format.h"
 #include "odu/storage/sqlite_store.h"
 #include "service.h"
 
 namespace {
+
+// Whether glibc puts the heap on transparent huge pages (GLIBC_TUNABLES=glibc.malloc.hugetlb=1,
+// set by the shipped deploy files; the kernel's THP mode must not be "never"): start-up of a
+// large library is faster with them (docs/BENCHMARKS.md). One line for the start-up log.
+std::string HugePagesReport() {
+  const char* tunables = std::getenv("GLIBC_TUNABLES");
+  const bool asked = tunables != nullptr && std::strstr(tunables, "glibc.malloc.hugetlb=1");
+  std::string mode = "unknown";
+  std::ifstream sys("/sys/kernel/mm/transparent_hugepage/enabled");
+  std::string line;
+  if (std::getline(sys, line)) {
+    const size_t a = line.find('['), b = line.find(']');
+    if (a != std::string::npos && b > a) mode = line.substr(a + 1, b - a - 1);
+  }
+  if (asked && mode != "never") {
+    return "heap on transparent huge pages (glibc.malloc.hugetlb=1, kernel THP mode " + mode + ")";
+  }
+  return "heap on 4 KiB pages (kernel THP mode " + mode +
+         (asked ? ")" : "; GLIBC_TUNABLES=glibc.malloc.hugetlb=1 starts a large library faster)");
+}
 
 int Main(int argc, char** argv) {
   CLI::App app{"odufinder-server: the ODUfinder model-library service (gRPC)"};
@@ -115,25 +138,22 @@ int Main(int argc, char** argv) {
 
   auto log = spdlog::stderr_logger_mt("odufinder");
   if (log_format == "json") {
-    log->set_pattern(R"({"time":"%Y-%m-%dT%H:%M:%S.%e","level":"%l","call":%v})");
+    log->set_pattern(odu::server::kJsonLogPattern);
     service.json_logs = true;
   } else {
-    log->set_pattern("%Y-%m-%d %H:%M:%S.%e %l %v");
+    log->set_pattern(odu::server::kTextLogPattern);
   }
   log->set_level(spdlog::level::from_str(log_level));
   log->flush_on(spdlog::level::info);
   auto info = [&](const std::string& m) {
-    if (service.json_logs) {
-      log->info("\"{}\"", m);  // start-up messages carry no quotes or backslashes
-    } else {
-      log->info("{}", m);
-    }
+    log->info("{}", odu::server::MessageBody(service.json_logs, m));
   };
   if (absl::Status s = service.image_limits.Validate(); !s.ok()) {
     std::cerr << "odufinder-server: " << s.message() << "\n";
     return 2;
   }
 
+  info(HugePagesReport());
   const auto t0 = std::chrono::steady_clock::now();
   absl::StatusOr<std::unique_ptr<odu::storage::Store>> store = odu::storage::OpenSqliteStore(db);
   if (!store.ok()) {
@@ -188,7 +208,8 @@ int Main(int argc, char** argv) {
                    std::chrono::milliseconds(static_cast<int64_t>(drain_seconds * 1000)));
   server->Wait();
   if (absl::Status s = (*lib)->store().Checkpoint(); !s.ok()) {
-    log->error("WAL checkpoint failed: {}", std::string(s.message()));
+    log->error("{}", odu::server::MessageBody(
+                         service.json_logs, "WAL checkpoint failed: " + std::string(s.message())));
     return 1;
   }
   info("stopped");

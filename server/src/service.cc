@@ -7,6 +7,8 @@
 #include <nlohmann/json.hpp>
 
 #include "absl/strings/str_cat.h"
+#include "absl/strings/str_format.h"
+#include "log_format.h"
 
 namespace odu::server {
 namespace v1 = odufinder::v1;
@@ -155,21 +157,18 @@ class Service::CallLog {
       : service_(service), method_(method), peer_(ctx->peer()), start_(NowSeconds()) {}
   void Done(const grpc::Status& status, int64_t model_version, const std::string& extra = {}) {
     const double ms = (NowSeconds() - start_) * 1000;
-    if (service_.options_.json_logs) {
-      nlohmann::json j = {{"method", method_},
-                          {"peer", peer_},
-                          {"status", CodeName(status.error_code())},
-                          {"latency_ms", ms},
-                          {"model_version", model_version}};
-      if (!status.ok()) j["message"] = status.error_message();
-      if (!extra.empty()) j["detail"] = extra;
-      service_.log_->info(j.dump(-1, ' ', false, nlohmann::json::error_handler_t::replace));
-    } else {
-      service_.log_->info("{} {} {} {:.1f} ms model {}{}{}", method_, peer_,
-                          CodeName(status.error_code()), ms, model_version,
-                          status.ok() ? "" : ": " + status.error_message(),
-                          extra.empty() ? "" : " " + extra);
-    }
+    nlohmann::json j = {{"method", method_},
+                        {"peer", peer_},
+                        {"status", CodeName(status.error_code())},
+                        {"latency_ms", ms},
+                        {"model_version", model_version}};
+    if (!status.ok()) j["message"] = status.error_message();
+    if (!extra.empty()) j["detail"] = extra;
+    const std::string text = absl::StrFormat(
+        "%s %s %s %.1f ms model %d%s%s", method_, peer_, CodeName(status.error_code()), ms,
+        model_version, status.ok() ? "" : ": " + status.error_message(),
+        extra.empty() ? "" : " " + extra);
+    service_.log_->info("{}", CallBody(service_.options_.json_logs, j, text));
   }
 
  private:
@@ -576,7 +575,8 @@ grpc::ServerWriteReactor<v1::RetrainProgress>* Service::Retrain(grpc::CallbackSe
   };
   absl::StatusOr<std::shared_ptr<RetrainJob>> job = library_.StartRetrain(p);
   if (!job.ok()) return fail(ToGrpc(job.status()));
-  log_->info("retrain {} started by {}", (*job)->id(), ctx->peer());
+  log_->info("{}", MessageBody(options_.json_logs, absl::StrCat("retrain ", (*job)->id(),
+                                                                 " started by ", ctx->peer())));
   auto* reactor = new RetrainReactor(
       *job, [this, log](const grpc::Status& s) { log->Done(s, library_.model_version()); });
   reactor->Start();
