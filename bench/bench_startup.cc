@@ -215,7 +215,7 @@ int RunChild(const std::string& db, Mode mode) {
         std::shared_ptr<const odu::core::VocabularyTree>(*std::move(tree)), *mo);
     if (!model.ok()) Die(std::string(model.status().message()));
     (*model)->SetFeatureLoader(
-        [](uint64_t) -> absl::StatusOr<std::shared_ptr<const odu::core::Features>> {
+        [](uint64_t) -> absl::StatusOr<std::shared_ptr<const odu::core::ExternalViewData>> {
           return absl::UnimplementedError("no features in this benchmark");
         });
     absl::Status s = (*store)->ForEachWords(

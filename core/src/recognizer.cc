@@ -176,8 +176,7 @@ absl::StatusOr<uint64_t> Model::AddExternalView(const std::string& label,
   View v;
   v.id = view_id;
   v.object_id = InternLabel(label);
-  v.words = std::move(words);
-  v.external = true;
+  v.external = true;  // its words stay with the loader
   views_.emplace(view_id, std::move(v));
   ++num_external_;
   next_view_id_ = std::max(next_view_id_, view_id + 1);
@@ -206,8 +205,7 @@ absl::Status Model::AddExternalViews(std::vector<ExternalView>& views) {
     View v;
     v.id = ev.view_id;
     v.object_id = InternLabel(ev.label);
-    v.words = std::move(ev.words);
-    v.external = true;
+    v.external = true;  // its words stay with the loader
     views_.emplace(v.id, std::move(v));
     ++num_external_;
     next_view_id_ = std::max(next_view_id_, ev.view_id + 1);
@@ -366,23 +364,24 @@ absl::StatusOr<Recognition> Model::Run(Features features, const RecognizerOption
       if (per_object[s.object]++ >= 2) continue;
       ++verified;
       const View& v = views_.at(s.view);
-      std::shared_ptr<const Features> loaded;
+      std::shared_ptr<const ExternalViewData> loaded;
       if (v.external) {
-        absl::StatusOr<std::shared_ptr<const Features>> f = loader_(s.view);
+        absl::StatusOr<std::shared_ptr<const ExternalViewData>> f = loader_(s.view);
         if (!f.ok()) {
           return absl::Status(f.status().code(), absl::StrCat("features of view ", s.view,
                                                               ": ", f.status().message()));
         }
         loaded = *std::move(f);
-        if (loaded == nullptr || loaded->size() != v.words.size() ||
-            loaded->descriptors.rows != static_cast<int>(v.words.size())) {
+        if (loaded == nullptr || loaded->features.size() != loaded->words.size() ||
+            loaded->features.descriptors.rows != static_cast<int>(loaded->words.size())) {
           return absl::DataLossError(absl::StrCat(
-              "features of view ", s.view, " have ", loaded ? loaded->size() : 0,
-              " keypoints, its words ", v.words.size()));
+              "features of view ", s.view, " have ", loaded ? loaded->features.size() : 0,
+              " keypoints, its words ", loaded ? loaded->words.size() : 0));
         }
       }
-      const Features& vf = v.external ? *loaded : v.features;
-      const FeatureSet view_set{vf.keypoints, &vf.descriptors, v.words, vf.image_width,
+      const Features& vf = v.external ? loaded->features : v.features;
+      const FeatureSet view_set{vf.keypoints, &vf.descriptors,
+                                v.external ? loaded->words : v.words, vf.image_width,
                                 vf.image_height};
       VerificationResult r = VerifyView(query_set, {}, view_set, *tree_, options.verification);
       view_inliers[s.view] = r.inliers;

@@ -177,11 +177,12 @@ TEST_F(RecognizerTest, ExternalViewsAnswerLikeInMemoryViews) {
             absl::StatusCode::kFailedPrecondition);
   std::atomic<int> loads{0};
   (*light)->SetFeatureLoader(
-      [&](uint64_t id) -> absl::StatusOr<std::shared_ptr<const Features>> {
+      [&](uint64_t id) -> absl::StatusOr<std::shared_ptr<const ExternalViewData>> {
         ++loads;
         auto it = model_->views().find(id);
         if (it == model_->views().end()) return absl::NotFoundError("no such view");
-        return std::make_shared<const Features>(it->second.features);
+        return std::make_shared<const ExternalViewData>(
+            ExternalViewData{it->second.features, it->second.words});
       });
   for (const auto& [id, v] : model_->views()) {
     ASSERT_TRUE((*light)->AddExternalView(model_->labels()[v.object_id], v.words, id).ok());
@@ -206,9 +207,10 @@ TEST_F(RecognizerTest, ExternalViewsAnswerLikeInMemoryViews) {
   }
   EXPECT_GT(loads.load(), 0);
   // A loader failure fails the recognition, naming the view (no silent fallback).
-  (*light)->SetFeatureLoader([](uint64_t) -> absl::StatusOr<std::shared_ptr<const Features>> {
-    return absl::UnavailableError("database is locked");
-  });
+  (*light)->SetFeatureLoader(
+      [](uint64_t) -> absl::StatusOr<std::shared_ptr<const ExternalViewData>> {
+        return absl::UnavailableError("database is locked");
+      });
   absl::StatusOr<Recognition> failed =
       (*light)->Recognize(testing::LoadSample(testing::SampleCatalog()[0]), {});
   ASSERT_FALSE(failed.ok());

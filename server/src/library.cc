@@ -167,24 +167,27 @@ struct Library::Snapshot {
   mutable FairSharedMutex mu;
 };
 
-// LRU of view features read from the store, keyed by (feature hash, view id).
+// LRU of what verification reads of a view from the store (features and words), keyed by
+// (model id, view id): a view's words differ between models.
 class Library::FeatureCache {
  public:
   explicit FeatureCache(size_t capacity) : capacity_(capacity) {}
-  std::shared_ptr<const core::Features> Get(uint64_t hash, uint64_t id) {
+  std::shared_ptr<const core::ExternalViewData> Get(int64_t model, uint64_t id) {
+    const Key key{static_cast<uint64_t>(model), id};
     std::lock_guard<std::mutex> lock(mu_);
-    auto it = map_.find({hash, id});
+    auto it = map_.find(key);
     if (it == map_.end()) return nullptr;
     lru_.splice(lru_.begin(), lru_, it->second);
     return it->second->second;
   }
-  void Put(uint64_t hash, uint64_t id, std::shared_ptr<const core::Features> f) {
+  void Put(int64_t model, uint64_t id, std::shared_ptr<const core::ExternalViewData> d) {
     if (capacity_ == 0) return;
+    const Key key{static_cast<uint64_t>(model), id};
     std::lock_guard<std::mutex> lock(mu_);
-    auto it = map_.find({hash, id});
+    auto it = map_.find(key);
     if (it != map_.end()) return;
-    lru_.emplace_front(std::make_pair(hash, id), std::move(f));
-    map_[{hash, id}] = lru_.begin();
+    lru_.emplace_front(key, std::move(d));
+    map_[key] = lru_.begin();
     while (lru_.size() > capacity_) {
       map_.erase(lru_.back().first);
       lru_.pop_back();
@@ -204,7 +207,7 @@ class Library::FeatureCache {
 
  private:
   using Key = std::pair<uint64_t, uint64_t>;
-  using Entry = std::pair<Key, std::shared_ptr<const core::Features>>;
+  using Entry = std::pair<Key, std::shared_ptr<const core::ExternalViewData>>;
   const size_t capacity_;
   std::mutex mu_;
   std::list<Entry> lru_;                                      // guarded by mu_
@@ -226,16 +229,19 @@ Library::~Library() {
   if (t.joinable()) t.join();
 }
 
-core::FeatureLoader Library::LoaderFor(uint64_t feature_hash) const {
+core::FeatureLoader Library::LoaderFor(int64_t model_id, uint64_t feature_hash) const {
   storage::Store* store = store_.get();
   FeatureCache* cache = cache_.get();
-  return [store, cache,
-          feature_hash](uint64_t id) -> absl::StatusOr<std::shared_ptr<const core::Features>> {
-    if (std::shared_ptr<const core::Features> f = cache->Get(feature_hash, id)) return f;
+  return [store, cache, model_id, feature_hash](
+             uint64_t id) -> absl::StatusOr<std::shared_ptr<const core::ExternalViewData>> {
+    if (std::shared_ptr<const core::ExternalViewData> d = cache->Get(model_id, id)) return d;
     absl::StatusOr<core::Features> f = store->LoadFeatures(id, feature_hash);
     if (!f.ok()) return f.status();
-    auto shared = std::make_shared<const core::Features>(*std::move(f));
-    cache->Put(feature_hash, id, shared);
+    absl::StatusOr<std::vector<uint32_t>> w = store->LoadWords(model_id, id);
+    if (!w.ok()) return w.status();
+    auto shared = std::make_shared<const core::ExternalViewData>(
+        core::ExternalViewData{*std::move(f), *std::move(w)});
+    cache->Put(model_id, id, shared);
     return shared;
   };
 }
@@ -276,7 +282,7 @@ absl::StatusOr<std::shared_ptr<Library::Snapshot>> Library::LoadSnapshot(
   info.sha256 = record.sha256;
   info.created_at_ms = record.created_at_ms;
   snap->info = info;
-  (*model)->SetFeatureLoader(LoaderFor(snap->feature_hash));
+  (*model)->SetFeatureLoader(LoaderFor(record.id, snap->feature_hash));
   if (!record.calibration.empty()) {
     absl::StatusOr<core::ConfidenceModel> cal =
         core::ConfidenceModel::Deserialize(record.calibration);
@@ -509,8 +515,9 @@ absl::StatusOr<AddViewResult> Library::AddView(const AddViewParams& p) {
   AddViewResult out{stored->view.id, stored->view.object_id, stored->duplicate,
                     snap ? snap->version : 0, stored->view.num_keypoints};
   if (stored->duplicate || !snap) return out;
-  cache_->Put(nv.feature_hash, stored->view.id,
-              std::make_shared<const core::Features>(std::move(nv.features)));
+  cache_->Put(snap->version, stored->view.id,
+              std::make_shared<const core::ExternalViewData>(
+                  core::ExternalViewData{std::move(nv.features), nv.words}));
   std::unique_lock<FairSharedMutex> lock(snap->mu);
   absl::StatusOr<uint64_t> added =
       snap->model->AddExternalView(p.label, std::move(nv.words), stored->view.id);
@@ -716,7 +723,7 @@ absl::StatusOr<ModelInfo> Library::Retrain(RetrainJob& job, const core::ModelOpt
   if (!model_id.ok()) return model_id.status();
   absl::StatusOr<std::unique_ptr<core::Model>> model = core::Model::Create(shared_tree, mo);
   if (!model.ok()) return model.status();
-  (*model)->SetFeatureLoader(LoaderFor(hash));
+  (*model)->SetFeatureLoader(LoaderFor(*model_id, hash));
   (*model)->SetIdfRefreshFraction(std::numeric_limits<double>::infinity());
   std::vector<storage::Store::ViewWords> batch;
   uint64_t indexed = 0;

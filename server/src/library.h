@@ -196,7 +196,7 @@ class Library {
                                                const core::FeatureOptions& options) const;
   absl::StatusOr<core::Features> FeaturesFromImage(uint64_t view_id,
                                                    const core::FeatureOptions& options);
-  core::FeatureLoader LoaderFor(uint64_t feature_hash) const;
+  core::FeatureLoader LoaderFor(int64_t model_id, uint64_t feature_hash) const;
 
   const std::unique_ptr<storage::Store> store_;
   const LibraryOptions options_;

@@ -235,6 +235,8 @@ constexpr absl::string_view kViewIdsOfObject =
 constexpr absl::string_view kCountViews = "SELECT COUNT(*) FROM views";
 constexpr absl::string_view kCountObjects = "SELECT COUNT(*) FROM objects";
 constexpr absl::string_view kLoadImage = "SELECT image FROM views WHERE id = ?1";
+constexpr absl::string_view kLoadWords =
+    "SELECT words FROM words WHERE model_id = ?1 AND view_id = ?2";
 constexpr absl::string_view kLoadFeatures =
     "SELECT width, height, keypoints, descriptors FROM features"
     " WHERE view_id = ?1 AND feature_hash = ?2";
@@ -456,6 +458,7 @@ class SqliteStore final : public Store {
   absl::StatusOr<uint64_t> CountObjects() override;
   absl::StatusOr<std::string> LoadImage(uint64_t view_id) override;
   absl::StatusOr<core::Features> LoadFeatures(uint64_t view_id, uint64_t feature_hash) override;
+  absl::StatusOr<std::vector<uint32_t>> LoadWords(int64_t model_id, uint64_t view_id) override;
   absl::Status PutFeatures(uint64_t view_id, uint64_t feature_hash,
                            const core::Features& features) override;
   absl::Status ForEachFeatures(
@@ -978,6 +981,23 @@ absl::Status SqliteStore::ForEachWords(
     if (!words.ok()) return words.status();
     if (absl::Status status = fn(view, *std::move(words)); !status.ok()) return status;
   }
+}
+
+absl::StatusOr<std::vector<uint32_t>> SqliteStore::LoadWords(int64_t model_id, uint64_t view_id) {
+  static constexpr absl::string_view kOp = "LoadWords";
+  absl::StatusOr<ReadPool::Lease> c = readers_.Acquire();
+  if (!c.ok()) return c.status();
+  absl::StatusOr<Statement> s = (*c)->Prepare(kLoadWords, kOp);
+  if (!s.ok()) return s.status();
+  s->BindInt(1, model_id);
+  s->BindInt(2, ToSql(view_id));
+  absl::StatusOr<bool> row = s->Step();
+  if (!row.ok()) return row.status();
+  if (!*row) {
+    return absl::NotFoundError(
+        absl::StrCat("LoadWords: view ", view_id, " has no words under model ", model_id));
+  }
+  return DecodeWords(s->ColumnBlob(0), view_id, model_id);
 }
 
 absl::StatusOr<std::vector<uint64_t>> SqliteStore::ViewsWithoutWords(int64_t model_id) {

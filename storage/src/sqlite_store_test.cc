@@ -537,7 +537,17 @@ TEST_F(SqliteStoreTest, ForEachWordsVisitsViewsInIdOrder) {
   for (size_t i = 0; i < seen.size(); ++i) {
     ExpectSameView(seen[i], added[i]);
     EXPECT_EQ(seen_words[i], expected[i]) << "view " << seen[i].id;
+    // One view's words, as verification reads them.
+    absl::StatusOr<std::vector<uint32_t>> one = store_->LoadWords(model, seen[i].id);
+    ASSERT_TRUE(one.ok()) << one.status();
+    EXPECT_EQ(*one, expected[i]);
   }
+  // View 7 never got words, view 1 is gone, model 42 does not exist: NOT_FOUND naming them.
+  absl::StatusOr<std::vector<uint32_t>> none = store_->LoadWords(model, 8);  // ids from 1
+  EXPECT_EQ(none.status().code(), absl::StatusCode::kNotFound);
+  EXPECT_NE(none.status().message().find("view 8"), std::string::npos) << none.status();
+  EXPECT_EQ(store_->LoadWords(model, 2).status().code(), absl::StatusCode::kNotFound);
+  EXPECT_EQ(store_->LoadWords(42, added[0].id).status().code(), absl::StatusCode::kNotFound);
 
   // The first error from the callback stops the walk and comes back as is.
   int calls = 0;

@@ -108,15 +108,22 @@ struct Recognition {
 struct View {
   uint64_t id = 0;
   uint32_t object_id = 0;
-  Features features;  // empty for an external view (see Model::AddExternalView)
-  std::vector<uint32_t> words;
+  Features features;            // empty for an external view (see Model::AddExternalView)
+  std::vector<uint32_t> words;  // one per keypoint; empty for an external view
   bool external = false;
 };
 
-// Keypoints and descriptors of an external view, looked up at verification time. Must be safe
-// to call from concurrent Recognize calls; an error fails the recognition that needed it.
+// What verification needs of an external view: its keypoints and descriptors, and the words
+// they were quantized to under this model's tree (one per keypoint).
+struct ExternalViewData {
+  Features features;
+  std::vector<uint32_t> words;
+};
+
+// Looks up an external view's data at verification time. Must be safe to call from concurrent
+// Recognize calls; an error fails the recognition that needed it.
 using FeatureLoader =
-    std::function<absl::StatusOr<std::shared_ptr<const Features>>(uint64_t view_id)>;
+    std::function<absl::StatusOr<std::shared_ptr<const ExternalViewData>>(uint64_t view_id)>;
 
 struct ModelOptions {
   FeatureOptions features;
@@ -153,11 +160,12 @@ class Model {
   // `words` has one word < tree().NumWords() per keypoint.
   absl::StatusOr<uint64_t> AddQuantizedView(const std::string& label, Features features,
                                             std::vector<uint32_t> words, uint64_t view_id);
-  // A view whose keypoints and descriptors live outside the model (the service keeps them in
-  // its database; memory per view is then its words and postings, measured 20-30 bytes per
-  // keypoint by bench_startup, instead of ~150 with descriptors): only `words`
-  // are kept; verification fetches the rest through the loader (SetFeatureLoader), which must
-  // be set first (FAILED_PRECONDITION otherwise). SerializeModel does not take such models.
+  // A view whose keypoints, descriptors and words live outside the model (the service keeps
+  // them in its database): `words` (one per keypoint) go into the index and are not kept, so
+  // the memory per view is its postings and forward-index entries (~16-20 bytes per keypoint,
+  // bench_startup) instead of ~150 with descriptors; verification fetches the view's data
+  // through the loader (SetFeatureLoader), which must be set first (FAILED_PRECONDITION
+  // otherwise). SerializeModel does not take such models.
   absl::StatusOr<uint64_t> AddExternalView(const std::string& label, std::vector<uint32_t> words,
                                            uint64_t view_id);
   struct ExternalView {

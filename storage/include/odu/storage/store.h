@@ -150,6 +150,9 @@ class Store {
       int64_t model_id,
       const std::function<absl::Status(const ViewRecord&, std::vector<uint32_t>&&)>& fn) = 0;
   virtual absl::StatusOr<std::vector<uint64_t>> ViewsWithoutWords(int64_t model_id) = 0;
+  // One view's words under `model_id` (verification reads them with the view's features; the
+  // server does not keep them in memory). NOT_FOUND when the view has none under it.
+  virtual absl::StatusOr<std::vector<uint32_t>> LoadWords(int64_t model_id, uint64_t view_id) = 0;
 
   // Writes a consistent copy of the whole database to `path` while serving (online backup).
   // An existing file at `path` is replaced only once the copy is complete. INVALID_ARGUMENT
