@@ -18,7 +18,7 @@ COPY deploy/server.toml /etc/odufinder/server.toml
 # Pixel limit of OpenCV's own decoder guard, above the server's header check (40 MP).
 ENV OPENCV_IO_MAX_IMAGE_PIXELS=40000000
 # glibc's heap on transparent huge pages: start-up of a large library 1.3x faster, fewer page
-# faults (docs/BENCHMARKS.md, "Start-up and memory").
+# faults (docs/BENCHMARKS.md, "Start-up of a large library").
 ENV GLIBC_TUNABLES=glibc.malloc.hugetlb=1
 USER odu
 VOLUME ["/var/lib/odufinder"]
