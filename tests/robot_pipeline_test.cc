@@ -190,7 +190,7 @@ TEST(RobotPipelineTest, RoisThenRecognizeGiveEachObjectsLabel) {
     ASSERT_TRUE(r.ok()) << r.status();
     label_of[k] = r->unknown || r->detections.empty() ? "" : r->detections[0].label;
     // The detection's box lies in the crop's pixels: it is inside the crop.
-    if (!r->unknown && r->detections[0].box) {
+    if (!r->unknown && !r->detections.empty() && r->detections[0].box) {
       const client::Box& b = *r->detections[0].box;
       EXPECT_LE(b.x + b.width, roi.width + 2) << f.objects[k].texture;
       EXPECT_LE(b.y + b.height, roi.height + 2) << f.objects[k].texture;
@@ -262,6 +262,7 @@ TEST(RobotPipelineTest, RecognizeCloudCommandLabelsEachRegion) {
                      roi["height"].get<int>());  // padded crop: IoU with the top stays >= 0.5
     const int k = TruthOf(f, r);
     ASSERT_GE(k, 0) << roi.dump();
+    ASSERT_FALSE(label_of.contains(k)) << "two ROIs on " << f.objects[k].texture;
     label_of[k] = roi["unknown"].get<bool>() ? "" : roi["label"].get<std::string>();
   }
   for (size_t k = 0; k < f.objects.size(); ++k) {

@@ -1288,6 +1288,47 @@ TEST(Server, RecognizeAndAddViewDuringRetrainSwap) {
 // must still count within its total, and its model must hold them.
 // (A regression test: the index phase once reported views added during the build beyond its
 // total, e.g. "index 13/10".)
+// With no feature cache every verification reads the view's features and words from the
+// database, so recognitions still running on the old model when a retrain swaps in the new one
+// need the old model's words: they may be deleted only after the old model's last recognition.
+TEST(Server, RecognizeAcrossSwapsWithoutFeatureCache) {
+  std::unique_ptr<ServerProcess> server =
+      StartTrained({"--feature-cache-views", "0", "--calibration-queries", "20"});
+  ASSERT_NE(server, nullptr);
+  std::atomic<bool> stop{false};
+  std::atomic<int> calls{0}, failures{0};
+  std::mutex mu;
+  std::string first_failure;
+  std::vector<std::thread> readers;
+  for (int t = 0; t < 2; ++t) {
+    readers.emplace_back([&, t] {
+      auto stub = v1::Odufinder::NewStub(server->NewChannel());
+      for (size_t i = static_cast<size_t>(t); !stop; ++i) {
+        v1::RecognizeResponse r;
+        grpc::Status st = Recognize(*stub, Catalog()[i % Catalog().size()].query, &r);
+        ++calls;
+        if (!st.ok() && failures++ == 0) {
+          std::lock_guard<std::mutex> lock(mu);
+          first_failure = std::to_string(st.error_code()) + " " + st.error_message();
+        }
+      }
+    });
+  }
+  int64_t last_version = 0;
+  for (int k = 0; k < 3; ++k) {
+    RetrainRun run = Retrain(server->stub());
+    ASSERT_TRUE(run.status.ok()) << run.status.error_message();
+    last_version = run.model().version();
+  }
+  std::this_thread::sleep_for(300ms);  // recognitions on the last model as well
+  stop = true;
+  for (std::thread& t : readers) t.join();
+  EXPECT_EQ(failures.load(), 0) << "of " << calls.load() << " calls; first: " << first_failure;
+  EXPECT_GT(calls.load(), 20);
+  v1::GetStatsResponse st = GetStats(server->stub());
+  EXPECT_EQ(st.model_version(), last_version);
+}
+
 TEST(Server, RetrainProgressCountsViewsAddedDuringTheBuild) {
   std::unique_ptr<ServerProcess> server = StartTrained();
   ASSERT_NE(server, nullptr);

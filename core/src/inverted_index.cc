@@ -414,7 +414,9 @@ void InvertedIndexImpl::Rebuild(bool refresh_table) {
   // Work is split into tasks of slots or of words, run on threads_ threads; every task writes
   // only its own slots or words, so the result does not depend on the thread count.
   constexpr size_t kSlotsPerTask = 1024;
-  constexpr size_t kWordsPerTask = 8192;  // a task's list tails stay in L2 while it fills them
+  // 8192 words a task keeps the lists a task fills in L2; at most 256 tasks, because the fill
+  // below sweeps every slot once per task (huge vocabularies get wider tasks).
+  const size_t words_per_task = std::max<size_t>(8192, (num_words + 255) / 256);
   std::vector<SlotInfo> info(num_slots);
   ParallelFor((num_slots + kSlotsPerTask - 1) / kSlotsPerTask, threads_, [&](size_t task) {
     const size_t end = std::min(num_slots, (task + 1) * kSlotsPerTask);
@@ -430,14 +432,14 @@ void InvertedIndexImpl::Rebuild(bool refresh_table) {
   }
 
   const double growth = std::min(kMaxListGrowth, options_.idf_refresh_fraction);
-  const size_t num_word_tasks = (num_words + kWordsPerTask - 1) / kWordsPerTask;
+  const size_t num_word_tasks = (num_words + words_per_task - 1) / words_per_task;
   // Words whose postings are made from the forward index, and postings kept per task.
   std::vector<uint8_t> from_forward(num_words, 0);
   std::vector<size_t> task_postings(num_word_tasks, 0);
   std::atomic<bool> any_from_forward{false};
   ParallelFor(num_word_tasks, threads_, [&](size_t task) {
-    const size_t end = std::min(num_words, (task + 1) * kWordsPerTask);
-    for (size_t w = task * kWordsPerTask; w < end; ++w) {
+    const size_t end = std::min(num_words, (task + 1) * words_per_task);
+    for (size_t w = task * words_per_task; w < end; ++w) {
       std::vector<Posting>& list = postings_[w];
       const float was = before[w];
       const float now = idf_[w];
@@ -475,7 +477,7 @@ void InvertedIndexImpl::Rebuild(bool refresh_table) {
   });
 
   if (any_from_forward) {
-    // The lists are filled word range by word range (kWordsPerTask words), each range in one
+    // The lists are filled word range by word range (words_per_task words), each range in one
     // sweep of the slots in ascending order (sorted lists): the range's list tails stay in
     // cache. (One sweep filling all lists at once scatters every posting over the tails of all
     // lists, a cache miss each.) Each thread takes a contiguous run of ranges holding about
@@ -483,7 +485,7 @@ void InvertedIndexImpl::Rebuild(bool refresh_table) {
     // word), so a slot's terms are read once, in order, over the whole run.
     std::vector<size_t> range_postings(num_word_tasks, 0);
     for (size_t w = 0; w < num_words; ++w) {
-      if (from_forward[w]) range_postings[w / kWordsPerTask] += doc_freq_[w];
+      if (from_forward[w]) range_postings[w / words_per_task] += doc_freq_[w];
     }
     size_t total = 0;
     for (size_t n : range_postings) total += n;
@@ -501,7 +503,7 @@ void InvertedIndexImpl::Rebuild(bool refresh_table) {
       const size_t first = run_begin[run], last = run_begin[run + 1];
       if (first >= last) return;
       std::vector<uint32_t> cursor(num_slots);
-      const auto lo = static_cast<uint32_t>(first * kWordsPerTask);
+      const auto lo = static_cast<uint32_t>(first * words_per_task);
       for (size_t s = 0; s < num_slots; ++s) {
         const std::vector<TermCount>& terms = forward_[s];
         cursor[s] = static_cast<uint32_t>(
@@ -510,7 +512,7 @@ void InvertedIndexImpl::Rebuild(bool refresh_table) {
             terms.begin());
       }
       for (size_t range = first; range < last; ++range) {
-        const auto hi = static_cast<uint32_t>(std::min(num_words, (range + 1) * kWordsPerTask));
+        const auto hi = static_cast<uint32_t>(std::min(num_words, (range + 1) * words_per_task));
         size_t added = 0;
         for (size_t s = 0; s < num_slots; ++s) {
           const std::vector<TermCount>& terms = forward_[s];

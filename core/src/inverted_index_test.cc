@@ -352,6 +352,30 @@ TEST(InvertedIndexTest, AddBatchOnThreadsEqualsAddOneByOne) {
       }
       if (trial < 4) ExpectQueryMatchesBruteForce(*batched, by_id, q);
     }
+    // Then churn and refresh both again: the threaded in-place rewrite of existing lists and the
+    // compaction of removed slots, not only the fill from the forward index.
+    for (uint64_t id = 0; id < 200; id += 3) {
+      ASSERT_TRUE(single->Remove(id).ok());
+      ASSERT_TRUE(batched->Remove(id).ok());
+    }
+    for (uint64_t id = 400; id < 460; ++id) {
+      const Doc d = gen.Make(300, 1500);
+      ASSERT_TRUE(single->Add(id, d).ok());
+      ASSERT_TRUE(batched->Add(id, d).ok());
+    }
+    single->RefreshIdf();
+    batched->RefreshIdf();
+    EXPECT_EQ(single->NumPostings(), batched->NumPostings());
+    for (int trial = 0; trial < 10; ++trial) {
+      const Doc q = gen.Perturb(docs[200 + trial * 13]);
+      const auto a = QueryAll(*single, q);
+      const auto b = QueryAll(*batched, q);
+      ASSERT_EQ(a.size(), b.size());
+      for (size_t i = 0; i < a.size(); ++i) {
+        EXPECT_EQ(a[i].doc_id, b[i].doc_id) << "rank " << i;
+        EXPECT_EQ(a[i].distance, b[i].distance) << "rank " << i;
+      }
+    }
   }
 }
 

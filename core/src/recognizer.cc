@@ -183,14 +183,16 @@ absl::StatusOr<uint64_t> Model::AddExternalView(const std::string& label,
   return view_id;
 }
 
-absl::Status Model::AddExternalViews(std::vector<ExternalView>& views) {
+absl::Status Model::AddExternalViews(const std::vector<ExternalView>& views) {
   if (!loader_) {
     return absl::FailedPreconditionError("external views without a feature loader");
   }
   std::vector<InvertedIndex::Document> docs;
   docs.reserve(views.size());
   for (const ExternalView& v : views) {
-    if (v.label.empty()) return absl::InvalidArgumentError("view label is empty");
+    if (v.label.empty()) {
+      return absl::InvalidArgumentError(absl::StrCat("view ", v.view_id, " has an empty label"));
+    }
     if (v.view_id == 0) {
       return absl::InvalidArgumentError(absl::StrCat("view of \"", v.label, "\" has id 0"));
     }
@@ -201,7 +203,7 @@ absl::Status Model::AddExternalViews(std::vector<ExternalView>& views) {
     docs.push_back({v.view_id, v.words});
   }
   if (absl::Status s = index_->AddBatch(docs); !s.ok()) return s;
-  for (ExternalView& ev : views) {
+  for (const ExternalView& ev : views) {
     View v;
     v.id = ev.view_id;
     v.object_id = InternLabel(ev.label);

@@ -169,6 +169,40 @@ TEST(RecognizerAddViewTest, AddedViewIsVisibleWithoutRetraining) {
 
 // A model whose views keep only their words, verification fetching the rest through the
 // loader (the service's memory-light mode), answers exactly as the model holding everything.
+// AddExternalViews adds the whole batch or, on any bad view, nothing.
+TEST_F(RecognizerTest, AddExternalViewsIsAllOrNothing) {
+  absl::StatusOr<std::unique_ptr<Model>> light =
+      Model::Create(model_->shared_tree(), model_->options());
+  ASSERT_TRUE(light.ok()) << light.status();
+  const std::vector<Model::ExternalView> good = {{"a", {1, 2, 3}, 10}, {"b", {4, 5}, 11}};
+  EXPECT_EQ((*light)->AddExternalViews(good).code(), absl::StatusCode::kFailedPrecondition);
+  (*light)->SetFeatureLoader(
+      [](uint64_t) -> absl::StatusOr<std::shared_ptr<const ExternalViewData>> {
+        return absl::NotFoundError("not needed here");
+      });
+  const uint32_t num_words = model_->tree().NumWords();
+  const std::vector<std::pair<Model::ExternalView, absl::StatusCode>> bad = {
+      {{"", {1}, 12}, absl::StatusCode::kInvalidArgument},
+      {{"c", {1}, 0}, absl::StatusCode::kInvalidArgument},
+      {{"c", {}, 12}, absl::StatusCode::kInvalidArgument},
+      {{"c", {num_words}, 12}, absl::StatusCode::kInvalidArgument},
+      {{"c", {1}, 10}, absl::StatusCode::kAlreadyExists},  // twice in the batch
+  };
+  for (const auto& [view, code] : bad) {
+    std::vector<Model::ExternalView> batch = good;
+    batch.push_back(view);
+    absl::Status s = (*light)->AddExternalViews(batch);
+    EXPECT_EQ(s.code(), code) << s;
+    EXPECT_TRUE((*light)->views().empty()) << s;
+    EXPECT_EQ((*light)->index().NumDocuments(), 0u) << s;
+  }
+  ASSERT_TRUE((*light)->AddExternalViews(good).ok());
+  EXPECT_EQ((*light)->views().size(), 2u);
+  EXPECT_EQ((*light)->index().NumDocuments(), 2u);
+  EXPECT_EQ((*light)->AddExternalViews(good).code(), absl::StatusCode::kAlreadyExists);
+  EXPECT_EQ((*light)->views().size(), 2u);
+}
+
 TEST_F(RecognizerTest, ExternalViewsAnswerLikeInMemoryViews) {
   absl::StatusOr<std::unique_ptr<Model>> light =
       Model::Create(model_->shared_tree(), model_->options());

@@ -93,11 +93,28 @@ TEST(TrainingSampleTest, EvenSubsample) {
   EXPECT_NEAR(from_first, 100, 1);
 }
 
+// A view never taken leaves its rows out; the others' rows stay, in order (also subsampled).
 TEST(TrainingSampleTest, ViewsNeverTakenAreLeftOut) {
-  const std::vector<cv::Mat> views = RandomViews(10, 4);
-  const cv::Mat all = Sample(views, {0, 1, 2, 3, 4, 5, 6, 7, 8, 9}, 1u << 20);
-  const cv::Mat some = Sample(views, {0, 1, 2, 3, 5, 6, 7, 8, 9}, 1u << 20);
-  EXPECT_EQ(some.rows, all.rows - views[4].rows);
+  std::vector<cv::Mat> views;
+  for (int i = 0; i < 6; ++i) views.push_back(testing::RandomDescriptors(100 + 10 * i, 5, 40 + i));
+  for (size_t cap : {size_t{300}, size_t{1} << 20}) {
+    const cv::Mat all = Sample(views, {0, 1, 2, 3, 4, 5}, cap);
+    const cv::Mat some = Sample(views, {0, 1, 2, 4, 5}, cap);
+    // The rows of `all` that are not view 3's, in order, are exactly `some`.
+    std::vector<int> kept;
+    for (int r = 0; r < all.rows; ++r) {
+      bool from_3 = false;
+      for (int k = 0; k < views[3].rows && !from_3; ++k) {
+        from_3 = cv::countNonZero(all.row(r) != views[3].row(k)) == 0;
+      }
+      if (!from_3) kept.push_back(r);
+    }
+    ASSERT_LT(kept.size(), static_cast<size_t>(all.rows)) << "cap " << cap;
+    ASSERT_EQ(static_cast<size_t>(some.rows), kept.size()) << "cap " << cap;
+    for (size_t i = 0; i < kept.size(); ++i) {
+      EXPECT_EQ(cv::countNonZero(some.row(static_cast<int>(i)) != all.row(kept[i])), 0) << i;
+    }
+  }
 }
 
 TEST(TrainingSampleTest, BadInputIsInvalidArgument) {

@@ -1,6 +1,7 @@
 #include "library.h"
 
 #include <algorithm>
+#include <atomic>
 #include <chrono>
 #include <limits>
 #include <list>
@@ -9,6 +10,7 @@
 #include <shared_mutex>
 #include <unordered_map>
 #include <unordered_set>
+#include <utility>
 
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_format.h"
@@ -220,6 +222,7 @@ Library::Library(std::unique_ptr<storage::Store> store, const LibraryOptions& op
       cache_(std::make_unique<FeatureCache>(options.feature_cache_views)) {}
 
 Library::~Library() {
+  closing_ = true;
   std::thread t;
   {
     std::lock_guard<std::mutex> lock(retrain_mu_);
@@ -259,6 +262,11 @@ absl::StatusOr<std::unique_ptr<Library>> Library::Open(
   }
   absl::StatusOr<std::shared_ptr<Snapshot>> snap = lib->LoadSnapshot(**active, log);
   if (!snap.ok()) return snap.status();
+  // Older models' words left by a stop before a retrain's clean-up (RetireOldWords).
+  if (absl::Status d = lib->store_->DeleteWordsBefore((*active)->id); !d.ok() && log) {
+    log(absl::StrCat("old models' words not deleted (they take space, nothing else): ",
+                     d.message()));
+  }
   std::lock_guard<std::mutex> lock(lib->snapshot_mu_);
   lib->snapshot_ = *std::move(snap);
   return lib;
@@ -530,27 +538,33 @@ absl::StatusOr<AddViewResult> Library::AddView(const AddViewParams& p) {
   return out;
 }
 
+// Deletes hold the snapshot's writer lock across the store's delete and the model's: a
+// recognition verifying against the view reads its features and words from the store, so it
+// must not run between the two (it would fail with NOT_FOUND). Deletes are rare; the stall is
+// one fsync'ed transaction.
 absl::StatusOr<bool> Library::DeleteView(uint64_t view_id) {
   std::lock_guard<std::mutex> write(write_mu_);
+  std::shared_ptr<Snapshot> snap = current();
+  std::unique_lock<FairSharedMutex> lock;
+  if (snap) lock = std::unique_lock<FairSharedMutex>(snap->mu);
   absl::StatusOr<bool> deleted = store_->DeleteView(view_id);
   if (!deleted.ok()) return deleted;
   cache_->Erase(view_id);
-  if (std::shared_ptr<Snapshot> snap = current()) {
-    std::unique_lock<FairSharedMutex> lock(snap->mu);
-    if (snap->model->views().count(view_id) != 0) {
-      if (absl::Status s = snap->model->RemoveView(view_id); !s.ok()) return s;
-    }
+  if (snap && snap->model->views().count(view_id) != 0) {
+    if (absl::Status s = snap->model->RemoveView(view_id); !s.ok()) return s;
   }
   return deleted;
 }
 
 absl::StatusOr<std::vector<uint64_t>> Library::DeleteObject(const std::string& label) {
   std::lock_guard<std::mutex> write(write_mu_);
+  std::shared_ptr<Snapshot> snap = current();
+  std::unique_lock<FairSharedMutex> lock;
+  if (snap) lock = std::unique_lock<FairSharedMutex>(snap->mu);
   absl::StatusOr<std::vector<uint64_t>> ids = store_->DeleteObject(label);
   if (!ids.ok()) return ids;
   for (uint64_t id : *ids) cache_->Erase(id);
-  if (std::shared_ptr<Snapshot> snap = current()) {
-    std::unique_lock<FairSharedMutex> lock(snap->mu);
+  if (snap) {
     for (uint64_t id : *ids) {
       if (snap->model->views().count(id) == 0) continue;
       if (absl::Status s = snap->model->RemoveView(id); !s.ok()) return s;
@@ -622,7 +636,8 @@ absl::StatusOr<std::shared_ptr<RetrainJob>> Library::StartRetrain(const RetrainP
 }
 
 void Library::RunRetrain(std::shared_ptr<RetrainJob> job, core::ModelOptions options) {
-  absl::StatusOr<ModelInfo> info = Retrain(*job, options);
+  std::shared_ptr<Snapshot> replaced;
+  absl::StatusOr<ModelInfo> info = Retrain(*job, options, &replaced);
   RetrainStatus last = job->status();
   last.finished = true;
   if (info.ok()) {
@@ -634,9 +649,27 @@ void Library::RunRetrain(std::shared_ptr<RetrainJob> job, core::ModelOptions opt
     last.status = info.status();
   }
   job->Update(last);
+  if (info.ok()) RetireOldWords(std::move(replaced), info->version);
 }
 
-absl::StatusOr<ModelInfo> Library::Retrain(RetrainJob& job, const core::ModelOptions& mo) {
+void Library::RetireOldWords(std::shared_ptr<Snapshot> old, int64_t version) {
+  constexpr double kRetireWaitSeconds = 30;
+  // `old` is no longer reachable through snapshot_, so its count only falls; 1 = ours alone.
+  const double give_up = NowSeconds() + kRetireWaitSeconds;
+  while (old && old.use_count() > 1) {
+    if (closing_ || NowSeconds() > give_up) return;
+    std::this_thread::sleep_for(std::chrono::milliseconds(5));
+  }
+  // Pairs with the release of the readers' last references: their reads came before.
+  std::atomic_thread_fence(std::memory_order_acquire);
+  old.reset();
+  // Housekeeping only (the words are never read again): an error leaves them to the next
+  // retrain or start-up, which delete everything older than the active model.
+  (void)store_->DeleteWordsBefore(version);
+}
+
+absl::StatusOr<ModelInfo> Library::Retrain(RetrainJob& job, const core::ModelOptions& mo,
+                                           std::shared_ptr<Snapshot>* replaced) {
   const double t_start = NowSeconds();
   const uint64_t hash = mo.features.Hash();
   auto cancelled = [&job] { return job.cancel_requested(); };
@@ -851,7 +884,7 @@ absl::StatusOr<ModelInfo> Library::Retrain(RetrainJob& job, const core::ModelOpt
   snap->model = *std::move(model);
   {
     std::lock_guard<std::mutex> lock(snapshot_mu_);
-    snapshot_ = snap;
+    *replaced = std::exchange(snapshot_, snap);
   }
   report("swap", 1, 1);
   return info;

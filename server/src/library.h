@@ -191,7 +191,13 @@ class Library {
   absl::StatusOr<std::shared_ptr<Snapshot>> LoadSnapshot(
       const storage::ModelRecord& record, const std::function<void(const std::string&)>& log);
   void RunRetrain(std::shared_ptr<RetrainJob> job, core::ModelOptions options);
-  absl::StatusOr<ModelInfo> Retrain(RetrainJob& job, const core::ModelOptions& options);
+  // `*replaced` gets the snapshot the swap replaced (null when there was none).
+  absl::StatusOr<ModelInfo> Retrain(RetrainJob& job, const core::ModelOptions& options,
+                                    std::shared_ptr<Snapshot>* replaced);
+  // Deletes the stored words of the models older than `version` once `old` is no longer used
+  // by any recognition (they read its views' words from the database), waiting for that at
+  // most kRetireWaitSeconds; words left then go at the next retrain or start-up.
+  void RetireOldWords(std::shared_ptr<Snapshot> old, int64_t version);
   absl::StatusOr<core::Features> ExtractMasked(const cv::Mat& image, const cv::Mat& mask,
                                                const core::FeatureOptions& options) const;
   absl::StatusOr<core::Features> FeaturesFromImage(uint64_t view_id,
@@ -212,6 +218,7 @@ class Library {
   std::shared_ptr<RetrainJob> retrain_;
   std::thread retrain_thread_;
   int64_t next_job_id_ = 1;
+  std::atomic<bool> closing_{false};  // set by the destructor: RetireOldWords stops waiting
 };
 
 // Parameters of a model as stored in its manifest (models.parameters_json).

@@ -468,6 +468,7 @@ class SqliteStore final : public Store {
   absl::StatusOr<int64_t> CreateModel(const ModelRecord& model) override;
   absl::Status PutWords(int64_t model_id, const std::vector<ViewWords>& words) override;
   absl::Status ActivateModel(int64_t model_id, const std::vector<ViewWords>& catch_up) override;
+  absl::Status DeleteWordsBefore(int64_t model_id) override;
   absl::Status SetCalibration(int64_t model_id, const std::string& calibration) override;
   absl::StatusOr<std::optional<ModelRecord>> LoadActiveModel() override;
   absl::Status ForEachWords(
@@ -913,8 +914,14 @@ absl::Status SqliteStore::ActivateModel(int64_t model_id, const std::vector<View
   return Write(kOp, [&](Connection& c) -> absl::Status {
     if (absl::Status found = RequireModel(c, model_id, kOp); !found.ok()) return found;
     if (absl::Status put = InsertWords(c, model_id, catch_up, kOp); !put.ok()) return put;
-    if (absl::Status set = RunWithId(c, kSetActiveModel, kOp, model_id); !set.ok()) return set;
-    // Newer models keep their words: one may be in training while an older one is activated.
+    return RunWithId(c, kSetActiveModel, kOp, model_id);
+  });
+}
+
+absl::Status SqliteStore::DeleteWordsBefore(int64_t model_id) {
+  static constexpr absl::string_view kOp = "DeleteWordsBefore";
+  return Write(kOp, [&](Connection& c) -> absl::Status {
+    if (absl::Status found = RequireModel(c, model_id, kOp); !found.ok()) return found;
     return RunWithId(c, kDeleteOlderWords, kOp, model_id);
   });
 }

@@ -641,7 +641,7 @@ TEST_F(SqliteStoreTest, LoadActiveModelIsNulloptOnAFreshDatabase) {
   EXPECT_FALSE(model->has_value());
 }
 
-TEST_F(SqliteStoreTest, ActivateModelSwitchesAndDropsOlderWords) {
+TEST_F(SqliteStoreTest, ActivateModelSwitchesAndDeleteWordsBeforeDropsOlderWords) {
   const ViewRecord v1 = Add(MakeView("mug", "req-1", 5));
   const ViewRecord v2 = Add(MakeView("cup", "req-2", 6));
 
@@ -679,7 +679,11 @@ TEST_F(SqliteStoreTest, ActivateModelSwitchesAndDropsOlderWords) {
   ASSERT_TRUE(active->has_value());
   EXPECT_EQ((*active)->id, m2);
   EXPECT_EQ((*active)->tree, "second tree");
+  // The old model's words stay until the server says no recognition uses them any more.
+  EXPECT_EQ(AllWords(*m1).size(), 3u);  // v1, v2 and v3 (added under m1)
+  ASSERT_TRUE(store_->DeleteWordsBefore(m2).ok());
   EXPECT_TRUE(AllWords(*m1).empty());
+  EXPECT_EQ(store_->DeleteWordsBefore(42).code(), absl::StatusCode::kNotFound);
   const auto words = AllWords(m2);
   ASSERT_EQ(words.size(), 3u);
   EXPECT_EQ(words[2].second, MakeWords(7, 23));
@@ -697,10 +701,11 @@ TEST_F(SqliteStoreTest, ActivateModelSwitchesAndDropsOlderWords) {
     EXPECT_EQ(raw.Int(absl::StrCat("SELECT active FROM models WHERE id = ", *m1)), 0);
   }
 
-  // A newer model being trained keeps its words when an older one is (re)activated.
+  // A newer model being trained keeps its words when an older one's predecessors go.
   const int64_t m3 = CreateModel("third tree");
   ASSERT_TRUE(store_->PutWords(m3, {{v1.id, MakeWords(5, 31)}}).ok());
   ASSERT_TRUE(store_->ActivateModel(m2, {}).ok());
+  ASSERT_TRUE(store_->DeleteWordsBefore(m2).ok());
   EXPECT_EQ(AllWords(m3).size(), 1u);
   EXPECT_EQ(AllWords(m2).size(), 3u);
 }

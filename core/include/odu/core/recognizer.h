@@ -175,8 +175,8 @@ class Model {
   };
   // AddExternalView for many views at once (loading a library), the index's share on the
   // SetIndexThreads threads (InvertedIndex::AddBatch). All or nothing: on an error (those of
-  // AddExternalView; a view id 0 or twice) nothing is added. The words are moved from `views`.
-  absl::Status AddExternalViews(std::vector<ExternalView>& views);
+  // AddExternalView; a view id 0 or twice) nothing is added. `views` is only read.
+  absl::Status AddExternalViews(const std::vector<ExternalView>& views);
   void SetFeatureLoader(FeatureLoader loader) { loader_ = std::move(loader); }
   bool has_external_views() const { return num_external_ > 0; }
   absl::Status RemoveView(uint64_t view_id);

@@ -134,10 +134,13 @@ class Store {
   };
   virtual absl::Status PutWords(int64_t model_id, const std::vector<ViewWords>& words) = 0;
   // Makes `model_id` the active model, in one transaction with `catch_up` words (views added
-  // while it was trained); deletes older inactive models' words (they are never used again).
-  // "Older" is a smaller id: a newer model still being trained keeps its words. Model rows
-  // (trees included) stay, as history. NOT_FOUND for an unknown model or catch-up view.
+  // while it was trained). The older models' words stay: recognitions still running on the old
+  // model read them; DeleteWordsBefore drops them once none is. Model rows (trees included)
+  // stay, as history. NOT_FOUND for an unknown model or catch-up view.
   virtual absl::Status ActivateModel(int64_t model_id, const std::vector<ViewWords>& catch_up) = 0;
+  // Deletes the words of every model older (smaller id) than `model_id`; a newer model still
+  // being trained keeps its words. NOT_FOUND for an unknown model.
+  virtual absl::Status DeleteWordsBefore(int64_t model_id) = 0;
   // Replaces a model's calibration blob. NOT_FOUND for an unknown model.
   virtual absl::Status SetCalibration(int64_t model_id, const std::string& calibration) = 0;
   // The active model, or nullopt for a library never trained. DATA_LOSS when the stored tree
