@@ -1,11 +1,13 @@
 #!/usr/bin/env bash
 # ThreadSanitizer run of the concurrent parts (not in CI: the instrumented build and the runs
-# take ~10 min of build and ~10 min of tests on 2 cores, a third of CI's budget). Builds the tsan
+# take ~10 min of build and ~13 min of tests on 2 cores, most of CI's budget). Builds the tsan
 # preset (test and server both instrumented) and runs the tests that exercise concurrency: the
 # fair shared mutex, the index's threaded batch load and refresh, SQLite's writer and readers,
 # Recognize + AddView during a retrain's swap, idempotent AddView, a second retrain while one
-# runs, SIGKILL durability (its restarts load the library on --load-threads threads). Suppressions (tests/tsan.supp) cover only Debian's uninstrumented gRPC, absl,
-# protobuf, OpenCV/TBB and GDAL. Exit status: the first failure's.
+# runs, SIGKILL durability (its restarts load the library on --load-threads threads), and
+# recognitions across model swaps with the old models' words retired behind them (that one
+# alone takes ~4 min instrumented). Suppressions (tests/tsan.supp) cover only Debian's
+# uninstrumented gRPC, absl, protobuf, OpenCV/TBB and GDAL. Exit status: the first failure's.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/install-deps.sh
@@ -16,5 +18,5 @@ export TSAN_OPTIONS="suppressions=$PWD/tests/tsan.supp halt_on_error=1 second_de
 build/tsan/server/fair_shared_mutex_test
 build/tsan/core/inverted_index_test --gtest_filter='*AddBatch*:*Concurrent*'
 build/tsan/storage/sqlite_store_test
-build/tsan/tests/server_test --gtest_filter='Server.RecognizeAndAddViewDuringRetrainSwap:Server.AddViewIsIdempotentPerRequestId:Server.SecondRetrainWhileRunningThenCancel:Server.AcknowledgedViewsSurviveSigkill'
+build/tsan/tests/server_test --gtest_filter='Server.RecognizeAndAddViewDuringRetrainSwap:Server.AddViewIsIdempotentPerRequestId:Server.SecondRetrainWhileRunningThenCancel:Server.AcknowledgedViewsSurviveSigkill:Server.RecognizeAcrossSwapsWithoutFeatureCache'
 echo "tsan: all passed"
