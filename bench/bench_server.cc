@@ -129,16 +129,22 @@ Call InProcess(const Library& lib, const std::string& jpeg) {
   return c;
 }
 
-Call OverGrpc(v1::Odufinder::Stub& stub, const v1::RecognizeRequest& req) {
+// One gRPC Recognize with a 120 s deadline; *ms gets its round trip.
+grpc::Status TimedRecognize(v1::Odufinder::Stub& stub, const v1::RecognizeRequest& req,
+                            v1::RecognizeResponse* resp, double* ms) {
   grpc::ClientContext ctx;
   ctx.set_deadline(std::chrono::system_clock::now() + std::chrono::seconds(120));
-  v1::RecognizeResponse resp;
   const double t0 = NowMs();
-  grpc::Status s = stub.Recognize(&ctx, req, &resp);
-  const double t1 = NowMs();
-  if (!s.ok()) Die("gRPC Recognize: " + s.error_message());
+  grpc::Status s = stub.Recognize(&ctx, req, resp);
+  *ms = NowMs() - t0;
+  return s;
+}
+
+Call OverGrpc(v1::Odufinder::Stub& stub, const v1::RecognizeRequest& req) {
+  v1::RecognizeResponse resp;
   Call c;
-  c.wall_ms = t1 - t0;
+  grpc::Status s = TimedRecognize(stub, req, &resp, &c.wall_ms);
+  if (!s.ok()) Die("gRPC Recognize: " + s.error_message());
   c.server_ms = resp.times().total_ms();
   if (resp.detections_size() > 0) c.label = resp.detections(0).label();
   return c;
@@ -147,15 +153,12 @@ Call OverGrpc(v1::Odufinder::Stub& stub, const v1::RecognizeRequest& req) {
 // A Recognize the service refuses at its first check (top_n 101), after the full transport and
 // the hop to its worker pool: the round trip without the recognition.
 double Refused(v1::Odufinder::Stub& stub, const v1::RecognizeRequest& req) {
-  grpc::ClientContext ctx;
-  ctx.set_deadline(std::chrono::system_clock::now() + std::chrono::seconds(120));
   v1::RecognizeResponse resp;
-  const double t0 = NowMs();
-  grpc::Status s = stub.Recognize(&ctx, req, &resp);
-  const double t1 = NowMs();
+  double ms = 0;
+  grpc::Status s = TimedRecognize(stub, req, &resp, &ms);
   if (s.error_code() != grpc::INVALID_ARGUMENT)
     Die("expected INVALID_ARGUMENT: " + s.error_message());
-  return t1 - t0;
+  return ms;
 }
 
 std::string Stem(const std::string& name) { return name.substr(0, name.find('.')); }

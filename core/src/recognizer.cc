@@ -173,13 +173,7 @@ absl::StatusOr<uint64_t> Model::AddExternalView(const std::string& label,
     return absl::AlreadyExistsError(absl::StrCat("view ", view_id, " exists"));
   }
   if (absl::Status s = index_->Add(view_id, words); !s.ok()) return s;
-  View v;
-  v.id = view_id;
-  v.object_id = InternLabel(label);
-  v.external = true;  // its words stay with the loader
-  views_.emplace(view_id, std::move(v));
-  ++num_external_;
-  next_view_id_ = std::max(next_view_id_, view_id + 1);
+  InsertExternal(label, view_id);
   return view_id;
 }
 
@@ -203,16 +197,18 @@ absl::Status Model::AddExternalViews(const std::vector<ExternalView>& views) {
     docs.push_back({v.view_id, v.words});
   }
   if (absl::Status s = index_->AddBatch(docs); !s.ok()) return s;
-  for (const ExternalView& ev : views) {
-    View v;
-    v.id = ev.view_id;
-    v.object_id = InternLabel(ev.label);
-    v.external = true;  // its words stay with the loader
-    views_.emplace(v.id, std::move(v));
-    ++num_external_;
-    next_view_id_ = std::max(next_view_id_, ev.view_id + 1);
-  }
+  for (const ExternalView& ev : views) InsertExternal(ev.label, ev.view_id);
   return absl::OkStatus();
+}
+
+void Model::InsertExternal(const std::string& label, uint64_t view_id) {
+  View v;
+  v.id = view_id;
+  v.object_id = InternLabel(label);
+  v.external = true;  // its words stay with the loader
+  views_.emplace(view_id, std::move(v));
+  ++num_external_;
+  next_view_id_ = std::max(next_view_id_, view_id + 1);
 }
 
 absl::Status Model::RemoveView(uint64_t view_id) {

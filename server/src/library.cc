@@ -249,6 +249,32 @@ core::FeatureLoader Library::LoaderFor(int64_t model_id, uint64_t feature_hash) 
   };
 }
 
+absl::StatusOr<std::vector<storage::Store::ViewWords>> Library::IndexViewsWithoutWords(
+    const std::vector<uint64_t>& ids, const core::FeatureOptions& options, core::Model& model) {
+  const uint64_t hash = options.Hash();
+  std::vector<storage::Store::ViewWords> made;
+  for (uint64_t id : ids) {
+    absl::StatusOr<core::Features> f = store_->LoadFeatures(id, hash);
+    if (absl::IsNotFound(f.status())) {
+      f = FeaturesFromImage(id, options);
+      if (f.ok()) {
+        if (absl::Status p = store_->PutFeatures(id, hash, *f); !p.ok()) return p;
+      }
+    }
+    if (!f.ok()) return Annotate(f.status(), absl::StrCat("view ", id));
+    if (f->size() == 0) continue;  // an untextured view adds nothing
+    absl::StatusOr<storage::ViewRecord> v = store_->GetView(id);
+    if (!v.ok()) return v.status();
+    std::vector<uint32_t> words = model.tree().QuantizeAll(f->descriptors);
+    made.push_back({id, words});
+    if (absl::Status a = model.AddExternalView(v->label, std::move(words), id).status();
+        !a.ok()) {
+      return a;
+    }
+  }
+  return made;
+}
+
 absl::StatusOr<std::unique_ptr<Library>> Library::Open(
     std::unique_ptr<storage::Store> store, const LibraryOptions& options,
     const std::function<void(const std::string&)>& log) {
@@ -326,27 +352,11 @@ absl::StatusOr<std::shared_ptr<Library::Snapshot>> Library::LoadSnapshot(
     log(absl::StrCat(missing->size(), " views lack words under model ", record.id,
                      ": quantizing them"));
   }
-  std::vector<storage::Store::ViewWords> fixed;
-  for (uint64_t id : *missing) {
-    absl::StatusOr<core::Features> f = store_->LoadFeatures(id, snap->feature_hash);
-    if (absl::IsNotFound(f.status())) {
-      f = FeaturesFromImage(id, mo->features);
-      if (f.ok()) {
-        if (absl::Status p = store_->PutFeatures(id, snap->feature_hash, *f); !p.ok()) return p;
-      }
-    }
-    if (!f.ok()) return Annotate(f.status(), absl::StrCat("view ", id));
-    absl::StatusOr<storage::ViewRecord> v = store_->GetView(id);
-    if (!v.ok()) return v.status();
-    if (f->size() == 0) continue;  // an untextured view adds nothing
-    std::vector<uint32_t> words = shared_tree->QuantizeAll(f->descriptors);
-    fixed.push_back({id, words});
-    if (absl::Status a = m.AddExternalView(v->label, std::move(words), id).status(); !a.ok()) {
-      return a;
-    }
-  }
-  if (!fixed.empty()) {
-    if (absl::Status p = store_->PutWords(record.id, fixed); !p.ok()) return p;
+  absl::StatusOr<std::vector<storage::Store::ViewWords>> fixed =
+      IndexViewsWithoutWords(*missing, mo->features, m);
+  if (!fixed.ok()) return fixed.status();
+  if (!fixed->empty()) {
+    if (absl::Status p = store_->PutWords(record.id, *fixed); !p.ok()) return p;
   }
   // The model's own fraction first: the lists are given room for the adds until its next
   // refresh (10 % by default), not the 50 % an unbounded fraction would leave.
@@ -833,28 +843,12 @@ absl::StatusOr<ModelInfo> Library::Retrain(RetrainJob& job, const core::ModelOpt
   // 5. The swap: catch up with the writes made meanwhile, activate, replace the snapshot.
   report("swap", 0, 1);
   std::lock_guard<std::mutex> write(write_mu_);
-  std::vector<storage::Store::ViewWords> catch_up;
   absl::StatusOr<std::vector<uint64_t>> missing = store_->ViewsWithoutWords(*model_id);
   if (!missing.ok()) return missing.status();
-  for (uint64_t id : *missing) {
-    absl::StatusOr<core::Features> f = store_->LoadFeatures(id, hash);
-    if (absl::IsNotFound(f.status())) {
-      f = FeaturesFromImage(id, mo.features);
-      if (f.ok()) {
-        if (absl::Status p = store_->PutFeatures(id, hash, *f); !p.ok()) return p;
-      }
-    }
-    if (!f.ok()) return Annotate(f.status(), absl::StrCat("view ", id));
-    if (f->size() == 0) continue;
-    absl::StatusOr<storage::ViewRecord> v = store_->GetView(id);
-    if (!v.ok()) return v.status();
-    std::vector<uint32_t> words = shared_tree->QuantizeAll(f->descriptors);
-    catch_up.push_back({id, words});
-    if (absl::Status a = (*model)->AddExternalView(v->label, std::move(words), id).status();
-        !a.ok()) {
-      return a;
-    }
-  }
+  absl::StatusOr<std::vector<storage::Store::ViewWords>> caught_up =
+      IndexViewsWithoutWords(*missing, mo.features, **model);
+  if (!caught_up.ok()) return caught_up.status();
+  const std::vector<storage::Store::ViewWords>& catch_up = *caught_up;
   // Views deleted meanwhile.
   std::vector<uint64_t> gone;
   for (const auto& [id, v] : (*model)->views()) {

@@ -200,6 +200,12 @@ class Library {
   void RetireOldWords(std::shared_ptr<Snapshot> old, int64_t version);
   absl::StatusOr<core::Features> ExtractMasked(const cv::Mat& image, const cv::Mat& mask,
                                                const core::FeatureOptions& options) const;
+  // Quantizes and indexes into `model` each of `ids` (views without words under it): features
+  // from the store, or extracted from the stored image under `options` (and stored) when the
+  // store has none. Untextured views are skipped. Returns the words made, for the caller to
+  // store (LoadSnapshot's repair, Retrain's catch-up at the swap).
+  absl::StatusOr<std::vector<storage::Store::ViewWords>> IndexViewsWithoutWords(
+      const std::vector<uint64_t>& ids, const core::FeatureOptions& options, core::Model& model);
   absl::StatusOr<core::Features> FeaturesFromImage(uint64_t view_id,
                                                    const core::FeatureOptions& options);
   core::FeatureLoader LoaderFor(int64_t model_id, uint64_t feature_hash) const;

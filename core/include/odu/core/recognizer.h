@@ -226,6 +226,8 @@ class Model {
   Model(std::shared_ptr<const VocabularyTree> tree, std::unique_ptr<InvertedIndex> index,
         const ModelOptions& options);
   uint32_t InternLabel(const std::string& label);
+  // The bookkeeping of an external view already in the index.
+  void InsertExternal(const std::string& label, uint64_t view_id);
   // The candidates of a recognition, scored; used by Recognize and Calibrate.
   absl::StatusOr<Recognition> Run(Features features, const RecognizerOptions& options,
                                   const std::function<bool(uint64_t view_id)>& view_filter,
