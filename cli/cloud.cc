@@ -52,7 +52,10 @@ absl::StatusOr<Extracted> Extract(const CloudFlags& f) {
   if (!k.ok()) return k.status();
   absl::StatusOr<client::LoadedCloud> cloud = client::LoadPcd(f.cloud);
   if (!cloud.ok()) return cloud.status();
-  absl::StatusOr<client::RoiResult> r = client::ExtractRois(cloud->View(), *k, {});
+  client::RoiOptions options;
+  if (f.occlusion_merge == "off") options.occlusion_merge = client::OcclusionMerge::kOff;
+  if (f.occlusion_merge == "replace") options.occlusion_merge = client::OcclusionMerge::kReplace;
+  absl::StatusOr<client::RoiResult> r = client::ExtractRois(cloud->View(), *k, options);
   if (!r.ok()) {
     return absl::Status(r.status().code(), f.cloud + ": " + std::string(r.status().message()));
   }
@@ -72,10 +75,10 @@ void Draw(cv::Mat& img, const client::Roi& r, const std::string& text) {
   const cv::Rect box(r.x, r.y, r.width, r.height);
   cv::rectangle(img, box, cv::Scalar(0, 200, 255), 2);
   if (text.empty()) return;
-  cv::putText(img, text, cv::Point(box.x, std::max(15, box.y - 5)), cv::FONT_HERSHEY_SIMPLEX,
-              0.5, cv::Scalar(0, 0, 0), 3);
-  cv::putText(img, text, cv::Point(box.x, std::max(15, box.y - 5)), cv::FONT_HERSHEY_SIMPLEX,
-              0.5, cv::Scalar(255, 255, 255), 1);
+  cv::putText(img, text, cv::Point(box.x, std::max(15, box.y - 5)), cv::FONT_HERSHEY_SIMPLEX, 0.5,
+              cv::Scalar(0, 0, 0), 3);
+  cv::putText(img, text, cv::Point(box.x, std::max(15, box.y - 5)), cv::FONT_HERSHEY_SIMPLEX, 0.5,
+              cv::Scalar(255, 255, 255), 1);
 }
 
 nlohmann::json RoiJson(const client::Roi& r) {
@@ -84,7 +87,20 @@ nlohmann::json RoiJson(const client::Roi& r) {
           {"width", r.width},
           {"height", r.height},
           {"points", r.num_points},
-          {"centroid", {r.centroid[0], r.centroid[1], r.centroid[2]}}};
+          {"centroid", {r.centroid[0], r.centroid[1], r.centroid[2]}},
+          {"occlusion_union", r.occlusion_union},
+          {"parts", r.parts}};
+}
+
+// " (joins ROIs 2, 3 seen round a nearer object)" for a union, 1-based as printed.
+std::string UnionNote(const client::Roi& r) {
+  if (!r.occlusion_union) return "";
+  if (r.parts.empty()) return "  (clusters joined round a nearer object)";
+  std::string s = "  (joins ROIs";
+  for (size_t k = 0; k < r.parts.size(); ++k) {
+    s += absl::StrFormat("%s %d", k ? "," : "", r.parts[k] + 1);
+  }
+  return s + ", seen round a nearer object)";
 }
 
 }  // namespace
@@ -115,8 +131,8 @@ int RoisCommand(const CloudFlags& f) {
                                e->result.table.num_inliers, e->result.timings.total_ms);
   for (size_t i = 0; i < rois.size(); ++i) {
     const client::Roi& r = rois[i];
-    std::cout << absl::StrFormat("  %2zu  %dx%d+%d+%d  %d points\n", i + 1, r.width, r.height,
-                                 r.x, r.y, r.num_points);
+    std::cout << absl::StrFormat("  %2zu  %dx%d+%d+%d  %d points%s\n", i + 1, r.width, r.height,
+                                 r.x, r.y, r.num_points, UnionNote(r));
   }
   return 0;
 }
@@ -146,8 +162,8 @@ int RecognizeCloudCommand(const CloudFlags& f, const OnlineFlags& online) {
       j["unknown"] = !known;
       all.push_back(j);
     } else {
-      std::cout << absl::StrFormat("  ROI %2zu  %dx%d+%d+%d  %s (confidence %.2f)\n", i + 1,
-                                   r.width, r.height, r.x, r.y, label, conf);
+      std::cout << absl::StrFormat("  ROI %2zu  %dx%d+%d+%d  %s (confidence %.2f)%s\n", i + 1,
+                                   r.width, r.height, r.x, r.y, label, conf, UnionNote(r));
     }
   }
   if (!img.empty() && !cv::imwrite(f.annotate, img)) {

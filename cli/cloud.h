@@ -13,9 +13,12 @@ struct CloudFlags {
   std::string intrinsics = "525,525,319.5,239.5";  // fx,fy,cx,cy (Kinect / mOSD)
   std::string annotate;
   bool json = false;
+  std::string occlusion_merge = "add";  // add | replace | off (client::OcclusionMerge)
 };
 
-// Prints the ROI boxes of an organized PCD (JSON: {"rois": [{"x","y","width","height",...}]}).
+// Prints the ROI boxes of an organized PCD (JSON: {"rois": [{"x","y","width","height",...}]};
+// a union of clusters seen round a nearer object has "occlusion_union": true and "parts": the
+// 0-based indices in "rois" of the ROIs it joins).
 int RoisCommand(const CloudFlags& flags);
 // Extracts the ROIs, recognizes each crop on the server, prints a label per ROI.
 int RecognizeCloudCommand(const CloudFlags& flags, const OnlineFlags& online);

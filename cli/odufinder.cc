@@ -253,6 +253,11 @@ int Main(int argc, char** argv) {
         ->capture_default_str();
     c->add_option("--annotate", cloud.annotate, "write the image with the boxes (and labels)");
     c->add_flag("--json", cloud.json, "JSON output");
+    c->add_option("--occlusion-merge", cloud.occlusion_merge,
+                  "clusters seen round a nearer object: add their union as one more ROI, "
+                  "replace them by it, or off")
+        ->check(CLI::IsMember({"add", "replace", "off"}))
+        ->capture_default_str();
   }
   rcloud->add_option("--server", online.server, "odufinder-server HOST:PORT")
       ->capture_default_str();

@@ -41,7 +41,7 @@ set(ODU_PCL_DEFINITIONS ${PCL_DEFINITIONS} EIGEN_MALLOC_ALREADY_ALIGNED=1)
 target_compile_definitions(odu_client_roi PRIVATE ${ODU_PCL_DEFINITIONS})
 target_link_libraries(odu_client_roi
   PUBLIC absl::status absl::statusor
-  PRIVATE ${ODU_PCL_LIBS} ${OpenCV_LIBS} absl::strings odu_warnings)
+  PRIVATE ${ODU_PCL_LIBS} ${OpenCV_LIBS} absl::strings absl::flat_hash_map odu_warnings)
 target_compile_options(odu_client_roi PRIVATE -O3)
 
 if(NOT DEFINED ODU_DATA_DIR)

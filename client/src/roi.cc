@@ -36,6 +36,7 @@
 #include <pcl/segmentation/organized_connected_component_segmentation.h>
 #include <pcl/segmentation/sac_segmentation.h>
 
+#include "absl/container/flat_hash_map.h"
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_format.h"
 #include "absl/strings/string_view.h"
@@ -255,6 +256,99 @@ std::vector<std::vector<int>> GridClusters(const Cloud& cloud,
     clusters[cluster_of[root]].push_back(static_cast<int>(i));
   }
   return clusters;
+}
+
+// Occlusion merge (beyond the paper). An object partly hidden behind a nearer one is seen as two
+// (or more) clusters, one each side of the occluder. Each grid row and column is cut into runs of
+// one label (a cluster, or "other": the table, a point outside the prism), skipping missing depth
+// (NaN: the sensor's shadow beside an occluder neither proves nor disproves anything). Runs A, ...,
+// B of two clusters make a *bridge* between A and B when the runs between them (at most
+// kMaxRunsBetween) are of other clusters and at least kFrontShare of those points lie in front of the straight line from A's last
+// point to B's first (nearer to the camera by more than `margin`). Seeing the table or anything
+// behind between A and B proves they are apart; seeing only nearer objects means they may continue
+// behind them. A and B are joined when at least `min_lines` rows and columns bridge them. Returns
+// the groups of two or more joined clusters (transitively), each ascending, in order of its first
+// cluster.
+constexpr double kFrontShare = 0.8;
+constexpr int kMaxRunsBetween = 3;
+
+struct Run {
+  int label = -1;  // cluster, -1 for "other"
+  int begin = 0;   // its points in the line's point list: [begin, end)
+  int end = 0;
+};
+
+std::vector<std::vector<int>> OccludedGroups(const std::vector<std::vector<int>>& clusters,
+                                             const std::vector<float>& depth, int width, int height,
+                                             double margin, int min_lines) {
+  const int n = static_cast<int>(clusters.size());
+  if (n < 2) return {};
+  std::vector<int> label(depth.size(), -1);
+  for (int c = 0; c < n; ++c) {
+    for (int i : clusters[c]) label[i] = c;
+  }
+  absl::flat_hash_map<std::pair<int, int>, int> bridges;
+  std::vector<std::pair<int, float>> points;  // (position along the line, depth), valid only
+  std::vector<Run> runs;
+  // One row (step 1) or column (step width) of `length` pixels from `first`.
+  auto scan_line = [&](int first, int step, int length) {
+    points.clear();
+    runs.clear();
+    for (int pos = 0; pos < length; ++pos) {
+      const int i = first + pos * step;
+      if (!std::isfinite(depth[i])) continue;
+      const int c = label[i];
+      if (runs.empty() || runs.back().label != c) {
+        runs.push_back({c, static_cast<int>(points.size()), static_cast<int>(points.size())});
+      }
+      points.emplace_back(pos, depth[i]);
+      runs.back().end = static_cast<int>(points.size());
+    }
+    const int num_runs = static_cast<int>(runs.size());
+    for (int a = 0; a < num_runs; ++a) {
+      if (runs[a].label < 0) continue;
+      for (int b = a + 2; b < num_runs && b <= a + 1 + kMaxRunsBetween; ++b) {
+        const int la = runs[a].label, lb = runs[b].label;
+        const int lprev = runs[b - 1].label;
+        if (lprev < 0 || lprev == la) break;  // the table, or A again, in between
+        if (lb < 0) break;
+        if (lb == la) break;
+        bool between_ok = true;
+        for (int k = a + 1; k < b; ++k) between_ok = between_ok && runs[k].label != lb;
+        if (!between_ok) break;  // B seen before: the first sighting was the pair
+        const auto [pa, za] = points[runs[a].end - 1];
+        const auto [pb, zb] = points[runs[b].begin];
+        const double slope = static_cast<double>(zb - za) / static_cast<double>(pb - pa);
+        int front = 0;
+        const int gap_begin = runs[a].end, gap_end = runs[b].begin;
+        for (int g = gap_begin; g < gap_end; ++g) {
+          const double line = za + slope * (points[g].first - pa);
+          if (points[g].second < line - margin) ++front;
+        }
+        if (front >= kFrontShare * (gap_end - gap_begin)) ++bridges[std::minmax(la, lb)];
+      }
+    }
+  };
+  for (int v = 0; v < height; ++v) scan_line(v * width, 1, width);
+  for (int u = 0; u < width; ++u) scan_line(u, width, height);
+
+  std::vector<int> parent(n);
+  for (int c = 0; c < n; ++c) parent[c] = c;
+  for (const auto& [pair, count] : bridges) {
+    if (count >= min_lines) Unite(parent, pair.first, pair.second);
+  }
+  std::vector<std::vector<int>> groups;
+  std::vector<int> slot(n, -1);
+  for (int c = 0; c < n; ++c) {
+    const int root = FindRoot(parent, c);
+    if (root == c) continue;
+    if (slot[root] < 0) {
+      slot[root] = static_cast<int>(groups.size());
+      groups.push_back({root});
+    }
+    groups[slot[root]].push_back(c);
+  }
+  return groups;
 }
 
 // kOrganizedPcl. The comparator's label filter is not used: in PCL 1.13 its "exclude" set acts as
@@ -482,17 +576,58 @@ absl::StatusOr<RoiResult> ExtractRoisUnchecked(const CloudView& view, const Intr
       clusters = KdTreeClusters(cloud, candidates, options);
       break;
   }
-  std::erase_if(clusters, [&](const std::vector<int>& c) {
-    const int n = static_cast<int>(c.size());
+  // Occlusion merge: the groups of clusters seen round a nearer object (before the size filter:
+  // the parts of an object may each be small).
+  std::vector<std::vector<int>> groups;
+  if (options.occlusion_merge != OcclusionMerge::kOff) {
+    // Depth along the camera's axis, NaN where there is no point (range-filtered included).
+    std::vector<float> depth(num_pixels, kNaN);
+    for (int i : valid) {
+      const Eigen::Vector3d p = (*cloud)[i].getVector3fMap().cast<double>();
+      depth[i] = static_cast<float>(depth_row.dot(p) + depth_offset);
+    }
+    groups = OccludedGroups(clusters, depth, width, height, options.cluster_tolerance,
+                            options.occlusion_min_lines);
+  }
+  // What becomes a ROI: each cluster (unless replaced by its group's union), and each group's
+  // union; `parts` are the clusters a union joins.
+  struct Candidate {
+    std::vector<int> indices;
+    std::vector<int> parts;
+    int cluster = -1;
+  };
+  std::vector<Candidate> chosen;
+  std::vector<uint8_t> replaced(clusters.size(), 0);
+  for (const std::vector<int>& group : groups) {
+    Candidate joined;
+    for (int c : group) {
+      joined.indices.insert(joined.indices.end(), clusters[c].begin(), clusters[c].end());
+      if (options.occlusion_merge == OcclusionMerge::kReplace) replaced[c] = 1;
+    }
+    std::sort(joined.indices.begin(), joined.indices.end());
+    joined.parts = group;
+    chosen.push_back(std::move(joined));
+  }
+  for (std::size_t c = 0; c < clusters.size(); ++c) {
+    if (!replaced[c]) chosen.push_back({std::move(clusters[c]), {}, static_cast<int>(c)});
+  }
+  std::erase_if(chosen, [&](const Candidate& c) {
+    const int n = static_cast<int>(c.indices.size());
     return n < options.min_cluster_points || n > options.max_cluster_points;
   });
-  std::stable_sort(clusters.begin(), clusters.end(),
-                   [](const auto& a, const auto& b) { return a.size() > b.size(); });
+  // Largest first; a union before its parts; then the order of the first point.
+  std::sort(chosen.begin(), chosen.end(), [](const Candidate& a, const Candidate& b) {
+    if (a.indices.size() != b.indices.size()) return a.indices.size() > b.indices.size();
+    return a.indices.front() < b.indices.front();
+  });
   result.timings.clusters_ms = MsSince(stage);
 
   // --- Boxes, crops.
   stage = Clock::now();
-  for (auto& cluster : clusters) {
+  std::vector<int> roi_of_cluster(clusters.size(), -1);
+  std::vector<std::vector<int>> parts_of_roi;
+  for (Candidate& chosen_one : chosen) {
+    std::vector<int>& cluster = chosen_one.indices;
     int u0 = std::numeric_limits<int>::max(), v0 = u0;
     int u1 = std::numeric_limits<int>::min(), v1 = u1;
     Eigen::Vector3d sum = Eigen::Vector3d::Zero();
@@ -539,7 +674,19 @@ absl::StatusOr<RoiResult> ExtractRoisUnchecked(const CloudView& view, const Intr
       if (!jpeg.ok()) return jpeg.status();
       roi.jpeg = *std::move(jpeg);
     }
+    if (chosen_one.cluster >= 0) {
+      roi_of_cluster[chosen_one.cluster] = static_cast<int>(result.rois.size());
+    }
+    parts_of_roi.push_back(std::move(chosen_one.parts));
     result.rois.push_back(std::move(roi));
+  }
+  // A union's parts as ROI indices (parts dropped by the size filter are not listed).
+  for (std::size_t r = 0; r < result.rois.size(); ++r) {
+    for (int c : parts_of_roi[r]) {
+      if (roi_of_cluster[c] >= 0) result.rois[r].parts.push_back(roi_of_cluster[c]);
+    }
+    std::sort(result.rois[r].parts.begin(), result.rois[r].parts.end());
+    result.rois[r].occlusion_union = !parts_of_roi[r].empty();
   }
   result.timings.crop_ms = MsSince(stage);
   result.timings.total_ms = MsSince(start);
@@ -656,6 +803,17 @@ absl::Status RoiOptions::Validate() const {
   }
   if (organized_window < 1 || organized_window > 8) {
     return BadOption("organized_window", organized_window, "in [1, 8]");
+  }
+  switch (occlusion_merge) {
+    case OcclusionMerge::kOff:
+    case OcclusionMerge::kAddUnion:
+    case OcclusionMerge::kReplace:
+      break;
+    default:
+      return BadOption("occlusion_merge", static_cast<int>(occlusion_merge), "an OcclusionMerge");
+  }
+  if (occlusion_min_lines < 1) {
+    return BadOption("occlusion_min_lines", occlusion_min_lines, ">= 1");
   }
   if (min_cluster_points < 1) return BadOption("min_cluster_points", min_cluster_points, ">= 1");
   if (max_cluster_points < min_cluster_points) {

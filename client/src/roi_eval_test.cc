@@ -1,6 +1,6 @@
 // ROI extraction on real data: the 18 mOSD Kinect clouds of ../shared/data/mosd ($ODU_DATA/mosd),
 // with per-point ground truth. `ctest -R RoiEval -V` prints the tables of
-// client/EVALUATION-ROIS.md.
+// docs/EVALUATION.md.
 //
 // Ground truth: label div 10 = object for labels >= 20 (1-9: table, 0: no point). An object's box
 // is the box of its labelled pixels (the point index is the pixel).
@@ -338,7 +338,7 @@ class RoiEval : public ::testing::Test {
 
 std::vector<Scene>* RoiEval::scenes_ = nullptr;
 
-// The shipped defaults: the table of EVALUATION-ROIS.md, and the guard at the measured level.
+// The shipped defaults: the table of docs/EVALUATION.md, and the guard at the measured level.
 TEST_F(RoiEval, DefaultsOnMosd) {
   const RoiOptions options;
   const Summary s = Run(options, /*table=*/true);
@@ -348,13 +348,14 @@ TEST_F(RoiEval, DefaultsOnMosd) {
   std::printf("median stage ms: filter %.1f, plane %.1f, prism %.1f, clusters %.1f, crop %.1f\n",
               s.median_filter_ms, s.median_plane_ms, s.median_prism_ms, s.median_clusters_ms,
               s.median_crop_ms);
-  // Guards at the measured levels (deterministic: RANSAC has a fixed seed), less about one or
-  // two objects: 13/15 apart, 37/40 isolated, 49/92 found and 51/68 ROIs right when written.
+  // The target on the scenes whose objects do not touch, and guards at the measured
+  // levels (deterministic: RANSAC has a fixed seed) less about one or two objects: 15/15 apart,
+  // 39/40 isolated, 51/92 found and 54/77 ROIs right when written.
   EXPECT_EQ(s.errors, 0);
-  EXPECT_GE(s.apart_recall(), 0.80);
-  EXPECT_GE(s.isolated ? static_cast<double>(s.isolated_found) / s.isolated : 0, 0.875);
-  EXPECT_GE(s.recall(), 0.51);
-  EXPECT_GE(s.precision(), 0.70);
+  EXPECT_GE(s.apart_recall(), 0.90);
+  EXPECT_GE(s.isolated ? static_cast<double>(s.isolated_found) / s.isolated : 0, 0.925);
+  EXPECT_GE(s.recall(), 0.53);
+  EXPECT_GE(s.precision(), 0.67);
 }
 
 // The three clustering methods and the padding, everything else at its default.
@@ -381,6 +382,22 @@ TEST_F(RoiEval, ClusterMethodsAndPadding) {
   RoiOptions projection;
   projection.box_source = BoxSource::kProjection;
   PrintSummary("kProjection", Run(projection, false));
+  // The occlusion merge's three modes: offering the unions beside their parts finds every object
+  // that either finds (a superset of ROIs).
+  const std::pair<const char*, OcclusionMerge> merges[] = {
+      {"occlusion kOff", OcclusionMerge::kOff},
+      {"occlusion kAddUnion (default)", OcclusionMerge::kAddUnion},
+      {"occlusion kReplace", OcclusionMerge::kReplace},
+  };
+  std::vector<Summary> by_merge;
+  for (const auto& [name, merge] : merges) {
+    RoiOptions options;
+    options.occlusion_merge = merge;
+    by_merge.push_back(Run(options, false));
+    PrintSummary(name, by_merge.back());
+  }
+  EXPECT_GE(by_merge[1].found, std::max(by_merge[0].found, by_merge[2].found));
+  EXPECT_GE(by_merge[1].apart_found, by_merge[0].apart_found);
 }
 
 // One Kinect frame stored twice by PCL's grabber tests: as an organized PCD and as 16-bit depth
@@ -442,6 +459,7 @@ TEST_F(RoiEval, DISABLED_Sweep) {
   PrintSummaryHeader();
   auto run = [&](const std::string& name, auto set) {
     RoiOptions options;
+    options.occlusion_merge = OcclusionMerge::kOff;  // as when the defaults were chosen
     set(options);
     PrintSummary(name, Run(options, false));
   };

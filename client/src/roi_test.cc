@@ -336,6 +336,124 @@ TEST(RoiTest, TouchingBoxesBecomeOneRoi) {
   EXPECT_EQ(apart->rois.size(), 2u);
 }
 
+// A long low box lying behind a tall narrow one that hides its middle: the paper's extraction
+// sees the long box as two clusters, one each side of the occluder.
+Scene OccludedLongBox() {
+  Scene scene;
+  scene.boxes = {
+      {0.0, 0.52, 0.34, 0.06, 0.07, 0.0, {200, 120, 0}},  // lying behind
+      {0.0, 0.36, 0.06, 0.06, 0.22, 0.0, {0, 0, 255}},    // standing in front, 10 cm nearer
+  };
+  return scene;
+}
+
+// The ROIs holding only points of box `label` (the renderer's labels).
+std::vector<int> RoisOf(const RoiResult& result, const Rendered& r, int label) {
+  std::vector<int> out;
+  for (size_t k = 0; k < result.rois.size(); ++k) {
+    const auto& idx = result.rois[k].indices;
+    if (std::all_of(idx.begin(), idx.end(), [&](int i) { return r.label[i] == label; })) {
+      out.push_back(static_cast<int>(k));
+    }
+  }
+  return out;
+}
+
+TEST(RoiTest, ObjectCutInTwoByANearerOneIsOfferedWhole) {
+  const Scene scene = OccludedLongBox();
+  Rendered r = Render(scene);
+  const PixelBox long_box = ProjectedBox(scene.boxes[0]);
+
+  RoiOptions off;
+  off.occlusion_merge = OcclusionMerge::kOff;
+  absl::StatusOr<RoiResult> parts = ExtractRois(r.View(), kIntrinsics, off);
+  ASSERT_TRUE(parts.ok()) << parts.status();
+  ASSERT_EQ(parts->rois.size(), 3u);  // the occluder and two halves
+  EXPECT_EQ(RoisOf(*parts, r, 1).size(), 2u);
+  EXPECT_LT(BestMatch(*parts, long_box).second, 0.5);  // neither half is the box
+
+  // Default (kAddUnion): the halves and, besides them, their union.
+  absl::StatusOr<RoiResult> added = ExtractRois(r.View(), kIntrinsics, {});
+  ASSERT_TRUE(added.ok()) << added.status();
+  ASSERT_EQ(added->rois.size(), 4u);
+  const std::vector<int> of_long = RoisOf(*added, r, 1);
+  ASSERT_EQ(of_long.size(), 3u);
+  const Roi* whole = nullptr;
+  for (int k : of_long) {
+    if (added->rois[k].occlusion_union) whole = &added->rois[k];
+  }
+  ASSERT_NE(whole, nullptr);
+  EXPECT_GE(Iou(whole->points_box, long_box), 0.8)
+      << "truth " << Str(long_box) << " union " << Str(whole->points_box);
+  std::vector<int> halves;
+  for (int k : of_long) {
+    if (!added->rois[k].occlusion_union) halves.push_back(k);
+  }
+  EXPECT_EQ(whole->parts, halves);
+  EXPECT_EQ(whole->num_points,
+            added->rois[halves[0]].num_points + added->rois[halves[1]].num_points);
+  EXPECT_TRUE(std::is_sorted(whole->indices.begin(), whole->indices.end()));
+  for (const Roi& roi : added->rois) {
+    if (&roi != whole) {
+      EXPECT_FALSE(roi.occlusion_union);
+      EXPECT_TRUE(roi.parts.empty());
+    }
+  }
+  EXPECT_GE(added->rois[0].num_points, added->rois[1].num_points);  // still largest first
+
+  // kReplace: the union instead of the halves.
+  RoiOptions replace;
+  replace.occlusion_merge = OcclusionMerge::kReplace;
+  absl::StatusOr<RoiResult> replaced = ExtractRois(r.View(), kIntrinsics, replace);
+  ASSERT_TRUE(replaced.ok()) << replaced.status();
+  ASSERT_EQ(replaced->rois.size(), 2u);
+  const std::vector<int> one = RoisOf(*replaced, r, 1);
+  ASSERT_EQ(one.size(), 1u);
+  EXPECT_TRUE(replaced->rois[one[0]].occlusion_union);
+  EXPECT_TRUE(replaced->rois[one[0]].parts.empty());
+  EXPECT_GE(Iou(replaced->rois[one[0]].points_box, long_box), 0.8);
+
+  // A depth camera's shadow: no depth for 6 pixels left of the occluder on every row. Missing
+  // depth neither joins nor parts, so the union is still offered.
+  for (int v = 0; v < kHeight; ++v) {
+    for (int u = 6; u < kWidth; ++u) {
+      if (r.label[v * kWidth + u] != 2 || r.label[v * kWidth + u - 1] == 2) continue;
+      for (int k = u - 6; k < u; ++k) {
+        for (int c = 0; c < 3; ++c) r.xyz[3 * (static_cast<size_t>(v) * kWidth + k) + c] = kNaN;
+      }
+    }
+  }
+  absl::StatusOr<RoiResult> shadowed = ExtractRois(r.View(), kIntrinsics, {});
+  ASSERT_TRUE(shadowed.ok()) << shadowed.status();
+  EXPECT_EQ(shadowed->rois.size(), 4u);
+  EXPECT_EQ(std::count_if(shadowed->rois.begin(), shadowed->rois.end(),
+                          [](const Roi& roi) { return roi.occlusion_union; }),
+            1);
+
+  // Fewer bridged rows and columns than occlusion_min_lines: no union.
+  RoiOptions strict;
+  strict.occlusion_min_lines = 100000;
+  absl::StatusOr<RoiResult> none = ExtractRois(Render(scene).View(), kIntrinsics, strict);
+  ASSERT_TRUE(none.ok()) << none.status();
+  EXPECT_EQ(none->rois.size(), 3u);
+}
+
+// Two boxes side by side with a narrow one in front of the gap between them, the table visible on
+// either side of it: the table proves the two apart, so no union is offered.
+TEST(RoiTest, TableSeenBetweenTwoBoxesKeepsThemApart) {
+  Scene scene;
+  scene.boxes = {
+      {-0.09, 0.52, 0.12, 0.06, 0.07, 0.0, {200, 120, 0}},
+      {0.09, 0.52, 0.12, 0.06, 0.07, 0.0, {0, 200, 120}},  // 6 cm gap between the two
+      {0.0, 0.36, 0.02, 0.02, 0.22, 0.0, {0, 0, 255}},     // 2 cm wide, in front of the gap
+  };
+  const Rendered r = Render(scene);
+  absl::StatusOr<RoiResult> result = ExtractRois(r.View(), kIntrinsics, {});
+  ASSERT_TRUE(result.ok()) << result.status();
+  EXPECT_EQ(result->rois.size(), 3u);
+  for (const Roi& roi : result->rois) EXPECT_FALSE(roi.occlusion_union);
+}
+
 TEST(RoiTest, EmptyTableIsOkWithNoRois) {
   absl::StatusOr<RoiResult> result = ExtractRois(Render(Scene{}).View(), kIntrinsics, {});
   ASSERT_TRUE(result.ok()) << result.status();
@@ -428,6 +546,9 @@ TEST(RoiTest, BadOptionsAreInvalidArgumentNamingTheField) {
       {"cluster_method", [](RoiOptions& o) { o.cluster_method = static_cast<ClusterMethod>(7); }},
       {"cluster_tolerance", [](RoiOptions& o) { o.cluster_tolerance = -0.01; }},
       {"organized_window", [](RoiOptions& o) { o.organized_window = 0; }},
+      {"occlusion_merge",
+       [](RoiOptions& o) { o.occlusion_merge = static_cast<OcclusionMerge>(9); }},
+      {"occlusion_min_lines", [](RoiOptions& o) { o.occlusion_min_lines = 0; }},
       {"min_cluster_points", [](RoiOptions& o) { o.min_cluster_points = 0; }},
       {"max_cluster_points", [](RoiOptions& o) { o.max_cluster_points = 10; }},
       {"box_source", [](RoiOptions& o) { o.box_source = static_cast<BoxSource>(5); }},

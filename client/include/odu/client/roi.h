@@ -16,13 +16,18 @@
 // vertices (~30): filter O(N); RANSAC O(I * S) (I <= plane_iterations, S <= plane_samples) and the
 // refit O(V); hull O(V + (width + height) log(width + height)); prism O(V + n H); clusters
 // O(n (2 w + 1)^2) on the grid (w = organized_window), O(n k log n) with the k-d tree (k points
-// within cluster_tolerance, ~300 at 1 m); crops O(crop area). Memory O(N). A 640x480 Kinect cloud
-// takes ~10 ms (median of the mOSD clouds, 8-40 ms) with the defaults (client/EVALUATION-ROIS.md).
+// within cluster_tolerance, ~300 at 1 m); occlusion merge O(N); crops O(crop area). Memory O(N).
+// A 640x480 Kinect cloud takes ~11 ms (median of the mOSD clouds, 9-35 ms) with the defaults
+// (docs/EVALUATION.md).
+//
+// Beyond the paper, an object cut in two by a nearer one in front of it is offered whole as well
+// as in parts (RoiOptions::occlusion_merge).
 //
 // What the method cannot do (the paper's 2D-3D extraction is meant for objects standing apart):
-// objects closer than cluster_tolerance (touching, stacked) come out as one ROI; an object cut in
-// two by a nearer one in front of it comes out as two; an object whose footprint is outside the
-// visible table (cut by the image's bottom edge) or that stands beyond the table's edge is dropped.
+// objects closer than cluster_tolerance (touching, stacked) come out as one ROI; two objects side
+// by side behind a nearer one that hides the gap between them are also offered as one union ROI
+// (besides each alone); an object whose footprint is outside the visible table (cut by the
+// image's bottom edge) or that stands beyond the table's edge is dropped.
 
 #pragma once
 
@@ -97,7 +102,7 @@ enum class BoxSource {
 
 // How the points above the table are grouped into objects. All three join two points when they
 // are closer than RoiOptions::cluster_tolerance (Euclidean clustering); they differ in which pairs
-// they look at. Measured on the mOSD clouds in client/EVALUATION-ROIS.md.
+// they look at. Measured on the mOSD clouds in docs/EVALUATION.md.
 enum class ClusterMethod {
   // Union-find over the pixel grid: a point is compared with the points within organized_window
   // pixels of it. The organized fast path (~2 ms for a 640x480 Kinect cloud).
@@ -109,8 +114,15 @@ enum class ClusterMethod {
   kKdTree,
 };
 
+// What ExtractRois does with the clusters seen round a nearer object (RoiOptions::occlusion_merge).
+enum class OcclusionMerge {
+  kOff,       // each cluster is a ROI, nothing more
+  kAddUnion,  // each cluster is a ROI, and each group of them seen round an occluder is one more
+  kReplace,   // each such group becomes one ROI instead of its parts
+};
+
 // Every field has its default, tuned on the 18 mOSD clouds (Kinect, objects on a table 0.6-1.2 m
-// away; no held-out set): client/EVALUATION-ROIS.md.
+// away; no held-out set): docs/EVALUATION.md.
 struct RoiOptions {
   // --- Range filter: points whose depth (z in the camera frame) is outside [min_depth, max_depth]
   // are dropped before anything else. Metres.
@@ -144,7 +156,16 @@ struct RoiOptions {
   // neighbouring pixels (2.85e-3 z^2 m for a Kinect: 6.4 mm at 1.5 m, 11 mm at 2 m) or sloped
   // surfaces fall apart.
   double cluster_tolerance = 0.01;
-  int organized_window = 2;         // kOrganizedGrid: neighbours within this many pixels, [1, 8]
+  int organized_window = 2;  // kOrganizedGrid: neighbours within this many pixels, [1, 8]
+  // --- Occlusion merge (beyond the paper): clusters on either side of a nearer object, with only
+  // nearer objects (or missing depth) between them along at least occlusion_min_lines grid rows
+  // and columns, may be one object seen round an occluder. "Nearer" means in front of the straight
+  // line joining the two sides by more than cluster_tolerance; seeing the table or anything farther
+  // between two clusters keeps them apart. Geometry alone cannot tell such an object from two
+  // objects standing side by side behind the occluder, so by default the union is offered as a ROI
+  // of its own beside its parts (Roi::occlusion_union, Roi::parts).
+  OcclusionMerge occlusion_merge = OcclusionMerge::kAddUnion;
+  int occlusion_min_lines = 10;     // rows + columns bridged, >= 1
   int min_cluster_points = 300;     // smaller clusters are dropped (noise, object fringes)
   int max_cluster_points = 300000;  // larger clusters are dropped (walls, a second table)
 
@@ -181,6 +202,12 @@ struct Roi {
   std::array<float, 3> centroid = {0, 0, 0};  // mean of the cluster's points, cloud frame, metres
   std::vector<int> indices;  // the cluster's point indices (= pixels, row-major), ascending
   std::string jpeg;          // baseline JPEG of the crop; empty when the view has no rgb
+  // True for the union of clusters seen round a nearer object (RoiOptions::occlusion_merge);
+  // `parts` are the indices in RoiResult::rois of the ROIs it joins when they are offered too
+  // (kAddUnion; empty with kReplace, or when the parts were too small to be ROIs). A caller that
+  // recognizes every ROI can keep the union when its answer covers the parts' answers.
+  bool occlusion_union = false;
+  std::vector<int> parts;
 };
 
 // The table found: n . p + d = 0 in the cloud frame, n a unit vector pointing to the objects' side.
@@ -202,7 +229,7 @@ struct RoiTimings {
 };
 
 struct RoiResult {
-  std::vector<Roi> rois;  // largest cluster first
+  std::vector<Roi> rois;  // largest first (a union before its parts)
   TablePlane table;
   RoiTimings timings;
 };
