@@ -27,6 +27,7 @@
 //                     [--throughput-calls=40] [--latency-calls=120] [--warps=2]
 //                     [--query=graf1.png] [--jpeg-target-kb=100] [--dir=/tmp]
 #include <stdlib.h>
+#include <sys/resource.h>
 #include <unistd.h>
 
 #include <algorithm>
@@ -363,10 +364,19 @@ int main(int argc, char** argv) {
   // --- (c) throughput ---------------------------------------------------------------------------
   std::printf("(c) throughput: %d calls per configuration, %d rounds, order alternating\n",
               tp_calls, tp_rounds);
-  // Runs `tp_calls` calls split over `threads` threads; returns calls/s.
+  // Runs `tp_calls` calls split over `threads` threads; returns calls/s, and leaves in
+  // `last_cores` the cores the process kept busy meanwhile (CPU time / wall time, getrusage).
+  double last_cores = 0;
+  auto cpu_seconds = [] {
+    rusage u{};
+    getrusage(RUSAGE_SELF, &u);
+    return static_cast<double>(u.ru_utime.tv_sec + u.ru_stime.tv_sec) +
+           1e-6 * static_cast<double>(u.ru_utime.tv_usec + u.ru_stime.tv_usec);
+  };
   auto throughput = [&](int threads, bool grpc_path) {
     std::atomic<int> next{0};
     std::vector<std::thread> pool;
+    const double cpu0 = cpu_seconds();
     const double t0 = NowMs();
     for (int t = 0; t < threads; ++t) {
       pool.emplace_back([&] {
@@ -381,7 +391,9 @@ int main(int argc, char** argv) {
       });
     }
     for (std::thread& t : pool) t.join();
-    return tp_calls / ((NowMs() - t0) / 1000);
+    const double wall_s = (NowMs() - t0) / 1000;
+    last_cores = (cpu_seconds() - cpu0) / wall_s;
+    return tp_calls / wall_s;
   };
   // With OpenCV's default threads one SIFT already runs on every core, so a second client can
   // only fill the gaps between parallel sections; with cv::setNumThreads(1) each call keeps to
@@ -402,15 +414,18 @@ int main(int argc, char** argv) {
       "ratio | OpenCV 1 thread: gRPC 1, 2 /s, ratio\n",
       framework.c_str(), cv_threads, cv_threads);
   std::vector<double> g1, g2, gr, p1, p2, pr, s1, s2, sr;
+  std::vector<double> cores1, cores2;  // busy cores, gRPC with OpenCV's default threads
   for (int r = 0; r < tp_rounds; ++r) {
     double x1 = 0, x2 = 0, y1 = 0, y2 = 0, z1 = 0, z2 = 0;
     auto run = [&](int which) {
       switch (which) {
         case 0:
           x1 = throughput(1, true);
+          cores1.push_back(last_cores);
           break;
         case 1:
           x2 = throughput(2, true);
+          cores2.push_back(last_cores);
           break;
         case 2:
           y1 = throughput(1, false);
@@ -442,8 +457,15 @@ int main(int argc, char** argv) {
               Median(s2), Median(sr));
   std::printf(
       "=> gRPC 2 clients / 1 client: %.2fx (target >= 1.7x) with OpenCV's %d threads "
-      "(in-process: %.2fx); %.2fx with 1 OpenCV thread\n\n",
+      "(in-process: %.2fx); %.2fx with 1 OpenCV thread\n",
       Median(gr), cv_threads, Median(pr), Median(sr));
+  // A second client can add at most what the first leaves idle: with n cores and one client
+  // keeping c of them busy, 2 clients / 1 client <= n / c.
+  const unsigned cores = std::max(1u, std::thread::hardware_concurrency());
+  std::printf(
+      "   busy cores (CPU time / wall time, median): 1 client %.2f, 2 clients %.2f of %u => "
+      "ceiling for the ratio %u / %.2f = %.2fx\n\n",
+      Median(cores1), Median(cores2), cores, cores, Median(cores1), cores / Median(cores1));
 
   // --- (d) reader stall -------------------------------------------------------------------------
   // Images the background thread adds: warps of the catalog not used as views so far.

@@ -77,6 +77,8 @@ for name, text in configs.items():
     cfg = tomllib.loads(text)
     for key in cfg:
         check(key in flags, f"{name}: key '{key}' is not an odufinder-server option")
+    # A fleet server: calls from several robots run side by side (docs/FLEET.md).
+    check(cfg.get("opencv-threads") == 1, f"{name}: opencv-threads is not 1")
 
 compose = docs.get("deploy/compose.yaml", [{}])[0]
 svc = compose.get("services", {}).get("odufinder", {})

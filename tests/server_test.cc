@@ -6,10 +6,12 @@
 // tests are independent and may run in any order or in parallel.
 #include <gtest/gtest.h>
 #include <sqlite3.h>
+#include <sys/wait.h>
 
 #include <algorithm>
 #include <atomic>
 #include <chrono>
+#include <cstdio>
 #include <filesystem>
 #include <fstream>
 #include <functional>
@@ -639,6 +641,34 @@ TEST(Server, JsonLogsAreOneObjectPerLine) {
   EXPECT_TRUE(saw_bad_label) << "the refused AddView's line names the label";
   EXPECT_TRUE(saw_retrain_started);
   EXPECT_TRUE(saw_stopped);
+}
+
+// --opencv-threads 1 (each call on one core, for throughput with many robots) still answers right
+// and says so at start-up; a value out of range is refused naming it.
+TEST(Server, OpenCvThreadsFlag) {
+  std::unique_ptr<ServerProcess> server = StartTrained({"--opencv-threads", "1"});
+  ASSERT_NE(server, nullptr);
+  v1::RecognizeResponse r;
+  ASSERT_TRUE(Recognize(server->stub(), Catalog()[3].query, &r).ok());
+  ASSERT_FALSE(r.unknown());
+  ASSERT_GT(r.detections_size(), 0);
+  EXPECT_EQ(r.detections(0).label(), Catalog()[3].label);
+  ASSERT_EQ(server->Stop(), 0);
+  EXPECT_NE(server->Log().find("OpenCV: 1 thread per call (--opencv-threads)"), std::string::npos)
+      << server->Log();
+
+  std::string out;
+  FILE* p = popen((std::string(ODU_SERVER_BIN) + " --db /nonexistent/x.db --opencv-threads -3 2>&1")
+                      .c_str(),
+                  "r");
+  ASSERT_NE(p, nullptr);
+  char buf[4096];
+  size_t n;
+  while ((n = fread(buf, 1, sizeof(buf), p)) > 0) out.append(buf, n);
+  const int status = pclose(p);
+  EXPECT_TRUE(WIFEXITED(status) && WEXITSTATUS(status) != 0) << out;
+  EXPECT_NE(out.find("--opencv-threads"), std::string::npos) << out;
+  EXPECT_NE(out.find("-3"), std::string::npos) << out;
 }
 
 // Server reflection lists our API and the health service, and serves the API's descriptor (what

@@ -13,3 +13,5 @@ data:
     max-message-bytes = 16777216
     max-image-pixels = 40000000
     drain-seconds = 20
+    # one OpenCV thread per call: calls from several robots run side by side (docs/FLEET.md)
+    opencv-threads = 1

@@ -6,6 +6,7 @@
 #include <grpcpp/ext/proto_server_reflection_plugin.h>
 #include <grpcpp/grpcpp.h>
 #include <grpcpp/health_check_service_interface.h>
+#include <opencv2/core/utility.hpp>
 #include <signal.h>
 #include <spdlog/sinks/stdout_sinks.h>
 #include <spdlog/spdlog.h>
@@ -111,6 +112,12 @@ int Main(int argc, char** argv) {
                  "threads indexing the views at start-up and after a retrain's index pass")
       ->check(CLI::Range(1, 256))
       ->capture_default_str();
+  int opencv_threads = 0;
+  app.add_option("--opencv-threads", opencv_threads,
+                 "threads one call's SIFT may use (0 = one per core: a lone robot's call is "
+                 "fastest; 1 = each call on one core: the most calls/s with several robots at once)")
+      ->check(CLI::Range(0, 256))
+      ->capture_default_str();
   app.add_option("--min-confidence", library.recognizer.min_confidence,
                  "confidence an object needs to be accepted")
       ->check(CLI::Range(0.0, 1.0))
@@ -154,6 +161,12 @@ int Main(int argc, char** argv) {
   }
 
   info(HugePagesReport());
+  // OpenCV's thread pool is the process's: the setting holds for every call (docs/BENCHMARKS.md,
+  // throughput).
+  if (opencv_threads > 0) cv::setNumThreads(opencv_threads);
+  info("OpenCV: " + std::to_string(cv::getNumThreads()) + " thread" +
+       (cv::getNumThreads() == 1 ? "" : "s") + " per call" +
+       (opencv_threads > 0 ? " (--opencv-threads)" : " (one per core)"));
   const auto t0 = std::chrono::steady_clock::now();
   absl::StatusOr<std::unique_ptr<odu::storage::Store>> store = odu::storage::OpenSqliteStore(db);
   if (!store.ok()) {
