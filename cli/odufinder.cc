@@ -92,6 +92,15 @@ void AddRecognizerFlags(CLI::App* app, core::RecognizerOptions* r, std::string* 
       ->capture_default_str();
   app->add_option("--ratio", r->verification.ratio, "Lowe's ratio for verification matches")
       ->capture_default_str();
+  app->add_option("--refine-top", r->refine_top,
+                  "objects verified again, exhaustively, when none is accepted (0 = off)")
+      ->capture_default_str();
+  app->add_option("--refine-min-confidence", r->refine_min_confidence,
+                  "the best object's confidence a second look needs")
+      ->capture_default_str();
+  app->add_option("--refine-match-depth", r->refine_match_depth,
+                  "tree depth grouping the second look's match candidates (0 = exhaustive)")
+      ->capture_default_str();
   app->add_option("--min-cluster-size", r->clusters.min_cluster_size, "S_cluster")
       ->capture_default_str();
   app->add_option("--radius-formula", *formula, "adaptive radius: code (original code) or paper (eq. 1)")

@@ -48,7 +48,7 @@ TEST(EvalOnRealData, SmvsDvdOpenSet) {
   EvalReport r =
       BuildAndEval(*data + "/smvs-dvd/catalog-open.tsv", *data + "/smvs-dvd/queries-open.tsv", false);
   EXPECT_EQ(r.unknown, 20);
-  EXPECT_LE(r.false_accept_rate, 0.10);
+  EXPECT_LE(r.false_accept_rate, 0.05);  // the target: FAR <= 5 % at FRR <= 5 % (measured 0 / 1.25 %)
   EXPECT_LE(r.false_reject_rate, 0.05);
 }
 
@@ -57,7 +57,8 @@ TEST(EvalOnRealData, GroceryIconicCatalog) {
   EvalReport r = BuildAndEval(*data + "/grocery-packages/catalog-iconic.tsv",
                               *data + "/grocery-packages/queries-test.tsv", false);
   EXPECT_GT(r.queries, 100);
-  EXPECT_GE(r.ranking_recall_at_1, 0.70);
+  EXPECT_GE(r.ranking_recall_at_1, 0.75);  // measured 0.788
+  EXPECT_GE(r.recall_at_1, 0.74);          // accepted; measured 0.768 (brute force by count 0.752)
 }
 
 TEST(EvalOnRealData, UkbenchSample) {

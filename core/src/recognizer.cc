@@ -25,6 +25,18 @@ absl::Status RecognizerOptions::Validate() const {
     return absl::InvalidArgumentError(
         absl::StrCat("min_confidence must be in [0, 1], got ", min_confidence));
   }
+  if (refine_top < 0 || refine_top > 100) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("refine_top must be in [0, 100], got ", refine_top));
+  }
+  if (refine_match_depth < 0) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("refine_match_depth must be >= 0, got ", refine_match_depth));
+  }
+  if (!(refine_min_confidence >= 0 && refine_min_confidence <= 1)) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("refine_min_confidence must be in [0, 1], got ", refine_min_confidence));
+  }
   if (top_n < 1 || top_n > 100) {
     return absl::InvalidArgumentError(absl::StrCat("top_n must be in [1, 100], got ", top_n));
   }
@@ -353,45 +365,79 @@ absl::StatusOr<Recognition> Model::Run(Features features, const RecognizerOption
   }
 
   std::unordered_map<uint64_t, int> view_inliers;
+  const FeatureSet query_set{q.keypoints, &q.descriptors, words, q.image_width, q.image_height};
+  // Verifies one view; its object's detection keeps the view with the most inliers.
+  auto verify_view = [&](uint64_t view_id, const VerificationOptions& vo) -> absl::Status {
+    const View& v = views_.at(view_id);
+    std::shared_ptr<const ExternalViewData> loaded;
+    if (v.external) {
+      absl::StatusOr<std::shared_ptr<const ExternalViewData>> f = loader_(view_id);
+      if (!f.ok()) {
+        return absl::Status(f.status().code(), absl::StrCat("features of view ", view_id, ": ",
+                                                            f.status().message()));
+      }
+      loaded = *std::move(f);
+      if (loaded == nullptr || loaded->features.size() != loaded->words.size() ||
+          loaded->features.descriptors.rows != static_cast<int>(loaded->words.size())) {
+        return absl::DataLossError(absl::StrCat(
+            "features of view ", view_id, " have ", loaded ? loaded->features.size() : 0,
+            " keypoints, its words ", loaded ? loaded->words.size() : 0));
+      }
+    }
+    const Features& vf = v.external ? loaded->features : v.features;
+    const FeatureSet view_set{vf.keypoints, &vf.descriptors, v.external ? loaded->words : v.words,
+                              vf.image_width, vf.image_height};
+    VerificationResult r = VerifyView(query_set, {}, view_set, *tree_, vo);
+    int& best_for_view = view_inliers[view_id];
+    best_for_view = std::max(best_for_view, r.inliers);
+    Detection& d = out.objects[det_of.at(v.object_id)];
+    if (r.inliers > d.inliers || (d.inliers == 0 && r.matches > d.matches)) {
+      d.inliers = r.inliers;
+      d.matches = r.matches;
+      if (r.inliers > 0) {
+        d.best_view = view_id;
+        d.box = r.box;
+        d.outline = r.corners;
+      }
+    }
+    return absl::OkStatus();
+  };
   if (options.verify && options.verify_top > 0) {
-    const FeatureSet query_set{q.keypoints, &q.descriptors, words, q.image_width, q.image_height};
     std::unordered_map<uint32_t, int> per_object;
     int verified = 0;
     for (const Scored& s : scored) {
       if (verified >= options.verify_top) break;
       if (per_object[s.object]++ >= 2) continue;
       ++verified;
-      const View& v = views_.at(s.view);
-      std::shared_ptr<const ExternalViewData> loaded;
-      if (v.external) {
-        absl::StatusOr<std::shared_ptr<const ExternalViewData>> f = loader_(s.view);
-        if (!f.ok()) {
-          return absl::Status(f.status().code(), absl::StrCat("features of view ", s.view,
-                                                              ": ", f.status().message()));
-        }
-        loaded = *std::move(f);
-        if (loaded == nullptr || loaded->features.size() != loaded->words.size() ||
-            loaded->features.descriptors.rows != static_cast<int>(loaded->words.size())) {
-          return absl::DataLossError(absl::StrCat(
-              "features of view ", s.view, " have ", loaded ? loaded->features.size() : 0,
-              " keypoints, its words ", loaded ? loaded->words.size() : 0));
-        }
+      if (absl::Status st = verify_view(s.view, options.verification); !st.ok()) return st;
+    }
+    // The second look, for a crop nothing has decided yet.
+    if (options.refine_top > 0 && options.refine_match_depth != options.verification.match_depth &&
+        !out.objects.empty()) {
+      std::vector<Detection*> order;
+      for (Detection& d : out.objects) order.push_back(&d);
+      const auto by_evidence = [](const Detection* a, const Detection* b) {
+        if (a->inliers != b->inliers) return a->inliers > b->inliers;
+        if (a->score != b->score) return a->score > b->score;
+        return a->object_id < b->object_id;
+      };
+      std::sort(order.begin(), order.end(), by_evidence);
+      double best = 0;
+      for (const Detection* d : order) {
+        best = std::max(best, calibration_.Predict({d->inliers, d->matches}));
       }
-      const Features& vf = v.external ? loaded->features : v.features;
-      const FeatureSet view_set{vf.keypoints, &vf.descriptors,
-                                v.external ? loaded->words : v.words, vf.image_width,
-                                vf.image_height};
-      VerificationResult r = VerifyView(query_set, {}, view_set, *tree_, options.verification);
-      view_inliers[s.view] = r.inliers;
-      Detection& d = out.objects[det_of.at(s.object)];
-      if (r.inliers > d.inliers || (d.inliers == 0 && r.matches > d.matches)) {
-        d.inliers = r.inliers;
-        d.matches = r.matches;
-        if (r.inliers > 0) {
-          d.best_view = s.view;
-          d.box = r.box;
-          d.outline = r.corners;
+      if (best < options.min_confidence && best >= options.refine_min_confidence) {
+        VerificationOptions fine = options.verification;
+        fine.match_depth = options.refine_match_depth;
+        std::vector<uint64_t> again;
+        for (const Detection* d : order) {
+          if (static_cast<int>(again.size()) >= options.refine_top) break;
+          again.push_back(d->best_view);  // the view with the most inliers, else the best score
         }
+        for (uint64_t view_id : again) {
+          if (absl::Status st = verify_view(view_id, fine); !st.ok()) return st;
+        }
+        out.refined = static_cast<int>(again.size());
       }
     }
   }

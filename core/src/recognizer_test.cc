@@ -1,6 +1,7 @@
 #include "odu/core/recognizer.h"
 
 #include <atomic>
+#include <map>
 #include <random>
 #include <set>
 
@@ -252,6 +253,42 @@ TEST_F(RecognizerTest, ExternalViewsAnswerLikeInMemoryViews) {
   EXPECT_NE(failed.status().message().find("features of view"), std::string::npos);
 }
 
+// The second look: only a crop that no object has decided is verified again, exhaustively, and
+// each object keeps the better of its two verifications.
+TEST_F(RecognizerTest, SecondLookOnlyForUndecidedCropsAndNeverLowersEvidence) {
+  const cv::Mat query = testing::RandomWarp(testing::LoadSample("graf1.png"), 7);
+  // Decided at once: no second look.
+  absl::StatusOr<Recognition> decided = model_->Recognize(query, {});
+  ASSERT_TRUE(decided.ok()) << decided.status();
+  ASSERT_FALSE(decided->unknown);
+  EXPECT_EQ(decided->refined, 0);
+
+  // Nothing can be accepted (min_confidence 1): the three best objects are looked at again.
+  RecognizerOptions undecided;
+  undecided.min_confidence = 1.0;
+  undecided.refine_min_confidence = 0;
+  RecognizerOptions first_only = undecided;
+  first_only.refine_top = 0;
+  absl::StatusOr<Recognition> once = model_->Recognize(query, first_only);
+  absl::StatusOr<Recognition> twice = model_->Recognize(query, undecided);
+  ASSERT_TRUE(once.ok() && twice.ok());
+  EXPECT_EQ(once->refined, 0);
+  EXPECT_EQ(twice->refined, std::min<int>(3, static_cast<int>(once->objects.size())));
+  std::map<uint32_t, int> inliers_once;
+  for (const Detection& d : once->objects) inliers_once[d.object_id] = d.inliers;
+  for (const Detection& d : twice->objects) EXPECT_GE(d.inliers, inliers_once[d.object_id]);
+  EXPECT_EQ(twice->objects[0].label, "graf1");
+  // Exhaustive matching finds at least what the tree-grouped pass found on the right view.
+  EXPECT_GE(twice->objects[0].inliers, once->objects[0].inliers);
+
+  // A best confidence below refine_min_confidence: no second look either.
+  RecognizerOptions hopeless = undecided;
+  hopeless.refine_min_confidence = 1.0;
+  absl::StatusOr<Recognition> skipped = model_->Recognize(query, hopeless);
+  ASSERT_TRUE(skipped.ok());
+  EXPECT_EQ(skipped->refined, 0);
+}
+
 TEST(RecognizerAddViewTest, BadViewsAndOptionsAreRejected) {
   std::unique_ptr<Model> model =
       testing::BuildSampleModel({"box.png", "graf1.png"}, testing::SmallModelOptions());
@@ -266,6 +303,19 @@ TEST(RecognizerAddViewTest, BadViewsAndOptionsAreRejected) {
   absl::Status s = model->Recognize(testing::LoadSample("box.png"), o).status();
   EXPECT_EQ(s.code(), absl::StatusCode::kInvalidArgument);
   EXPECT_NE(s.message().find("top_n"), std::string::npos);
+  o = {};
+  o.refine_top = -1;
+  s = model->Recognize(testing::LoadSample("box.png"), o).status();
+  EXPECT_EQ(s.code(), absl::StatusCode::kInvalidArgument);
+  EXPECT_NE(s.message().find("refine_top must be in [0, 100], got -1"), std::string::npos) << s;
+  o = {};
+  o.refine_min_confidence = 1.5;
+  s = model->Recognize(testing::LoadSample("box.png"), o).status();
+  EXPECT_NE(s.message().find("refine_min_confidence"), std::string::npos) << s;
+  o = {};
+  o.refine_match_depth = -2;
+  s = model->Recognize(testing::LoadSample("box.png"), o).status();
+  EXPECT_NE(s.message().find("refine_match_depth must be >= 0, got -2"), std::string::npos) << s;
   // A tree made for other feature options is refused.
   ModelOptions other = model->options();
   other.features.max_keypoints = 123;

@@ -10,7 +10,8 @@
 //      whatever the number of clusters (anchors.md b.2), and an object's score is that of its
 //      best view;
 //   4. the best views are verified geometrically (verification.h), which re-ranks them and
-//      gives each object its box;
+//      gives each object its box; a crop no object has decided gets a second, exhaustive look
+//      at its best few candidates (RecognizerOptions::refine_top);
 //   5. a calibrated logistic model (calibration.h) turns each object's evidence into a
 //      confidence; the crop is "unknown" when no object reaches `min_confidence`.
 //
@@ -56,6 +57,14 @@ struct RecognizerOptions {
   int verify_top = 20;           // views verified, at most 2 per object
   VerificationOptions verification;
   double min_confidence = 0.5;   // below: not accepted; no accepted object = "unknown"
+  // Second look (beyond the paper): when no object reaches min_confidence but the best has at
+  // least refine_min_confidence, the best views of the refine_top objects with the most inliers
+  // are verified again with exhaustive matching (verification.match_depth = refine_match_depth),
+  // which finds matches the tree-grouped first pass misses, at ~4x its cost; each keeps the
+  // better of its two results. Only undecided crops pay. refine_top = 0: off.
+  int refine_top = 3;
+  int refine_match_depth = 0;
+  double refine_min_confidence = 0.05;
   int top_n = 10;                // objects returned, best first (1..100)
   // Only objects for which this returns true are considered (a scope); null = all.
   std::function<bool(uint32_t object_id)> scope;
@@ -98,6 +107,7 @@ struct Recognition {
   // the others by score (view-level retrieval).
   std::vector<RankedView> views;
   bool unknown = true;
+  int refined = 0;  // views verified again by the second look (RecognizerOptions::refine_top)
   int num_keypoints = 0;
   double radius = 0;                       // clustering radius used, pixels
   std::vector<std::vector<int>> clusters;  // keypoint indices per cluster
