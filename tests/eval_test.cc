@@ -57,8 +57,8 @@ TEST(EvalOnRealData, GroceryIconicCatalog) {
   EvalReport r = BuildAndEval(*data + "/grocery-packages/catalog-iconic.tsv",
                               *data + "/grocery-packages/queries-test.tsv", false);
   EXPECT_GT(r.queries, 100);
-  EXPECT_GE(r.ranking_recall_at_1, 0.75);  // measured 0.788
-  EXPECT_GE(r.recall_at_1, 0.74);          // accepted; measured 0.768 (brute force by count 0.752)
+  EXPECT_GE(r.ranking_recall_at_1, 0.75);  // measured 0.786
+  EXPECT_GE(r.recall_at_1, 0.74);          // accepted; measured 0.766 (brute force by count 0.752)
 }
 
 TEST(EvalOnRealData, UkbenchSample) {

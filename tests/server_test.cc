@@ -667,8 +667,7 @@ TEST(Server, OpenCvThreadsFlag) {
   while ((n = fread(buf, 1, sizeof(buf), p)) > 0) out.append(buf, n);
   const int status = pclose(p);
   EXPECT_TRUE(WIFEXITED(status) && WEXITSTATUS(status) != 0) << out;
-  EXPECT_NE(out.find("--opencv-threads"), std::string::npos) << out;
-  EXPECT_NE(out.find("-3"), std::string::npos) << out;
+  EXPECT_NE(out.find("--opencv-threads: Value -3 not in range"), std::string::npos) << out;
 }
 
 // Server reflection lists our API and the health service, and serves the API's descriptor (what

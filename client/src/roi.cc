@@ -260,13 +260,14 @@ std::vector<std::vector<int>> GridClusters(const Cloud& cloud,
 
 // Occlusion merge (beyond the paper). An object partly hidden behind a nearer one is seen as two
 // (or more) clusters, one each side of the occluder. Each grid row and column is cut into runs of
-// one label (a cluster, or "other": the table, a point outside the prism), skipping missing depth
-// (NaN: the sensor's shadow beside an occluder neither proves nor disproves anything). Runs A, ...,
-// B of two clusters make a *bridge* between A and B when the runs between them (at most
-// kMaxRunsBetween) are of other clusters and at least kFrontShare of those points lie in front of the straight line from A's last
-// point to B's first (nearer to the camera by more than `margin`). Seeing the table or anything
-// behind between A and B proves they are apart; seeing only nearer objects means they may continue
-// behind them. A and B are joined when at least `min_lines` rows and columns bridge them. Returns
+// one label (a cluster, or "other": the table, a point outside the prism or the depth range),
+// skipping missing depth (NaN: the sensor's shadow beside an occluder neither proves nor
+// disproves anything). Runs A, ..., B of two clusters make a *bridge* between A and B when the
+// runs between them (at most kMaxRunsBetween) are of other clusters and at least kFrontShare of
+// those points lie in front of the straight line from A's last point to B's first (nearer to the
+// camera by more than `margin`). Seeing the table or anything behind between A and B proves they
+// are apart; seeing only nearer objects means they may continue behind them. A and B are joined
+// when at least `min_lines` rows and columns (each counted once per pair) bridge them. Returns
 // the groups of two or more joined clusters (transitively), each ascending, in order of its first
 // cluster.
 constexpr double kFrontShare = 0.8;
@@ -290,10 +291,12 @@ std::vector<std::vector<int>> OccludedGroups(const std::vector<std::vector<int>>
   absl::flat_hash_map<std::pair<int, int>, int> bridges;
   std::vector<std::pair<int, float>> points;  // (position along the line, depth), valid only
   std::vector<Run> runs;
+  std::vector<std::pair<int, int>> line_pairs;  // the pairs one line bridges
   // One row (step 1) or column (step width) of `length` pixels from `first`.
   auto scan_line = [&](int first, int step, int length) {
     points.clear();
     runs.clear();
+    line_pairs.clear();
     for (int pos = 0; pos < length; ++pos) {
       const int i = first + pos * step;
       if (!std::isfinite(depth[i])) continue;
@@ -325,9 +328,12 @@ std::vector<std::vector<int>> OccludedGroups(const std::vector<std::vector<int>>
           const double line = za + slope * (points[g].first - pa);
           if (points[g].second < line - margin) ++front;
         }
-        if (front >= kFrontShare * (gap_end - gap_begin)) ++bridges[std::minmax(la, lb)];
+        if (front >= kFrontShare * (gap_end - gap_begin)) line_pairs.push_back(std::minmax(la, lb));
       }
     }
+    std::sort(line_pairs.begin(), line_pairs.end());
+    line_pairs.erase(std::unique(line_pairs.begin(), line_pairs.end()), line_pairs.end());
+    for (const auto& pair : line_pairs) ++bridges[pair];
   };
   for (int v = 0; v < height; ++v) scan_line(v * width, 1, width);
   for (int u = 0; u < width; ++u) scan_line(u, width, height);
@@ -580,11 +586,14 @@ absl::StatusOr<RoiResult> ExtractRoisUnchecked(const CloudView& view, const Intr
   // the parts of an object may each be small).
   std::vector<std::vector<int>> groups;
   if (options.occlusion_merge != OcclusionMerge::kOff) {
-    // Depth along the camera's axis, NaN where there is no point (range-filtered included).
+    // Depth along the camera's axis, NaN where there is no point. Points the range filter
+    // dropped keep theirs: they are "other" (seen between two clusters, they keep them apart).
     std::vector<float> depth(num_pixels, kNaN);
-    for (int i : valid) {
-      const Eigen::Vector3d p = (*cloud)[i].getVector3fMap().cast<double>();
-      depth[i] = static_cast<float>(depth_row.dot(p) + depth_offset);
+    for (int i = 0; i < num_pixels; ++i) {
+      const float* p = view.xyz + 3 * static_cast<std::ptrdiff_t>(i);
+      if (!std::isfinite(p[0]) || !std::isfinite(p[1]) || !std::isfinite(p[2])) continue;
+      depth[i] = static_cast<float>(depth_row.x() * p[0] + depth_row.y() * p[1] +
+                                    depth_row.z() * p[2] + depth_offset);
     }
     groups = OccludedGroups(clusters, depth, width, height, options.cluster_tolerance,
                             options.occlusion_min_lines);

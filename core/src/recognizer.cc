@@ -367,7 +367,11 @@ absl::StatusOr<Recognition> Model::Run(Features features, const RecognizerOption
   std::unordered_map<uint64_t, int> view_inliers;
   const FeatureSet query_set{q.keypoints, &q.descriptors, words, q.image_width, q.image_height};
   // Verifies one view; its object's detection keeps the view with the most inliers.
-  auto verify_view = [&](uint64_t view_id, const VerificationOptions& vo) -> absl::Status {
+  // With `by_confidence` (the second look) a new result replaces the detection's evidence only
+  // when it gives a higher confidence: exhaustive matching finds more matches, which lowers the
+  // inlier ratio, so more inliers alone need not mean stronger evidence.
+  auto verify_view = [&](uint64_t view_id, const VerificationOptions& vo,
+                         bool by_confidence) -> absl::Status {
     const View& v = views_.at(view_id);
     std::shared_ptr<const ExternalViewData> loaded;
     if (v.external) {
@@ -391,7 +395,12 @@ absl::StatusOr<Recognition> Model::Run(Features features, const RecognizerOption
     int& best_for_view = view_inliers[view_id];
     best_for_view = std::max(best_for_view, r.inliers);
     Detection& d = out.objects[det_of.at(v.object_id)];
-    if (r.inliers > d.inliers || (d.inliers == 0 && r.matches > d.matches)) {
+    const bool better =
+        by_confidence
+            ? r.inliers > 0 && calibration_.Predict({r.inliers, r.matches}) >
+                                   calibration_.Predict({d.inliers, d.matches})
+            : r.inliers > d.inliers || (d.inliers == 0 && r.matches > d.matches);
+    if (better) {
       d.inliers = r.inliers;
       d.matches = r.matches;
       if (r.inliers > 0) {
@@ -409,10 +418,14 @@ absl::StatusOr<Recognition> Model::Run(Features features, const RecognizerOption
       if (verified >= options.verify_top) break;
       if (per_object[s.object]++ >= 2) continue;
       ++verified;
-      if (absl::Status st = verify_view(s.view, options.verification); !st.ok()) return st;
+      if (absl::Status st = verify_view(s.view, options.verification, false); !st.ok()) return st;
     }
     // The second look, for a crop nothing has decided yet.
-    if (options.refine_top > 0 && options.refine_match_depth != options.verification.match_depth &&
+    // (Verification clamps the depth to the tree's: equal clamped depths would repeat the pass.)
+    const int levels = tree_->levels();
+    if (options.refine_top > 0 &&
+        std::min(options.refine_match_depth, levels) !=
+            std::min(options.verification.match_depth, levels) &&
         !out.objects.empty()) {
       std::vector<Detection*> order;
       for (Detection& d : out.objects) order.push_back(&d);
@@ -435,7 +448,7 @@ absl::StatusOr<Recognition> Model::Run(Features features, const RecognizerOption
           again.push_back(d->best_view);  // the view with the most inliers, else the best score
         }
         for (uint64_t view_id : again) {
-          if (absl::Status st = verify_view(view_id, fine); !st.ok()) return st;
+          if (absl::Status st = verify_view(view_id, fine, true); !st.ok()) return st;
         }
         out.refined = static_cast<int>(again.size());
       }
@@ -491,7 +504,10 @@ absl::StatusOr<size_t> Model::Calibrate(const std::vector<CalibrationQuery>& que
   for (const auto& [id, v] : views_) views_per_object[v.object_id]++;
   std::vector<ConfidenceModel::Sample> samples;
   // Each sample is the answer that would be returned: the candidate with the most inliers
-  // (then the best score). Raw evidence, so the current calibration plays no part.
+  // (then the best score), as raw evidence. The calibration still plays a part through the
+  // second look (RecognizerOptions::refine_top), which it decides; so that the result does not
+  // depend on what the model was calibrated on before, a first fit starts from the uncalibrated
+  // prior and a second fit is made with the second look decided by the first.
   auto add_strongest = [&samples](const Recognition& r, uint32_t truth, bool known) {
     const Detection* top = nullptr;
     for (const Detection& d : r.objects) {
@@ -504,6 +520,7 @@ absl::StatusOr<size_t> Model::Calibrate(const std::vector<CalibrationQuery>& que
       samples.push_back({{top->inliers, top->matches}, known && top->object_id == truth});
     }
   };
+  auto collect = [&]() -> absl::Status {
   for (const CalibrationQuery& cq : queries) {
     if (cq.label.empty()) {  // a photo of something not in the catalog
       absl::StatusOr<Recognition> r = Run(cq.features, opts, nullptr, nullptr);
@@ -528,9 +545,22 @@ absl::StatusOr<size_t> Model::Calibrate(const std::vector<CalibrationQuery>& que
     if (!unknown.ok()) return unknown.status();
     add_strongest(*unknown, excluded, false);
   }
-  absl::StatusOr<ConfidenceModel> fitted = ConfidenceModel::Fit(samples);
-  if (!fitted.ok()) return fitted.status();
-  calibration_ = *fitted;
+  return absl::OkStatus();
+  };
+  const ConfidenceModel previous = calibration_;
+  calibration_ = ConfidenceModel();  // the prior
+  const int passes = opts.refine_top > 0 ? 2 : 1;
+  for (int pass = 0; pass < passes; ++pass) {
+    samples.clear();
+    absl::Status collected = collect();
+    absl::StatusOr<ConfidenceModel> fitted =
+        collected.ok() ? ConfidenceModel::Fit(samples) : absl::StatusOr<ConfidenceModel>(collected);
+    if (!fitted.ok()) {
+      calibration_ = previous;
+      return fitted.status();
+    }
+    calibration_ = *fitted;
+  }
   return samples.size();
 }
 

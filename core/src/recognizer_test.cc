@@ -255,7 +255,7 @@ TEST_F(RecognizerTest, ExternalViewsAnswerLikeInMemoryViews) {
 
 // The second look: only a crop that no object has decided is verified again, exhaustively, and
 // each object keeps the better of its two verifications.
-TEST_F(RecognizerTest, SecondLookOnlyForUndecidedCropsAndNeverLowersEvidence) {
+TEST_F(RecognizerTest, SecondLookOnlyForUndecidedCropsAndNeverLowersConfidence) {
   const cv::Mat query = testing::RandomWarp(testing::LoadSample("graf1.png"), 7);
   // Decided at once: no second look.
   absl::StatusOr<Recognition> decided = model_->Recognize(query, {});
@@ -274,11 +274,13 @@ TEST_F(RecognizerTest, SecondLookOnlyForUndecidedCropsAndNeverLowersEvidence) {
   ASSERT_TRUE(once.ok() && twice.ok());
   EXPECT_EQ(once->refined, 0);
   EXPECT_EQ(twice->refined, std::min<int>(3, static_cast<int>(once->objects.size())));
-  std::map<uint32_t, int> inliers_once;
-  for (const Detection& d : once->objects) inliers_once[d.object_id] = d.inliers;
-  for (const Detection& d : twice->objects) EXPECT_GE(d.inliers, inliers_once[d.object_id]);
+  std::map<uint32_t, double> confidence_once;
+  for (const Detection& d : once->objects) confidence_once[d.object_id] = d.confidence;
+  for (const Detection& d : twice->objects) {
+    EXPECT_GE(d.confidence, confidence_once[d.object_id]) << d.label;
+  }
   EXPECT_EQ(twice->objects[0].label, "graf1");
-  // Exhaustive matching finds at least what the tree-grouped pass found on the right view.
+  // Exhaustive matching found stronger evidence for the right view here.
   EXPECT_GE(twice->objects[0].inliers, once->objects[0].inliers);
 
   // A best confidence below refine_min_confidence: no second look either.
@@ -341,6 +343,13 @@ TEST(RecognizerCalibrationTest, CalibrateFitsOnWarpedCatalogImages) {
   ASSERT_TRUE(n.ok()) << n.status();
   EXPECT_GE(*n, queries.size() * 2);
   EXPECT_TRUE(model->calibration().calibrated());
+  // Calibrating again on the same queries gives the same model: the previous calibration (which
+  // decides the second looks) plays no part.
+  const auto weights = model->calibration().weights();
+  absl::StatusOr<size_t> again = model->Calibrate(queries, {});
+  ASSERT_TRUE(again.ok()) << again.status();
+  EXPECT_EQ(*again, *n);
+  EXPECT_EQ(model->calibration().weights(), weights);
   absl::StatusOr<Recognition> r = model->Recognize(testing::LoadSample("box_in_scene.png"), {});
   ASSERT_TRUE(r.ok());
   EXPECT_FALSE(r->unknown);

@@ -17,8 +17,8 @@
 // refit O(V); hull O(V + (width + height) log(width + height)); prism O(V + n H); clusters
 // O(n (2 w + 1)^2) on the grid (w = organized_window), O(n k log n) with the k-d tree (k points
 // within cluster_tolerance, ~300 at 1 m); occlusion merge O(N); crops O(crop area). Memory O(N).
-// A 640x480 Kinect cloud takes ~11 ms (median of the mOSD clouds, 9-35 ms) with the defaults
-// (docs/EVALUATION.md).
+// A 640x480 Kinect cloud takes ~15 ms (median of the mOSD clouds, 9-38 ms; ~12 ms without the
+// occlusion merge) with the defaults (docs/EVALUATION.md).
 //
 // Beyond the paper, an object cut in two by a nearer one in front of it is offered whole as well
 // as in parts (RoiOptions::occlusion_merge).

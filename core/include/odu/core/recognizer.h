@@ -216,8 +216,12 @@ class Model {
   // Fits the confidence model by cross-validation over the catalog. Each query yields two
   // samples, both the answer that would be returned (the strongest candidate): one from a
   // normal run (right or wrong), one from a run with every view of its object left out (any
-  // answer is then wrong, which is what an unknown object looks like). Queries of labels the model does not have are
-  // skipped. Returns the number of samples.
+  // answer is then wrong, which is what an unknown object looks like). Queries of labels the
+  // model does not have are skipped. The result does not depend on the model's calibration
+  // before the call: the first fit starts from the uncalibrated prior; with the second look on
+  // (refine_top > 0), which the calibration decides, a second fit is made with the first one
+  // deciding it. Returns the number of samples of the last fit; on error the calibration is
+  // unchanged.
   absl::StatusOr<size_t> Calibrate(const std::vector<CalibrationQuery>& queries,
                                    const RecognizerOptions& options);
   void SetCalibration(const ConfidenceModel& m) { calibration_ = m; }
