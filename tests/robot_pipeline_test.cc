@@ -8,7 +8,6 @@
 // sample images (the catalog the server was trained on), one box printed with an image the
 // catalog does not have. Depth has Kinect-like noise.
 #include <gtest/gtest.h>
-#include <sys/wait.h>
 #include <unistd.h>
 
 #include <cmath>
@@ -221,19 +220,6 @@ void WritePcd(const Frame& f, const std::string& path) {
       out.write(reinterpret_cast<const char*>(p), sizeof(p));
     }
   }
-}
-
-// Runs `command` and returns its stdout; *exit_code gets its exit status.
-std::string RunCommand(const std::string& command, int* exit_code) {
-  std::string out;
-  FILE* p = popen(command.c_str(), "r");
-  if (p == nullptr) return out;
-  char buf[4096];
-  size_t n;
-  while ((n = fread(buf, 1, sizeof(buf), p)) > 0) out.append(buf, n);
-  const int status = pclose(p);
-  *exit_code = WIFEXITED(status) ? WEXITSTATUS(status) : -1;
-  return out;
 }
 
 TEST(RobotPipelineTest, RecognizeCloudCommandLabelsEachRegion) {

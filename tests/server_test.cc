@@ -6,12 +6,10 @@
 // tests are independent and may run in any order or in parallel.
 #include <gtest/gtest.h>
 #include <sqlite3.h>
-#include <sys/wait.h>
 
 #include <algorithm>
 #include <atomic>
 #include <chrono>
-#include <cstdio>
 #include <filesystem>
 #include <fstream>
 #include <functional>
@@ -657,16 +655,10 @@ TEST(Server, OpenCvThreadsFlag) {
   EXPECT_NE(server->Log().find("OpenCV: 1 thread per call (--opencv-threads)"), std::string::npos)
       << server->Log();
 
-  std::string out;
-  FILE* p = popen((std::string(ODU_SERVER_BIN) + " --db /nonexistent/x.db --opencv-threads -3 2>&1")
-                      .c_str(),
-                  "r");
-  ASSERT_NE(p, nullptr);
-  char buf[4096];
-  size_t n;
-  while ((n = fread(buf, 1, sizeof(buf), p)) > 0) out.append(buf, n);
-  const int status = pclose(p);
-  EXPECT_TRUE(WIFEXITED(status) && WEXITSTATUS(status) != 0) << out;
+  int exit_code = 0;
+  const std::string out = RunCommand(
+      std::string(ODU_SERVER_BIN) + " --db /nonexistent/x.db --opencv-threads -3 2>&1", &exit_code);
+  EXPECT_GT(exit_code, 0) << out;
   EXPECT_NE(out.find("--opencv-threads: Value -3 not in range"), std::string::npos) << out;
 }
 

@@ -1,5 +1,8 @@
 #include "test_support.h"
 
+#include <sys/wait.h>
+
+#include <cstdio>
 #include <cstdlib>
 #include <filesystem>
 #include <random>
@@ -59,6 +62,19 @@ cv::Mat RandomDescriptors(int n, int num_centers, uint64_t seed, int spread) {
           cv::saturate_cast<uint8_t>(centers.at<uint8_t>(c, j) + noise(rng));
     }
   }
+  return out;
+}
+
+std::string RunCommand(const std::string& command, int* exit_code) {
+  std::string out;
+  *exit_code = -1;
+  FILE* p = popen(command.c_str(), "r");
+  if (p == nullptr) return out;
+  char buf[4096];
+  size_t n;
+  while ((n = fread(buf, 1, sizeof(buf), p)) > 0) out.append(buf, n);
+  const int status = pclose(p);
+  *exit_code = WIFEXITED(status) ? WEXITSTATUS(status) : -1;
   return out;
 }
 

@@ -20,6 +20,9 @@ cv::Mat LoadSample(const std::string& name);
 cv::Mat RandomWarp(const cv::Mat& image, uint64_t seed, double strength = 0.12);
 // Random uint8 descriptors drawn around `num_centers` random centres (N x 128, CV_8UC1).
 cv::Mat RandomDescriptors(int n, int num_centers, uint64_t seed, int spread = 12);
+// Runs `command` through the shell and returns its stdout; *exit_code gets its exit status
+// (-1 when it did not exit normally, or the shell could not be started).
+std::string RunCommand(const std::string& command, int* exit_code);
 
 }  // namespace odu::testing
 

@@ -442,11 +442,17 @@ absl::StatusOr<RoiResult> ExtractRoisUnchecked(const CloudView& view, const Intr
   valid.reserve(num_pixels);
   const Eigen::Vector3d depth_row = camera_from_cloud.r.row(2).transpose();
   const double depth_offset = camera_from_cloud.t.z();
+  // For the occlusion merge: every point's depth along the camera's axis, NaN where there is no
+  // point. Points the range filter drops keep theirs: they are "other" (seen between two
+  // clusters, they keep them apart).
+  const bool merge = options.occlusion_merge != OcclusionMerge::kOff;
+  std::vector<float> depth(merge ? num_pixels : 0, kNaN);
   for (int i = 0; i < num_pixels; ++i) {
     const float* p = view.xyz + 3 * static_cast<std::ptrdiff_t>(i);
     if (!std::isfinite(p[0]) || !std::isfinite(p[1]) || !std::isfinite(p[2])) continue;
     const double z =
         depth_row.x() * p[0] + depth_row.y() * p[1] + depth_row.z() * p[2] + depth_offset;
+    if (merge) depth[i] = static_cast<float>(z);
     if (!(z > 0) || z < options.min_depth || z > options.max_depth) continue;
     pcl::PointXYZ& q = (*cloud)[i];
     q.x = p[0];
@@ -585,16 +591,7 @@ absl::StatusOr<RoiResult> ExtractRoisUnchecked(const CloudView& view, const Intr
   // Occlusion merge: the groups of clusters seen round a nearer object (before the size filter:
   // the parts of an object may each be small).
   std::vector<std::vector<int>> groups;
-  if (options.occlusion_merge != OcclusionMerge::kOff) {
-    // Depth along the camera's axis, NaN where there is no point. Points the range filter
-    // dropped keep theirs: they are "other" (seen between two clusters, they keep them apart).
-    std::vector<float> depth(num_pixels, kNaN);
-    for (int i = 0; i < num_pixels; ++i) {
-      const float* p = view.xyz + 3 * static_cast<std::ptrdiff_t>(i);
-      if (!std::isfinite(p[0]) || !std::isfinite(p[1]) || !std::isfinite(p[2])) continue;
-      depth[i] = static_cast<float>(depth_row.x() * p[0] + depth_row.y() * p[1] +
-                                    depth_row.z() * p[2] + depth_offset);
-    }
+  if (merge) {
     groups = OccludedGroups(clusters, depth, width, height, options.cluster_tolerance,
                             options.occlusion_min_lines);
   }
@@ -602,8 +599,8 @@ absl::StatusOr<RoiResult> ExtractRoisUnchecked(const CloudView& view, const Intr
   // union; `parts` are the clusters a union joins.
   struct Candidate {
     std::vector<int> indices;
-    std::vector<int> parts;
-    int cluster = -1;
+    std::vector<int> parts;  // a union's clusters
+    int cluster = -1;        // the cluster it is; -1 for a union
   };
   std::vector<Candidate> chosen;
   std::vector<uint8_t> replaced(clusters.size(), 0);
@@ -686,6 +683,7 @@ absl::StatusOr<RoiResult> ExtractRoisUnchecked(const CloudView& view, const Intr
     if (chosen_one.cluster >= 0) {
       roi_of_cluster[chosen_one.cluster] = static_cast<int>(result.rois.size());
     }
+    roi.occlusion_union = chosen_one.cluster < 0;
     parts_of_roi.push_back(std::move(chosen_one.parts));
     result.rois.push_back(std::move(roi));
   }
@@ -695,7 +693,6 @@ absl::StatusOr<RoiResult> ExtractRoisUnchecked(const CloudView& view, const Intr
       if (roi_of_cluster[c] >= 0) result.rois[r].parts.push_back(roi_of_cluster[c]);
     }
     std::sort(result.rois[r].parts.begin(), result.rois[r].parts.end());
-    result.rois[r].occlusion_union = !parts_of_roi[r].empty();
   }
   result.timings.crop_ms = MsSince(stage);
   result.timings.total_ms = MsSince(start);

@@ -427,30 +427,28 @@ absl::StatusOr<Recognition> Model::Run(Features features, const RecognizerOption
         std::min(options.refine_match_depth, levels) !=
             std::min(options.verification.match_depth, levels) &&
         !out.objects.empty()) {
-      std::vector<Detection*> order;
-      for (Detection& d : out.objects) order.push_back(&d);
-      const auto by_evidence = [](const Detection* a, const Detection* b) {
-        if (a->inliers != b->inliers) return a->inliers > b->inliers;
-        if (a->score != b->score) return a->score > b->score;
-        return a->object_id < b->object_id;
-      };
-      std::sort(order.begin(), order.end(), by_evidence);
       double best = 0;
-      for (const Detection* d : order) {
-        best = std::max(best, calibration_.Predict({d->inliers, d->matches}));
+      for (const Detection& d : out.objects) {
+        best = std::max(best, calibration_.Predict({d.inliers, d.matches}));
       }
       if (best < options.min_confidence && best >= options.refine_min_confidence) {
+        // The refine_top objects with the most inliers (then the best score).
+        std::vector<Detection*> order;
+        for (Detection& d : out.objects) order.push_back(&d);
+        const size_t n = std::min(order.size(), static_cast<size_t>(options.refine_top));
+        std::partial_sort(order.begin(), order.begin() + n, order.end(),
+                          [](const Detection* a, const Detection* b) {
+                            if (a->inliers != b->inliers) return a->inliers > b->inliers;
+                            if (a->score != b->score) return a->score > b->score;
+                            return a->object_id < b->object_id;
+                          });
         VerificationOptions fine = options.verification;
         fine.match_depth = options.refine_match_depth;
-        std::vector<uint64_t> again;
-        for (const Detection* d : order) {
-          if (static_cast<int>(again.size()) >= options.refine_top) break;
-          again.push_back(d->best_view);  // the view with the most inliers, else the best score
+        for (size_t k = 0; k < n; ++k) {
+          // Its view with the most inliers, else its best-scored one.
+          if (absl::Status st = verify_view(order[k]->best_view, fine, true); !st.ok()) return st;
         }
-        for (uint64_t view_id : again) {
-          if (absl::Status st = verify_view(view_id, fine, true); !st.ok()) return st;
-        }
-        out.refined = static_cast<int>(again.size());
+        out.refined = static_cast<int>(n);
       }
     }
   }
@@ -521,31 +519,31 @@ absl::StatusOr<size_t> Model::Calibrate(const std::vector<CalibrationQuery>& que
     }
   };
   auto collect = [&]() -> absl::Status {
-  for (const CalibrationQuery& cq : queries) {
-    if (cq.label.empty()) {  // a photo of something not in the catalog
-      absl::StatusOr<Recognition> r = Run(cq.features, opts, nullptr, nullptr);
-      if (!r.ok()) return r.status();
-      add_strongest(*r, 0, false);
-      continue;
+    for (const CalibrationQuery& cq : queries) {
+      if (cq.label.empty()) {  // a photo of something not in the catalog
+        absl::StatusOr<Recognition> r = Run(cq.features, opts, nullptr, nullptr);
+        if (!r.ok()) return r.status();
+        add_strongest(*r, 0, false);
+        continue;
+      }
+      absl::StatusOr<uint32_t> object = ObjectId(cq.label);
+      if (!object.ok()) continue;  // its views had no keypoints: nothing to calibrate against
+      const uint64_t source = cq.source_view;
+      const bool leave_one_out = source != 0 && views_.count(source) != 0 &&
+                                 views_per_object[*object] >= 2;
+      std::function<bool(uint64_t)> known_filter;
+      if (leave_one_out) known_filter = [source](uint64_t v) { return v != source; };
+      absl::StatusOr<Recognition> known = Run(cq.features, opts, known_filter, nullptr);
+      if (!known.ok()) return known.status();
+      add_strongest(*known, *object, true);
+      const uint32_t excluded = *object;
+      absl::StatusOr<Recognition> unknown = Run(
+          cq.features, opts,
+          [this, excluded](uint64_t v) { return views_.at(v).object_id != excluded; }, nullptr);
+      if (!unknown.ok()) return unknown.status();
+      add_strongest(*unknown, excluded, false);
     }
-    absl::StatusOr<uint32_t> object = ObjectId(cq.label);
-    if (!object.ok()) continue;  // its views had no keypoints: nothing to calibrate against
-    const uint64_t source = cq.source_view;
-    const bool leave_one_out = source != 0 && views_.count(source) != 0 &&
-                               views_per_object[*object] >= 2;
-    std::function<bool(uint64_t)> known_filter;
-    if (leave_one_out) known_filter = [source](uint64_t v) { return v != source; };
-    absl::StatusOr<Recognition> known = Run(cq.features, opts, known_filter, nullptr);
-    if (!known.ok()) return known.status();
-    add_strongest(*known, *object, true);
-    const uint32_t excluded = *object;
-    absl::StatusOr<Recognition> unknown = Run(
-        cq.features, opts,
-        [this, excluded](uint64_t v) { return views_.at(v).object_id != excluded; }, nullptr);
-    if (!unknown.ok()) return unknown.status();
-    add_strongest(*unknown, excluded, false);
-  }
-  return absl::OkStatus();
+    return absl::OkStatus();
   };
   const ConfidenceModel previous = calibration_;
   calibration_ = ConfidenceModel();  // the prior
