@@ -16,5 +16,5 @@ odu_bench(bruteforce_baseline CLI11::CLI11 nlohmann_json::nlohmann_json)
 # Service benchmarks (docs/BENCHMARKS.md, "Service"): the gRPC server against the library it
 # serves, in one process; start-up time and memory of a large library.
 find_package(spdlog REQUIRED)
-odu_bench(bench_server odu_server odu_test_support CLI11::CLI11 spdlog::spdlog)
+odu_bench(bench_server odu_server odu_client odu_test_support CLI11::CLI11 spdlog::spdlog)
 odu_bench(bench_startup odu_server odu_test_support CLI11::CLI11)

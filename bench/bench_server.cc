@@ -42,6 +42,7 @@
 #include <memory>
 #include <mutex>
 #include <string>
+#include <string_view>
 #include <thread>
 #include <vector>
 
@@ -55,6 +56,7 @@
 
 #include "input_check.h"
 #include "library.h"
+#include "odu/client/client.h"
 #include "odu/storage/sqlite_store.h"
 #include "odufinder/v1/odufinder.grpc.pb.h"
 #include "service.h"
@@ -188,7 +190,16 @@ int main(int argc, char** argv) {
   app.add_option("--jpeg-target-kb", jpeg_target_kb, "query JPEG size to aim at")
       ->capture_default_str();
   app.add_option("--dir", dir, "where the temporary database goes")->capture_default_str();
+  int frames = 10;
+  app.add_option("--frames", frames, "(e) frames per configuration and round")
+      ->capture_default_str();
+  std::string sections = "acde";
+  app.add_option("--sections", sections,
+                 "which parts run: a = (a)/(b) overhead, c = throughput, d = reader stall, "
+                 "e = a lone robot's frame of ROIs")
+      ->capture_default_str();
   CLI11_PARSE(app, argc, argv);
+  auto wanted = [&](char section) { return sections.find(section) != std::string::npos; };
 
   std::string tmpl = dir + "/bench_server.XXXXXX";
   if (mkdtemp(tmpl.data()) == nullptr) Die("cannot create a directory in " + dir);
@@ -290,278 +301,357 @@ int main(int argc, char** argv) {
               wb.label.c_str(), Stem(query_name).c_str());
   if (wa.label != wb.label) Die("the two paths disagree");
 
-  // --- (a) vs (b) ------------------------------------------------------------------------------
-  // Calls go in triples: (a) in-process on this thread, (a') in-process handed to a
-  // WorkerPool(2) and waited for (the thread hop the service makes, without gRPC), (b) gRPC; the
-  // order rotates from triple to triple, and differences are taken within a triple, so that the
-  // machine's load drifting between calls cancels out.
-  odu::server::WorkerPool hop_pool(2);
-  auto in_pool = [&]() {
-    std::promise<Call> done;
-    std::future<Call> result = done.get_future();
-    const double t0 = NowMs();
-    hop_pool.Submit([&] { done.set_value(InProcess(lib, jpeg)); });
-    Call c = result.get();
-    c.wall_ms = NowMs() - t0;
-    return c;
-  };
-  std::printf(
-      "(a) in-process vs (b) gRPC: %d rounds x %d calls of each, in rotating triples with (a') "
-      "in-process through a 2-thread pool; per-round medians\n",
-      rounds, calls);
-  std::printf(
-      "round |   a ms |  a' ms |   b ms | b - a ms | a' - a ms | b - a' ms | wall - stages: a, "
-      "a', b ms | refused: no image, %zu B ms\n",
-      jpeg.size());
-  std::vector<double> ma, mh, mb, dba, dha, dbh, oa, oh, ob, r0, r1;
-  for (int r = 0; r < rounds; ++r) {
-    std::vector<double> a, h, b, ba, ha, bh, ga, gh, gb, x0, x1;
-    for (int i = 0; i < calls; ++i) {
-      x0.push_back(Refused(*stub, refused_empty));
-      x1.push_back(Refused(*stub, refused_payload));
-    }
-    for (int i = 0; i < calls; ++i) {
-      Call c[3];
-      for (int j = 0; j < 3; ++j) {
-        const int which = (i + j) % 3;
-        c[which] = which == 0   ? InProcess(lib, jpeg)
-                   : which == 1 ? in_pool()
-                                : OverGrpc(*stub, req);
-      }
-      a.push_back(c[0].wall_ms), h.push_back(c[1].wall_ms), b.push_back(c[2].wall_ms);
-      ba.push_back(c[2].wall_ms - c[0].wall_ms);
-      ha.push_back(c[1].wall_ms - c[0].wall_ms);
-      bh.push_back(c[2].wall_ms - c[1].wall_ms);
-      ga.push_back(c[0].wall_ms - c[0].server_ms);
-      gh.push_back(c[1].wall_ms - c[1].server_ms);
-      gb.push_back(c[2].wall_ms - c[2].server_ms);
-    }
-    ma.push_back(Median(a)), mh.push_back(Median(h)), mb.push_back(Median(b));
-    dba.push_back(Median(ba)), dha.push_back(Median(ha)), dbh.push_back(Median(bh));
-    oa.push_back(Median(ga)), oh.push_back(Median(gh)), ob.push_back(Median(gb));
-    r0.push_back(Median(x0)), r1.push_back(Median(x1));
+  if (wanted('a')) {
+    // --- (a) vs (b) ------------------------------------------------------------------------------
+    // Calls go in triples: (a) in-process on this thread, (a') in-process handed to a
+    // WorkerPool(2) and waited for (the thread hop the service makes, without gRPC), (b) gRPC; the
+    // order rotates from triple to triple, and differences are taken within a triple, so that the
+    // machine's load drifting between calls cancels out.
+    odu::server::WorkerPool hop_pool(2);
+    auto in_pool = [&]() {
+      std::promise<Call> done;
+      std::future<Call> result = done.get_future();
+      const double t0 = NowMs();
+      hop_pool.Submit([&] { done.set_value(InProcess(lib, jpeg)); });
+      Call c = result.get();
+      c.wall_ms = NowMs() - t0;
+      return c;
+    };
     std::printf(
-        "%5d | %6.1f | %6.1f | %6.1f | %8.3f | %9.3f | %9.3f | %7.3f, %6.3f, %6.3f   "
+        "(a) in-process vs (b) gRPC: %d rounds x %d calls of each, in rotating triples with (a') "
+        "in-process through a 2-thread pool; per-round medians\n",
+        rounds, calls);
+    std::printf(
+        "round |   a ms |  a' ms |   b ms | b - a ms | a' - a ms | b - a' ms | wall - stages: a, "
+        "a', b ms | refused: no image, %zu B ms\n",
+        jpeg.size());
+    std::vector<double> ma, mh, mb, dba, dha, dbh, oa, oh, ob, r0, r1;
+    for (int r = 0; r < rounds; ++r) {
+      std::vector<double> a, h, b, ba, ha, bh, ga, gh, gb, x0, x1;
+      for (int i = 0; i < calls; ++i) {
+        x0.push_back(Refused(*stub, refused_empty));
+        x1.push_back(Refused(*stub, refused_payload));
+      }
+      for (int i = 0; i < calls; ++i) {
+        Call c[3];
+        for (int j = 0; j < 3; ++j) {
+          const int which = (i + j) % 3;
+          c[which] = which == 0   ? InProcess(lib, jpeg)
+                     : which == 1 ? in_pool()
+                                  : OverGrpc(*stub, req);
+        }
+        a.push_back(c[0].wall_ms), h.push_back(c[1].wall_ms), b.push_back(c[2].wall_ms);
+        ba.push_back(c[2].wall_ms - c[0].wall_ms);
+        ha.push_back(c[1].wall_ms - c[0].wall_ms);
+        bh.push_back(c[2].wall_ms - c[1].wall_ms);
+        ga.push_back(c[0].wall_ms - c[0].server_ms);
+        gh.push_back(c[1].wall_ms - c[1].server_ms);
+        gb.push_back(c[2].wall_ms - c[2].server_ms);
+      }
+      ma.push_back(Median(a)), mh.push_back(Median(h)), mb.push_back(Median(b));
+      dba.push_back(Median(ba)), dha.push_back(Median(ha)), dbh.push_back(Median(bh));
+      oa.push_back(Median(ga)), oh.push_back(Median(gh)), ob.push_back(Median(gb));
+      r0.push_back(Median(x0)), r1.push_back(Median(x1));
+      std::printf(
+          "%5d | %6.1f | %6.1f | %6.1f | %8.3f | %9.3f | %9.3f | %7.3f, %6.3f, %6.3f   "
+          "| %6.3f, %6.3f\n",
+          r + 1, ma.back(), mh.back(), mb.back(), dba.back(), dha.back(), dbh.back(), oa.back(),
+          oh.back(), ob.back(), r0.back(), r1.back());
+    }
+    std::printf(
+        "median| %6.1f | %6.1f | %6.1f | %8.3f | %9.3f | %9.3f | %7.3f, %6.3f, %6.3f   "
         "| %6.3f, %6.3f\n",
-        r + 1, ma.back(), mh.back(), mb.back(), dba.back(), dha.back(), dbh.back(), oa.back(),
-        oh.back(), ob.back(), r0.back(), r1.back());
+        Median(ma), Median(mh), Median(mb), Median(dba), Median(dha), Median(dbh), Median(oa),
+        Median(oh), Median(ob), Median(r0), Median(r1));
+    std::printf(
+        "(wall - stages: the call's wall time minus the decode and recognition stages the library "
+        "timed; for b the stages are the service's times.total_ms)\n");
+    std::printf(
+        "=> gRPC - in-process (median of the per-round medians of b - a within a triple): %.3f ms "
+        "(target <= 0.5 ms); of which the pool hop (a' - a) %.3f ms and gRPC proper (b - a') %.3f "
+        "ms; outside the stages: b %.3f ms vs a %.3f ms; a refused call's round trip %.3f ms with "
+        "the image\n\n",
+        Median(dba), Median(dha), Median(dbh), Median(ob), Median(oa), Median(r1));
   }
-  std::printf(
-      "median| %6.1f | %6.1f | %6.1f | %8.3f | %9.3f | %9.3f | %7.3f, %6.3f, %6.3f   "
-      "| %6.3f, %6.3f\n",
-      Median(ma), Median(mh), Median(mb), Median(dba), Median(dha), Median(dbh), Median(oa),
-      Median(oh), Median(ob), Median(r0), Median(r1));
-  std::printf(
-      "(wall - stages: the call's wall time minus the decode and recognition stages the library "
-      "timed; for b the stages are the service's times.total_ms)\n");
-  std::printf(
-      "=> gRPC - in-process (median of the per-round medians of b - a within a triple): %.3f ms "
-      "(target <= 0.5 ms); of which the pool hop (a' - a) %.3f ms and gRPC proper (b - a') %.3f "
-      "ms; outside the stages: b %.3f ms vs a %.3f ms; a refused call's round trip %.3f ms with "
-      "the image\n\n",
-      Median(dba), Median(dha), Median(dbh), Median(ob), Median(oa), Median(r1));
 
-  // --- (c) throughput ---------------------------------------------------------------------------
-  std::printf("(c) throughput: %d calls per configuration, %d rounds, order alternating\n",
-              tp_calls, tp_rounds);
-  // Runs `tp_calls` calls split over `threads` threads; returns calls/s, and leaves in
-  // `last_cores` the cores the process kept busy meanwhile (CPU time / wall time, getrusage).
-  double last_cores = 0;
-  auto cpu_seconds = [] {
-    rusage u{};
-    getrusage(RUSAGE_SELF, &u);
-    return static_cast<double>(u.ru_utime.tv_sec + u.ru_stime.tv_sec) +
-           1e-6 * static_cast<double>(u.ru_utime.tv_usec + u.ru_stime.tv_usec);
-  };
-  auto throughput = [&](int threads, bool grpc_path) {
-    std::atomic<int> next{0};
-    std::vector<std::thread> pool;
-    const double cpu0 = cpu_seconds();
-    const double t0 = NowMs();
-    for (int t = 0; t < threads; ++t) {
-      pool.emplace_back([&] {
-        std::unique_ptr<v1::Odufinder::Stub> own = v1::Odufinder::NewStub(channel);
-        while (next.fetch_add(1) < tp_calls) {
-          if (grpc_path) {
-            OverGrpc(*own, req);
-          } else {
-            InProcess(lib, jpeg);
+  if (wanted('c')) {
+    // --- (c) throughput
+    // ---------------------------------------------------------------------------
+    std::printf("(c) throughput: %d calls per configuration, %d rounds, order alternating\n",
+                tp_calls, tp_rounds);
+    // Runs `tp_calls` calls split over `threads` threads; returns calls/s, and leaves in
+    // `last_cores` the cores the process kept busy meanwhile (CPU time / wall time, getrusage).
+    double last_cores = 0;
+    auto cpu_seconds = [] {
+      rusage u{};
+      getrusage(RUSAGE_SELF, &u);
+      return static_cast<double>(u.ru_utime.tv_sec + u.ru_stime.tv_sec) +
+             1e-6 * static_cast<double>(u.ru_utime.tv_usec + u.ru_stime.tv_usec);
+    };
+    auto throughput = [&](int threads, bool grpc_path) {
+      std::atomic<int> next{0};
+      std::vector<std::thread> pool;
+      const double cpu0 = cpu_seconds();
+      const double t0 = NowMs();
+      for (int t = 0; t < threads; ++t) {
+        pool.emplace_back([&] {
+          std::unique_ptr<v1::Odufinder::Stub> own = v1::Odufinder::NewStub(channel);
+          while (next.fetch_add(1) < tp_calls) {
+            if (grpc_path) {
+              OverGrpc(*own, req);
+            } else {
+              InProcess(lib, jpeg);
+            }
+          }
+        });
+      }
+      for (std::thread& t : pool) t.join();
+      const double wall_s = (NowMs() - t0) / 1000;
+      last_cores = (cpu_seconds() - cpu0) / wall_s;
+      return tp_calls / wall_s;
+    };
+    // With OpenCV's default threads one SIFT already runs on every core, so a second client can
+    // only fill the gaps between parallel sections; with cv::setNumThreads(1) each call keeps to
+    // one core and the second client shows what the server's concurrency itself gives.
+    const int cv_threads = cv::getNumThreads();
+    std::string framework = "?";
+    {
+      const std::string info = cv::getBuildInformation();
+      const size_t at = info.find("Parallel framework:");
+      if (at != std::string::npos) {
+        const size_t from = info.find_first_not_of(' ', at + 19);
+        framework = info.substr(from, info.find('\n', from) - from);
+      }
+    }
+    std::printf(
+        "OpenCV parallel framework \"%s\", %d threads by default\n"
+        "round | OpenCV %d threads: gRPC 1 client /s, 2 clients /s, ratio | in-process 1, 2 /s, "
+        "ratio | OpenCV 1 thread: gRPC 1, 2 /s, ratio\n",
+        framework.c_str(), cv_threads, cv_threads);
+    std::vector<double> g1, g2, gr, p1, p2, pr, s1, s2, sr;
+    std::vector<double> cores1, cores2;  // busy cores, gRPC with OpenCV's default threads
+    for (int r = 0; r < tp_rounds; ++r) {
+      double x1 = 0, x2 = 0, y1 = 0, y2 = 0, z1 = 0, z2 = 0;
+      auto run = [&](int which) {
+        switch (which) {
+          case 0:
+            x1 = throughput(1, true);
+            cores1.push_back(last_cores);
+            break;
+          case 1:
+            x2 = throughput(2, true);
+            cores2.push_back(last_cores);
+            break;
+          case 2:
+            y1 = throughput(1, false);
+            break;
+          case 3:
+            y2 = throughput(2, false);
+            break;
+          case 4:
+            cv::setNumThreads(1);
+            z1 = throughput(1, true);
+            cv::setNumThreads(cv_threads);
+            break;
+          case 5:
+            cv::setNumThreads(1);
+            z2 = throughput(2, true);
+            cv::setNumThreads(cv_threads);
+            break;
+        }
+      };
+      for (int k = 0; k < 6; ++k) run(r % 2 == 0 ? k : 5 - k);
+      g1.push_back(x1), g2.push_back(x2), gr.push_back(x2 / x1);
+      p1.push_back(y1), p2.push_back(y2), pr.push_back(y2 / y1);
+      s1.push_back(z1), s2.push_back(z2), sr.push_back(z2 / z1);
+      std::printf("%5d | %30.2f, %10.2f, %5.2f | %15.2f, %5.2f, %5.2f | %20.2f, %5.2f, %5.2f\n",
+                  r + 1, x1, x2, x2 / x1, y1, y2, y2 / y1, z1, z2, z2 / z1);
+    }
+    std::printf("median| %30.2f, %10.2f, %5.2f | %15.2f, %5.2f, %5.2f | %20.2f, %5.2f, %5.2f\n",
+                Median(g1), Median(g2), Median(gr), Median(p1), Median(p2), Median(pr), Median(s1),
+                Median(s2), Median(sr));
+    std::printf(
+        "=> gRPC 2 clients / 1 client: %.2fx (target >= 1.7x) with OpenCV's %d threads "
+        "(in-process: %.2fx); %.2fx with 1 OpenCV thread\n",
+        Median(gr), cv_threads, Median(pr), Median(sr));
+    // A second client can add at most what the first leaves idle: with n cores and one client
+    // keeping c of them busy, 2 clients / 1 client <= n / c.
+    const unsigned cores = std::max(1u, std::thread::hardware_concurrency());
+    std::printf(
+        "   busy cores (CPU time / wall time, median): 1 client %.2f, 2 clients %.2f of %u => "
+        "ceiling for the ratio %u / %.2f = %.2fx\n\n",
+        Median(cores1), Median(cores2), cores, cores, Median(cores1), cores / Median(cores1));
+  }
+
+  if (wanted('e')) {
+    // --- (e) a lone robot's frame ----------------------------------------------------------------
+    // A frame's ROIs (four catalog objects, warped, cropped to 320x240 JPEGs) through the client
+    // library: one Recognize after another, or Client::RecognizeAll with 2 in flight; with
+    // OpenCV's threads per call (0 = one per core) or one thread per call (the server's default).
+    std::vector<std::string> rois;
+    for (size_t i = 0; i < 4; ++i) {
+      const std::string& name = odu::testing::SampleCatalog()[i];
+      cv::Mat img = cv::imread(samples + "/" + name, cv::IMREAD_COLOR);
+      cv::Mat w = odu::testing::RandomWarp(img, 7000 + i);
+      cv::resize(w, w, cv::Size(320, 240), 0, 0, cv::INTER_AREA);
+      rois.push_back(EncodeJpeg(w, 90));
+    }
+    const std::vector<std::string_view> views(rois.begin(), rois.end());
+    odu::client::ClientOptions co;
+    co.address = "127.0.0.1:" + std::to_string(port);
+    co.deadline_s = 60;
+    absl::StatusOr<std::unique_ptr<odu::client::Client>> robot = odu::client::Client::Connect(co);
+    if (!robot.ok()) Die(std::string(robot.status().message()));
+    const int cv_default = cv::getNumThreads();
+    // Returns the median frame time in ms of `frames` frames.
+    auto frame_ms = [&](int cv_threads, bool all_at_once) {
+      cv::setNumThreads(cv_threads);
+      std::vector<double> ms;
+      for (int f = 0; f < frames; ++f) {
+        const double t0 = NowMs();
+        if (all_at_once) {
+          auto r = (*robot)->RecognizeAll(views, {}, 2);
+          if (!r.ok()) Die(std::string(r.status().message()));
+          for (const auto& x : *r) {
+            if (!x.ok()) Die(std::string(x.status().message()));
+          }
+        } else {
+          for (std::string_view v : views) {
+            absl::StatusOr<odu::client::Recognition> r = (*robot)->Recognize(v);
+            if (!r.ok()) Die(std::string(r.status().message()));
           }
         }
-      });
-    }
-    for (std::thread& t : pool) t.join();
-    const double wall_s = (NowMs() - t0) / 1000;
-    last_cores = (cpu_seconds() - cpu0) / wall_s;
-    return tp_calls / wall_s;
-  };
-  // With OpenCV's default threads one SIFT already runs on every core, so a second client can
-  // only fill the gaps between parallel sections; with cv::setNumThreads(1) each call keeps to
-  // one core and the second client shows what the server's concurrency itself gives.
-  const int cv_threads = cv::getNumThreads();
-  std::string framework = "?";
-  {
-    const std::string info = cv::getBuildInformation();
-    const size_t at = info.find("Parallel framework:");
-    if (at != std::string::npos) {
-      const size_t from = info.find_first_not_of(' ', at + 19);
-      framework = info.substr(from, info.find('\n', from) - from);
-    }
-  }
-  std::printf(
-      "OpenCV parallel framework \"%s\", %d threads by default\n"
-      "round | OpenCV %d threads: gRPC 1 client /s, 2 clients /s, ratio | in-process 1, 2 /s, "
-      "ratio | OpenCV 1 thread: gRPC 1, 2 /s, ratio\n",
-      framework.c_str(), cv_threads, cv_threads);
-  std::vector<double> g1, g2, gr, p1, p2, pr, s1, s2, sr;
-  std::vector<double> cores1, cores2;  // busy cores, gRPC with OpenCV's default threads
-  for (int r = 0; r < tp_rounds; ++r) {
-    double x1 = 0, x2 = 0, y1 = 0, y2 = 0, z1 = 0, z2 = 0;
-    auto run = [&](int which) {
-      switch (which) {
-        case 0:
-          x1 = throughput(1, true);
-          cores1.push_back(last_cores);
-          break;
-        case 1:
-          x2 = throughput(2, true);
-          cores2.push_back(last_cores);
-          break;
-        case 2:
-          y1 = throughput(1, false);
-          break;
-        case 3:
-          y2 = throughput(2, false);
-          break;
-        case 4:
-          cv::setNumThreads(1);
-          z1 = throughput(1, true);
-          cv::setNumThreads(cv_threads);
-          break;
-        case 5:
-          cv::setNumThreads(1);
-          z2 = throughput(2, true);
-          cv::setNumThreads(cv_threads);
-          break;
+        ms.push_back(NowMs() - t0);
       }
+      cv::setNumThreads(cv_default);
+      return Median(ms);
     };
-    for (int k = 0; k < 6; ++k) run(r % 2 == 0 ? k : 5 - k);
-    g1.push_back(x1), g2.push_back(x2), gr.push_back(x2 / x1);
-    p1.push_back(y1), p2.push_back(y2), pr.push_back(y2 / y1);
-    s1.push_back(z1), s2.push_back(z2), sr.push_back(z2 / z1);
-    std::printf("%5d | %30.2f, %10.2f, %5.2f | %15.2f, %5.2f, %5.2f | %20.2f, %5.2f, %5.2f\n",
-                r + 1, x1, x2, x2 / x1, y1, y2, y2 / y1, z1, z2, z2 / z1);
+    std::printf(
+        "(e) a lone robot's frame of %zu ROIs (320x240 JPEGs), %d frames per configuration, %d "
+        "rounds, order alternating; frame ms, median\n"
+        "round | OpenCV %d threads: one by one, RecognizeAll(2) | 1 thread: one by one, "
+        "RecognizeAll(2) | 1 thread all / %d threads one by one\n",
+        rois.size(), frames, tp_rounds, cv_default, cv_default);
+    std::vector<double> e[4], er;
+    for (int r = 0; r < tp_rounds; ++r) {
+      double x[4] = {};
+      for (int k = 0; k < 4; ++k) {
+        const int which = r % 2 == 0 ? k : 3 - k;
+        x[which] = frame_ms(which < 2 ? cv_default : 1, which % 2 == 1);
+      }
+      for (int k = 0; k < 4; ++k) e[k].push_back(x[k]);
+      er.push_back(x[3] / x[0]);
+      std::printf("%5d | %30.1f, %15.1f | %20.1f, %15.1f | %5.2f\n", r + 1, x[0], x[1], x[2], x[3],
+                  x[3] / x[0]);
+    }
+    std::printf("median| %30.1f, %15.1f | %20.1f, %15.1f | %5.2f\n", Median(e[0]), Median(e[1]),
+                Median(e[2]), Median(e[3]), Median(er));
+    std::printf(
+        "=> a frame with the server's default (1 OpenCV thread) and RecognizeAll takes %.2fx the "
+        "time of one-by-one calls on a server with %d OpenCV threads per call\n\n",
+        Median(er), cv_default);
   }
-  std::printf("median| %30.2f, %10.2f, %5.2f | %15.2f, %5.2f, %5.2f | %20.2f, %5.2f, %5.2f\n",
-              Median(g1), Median(g2), Median(gr), Median(p1), Median(p2), Median(pr), Median(s1),
-              Median(s2), Median(sr));
-  std::printf(
-      "=> gRPC 2 clients / 1 client: %.2fx (target >= 1.7x) with OpenCV's %d threads "
-      "(in-process: %.2fx); %.2fx with 1 OpenCV thread\n",
-      Median(gr), cv_threads, Median(pr), Median(sr));
-  // A second client can add at most what the first leaves idle: with n cores and one client
-  // keeping c of them busy, 2 clients / 1 client <= n / c.
-  const unsigned cores = std::max(1u, std::thread::hardware_concurrency());
-  std::printf(
-      "   busy cores (CPU time / wall time, median): 1 client %.2f, 2 clients %.2f of %u => "
-      "ceiling for the ratio %u / %.2f = %.2fx\n\n",
-      Median(cores1), Median(cores2), cores, cores, Median(cores1), cores / Median(cores1));
 
-  // --- (d) reader stall -------------------------------------------------------------------------
-  // Images the background thread adds: warps of the catalog not used as views so far.
-  struct Pending {
-    std::string label, bytes;
-    cv::Mat image;
-  };
-  std::vector<Pending> extra;
-  for (const std::string& name : odu::testing::SampleCatalog()) {
-    cv::Mat img = cv::imread(samples + "/" + name, cv::IMREAD_COLOR);
-    cv::Mat w = odu::testing::RandomWarp(img, 5000 + extra.size());
-    extra.push_back({Stem(name), EncodeJpeg(w, 90), w});
-  }
-  const odu::core::FeatureOptions features = lib_options.model.features;
-  // Condition c: c / 3 + 1 Recognize threads, background c % 3.
-  enum Background { kNone, kExtract, kAddView };
-  const char* bg_names[] = {"alone", "beside ExtractFeatures loop", "beside AddView loop"};
-  constexpr int kConditions = 6;
-  std::vector<double> lat[kConditions], gap[kConditions], bg_op_ms[kConditions];
-  double bg_wall_ms[kConditions] = {};
-  const int blocks = 5;
-  const int per_block = std::max(1, latency_calls / blocks);
-  uint64_t request_seq = 0;
-  std::printf(
-      "(d) Recognize latency (in-process), %d blocks x %d calls per condition, interleaved "
-      "(order reversed every other block)\n",
-      blocks, per_block);
-  for (int b = 0; b < blocks; ++b) {
-    for (int k = 0; k < kConditions; ++k) {
-      const int cond = (b % 2 == 0) ? k : kConditions - 1 - k;
-      const int readers = cond / 3 + 1;
-      const int background = cond % 3;
-      std::atomic<bool> stop{false};
-      std::thread bg;
-      const double t_bg0 = NowMs();
-      if (background != kNone) {
-        bg = std::thread([&, cond, background] {
-          size_t i = 0;
-          while (!stop) {
-            const Pending& p = extra[i++ % extra.size()];
-            const double t0 = NowMs();
-            if (background == kExtract) {
-              absl::StatusOr<odu::core::Features> f = odu::core::ExtractFeatures(p.image, features);
-              if (!f.ok()) Die("ExtractFeatures failed");
-            } else {
-              odu::server::AddViewParams ap;
-              ap.label = p.label;
-              ap.request_id = "stall-" + std::to_string(request_seq++);
-              ap.source = "bench";
-              ap.image_bytes = p.bytes;
-              ap.image = p.image;
-              absl::StatusOr<odu::server::AddViewResult> r = lib.AddView(ap);
-              if (!r.ok()) Die("AddView: " + std::string(r.status().message()));
+  if (wanted('d')) {
+    // --- (d) reader stall
+    // ------------------------------------------------------------------------- Images the
+    // background thread adds: warps of the catalog not used as views so far.
+    struct Pending {
+      std::string label, bytes;
+      cv::Mat image;
+    };
+    std::vector<Pending> extra;
+    for (const std::string& name : odu::testing::SampleCatalog()) {
+      cv::Mat img = cv::imread(samples + "/" + name, cv::IMREAD_COLOR);
+      cv::Mat w = odu::testing::RandomWarp(img, 5000 + extra.size());
+      extra.push_back({Stem(name), EncodeJpeg(w, 90), w});
+    }
+    const odu::core::FeatureOptions features = lib_options.model.features;
+    // Condition c: c / 3 + 1 Recognize threads, background c % 3.
+    enum Background { kNone, kExtract, kAddView };
+    const char* bg_names[] = {"alone", "beside ExtractFeatures loop", "beside AddView loop"};
+    constexpr int kConditions = 6;
+    std::vector<double> lat[kConditions], gap[kConditions], bg_op_ms[kConditions];
+    double bg_wall_ms[kConditions] = {};
+    const int blocks = 5;
+    const int per_block = std::max(1, latency_calls / blocks);
+    uint64_t request_seq = 0;
+    std::printf(
+        "(d) Recognize latency (in-process), %d blocks x %d calls per condition, interleaved "
+        "(order reversed every other block)\n",
+        blocks, per_block);
+    for (int b = 0; b < blocks; ++b) {
+      for (int k = 0; k < kConditions; ++k) {
+        const int cond = (b % 2 == 0) ? k : kConditions - 1 - k;
+        const int readers = cond / 3 + 1;
+        const int background = cond % 3;
+        std::atomic<bool> stop{false};
+        std::thread bg;
+        const double t_bg0 = NowMs();
+        if (background != kNone) {
+          bg = std::thread([&, cond, background] {
+            size_t i = 0;
+            while (!stop) {
+              const Pending& p = extra[i++ % extra.size()];
+              const double t0 = NowMs();
+              if (background == kExtract) {
+                absl::StatusOr<odu::core::Features> f =
+                    odu::core::ExtractFeatures(p.image, features);
+                if (!f.ok()) Die("ExtractFeatures failed");
+              } else {
+                odu::server::AddViewParams ap;
+                ap.label = p.label;
+                ap.request_id = "stall-" + std::to_string(request_seq++);
+                ap.source = "bench";
+                ap.image_bytes = p.bytes;
+                ap.image = p.image;
+                absl::StatusOr<odu::server::AddViewResult> r = lib.AddView(ap);
+                if (!r.ok()) Die("AddView: " + std::string(r.status().message()));
+              }
+              bg_op_ms[cond].push_back(NowMs() - t0);
             }
-            bg_op_ms[cond].push_back(NowMs() - t0);
-          }
-        });
+          });
+        }
+        std::atomic<int> next{0};
+        std::mutex results_mu;
+        std::vector<std::thread> clients;
+        for (int t = 0; t < readers; ++t) {
+          clients.emplace_back([&, cond] {
+            while (next.fetch_add(1) < per_block) {
+              const Call c = InProcess(lib, jpeg);
+              std::lock_guard<std::mutex> lock(results_mu);
+              lat[cond].push_back(c.wall_ms);
+              gap[cond].push_back(c.wall_ms - c.server_ms);
+            }
+          });
+        }
+        for (std::thread& t : clients) t.join();
+        stop = true;
+        if (bg.joinable()) bg.join();
+        bg_wall_ms[cond] += NowMs() - t_bg0;
       }
-      std::atomic<int> next{0};
-      std::mutex results_mu;
-      std::vector<std::thread> clients;
-      for (int t = 0; t < readers; ++t) {
-        clients.emplace_back([&, cond] {
-          while (next.fetch_add(1) < per_block) {
-            const Call c = InProcess(lib, jpeg);
-            std::lock_guard<std::mutex> lock(results_mu);
-            lat[cond].push_back(c.wall_ms);
-            gap[cond].push_back(c.wall_ms - c.server_ms);
-          }
-        });
+    }
+    std::printf(
+        "readers | condition                     | calls |  p50 ms |  p99 ms |  max ms | "
+        "outside stages p50 / p99 / max ms | background ops/s, median op ms\n");
+    for (int c = 0; c < kConditions; ++c) {
+      std::printf("%7d | %-29s | %5zu | %7.2f | %7.2f | %7.2f | %7.3f / %7.3f / %7.3f | ",
+                  c / 3 + 1, bg_names[c % 3], lat[c].size(), Percentile(lat[c], 0.5),
+                  Percentile(lat[c], 0.99), Percentile(lat[c], 1.0), Percentile(gap[c], 0.5),
+                  Percentile(gap[c], 0.99), Percentile(gap[c], 1.0));
+      if (c % 3 == kNone) {
+        std::printf("-\n");
+      } else {
+        std::printf("%.2f, %.1f\n", bg_op_ms[c].size() / (bg_wall_ms[c] / 1000),
+                    Median(bg_op_ms[c]));
       }
-      for (std::thread& t : clients) t.join();
-      stop = true;
-      if (bg.joinable()) bg.join();
-      bg_wall_ms[cond] += NowMs() - t_bg0;
     }
+    std::printf(
+        "(\"outside stages\" = wall - decode - the recognition's stage times: the wait for the "
+        "snapshot's reader lock, plus the scope and object-id lookups)\n");
+    std::printf("library after (d): %llu views\n",
+                static_cast<unsigned long long>(lib.Stats().views));
   }
-  std::printf(
-      "readers | condition                     | calls |  p50 ms |  p99 ms |  max ms | "
-      "outside stages p50 / p99 / max ms | background ops/s, median op ms\n");
-  for (int c = 0; c < kConditions; ++c) {
-    std::printf("%7d | %-29s | %5zu | %7.2f | %7.2f | %7.2f | %7.3f / %7.3f / %7.3f | ", c / 3 + 1,
-                bg_names[c % 3], lat[c].size(), Percentile(lat[c], 0.5), Percentile(lat[c], 0.99),
-                Percentile(lat[c], 1.0), Percentile(gap[c], 0.5), Percentile(gap[c], 0.99),
-                Percentile(gap[c], 1.0));
-    if (c % 3 == kNone) {
-      std::printf("-\n");
-    } else {
-      std::printf("%.2f, %.1f\n", bg_op_ms[c].size() / (bg_wall_ms[c] / 1000), Median(bg_op_ms[c]));
-    }
-  }
-  std::printf(
-      "(\"outside stages\" = wall - decode - the recognition's stage times: the wait for the "
-      "snapshot's reader lock, plus the scope and object-id lookups)\n");
-  std::printf("library after (d): %llu views\n",
-              static_cast<unsigned long long>(lib.Stats().views));
 
   server->Shutdown(std::chrono::system_clock::now() + std::chrono::seconds(5));
   server->Wait();

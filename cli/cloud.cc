@@ -1,11 +1,11 @@
 #include "cloud.h"
 
 #include <iostream>
-#include <vector>
-
 #include <nlohmann/json.hpp>
 #include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
+#include <string_view>
+#include <vector>
 
 #include "absl/strings/numbers.h"
 #include "absl/strings/str_format.h"
@@ -147,9 +147,14 @@ int RecognizeCloudCommand(const CloudFlags& f, const OnlineFlags& online) {
   if (!c.ok()) return Fail(c.status());
   cv::Mat img = f.annotate.empty() ? cv::Mat() : Image(e->cloud);
   nlohmann::json all = nlohmann::json::array();
+  std::vector<std::string_view> crops;
+  for (const client::Roi& r : e->result.rois) crops.push_back(r.jpeg);
+  absl::StatusOr<std::vector<absl::StatusOr<client::Recognition>>> recs =
+      (*c)->RecognizeAll(crops, {}, f.in_flight);
+  if (!recs.ok()) return Fail(recs.status());
   for (size_t i = 0; i < e->result.rois.size(); ++i) {
     const client::Roi& r = e->result.rois[i];
-    absl::StatusOr<client::Recognition> rec = (*c)->Recognize(r.jpeg);
+    const absl::StatusOr<client::Recognition>& rec = (*recs)[i];
     if (!rec.ok()) return Fail(rec.status());
     const bool known = !rec->unknown && !rec->detections.empty();
     const std::string label = known ? rec->detections[0].label : "unknown";

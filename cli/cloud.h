@@ -14,13 +14,15 @@ struct CloudFlags {
   std::string annotate;
   bool json = false;
   std::string occlusion_merge = "add";  // add | replace | off (client::OcclusionMerge)
+  int in_flight = 2;                    // recognize-cloud: ROIs recognized at once
 };
 
 // Prints the ROI boxes of an organized PCD (JSON: {"rois": [{"x","y","width","height",...}]};
 // a union of clusters seen round a nearer object has "occlusion_union": true and "parts": the
 // 0-based indices in "rois" of the ROIs it joins).
 int RoisCommand(const CloudFlags& flags);
-// Extracts the ROIs, recognizes each crop on the server, prints a label per ROI.
+// Extracts the ROIs, recognizes the crops on the server (in_flight at once, Client::RecognizeAll),
+// prints a label per ROI.
 int RecognizeCloudCommand(const CloudFlags& flags, const OnlineFlags& online);
 
 }  // namespace odu::cli

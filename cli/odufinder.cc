@@ -270,6 +270,9 @@ int Main(int argc, char** argv) {
   }
   rcloud->add_option("--server", online.server, "odufinder-server HOST:PORT")
       ->capture_default_str();
+  rcloud->add_option("--in-flight", cloud.in_flight, "ROIs recognized at once (1 = one by one)")
+      ->check(CLI::Range(1, 64))
+      ->capture_default_str();
 
   try {
     app.parse(argc, argv);

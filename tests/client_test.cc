@@ -17,6 +17,7 @@
 #include <opencv2/imgcodecs.hpp>
 #include <set>
 #include <string>
+#include <string_view>
 #include <thread>
 #include <vector>
 
@@ -312,6 +313,48 @@ TEST(ClientTest, ApiEndToEnd) {
   absl::StatusOr<bool> cancelled = c->CancelRetrain();
   ASSERT_TRUE(cancelled.ok());
   EXPECT_FALSE(*cancelled);
+}
+
+// The ROIs of a frame at once: one answer per image, in input order, each with its own status.
+TEST(ClientTest, RecognizeAllAnswersEveryImageInOrder) {
+  std::unique_ptr<client::Client> c;
+  std::unique_ptr<ServerProcess> server = TrainedServer(&c);
+  ASSERT_NE(server, nullptr);
+  std::vector<std::string> jpegs, labels;
+  for (size_t i = 0; i < 6; ++i) {
+    const std::string& name = SampleCatalog()[5 - i];  // not the order they were added in
+    jpegs.push_back(Jpeg(RandomWarp(LoadSample(name), 40 + i)));
+    labels.push_back(Stem(name));
+  }
+  jpegs.insert(jpegs.begin() + 2, "not a jpeg");
+  labels.insert(labels.begin() + 2, "");
+  const std::vector<std::string_view> views(jpegs.begin(), jpegs.end());
+  for (int in_flight : {1, 3, 64}) {
+    absl::StatusOr<std::vector<absl::StatusOr<client::Recognition>>> all =
+        c->RecognizeAll(views, {}, in_flight);
+    ASSERT_TRUE(all.ok()) << all.status();
+    ASSERT_EQ(all->size(), views.size());
+    for (size_t i = 0; i < views.size(); ++i) {
+      const absl::StatusOr<client::Recognition>& r = (*all)[i];
+      if (labels[i].empty()) {
+        EXPECT_EQ(r.status().code(), absl::StatusCode::kInvalidArgument) << r.status();
+        continue;
+      }
+      ASSERT_TRUE(r.ok()) << i << ": " << r.status();
+      ASSERT_FALSE(r->unknown) << labels[i];
+      EXPECT_EQ(r->detections[0].label, labels[i]) << "in_flight " << in_flight;
+    }
+  }
+  absl::StatusOr<std::vector<absl::StatusOr<client::Recognition>>> none = c->RecognizeAll({});
+  ASSERT_TRUE(none.ok());
+  EXPECT_TRUE(none->empty());
+  for (int bad : {0, -1, 65}) {
+    absl::StatusOr<std::vector<absl::StatusOr<client::Recognition>>> r =
+        c->RecognizeAll(views, {}, bad);
+    EXPECT_EQ(r.status().code(), absl::StatusCode::kInvalidArgument);
+    EXPECT_NE(r.status().message().find(std::to_string(bad)), std::string::npos)
+        << r.status().message();
+  }
 }
 
 TEST(ClientTest, LearnObjectInHandExtendsAnExistingObjectOrAddsANewOne) {

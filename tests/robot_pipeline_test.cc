@@ -268,6 +268,12 @@ TEST(RobotPipelineTest, RecognizeCloudCommandLabelsEachRegion) {
           &rc);
   EXPECT_EQ(rc, 14) << down;
   EXPECT_NE(down.find("127.0.0.1:1"), std::string::npos) << down;
+  // ROIs in flight at once: 1..64.
+  const std::string bad = RunCommand(std::string(ODU_CLI_BIN) + " recognize-cloud " + pcd +
+                                         " --in-flight 0 --server 127.0.0.1:1 2>&1",
+                                     &rc);
+  EXPECT_GT(rc, 0) << bad;
+  EXPECT_NE(bad.find("--in-flight: Value 0 not in range"), std::string::npos) << bad;
   std::remove(pcd.c_str());
   std::remove(annotated.c_str());
   rmdir(dir);

@@ -641,10 +641,17 @@ TEST(Server, JsonLogsAreOneObjectPerLine) {
   EXPECT_TRUE(saw_stopped);
 }
 
-// --opencv-threads 1 (each call on one core, for throughput with many robots) still answers right
-// and says so at start-up; a value out of range is refused naming it.
+// The default is one OpenCV thread per call (calls scale over the cores); --opencv-threads 0
+// (one per core inside each call, for a lone robot) still answers right and says so at start-up;
+// a value out of range is refused naming it.
 TEST(Server, OpenCvThreadsFlag) {
-  std::unique_ptr<ServerProcess> server = StartTrained({"--opencv-threads", "1"});
+  std::unique_ptr<ServerProcess> plain = StartEmpty();
+  ASSERT_NE(plain, nullptr);
+  ASSERT_EQ(plain->Stop(), 0);
+  EXPECT_NE(plain->Log().find("OpenCV: 1 thread per call (--opencv-threads 1)"), std::string::npos)
+      << plain->Log();
+
+  std::unique_ptr<ServerProcess> server = StartTrained({"--opencv-threads", "0"});
   ASSERT_NE(server, nullptr);
   v1::RecognizeResponse r;
   ASSERT_TRUE(Recognize(server->stub(), Catalog()[3].query, &r).ok());
@@ -652,8 +659,11 @@ TEST(Server, OpenCvThreadsFlag) {
   ASSERT_GT(r.detections_size(), 0);
   EXPECT_EQ(r.detections(0).label(), Catalog()[3].label);
   ASSERT_EQ(server->Stop(), 0);
-  EXPECT_NE(server->Log().find("OpenCV: 1 thread per call (--opencv-threads)"), std::string::npos)
-      << server->Log();
+  const int cores = cv::getNumThreads();  // OpenCV's default in this process as in the server's
+  const std::string per_core = "OpenCV: " + std::to_string(cores) + " thread" +
+                               (cores == 1 ? "" : "s") +
+                               " per call (--opencv-threads 0: one per core)";
+  EXPECT_NE(server->Log().find(per_core), std::string::npos) << server->Log();
 
   int exit_code = 0;
   const std::string out = RunCommand(

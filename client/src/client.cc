@@ -2,6 +2,8 @@
 
 #include <grpcpp/grpcpp.h>
 
+#include <algorithm>
+#include <atomic>
 #include <chrono>
 #include <random>
 #include <thread>
@@ -241,6 +243,26 @@ absl::StatusOr<Recognition> Client::Recognize(std::string_view image,
   out.times = {t.decode_ms(), t.features_ms(), t.quantize_ms(), t.cluster_ms(),
                t.query_ms(),  t.verify_ms(),   t.total_ms()};
   out.round_trip_ms = NowMs() - t0;
+  return out;
+}
+
+absl::StatusOr<std::vector<absl::StatusOr<Recognition>>> Client::RecognizeAll(
+    const std::vector<std::string_view>& images, const RecognizeOptions& options,
+    int max_in_flight) {
+  if (max_in_flight < 1 || max_in_flight > 64) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("max_in_flight is ", max_in_flight, ", must be in 1..64"));
+  }
+  std::vector<absl::StatusOr<Recognition>> out(images.size(), absl::UnknownError("not recognized"));
+  std::atomic<size_t> next{0};
+  auto work = [&] {
+    for (size_t i; (i = next.fetch_add(1)) < images.size();) out[i] = Recognize(images[i], options);
+  };
+  const size_t helpers = std::min<size_t>(static_cast<size_t>(max_in_flight), images.size());
+  std::vector<std::thread> pool;
+  for (size_t t = 1; t < helpers; ++t) pool.emplace_back(work);
+  work();
+  for (std::thread& t : pool) t.join();
   return out;
 }
 

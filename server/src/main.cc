@@ -112,10 +112,11 @@ int Main(int argc, char** argv) {
                  "threads indexing the views at start-up and after a retrain's index pass")
       ->check(CLI::Range(1, 256))
       ->capture_default_str();
-  int opencv_threads = 0;
+  int opencv_threads = 1;
   app.add_option("--opencv-threads", opencv_threads,
-                 "threads one call's SIFT may use (0 = one per core: a lone robot's call is "
-                 "fastest; 1 = each call on one core: the most calls/s with several robots at once)")
+                 "threads one call's SIFT may use (1 = each call on one core: the most calls/s "
+                 "when several robots or ROIs are in flight; 0 = one per core: a lone call is "
+                 "answered sooner, but concurrent calls scale poorly)")
       ->check(CLI::Range(0, 256))
       ->capture_default_str();
   app.add_option("--min-confidence", library.recognizer.min_confidence,
@@ -165,8 +166,8 @@ int Main(int argc, char** argv) {
   // throughput).
   if (opencv_threads > 0) cv::setNumThreads(opencv_threads);
   info("OpenCV: " + std::to_string(cv::getNumThreads()) + " thread" +
-       (cv::getNumThreads() == 1 ? "" : "s") + " per call" +
-       (opencv_threads > 0 ? " (--opencv-threads)" : " (one per core)"));
+       (cv::getNumThreads() == 1 ? "" : "s") + " per call (--opencv-threads " +
+       std::to_string(opencv_threads) + (opencv_threads == 0 ? ": one per core)" : ")"));
   const auto t0 = std::chrono::steady_clock::now();
   absl::StatusOr<std::unique_ptr<odu::storage::Store>> store = odu::storage::OpenSqliteStore(db);
   if (!store.ok()) {

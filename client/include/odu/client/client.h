@@ -163,6 +163,13 @@ class Client {
 
   absl::StatusOr<Recognition> Recognize(std::string_view image,
                                         const RecognizeOptions& options = {});
+  // Several images at once, e.g. the ROIs of one frame: up to `max_in_flight` Recognize calls
+  // run side by side (a server with one OpenCV thread per call, the shipped setting, answers
+  // two ROIs in about the time of one on 2 cores). One result per image, in input order, each
+  // with its own status; INVALID_ARGUMENT when max_in_flight is outside 1..64.
+  absl::StatusOr<std::vector<absl::StatusOr<Recognition>>> RecognizeAll(
+      const std::vector<std::string_view>& images, const RecognizeOptions& options = {},
+      int max_in_flight = 2);
   absl::StatusOr<AddViewResult> AddView(const std::string& label, std::string_view image,
                                         const AddViewOptions& options = {});
   // Blocks until the retrain ends; `progress` (optional) gets every progress message.
