@@ -21,7 +21,9 @@
 //
 // Usage: bench_startup [--views=10000] [--keypoints=1500] [--opens=3] [--dir=/tmp]
 //                      [--min-free-gb=20] [--keep-db]
+#include <fcntl.h>
 #include <sys/statvfs.h>
+#include <unistd.h>
 
 #include <algorithm>
 #include <chrono>
@@ -175,11 +177,25 @@ enum class Mode { kOpen, kScan, kBulk };
 //   kBulk: the same model as kOpen built with core::Model directly, with the index's automatic
 //          IDF refresh off during the load and one RefreshIdf at its end (as LoadSnapshot ends
 //          anyway): what Open would cost without a full index rebuild every 10 % of growth.
-int RunChild(const std::string& db, Mode mode) {
+// `prefetch_threads` < 0: the store's default. `evict`: the database's pages are dropped from
+// the page cache first (posix_fadvise DONTNEED on the file, its WAL and shared memory), for a
+// cold start-up; a virtual machine's host may still cache them.
+int RunChild(const std::string& db, Mode mode, int prefetch_threads, bool evict) {
   const bool scan_only = mode == Mode::kScan;
+  if (evict) {
+    for (const std::string& f : {db, db + "-wal", db + "-shm"}) {
+      const int fd = open(f.c_str(), O_RDONLY);
+      if (fd < 0) continue;
+      if (posix_fadvise(fd, 0, 0, POSIX_FADV_DONTNEED) != 0) Die("posix_fadvise " + f);
+      close(fd);
+    }
+  }
+  odu::storage::SqliteOptions store_options;
+  if (prefetch_threads >= 0) store_options.prefetch_threads = prefetch_threads;
   const std::map<std::string, long> before = ProcStatus();
   const double t0 = NowS();
-  absl::StatusOr<std::unique_ptr<odu::storage::Store>> store = odu::storage::OpenSqliteStore(db);
+  absl::StatusOr<std::unique_ptr<odu::storage::Store>> store =
+      odu::storage::OpenSqliteStore(db, store_options);
   if (!store.ok()) Die(std::string(store.status().message()));
   const double t_store = NowS();
   uint64_t views = 0, index_bytes = 0;
@@ -320,10 +336,18 @@ int main(int argc, char** argv) {
   app.add_option("--open-only", open_only, "(internal) time Library::Open of this database");
   app.add_option("--scan-only", scan_only, "(internal) time Store::ForEachWords of this database");
   app.add_option("--bulk-only", bulk_only, "(internal) time a bulk load of this database");
+  int prefetch_threads = -1;
+  app.add_option("--prefetch-threads", prefetch_threads,
+                 "with --open-only / --scan-only: SqliteOptions.prefetch_threads (-1 = default)")
+      ->check(CLI::Range(-1, 16))
+      ->capture_default_str();
+  bool evict = false;
+  app.add_flag("--evict", evict,
+               "with --open-only / --scan-only: drop the database from the page cache first");
   CLI11_PARSE(app, argc, argv);
-  if (!open_only.empty()) return RunChild(open_only, Mode::kOpen);
-  if (!scan_only.empty()) return RunChild(scan_only, Mode::kScan);
-  if (!bulk_only.empty()) return RunChild(bulk_only, Mode::kBulk);
+  if (!open_only.empty()) return RunChild(open_only, Mode::kOpen, prefetch_threads, evict);
+  if (!scan_only.empty()) return RunChild(scan_only, Mode::kScan, prefetch_threads, evict);
+  if (!bulk_only.empty()) return RunChild(bulk_only, Mode::kBulk, prefetch_threads, evict);
   if (views < 1 || keypoints < 1 || views_per_object < 1 || opens < 1) Die("bad arguments");
 
   // --- Disk ------------------------------------------------------------------------------------

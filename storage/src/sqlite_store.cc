@@ -7,12 +7,14 @@
 #include <bit>
 #include <cerrno>
 #include <chrono>
+#include <condition_variable>
 #include <cstring>
 #include <filesystem>
 #include <limits>
 #include <mutex>
 #include <optional>
 #include <system_error>
+#include <thread>
 #include <type_traits>
 #include <utility>
 #include <vector>
@@ -203,6 +205,11 @@ constexpr absl::string_view kForEachWords =
     "SELECT " ODU_VIEW_COLUMNS
     ", w.words FROM words w JOIN views v ON v.id = w.view_id JOIN objects o ON o.id = v.object_id"
     " WHERE w.model_id = ?1 ORDER BY w.view_id";
+// ForEachWords's read-ahead (WordsPrefetch): the same rows, a range of view ids at a time.
+constexpr absl::string_view kPrefetchWords =
+    "SELECT " ODU_VIEW_COLUMNS
+    ", w.words FROM words w JOIN views v ON v.id = w.view_id JOIN objects o ON o.id = v.object_id"
+    " WHERE w.model_id = ?1 AND w.view_id >= ?2 AND w.view_id < ?3";
 #undef ODU_VIEW_COLUMNS
 
 constexpr absl::string_view kSelectObjectByLabel =
@@ -440,6 +447,99 @@ class ReadPool {
 };
 
 // ---------------------------------------------------------------------------------------------
+// Read-ahead for ForEachWords. A library whose views were added one by one since its last
+// retrain has each view's words beside its features, spread over the whole file; a scan that
+// reads them one page at a time then waits on the disk for every page (100 k views: 34.7 s
+// cold against 8-10 s warm, docs/BENCHMARKS.md). Helpers on connections of their own read
+// chunks of view ids ahead of the scan (the same rows: words, view and object), several at once, so that the scan finds the pages in
+// the page cache. They stay at most kWindowViews ahead (the cache must still hold a page when
+// the scan gets there) and stop at the first error: a helper never changes what the scan
+// returns, only how long it waits.
+
+constexpr absl::string_view kWordsRange =
+    "SELECT min(view_id), max(view_id) FROM words WHERE model_id = ?1";
+
+struct ReadAheadGeometry {
+  int64_t chunk_views = 256;         // view ids a helper reads in one statement
+  int64_t window_views = 32 * 1024;  // how far ahead of the scan: ~200 MB of 1500-word views
+};
+
+class WordsPrefetch {
+ public:
+  WordsPrefetch(const std::string& path, int busy_timeout_ms, int64_t model_id, int64_t first,
+                int64_t last, int threads, const ReadAheadGeometry& geometry)
+      : model_id_(model_id),
+        first_(first),
+        last_(last),
+        chunk_(geometry.chunk_views),
+        window_(geometry.window_views),
+        scanned_(first) {
+    for (int t = 0; t < threads; ++t) {
+      absl::StatusOr<std::unique_ptr<Connection>> c =
+          Connection::Open(path, /*read_only=*/true, busy_timeout_ms);
+      if (!c.ok()) break;  // fewer helpers: slower, not wrong
+      threads_.emplace_back([this, conn = std::shared_ptr<Connection>(*std::move(c))] {
+        Run(*conn);
+      });
+    }
+  }
+  ~WordsPrefetch() {
+    {
+      std::lock_guard<std::mutex> lock(mu_);
+      stop_ = true;
+    }
+    cv_.notify_all();
+    for (std::thread& t : threads_) t.join();
+  }
+  WordsPrefetch(const WordsPrefetch&) = delete;
+  WordsPrefetch& operator=(const WordsPrefetch&) = delete;
+
+  // The scan has reached `view_id`.
+  void Scanned(int64_t view_id) {
+    if (view_id < next_notify_) return;
+    {
+      std::lock_guard<std::mutex> lock(mu_);
+      scanned_ = view_id;
+    }
+    next_notify_ = view_id + chunk_;
+    cv_.notify_all();
+  }
+
+ private:
+  void Run(Connection& c) {
+    while (true) {
+      int64_t from = 0;
+      {
+        std::unique_lock<std::mutex> lock(mu_);
+        from = first_ + chunk_ * next_chunk_;
+        cv_.wait(lock, [&] { return stop_ || from <= scanned_ + window_; });
+        if (stop_ || from > last_) return;
+        ++next_chunk_;
+      }
+      absl::StatusOr<Statement> s = c.Prepare(kPrefetchWords, "ForEachWords read-ahead");
+      if (!s.ok()) return;
+      s->BindInt(1, model_id_);
+      s->BindInt(2, from);
+      s->BindInt(3, from + chunk_);
+      while (true) {
+        absl::StatusOr<bool> row = s->Step();
+        if (!row.ok()) return;
+        if (!*row) break;
+      }
+    }
+  }
+
+  const int64_t model_id_, first_, last_, chunk_, window_;
+  int64_t next_notify_ = 0;  // the scan's thread only
+  std::mutex mu_;            // guards the members below
+  std::condition_variable cv_;
+  int64_t scanned_;
+  int64_t next_chunk_ = 0;
+  bool stop_ = false;
+  std::vector<std::thread> threads_;
+};
+
+// ---------------------------------------------------------------------------------------------
 
 class SqliteStore final : public Store {
  public:
@@ -480,6 +580,7 @@ class SqliteStore final : public Store {
   absl::StatusOr<std::string> IntegrityCheck() override;
 
   absl::StatusOr<std::string> WriterPragma(absl::string_view name);
+  void SetReadAhead(const ReadAheadGeometry& geometry) { read_ahead_ = geometry; }
 
  private:
   SqliteStore(std::string path, const SqliteOptions& options, std::unique_ptr<Connection> writer)
@@ -499,6 +600,7 @@ class SqliteStore final : public Store {
   // and removes the WAL, which read-only connections cannot.
   std::unique_ptr<Connection> writer_;
   ReadPool readers_;
+  ReadAheadGeometry read_ahead_;  // fixed but for tests
 };
 
 absl::StatusOr<std::unique_ptr<SqliteStore>> SqliteStore::Open(const std::string& path,
@@ -510,6 +612,10 @@ absl::StatusOr<std::unique_ptr<SqliteStore>> SqliteStore::Open(const std::string
   if (options.read_connections < 1 || options.read_connections > 64) {
     return absl::InvalidArgumentError(absl::StrCat(
         "SqliteOptions.read_connections is ", options.read_connections, ", must be in [1, 64]"));
+  }
+  if (options.prefetch_threads < 0 || options.prefetch_threads > 16) {
+    return absl::InvalidArgumentError(absl::StrCat(
+        "SqliteOptions.prefetch_threads is ", options.prefetch_threads, ", must be in [0, 16]"));
   }
   // The pool's connections must reach the same file, and WAL needs one.
   if (path.empty() || path == ":memory:" || path.rfind("file:", 0) == 0) {
@@ -975,6 +1081,20 @@ absl::Status SqliteStore::ForEachWords(
   if (absl::Status found = RequireModel(**c, model_id, kOp); !found.ok()) return found;
   // One statement, one read transaction (see ForEachFeatures). Rows come in view order from
   // the primary key (model_id, view_id) without a sort.
+  std::optional<WordsPrefetch> prefetch;
+  if (options_.prefetch_threads > 0) {
+    absl::StatusOr<Statement> range = (*c)->Prepare(kWordsRange, kOp);
+    if (!range.ok()) return range.status();
+    range->BindInt(1, model_id);
+    absl::StatusOr<bool> row = range->Step();
+    if (!row.ok()) return row.status();
+    const int64_t first = range->ColumnInt(0), last = range->ColumnInt(1);
+    // Small libraries are read in a moment without help.
+    if (*row && last - first >= 4 * read_ahead_.chunk_views) {
+      prefetch.emplace(path_, options_.busy_timeout_ms, model_id, first, last,
+                       options_.prefetch_threads, read_ahead_);
+    }
+  }
   absl::StatusOr<Statement> s = (*c)->Prepare(kForEachWords, kOp);
   if (!s.ok()) return s.status();
   s->BindInt(1, model_id);
@@ -983,6 +1103,7 @@ absl::Status SqliteStore::ForEachWords(
     if (!row.ok()) return row.status();
     if (!*row) return absl::OkStatus();
     const ViewRecord view = ReadView(*s);
+    if (prefetch) prefetch->Scanned(static_cast<int64_t>(view.id));
     absl::StatusOr<std::vector<uint32_t>> words =
         DecodeWords(s->ColumnBlob(kViewColumnCount), view.id, model_id);
     if (!words.ok()) return words.status();
@@ -1156,6 +1277,17 @@ absl::StatusOr<std::string> WriterPragmaForTesting(Store& store, absl::string_vi
     return absl::InvalidArgumentError(absl::StrCat("pragma name '", name, "'"));
   }
   return sqlite->WriterPragma(name);
+}
+
+absl::Status SetReadAheadForTesting(Store& store, int64_t chunk_views, int64_t window_views) {
+  auto* sqlite = dynamic_cast<SqliteStore*>(&store);
+  if (sqlite == nullptr) return absl::InvalidArgumentError("not a SQLite store");
+  if (chunk_views < 1 || window_views < 0) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("read-ahead chunk ", chunk_views, ", window ", window_views));
+  }
+  sqlite->SetReadAhead({chunk_views, window_views});
+  return absl::OkStatus();
 }
 
 }  // namespace internal

@@ -560,6 +560,46 @@ TEST_F(SqliteStoreTest, ForEachWordsVisitsViewsInIdOrder) {
   EXPECT_EQ(calls, 1);
 }
 
+// The read-ahead only warms the page cache: with any number of helpers, and chunks small
+// enough that they wait for the scan, the walk sees exactly the rows it sees without them, also
+// with gaps in the view ids, a second model's words interleaved, and a callback that stops it.
+TEST_F(SqliteStoreTest, ForEachWordsReadAheadChangesNoRow) {
+  const int64_t model = CreateModel("tree");
+  const int64_t other = CreateModel("other tree");
+  std::vector<Store::ViewWords> other_words;
+  for (int i = 0; i < 300; ++i) {
+    const ViewRecord v = Add(MakeView(i % 2 ? "mug" : "cup", absl::StrCat("req-", i), 20 + i % 7,
+                                      i % 10 == 9 ? 0 : model, static_cast<uint32_t>(i)));
+    if (i % 17 == 4) {
+      ASSERT_TRUE(store_->DeleteView(v.id).ok());
+    } else if (i % 3 == 0) {
+      other_words.push_back({v.id, MakeWords(5, 1000 + i)});
+    }
+  }
+  ASSERT_TRUE(store_->PutWords(other, other_words).ok());
+  SqliteOptions none;
+  none.prefetch_threads = 0;
+  Open(none);
+  const auto expected = AllWords(model);
+  ASSERT_GT(expected.size(), 200u);
+  for (int threads : {1, 4, 16}) {
+    SqliteOptions options;
+    options.prefetch_threads = threads;
+    Open(options);
+    ASSERT_TRUE(internal::SetReadAheadForTesting(*store_, 8, 24).ok());
+    EXPECT_EQ(AllWords(model), expected) << threads << " helpers";
+    int calls = 0;
+    absl::Status stopped =
+        store_->ForEachWords(model, [&](const ViewRecord&, std::vector<uint32_t>&&) {
+          return ++calls == 50 ? absl::CancelledError("enough") : absl::OkStatus();
+        });
+    EXPECT_EQ(stopped, absl::CancelledError("enough"));
+    EXPECT_EQ(calls, 50);
+  }
+  EXPECT_EQ(internal::SetReadAheadForTesting(*store_, 0, 24).code(),
+            absl::StatusCode::kInvalidArgument);
+}
+
 TEST_F(SqliteStoreTest, ForEachFeaturesAndPutFeatures) {
   const ViewRecord v1 = Add(MakeView("mug", "req-1", 5, 0, 1));
   const ViewRecord v2 = Add(MakeView("mug", "req-2", 6, 0, 2));
@@ -794,6 +834,15 @@ TEST_F(SqliteStoreTest, BadOptionsAndPathsAreInvalidArguments) {
   options.busy_timeout_ms = -1;
   EXPECT_EQ(OpenSqliteStore(dir_.File("a.db"), options).status().code(),
             absl::StatusCode::kInvalidArgument);
+  for (int bad : {-1, 17}) {
+    options = {};
+    options.prefetch_threads = bad;
+    absl::StatusOr<std::unique_ptr<Store>> refused = OpenSqliteStore(dir_.File("a.db"), options);
+    EXPECT_EQ(refused.status().code(), absl::StatusCode::kInvalidArgument);
+    EXPECT_NE(refused.status().message().find("prefetch_threads is " + std::to_string(bad)),
+              std::string::npos)
+        << refused.status();
+  }
   EXPECT_EQ(OpenSqliteStore(":memory:").status().code(), absl::StatusCode::kInvalidArgument);
   EXPECT_EQ(OpenSqliteStore("").status().code(), absl::StatusCode::kInvalidArgument);
   EXPECT_EQ(OpenSqliteStore(dir_.File("no/such/dir.db")).status().code(),

@@ -1,6 +1,7 @@
 // Test-only access to the SQLite store's internals. Private to odu_storage and its tests.
 #pragma once
 
+#include <cstdint>
 #include <string>
 
 #include "absl/status/statusor.h"
@@ -13,5 +14,10 @@ namespace odu::storage::internal {
 // (synchronous and foreign_keys are per connection, so a second connection cannot see them).
 // INVALID_ARGUMENT for another Store or a name that is not [a-z_]+.
 absl::StatusOr<std::string> WriterPragmaForTesting(Store& store, absl::string_view name);
+
+// ForEachWords's read-ahead in smaller steps than the shipped 256-view chunks and 32 k-view
+// window, so that a test library of a few hundred views exercises it. INVALID_ARGUMENT for
+// another Store, chunk_views < 1 or window_views < 0.
+absl::Status SetReadAheadForTesting(Store& store, int64_t chunk_views, int64_t window_views);
 
 }  // namespace odu::storage::internal

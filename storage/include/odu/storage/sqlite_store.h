@@ -38,6 +38,11 @@ namespace odu::storage {
 struct SqliteOptions {
   int busy_timeout_ms = 5000;  // how long a connection waits for a lock before SQLITE_BUSY; >= 0
   int read_connections = 4;    // pooled read-only connections kept open; in [1, 64]
+  // ForEachWords (start-up): helper threads, each on a connection of its own, read the rows
+  // ahead of the scan so that several disk reads are in flight when the file is not in the page
+  // cache; 0 = none; in [0, 16]. They only warm the page cache: their results are discarded,
+  // and an error of theirs costs speed, never a row.
+  int prefetch_threads = 4;
 };
 
 // Opens (creating when absent) the database at `path` and migrates its schema. `path` must be a
