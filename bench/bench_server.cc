@@ -11,6 +11,11 @@
 //       its first check (top_n 101) times the bare round trip with and without the image.
 //   (c) throughput with 1 vs 2 client threads (gRPC, and in-process as the baseline), a fixed
 //       number of calls per configuration, median of the rounds.
+//   (e) a lone robot's frame of four 320x240 ROIs through odu::client::Client: one Recognize
+//       after another vs Client::RecognizeAll with 2 in flight, with OpenCV's threads per call
+//       (one per core) vs one thread per call (the server's default), frame time medians.
+//   Sections (a), (c), (d) run with OpenCV's per-core default unless they say otherwise; the
+//   server binary's default is one thread per call (--opencv-threads 1).
 //   (d) Recognize latency p50 / p99 (in-process) alone, next to a thread that loops
 //       ExtractFeatures on the images AddView gets (the CPU-sharing control), and next to a
 //       thread that loops Library::AddView with new request ids (CPU sharing + the store write +
@@ -26,6 +31,7 @@
 // Usage: bench_server [--rounds=7] [--calls=30] [--throughput-rounds=5]
 //                     [--throughput-calls=40] [--latency-calls=120] [--warps=2]
 //                     [--query=graf1.png] [--jpeg-target-kb=100] [--dir=/tmp]
+//                     [--frames=10] [--sections=acde]
 #include <stdlib.h>
 #include <sys/resource.h>
 #include <unistd.h>
@@ -199,6 +205,10 @@ int main(int argc, char** argv) {
                  "e = a lone robot's frame of ROIs")
       ->capture_default_str();
   CLI11_PARSE(app, argc, argv);
+  if (sections.empty() || sections.find_first_not_of("acde") != std::string::npos) {
+    Die("--sections '" + sections + "': letters from acde");
+  }
+  if (frames < 1 || tp_rounds < 1) Die("--frames and --throughput-rounds must be >= 1");
   auto wanted = [&](char section) { return sections.find(section) != std::string::npos; };
 
   std::string tmpl = dir + "/bench_server.XXXXXX";
@@ -375,8 +385,7 @@ int main(int argc, char** argv) {
   }
 
   if (wanted('c')) {
-    // --- (c) throughput
-    // ---------------------------------------------------------------------------
+    // --- (c) throughput --------------------------------------------------------------------------
     std::printf("(c) throughput: %d calls per configuration, %d rounds, order alternating\n",
                 tp_calls, tp_rounds);
     // Runs `tp_calls` calls split over `threads` threads; returns calls/s, and leaves in
@@ -553,9 +562,8 @@ int main(int argc, char** argv) {
   }
 
   if (wanted('d')) {
-    // --- (d) reader stall
-    // ------------------------------------------------------------------------- Images the
-    // background thread adds: warps of the catalog not used as views so far.
+    // --- (d) reader stall ---------------------------------------------------------------------
+    // Images the background thread adds: warps of the catalog not used as views so far.
     struct Pending {
       std::string label, bytes;
       cv::Mat image;

@@ -186,7 +186,9 @@ int RunChild(const std::string& db, Mode mode, int prefetch_threads, bool evict)
     for (const std::string& f : {db, db + "-wal", db + "-shm"}) {
       const int fd = open(f.c_str(), O_RDONLY);
       if (fd < 0) continue;
-      if (posix_fadvise(fd, 0, 0, POSIX_FADV_DONTNEED) != 0) Die("posix_fadvise " + f);
+      if (const int rc = posix_fadvise(fd, 0, 0, POSIX_FADV_DONTNEED); rc != 0) {
+        Die("posix_fadvise(DONTNEED) " + f + ": " + std::strerror(rc));
+      }
       close(fd);
     }
   }

@@ -24,6 +24,7 @@
 #include "cloud.h"
 #include "model_file.h"
 #include "online.h"
+#include "odu/client/client.h"
 #include "odu/core/recognizer.h"
 
 namespace odu::cli {
@@ -271,7 +272,7 @@ int Main(int argc, char** argv) {
   rcloud->add_option("--server", online.server, "odufinder-server HOST:PORT")
       ->capture_default_str();
   rcloud->add_option("--in-flight", cloud.in_flight, "ROIs recognized at once (1 = one by one)")
-      ->check(CLI::Range(1, 64))
+      ->check(CLI::Range(1, client::Client::kMaxRecognizeInFlight))
       ->capture_default_str();
 
   try {

@@ -107,6 +107,21 @@ TEST(ClientTest, UnreachableServerIsUnavailableAfterBackoff) {
   EXPECT_NE(r.status().message().find("127.0.0.1:1"), std::string::npos) << r.status();
   EXPECT_GE(s, 0.2);  // two backoffs of ~0.1 and ~0.2 s
   EXPECT_LT(s, 5.5);
+
+  // A frame's images: once the link is down, the ones not sent yet are not sent (the frame
+  // fails in about one image's time, not in one per image), and each says so.
+  const std::string jpeg = Jpeg(LoadSample("box.png"));
+  const std::vector<std::string_view> frame(6, jpeg);
+  absl::StatusOr<std::vector<absl::StatusOr<client::Recognition>>> all =
+      (*c)->RecognizeAll(frame, {}, 2);
+  ASSERT_TRUE(all.ok()) << all.status();
+  ASSERT_EQ(all->size(), frame.size());
+  int not_sent = 0;
+  for (const absl::StatusOr<client::Recognition>& one : *all) {
+    EXPECT_EQ(one.status().code(), absl::StatusCode::kUnavailable) << one.status();
+    not_sent += one.status().message().find("not sent") != std::string::npos;
+  }
+  EXPECT_GE(not_sent, 4);  // at most the 2 in flight at once were sent
 }
 
 // A TCP proxy on 127.0.0.1 that holds every new connection for `delay` before it connects
@@ -329,7 +344,7 @@ TEST(ClientTest, RecognizeAllAnswersEveryImageInOrder) {
   jpegs.insert(jpegs.begin() + 2, "not a jpeg");
   labels.insert(labels.begin() + 2, "");
   const std::vector<std::string_view> views(jpegs.begin(), jpegs.end());
-  for (int in_flight : {1, 3, 64}) {
+  for (int in_flight : {1, 3, client::Client::kMaxRecognizeInFlight}) {
     absl::StatusOr<std::vector<absl::StatusOr<client::Recognition>>> all =
         c->RecognizeAll(views, {}, in_flight);
     ASSERT_TRUE(all.ok()) << all.status();
@@ -348,7 +363,7 @@ TEST(ClientTest, RecognizeAllAnswersEveryImageInOrder) {
   absl::StatusOr<std::vector<absl::StatusOr<client::Recognition>>> none = c->RecognizeAll({});
   ASSERT_TRUE(none.ok());
   EXPECT_TRUE(none->empty());
-  for (int bad : {0, -1, 65}) {
+  for (int bad : {0, -1, client::Client::kMaxRecognizeInFlight + 1}) {
     absl::StatusOr<std::vector<absl::StatusOr<client::Recognition>>> r =
         c->RecognizeAll(views, {}, bad);
     EXPECT_EQ(r.status().code(), absl::StatusCode::kInvalidArgument);

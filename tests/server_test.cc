@@ -670,6 +670,11 @@ TEST(Server, OpenCvThreadsFlag) {
       std::string(ODU_SERVER_BIN) + " --db /nonexistent/x.db --opencv-threads -3 2>&1", &exit_code);
   EXPECT_GT(exit_code, 0) << out;
   EXPECT_NE(out.find("--opencv-threads: Value -3 not in range"), std::string::npos) << out;
+  const std::string ahead = RunCommand(
+      std::string(ODU_SERVER_BIN) + " --db /nonexistent/x.db --read-ahead-threads 17 2>&1",
+      &exit_code);
+  EXPECT_GT(exit_code, 0) << ahead;
+  EXPECT_NE(ahead.find("--read-ahead-threads: Value 17 not in range"), std::string::npos) << ahead;
 }
 
 // Server reflection lists our API and the health service, and serves the API's descriptor (what

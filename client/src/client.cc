@@ -5,7 +5,9 @@
 #include <algorithm>
 #include <atomic>
 #include <chrono>
+#include <mutex>
 #include <random>
+#include <system_error>
 #include <thread>
 
 #include "absl/strings/str_cat.h"
@@ -249,18 +251,43 @@ absl::StatusOr<Recognition> Client::Recognize(std::string_view image,
 absl::StatusOr<std::vector<absl::StatusOr<Recognition>>> Client::RecognizeAll(
     const std::vector<std::string_view>& images, const RecognizeOptions& options,
     int max_in_flight) {
-  if (max_in_flight < 1 || max_in_flight > 64) {
-    return absl::InvalidArgumentError(
-        absl::StrCat("max_in_flight is ", max_in_flight, ", must be in 1..64"));
+  if (max_in_flight < 1 || max_in_flight > kMaxRecognizeInFlight) {
+    return absl::InvalidArgumentError(absl::StrCat("max_in_flight is ", max_in_flight,
+                                                   ", must be in 1..", kMaxRecognizeInFlight));
   }
-  std::vector<absl::StatusOr<Recognition>> out(images.size(), absl::UnknownError("not recognized"));
+  std::vector<absl::StatusOr<Recognition>> out(images.size(),
+                                               absl::UnknownError("not recognized"));
   std::atomic<size_t> next{0};
+  std::mutex mu;
+  absl::Status link_down;  // guarded by mu: the first UNAVAILABLE / DEADLINE_EXCEEDED
   auto work = [&] {
-    for (size_t i; (i = next.fetch_add(1)) < images.size();) out[i] = Recognize(images[i], options);
+    for (size_t i; (i = next.fetch_add(1)) < images.size();) {
+      {
+        std::lock_guard<std::mutex> lock(mu);
+        if (!link_down.ok()) {
+          out[i] = absl::Status(link_down.code(),
+                                absl::StrCat("not sent, an earlier image failed: ",
+                                             link_down.message()));
+          continue;
+        }
+      }
+      out[i] = Recognize(images[i], options);
+      const absl::StatusCode code = out[i].status().code();
+      if (code == absl::StatusCode::kUnavailable || code == absl::StatusCode::kDeadlineExceeded) {
+        std::lock_guard<std::mutex> lock(mu);
+        if (link_down.ok()) link_down = out[i].status();
+      }
+    }
   };
   const size_t helpers = std::min<size_t>(static_cast<size_t>(max_in_flight), images.size());
   std::vector<std::thread> pool;
-  for (size_t t = 1; t < helpers; ++t) pool.emplace_back(work);
+  for (size_t t = 1; t < helpers; ++t) {
+    try {
+      pool.emplace_back(work);
+    } catch (const std::system_error&) {
+      break;  // no more threads to be had: the calling thread still does the rest
+    }
+  }
   work();
   for (std::thread& t : pool) t.join();
   return out;

@@ -112,6 +112,12 @@ int Main(int argc, char** argv) {
                  "threads indexing the views at start-up and after a retrain's index pass")
       ->check(CLI::Range(1, 256))
       ->capture_default_str();
+  odu::storage::SqliteOptions store_options;
+  app.add_option("--read-ahead-threads", store_options.prefetch_threads,
+                 "connections reading the library ahead of the start-up's scan, so that several "
+                 "disk reads are in flight on a cold start (0 = none)")
+      ->check(CLI::Range(0, 16))
+      ->capture_default_str();
   int opencv_threads = 1;
   app.add_option("--opencv-threads", opencv_threads,
                  "threads one call's SIFT may use (1 = each call on one core: the most calls/s "
@@ -169,7 +175,8 @@ int Main(int argc, char** argv) {
        (cv::getNumThreads() == 1 ? "" : "s") + " per call (--opencv-threads " +
        std::to_string(opencv_threads) + (opencv_threads == 0 ? ": one per core)" : ")"));
   const auto t0 = std::chrono::steady_clock::now();
-  absl::StatusOr<std::unique_ptr<odu::storage::Store>> store = odu::storage::OpenSqliteStore(db);
+  absl::StatusOr<std::unique_ptr<odu::storage::Store>> store =
+      odu::storage::OpenSqliteStore(db, store_options);
   if (!store.ok()) {
     std::cerr << "odufinder-server: cannot open database " << db << ": " << store.status().message()
               << "\n";

@@ -104,6 +104,10 @@ absl::Status Statement::Run() {
   }
 }
 
+bool Statement::ColumnNull(int column) const {
+  return sqlite3_column_type(stmt_, column) == SQLITE_NULL;
+}
+
 int64_t Statement::ColumnInt(int column) const { return sqlite3_column_int64(stmt_, column); }
 
 std::string Statement::ColumnText(int column) const {

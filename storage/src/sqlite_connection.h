@@ -56,6 +56,7 @@ class Statement {
   absl::Status Run();
 
   int64_t ColumnInt(int column) const;  // 0-based
+  bool ColumnNull(int column) const;
   std::string ColumnText(int column) const;
   // Valid until the next Step or the statement's destruction.
   absl::string_view ColumnBlob(int column) const;

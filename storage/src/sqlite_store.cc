@@ -4,6 +4,7 @@
 #include <sqlite3.h>
 #include <unistd.h>
 
+#include <algorithm>
 #include <bit>
 #include <cerrno>
 #include <chrono>
@@ -209,7 +210,7 @@ constexpr absl::string_view kForEachWords =
 constexpr absl::string_view kPrefetchWords =
     "SELECT " ODU_VIEW_COLUMNS
     ", w.words FROM words w JOIN views v ON v.id = w.view_id JOIN objects o ON o.id = v.object_id"
-    " WHERE w.model_id = ?1 AND w.view_id >= ?2 AND w.view_id < ?3";
+    " WHERE w.model_id = ?1 AND w.view_id BETWEEN ?2 AND ?3";
 #undef ODU_VIEW_COLUMNS
 
 constexpr absl::string_view kSelectObjectByLabel =
@@ -451,36 +452,44 @@ class ReadPool {
 // retrain has each view's words beside its features, spread over the whole file; a scan that
 // reads them one page at a time then waits on the disk for every page (100 k views: 34.7 s
 // cold against 8-10 s warm, docs/BENCHMARKS.md). Helpers on connections of their own read
-// chunks of view ids ahead of the scan (the same rows: words, view and object), several at once, so that the scan finds the pages in
-// the page cache. They stay at most kWindowViews ahead (the cache must still hold a page when
-// the scan gets there) and stop at the first error: a helper never changes what the scan
-// returns, only how long it waits.
+// the scan's rows (words, view and object) a range of view ids at a time, several ranges at
+// once, so that the scan finds the pages in the page cache. Each range is read by one helper;
+// they keep at most window_views ahead of the scan (the cache must still hold a page when the
+// scan gets there), skip what the scan has passed and jump over gaps in the view ids. A helper
+// stops at its first error: it never changes what the scan returns, only how long it waits.
 
 constexpr absl::string_view kWordsRange =
     "SELECT min(view_id), max(view_id) FROM words WHERE model_id = ?1";
+constexpr absl::string_view kNextWords =
+    "SELECT min(view_id) FROM words WHERE model_id = ?1 AND view_id > ?2";
 
 struct ReadAheadGeometry {
   int64_t chunk_views = 256;         // view ids a helper reads in one statement
   int64_t window_views = 32 * 1024;  // how far ahead of the scan: ~200 MB of 1500-word views
+  internal::ReadAheadCounters* counters = nullptr;  // tests only
 };
 
 class WordsPrefetch {
  public:
+  // View ids in [first, last], 1 <= first <= last <= kMaxViewId.
+  static constexpr int64_t kMaxViewId = int64_t{1} << 62;
+
   WordsPrefetch(const std::string& path, int busy_timeout_ms, int64_t model_id, int64_t first,
                 int64_t last, int threads, const ReadAheadGeometry& geometry)
       : model_id_(model_id),
-        first_(first),
         last_(last),
-        chunk_(geometry.chunk_views),
-        window_(geometry.window_views),
-        scanned_(first) {
+        geometry_(geometry),
+        scanned_(first - 1),
+        next_(first) {
     for (int t = 0; t < threads; ++t) {
       absl::StatusOr<std::unique_ptr<Connection>> c =
           Connection::Open(path, /*read_only=*/true, busy_timeout_ms);
       if (!c.ok()) break;  // fewer helpers: slower, not wrong
-      threads_.emplace_back([this, conn = std::shared_ptr<Connection>(*std::move(c))] {
-        Run(*conn);
-      });
+      try {
+        threads_.emplace_back([this, conn = *std::move(c)] { Run(*conn); });
+      } catch (const std::system_error&) {
+        break;  // no thread to be had (a pids limit): likewise
+      }
     }
   }
   ~WordsPrefetch() {
@@ -494,47 +503,74 @@ class WordsPrefetch {
   WordsPrefetch(const WordsPrefetch&) = delete;
   WordsPrefetch& operator=(const WordsPrefetch&) = delete;
 
-  // The scan has reached `view_id`.
+  // The scan has read the rows up to `view_id`.
   void Scanned(int64_t view_id) {
     if (view_id < next_notify_) return;
     {
       std::lock_guard<std::mutex> lock(mu_);
       scanned_ = view_id;
     }
-    next_notify_ = view_id + chunk_;
+    next_notify_ = view_id + geometry_.chunk_views;
     cv_.notify_all();
   }
 
  private:
   void Run(Connection& c) {
     while (true) {
-      int64_t from = 0;
+      int64_t from = 0, to = 0;
       {
         std::unique_lock<std::mutex> lock(mu_);
-        from = first_ + chunk_ * next_chunk_;
-        cv_.wait(lock, [&] { return stop_ || from <= scanned_ + window_; });
-        if (stop_ || from > last_) return;
-        ++next_chunk_;
+        // The range is claimed before waiting, so that no two helpers read the same one.
+        next_ = std::max(next_, scanned_ + 1);
+        if (stop_ || next_ > last_) return;
+        from = next_;
+        to = last_ - from < geometry_.chunk_views ? last_ : from + geometry_.chunk_views - 1;
+        next_ = to + 1;
+        cv_.wait(lock, [&] { return stop_ || from - scanned_ <= geometry_.window_views; });
+        if (stop_) return;
+        if (to <= scanned_) continue;  // the scan got there first
       }
       absl::StatusOr<Statement> s = c.Prepare(kPrefetchWords, "ForEachWords read-ahead");
       if (!s.ok()) return;
       s->BindInt(1, model_id_);
       s->BindInt(2, from);
-      s->BindInt(3, from + chunk_);
+      s->BindInt(3, to);
+      int64_t rows = 0;
       while (true) {
         absl::StatusOr<bool> row = s->Step();
         if (!row.ok()) return;
         if (!*row) break;
+        ++rows;
       }
+      Count(rows);
+      if (rows > 0) continue;
+      // A gap in the view ids: go on at the next view that has words.
+      absl::StatusOr<Statement> n = c.Prepare(kNextWords, "ForEachWords read-ahead");
+      if (!n.ok()) return;
+      n->BindInt(1, model_id_);
+      n->BindInt(2, to);
+      absl::StatusOr<bool> row = n->Step();
+      if (!row.ok()) return;
+      Count(0);
+      const int64_t found = *row && !n->ColumnNull(0) ? n->ColumnInt(0) : last_ + 1;
+      std::lock_guard<std::mutex> lock(mu_);
+      next_ = std::max(next_, found);
     }
   }
 
-  const int64_t model_id_, first_, last_, chunk_, window_;
+  void Count(int64_t rows) const {
+    if (geometry_.counters == nullptr) return;
+    geometry_.counters->statements += 1;
+    geometry_.counters->rows += rows;
+  }
+
+  const int64_t model_id_, last_;
+  const ReadAheadGeometry geometry_;
   int64_t next_notify_ = 0;  // the scan's thread only
   std::mutex mu_;            // guards the members below
   std::condition_variable cv_;
-  int64_t scanned_;
-  int64_t next_chunk_ = 0;
+  int64_t scanned_;  // the scan has read every row up to this view id
+  int64_t next_;     // the first view id no helper has claimed
   bool stop_ = false;
   std::vector<std::thread> threads_;
 };
@@ -1079,22 +1115,27 @@ absl::Status SqliteStore::ForEachWords(
   absl::StatusOr<ReadPool::Lease> c = readers_.Acquire();
   if (!c.ok()) return c.status();
   if (absl::Status found = RequireModel(**c, model_id, kOp); !found.ok()) return found;
-  // One statement, one read transaction (see ForEachFeatures). Rows come in view order from
-  // the primary key (model_id, view_id) without a sort.
+  // The read-ahead's range; should it fail, the scan goes on without read-ahead (the scan's
+  // own statement then reports what is wrong).
   std::optional<WordsPrefetch> prefetch;
   if (options_.prefetch_threads > 0) {
-    absl::StatusOr<Statement> range = (*c)->Prepare(kWordsRange, kOp);
-    if (!range.ok()) return range.status();
-    range->BindInt(1, model_id);
-    absl::StatusOr<bool> row = range->Step();
-    if (!row.ok()) return row.status();
-    const int64_t first = range->ColumnInt(0), last = range->ColumnInt(1);
+    int64_t first = 0, last = 0;
+    if (absl::StatusOr<Statement> range = (*c)->Prepare(kWordsRange, kOp); range.ok()) {
+      range->BindInt(1, model_id);
+      if (absl::StatusOr<bool> row = range->Step(); row.ok() && *row && !range->ColumnNull(0)) {
+        first = range->ColumnInt(0);
+        last = range->ColumnInt(1);
+      }
+    }
     // Small libraries are read in a moment without help.
-    if (*row && last - first >= 4 * read_ahead_.chunk_views) {
+    if (first >= 1 && last <= WordsPrefetch::kMaxViewId &&
+        last - first >= 4 * read_ahead_.chunk_views) {
       prefetch.emplace(path_, options_.busy_timeout_ms, model_id, first, last,
                        options_.prefetch_threads, read_ahead_);
     }
   }
+  // One statement, one read transaction (see ForEachFeatures). Rows come in view order from
+  // the primary key (model_id, view_id) without a sort.
   absl::StatusOr<Statement> s = (*c)->Prepare(kForEachWords, kOp);
   if (!s.ok()) return s.status();
   s->BindInt(1, model_id);
@@ -1279,14 +1320,17 @@ absl::StatusOr<std::string> WriterPragmaForTesting(Store& store, absl::string_vi
   return sqlite->WriterPragma(name);
 }
 
-absl::Status SetReadAheadForTesting(Store& store, int64_t chunk_views, int64_t window_views) {
+absl::Status SetReadAheadForTesting(Store& store, int64_t chunk_views, int64_t window_views,
+                                    ReadAheadCounters* counters) {
   auto* sqlite = dynamic_cast<SqliteStore*>(&store);
   if (sqlite == nullptr) return absl::InvalidArgumentError("not a SQLite store");
-  if (chunk_views < 1 || window_views < 0) {
-    return absl::InvalidArgumentError(
-        absl::StrCat("read-ahead chunk ", chunk_views, ", window ", window_views));
+  if (chunk_views < 1 || chunk_views > (int64_t{1} << 40) || window_views < 0 ||
+      window_views > (int64_t{1} << 40)) {
+    return absl::InvalidArgumentError(absl::StrCat("read-ahead chunk ", chunk_views, ", window ",
+                                                   window_views,
+                                                   ": must be in [1, 2^40] and [0, 2^40]"));
   }
-  sqlite->SetReadAhead({chunk_views, window_views});
+  sqlite->SetReadAhead({chunk_views, window_views, counters});
   return absl::OkStatus();
 }
 

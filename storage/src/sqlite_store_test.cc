@@ -14,6 +14,7 @@
 #include <random>
 #include <string>
 #include <thread>
+#include <utility>
 #include <vector>
 
 #include "absl/strings/str_cat.h"
@@ -563,6 +564,7 @@ TEST_F(SqliteStoreTest, ForEachWordsVisitsViewsInIdOrder) {
 // The read-ahead only warms the page cache: with any number of helpers, and chunks small
 // enough that they wait for the scan, the walk sees exactly the rows it sees without them, also
 // with gaps in the view ids, a second model's words interleaved, and a callback that stops it.
+// Each row is read ahead at most once, and most are when the scan is slow.
 TEST_F(SqliteStoreTest, ForEachWordsReadAheadChangesNoRow) {
   const int64_t model = CreateModel("tree");
   const int64_t other = CreateModel("other tree");
@@ -586,8 +588,24 @@ TEST_F(SqliteStoreTest, ForEachWordsReadAheadChangesNoRow) {
     SqliteOptions options;
     options.prefetch_threads = threads;
     Open(options);
-    ASSERT_TRUE(internal::SetReadAheadForTesting(*store_, 8, 24).ok());
+    internal::ReadAheadCounters counters;
+    ASSERT_TRUE(internal::SetReadAheadForTesting(*store_, 8, 24, &counters).ok());
     EXPECT_EQ(AllWords(model), expected) << threads << " helpers";
+    EXPECT_LE(counters.rows, static_cast<int64_t>(expected.size())) << threads << " helpers";
+    // A slow scan: the helpers are ahead of it.
+    counters.rows = 0;
+    size_t seen = 0;
+    ASSERT_TRUE(store_
+                    ->ForEachWords(model,
+                                   [&](const ViewRecord&, std::vector<uint32_t>&&) {
+                                     ++seen;
+                                     std::this_thread::sleep_for(std::chrono::microseconds(300));
+                                     return absl::OkStatus();
+                                   })
+                    .ok());
+    EXPECT_EQ(seen, expected.size());
+    EXPECT_LE(counters.rows, static_cast<int64_t>(expected.size())) << threads << " helpers";
+    EXPECT_GE(counters.rows, static_cast<int64_t>(expected.size() / 2)) << threads << " helpers";
     int calls = 0;
     absl::Status stopped =
         store_->ForEachWords(model, [&](const ViewRecord&, std::vector<uint32_t>&&) {
@@ -596,8 +614,49 @@ TEST_F(SqliteStoreTest, ForEachWordsReadAheadChangesNoRow) {
     EXPECT_EQ(stopped, absl::CancelledError("enough"));
     EXPECT_EQ(calls, 50);
   }
-  EXPECT_EQ(internal::SetReadAheadForTesting(*store_, 0, 24).code(),
-            absl::StatusCode::kInvalidArgument);
+  for (auto [chunk, window] : {std::pair<int64_t, int64_t>{0, 24}, {8, -1}}) {
+    absl::Status bad = internal::SetReadAheadForTesting(*store_, chunk, window);
+    EXPECT_EQ(bad.code(), absl::StatusCode::kInvalidArgument);
+    EXPECT_NE(bad.message().find(absl::StrCat("chunk ", chunk, ", window ", window)),
+              std::string::npos)
+        << bad;
+  }
+}
+
+// View ids with a gap of 10^12 (a restored or edited sequence): the helpers jump over it
+// instead of reading 10^11 empty ranges.
+TEST_F(SqliteStoreTest, ForEachWordsReadAheadJumpsOverAGap) {
+  const int64_t model = CreateModel("tree");
+  for (int i = 0; i < 100; ++i) Add(MakeView("mug", absl::StrCat("a-", i), 3, model, i));
+  store_.reset();
+  {
+    sqlite3* db = nullptr;
+    ASSERT_EQ(sqlite3_open(path_.c_str(), &db), SQLITE_OK);
+    ASSERT_EQ(
+        sqlite3_exec(db, "UPDATE sqlite_sequence SET seq = 1000000000000 WHERE name = 'views'",
+                     nullptr, nullptr, nullptr),
+        SQLITE_OK);
+    sqlite3_close(db);
+  }
+  Open();
+  for (int i = 0; i < 100; ++i) Add(MakeView("cup", absl::StrCat("b-", i), 3, model, 100 + i));
+  internal::ReadAheadCounters counters;
+  ASSERT_TRUE(internal::SetReadAheadForTesting(*store_, 8, int64_t{1} << 40, &counters).ok());
+  size_t seen = 0;
+  ASSERT_TRUE(store_
+                  ->ForEachWords(model,
+                                 [&](const ViewRecord& v, std::vector<uint32_t>&&) {
+                                   ++seen;
+                                   if (seen == 101) {
+                                     EXPECT_GT(v.id, 1000000000000u);
+                                   }
+                                   std::this_thread::sleep_for(std::chrono::microseconds(300));
+                                   return absl::OkStatus();
+                                 })
+                  .ok());
+  EXPECT_EQ(seen, 200u);
+  EXPECT_LT(counters.statements, 200) << counters.rows;
+  EXPECT_GT(counters.rows, 100);
 }
 
 TEST_F(SqliteStoreTest, ForEachFeaturesAndPutFeatures) {

@@ -164,9 +164,14 @@ class Client {
   absl::StatusOr<Recognition> Recognize(std::string_view image,
                                         const RecognizeOptions& options = {});
   // Several images at once, e.g. the ROIs of one frame: up to `max_in_flight` Recognize calls
-  // run side by side (a server with one OpenCV thread per call, the shipped setting, answers
-  // two ROIs in about the time of one on 2 cores). One result per image, in input order, each
-  // with its own status; INVALID_ARGUMENT when max_in_flight is outside 1..64.
+  // run side by side (a server with one OpenCV thread per call, the default, answers two ROIs
+  // in about the time of one on 2 cores). One result per image, in input order, each with its
+  // own status; the deadline (and the retries) are per image, as in Recognize. Once an image
+  // gets UNAVAILABLE or DEADLINE_EXCEEDED the images not sent yet are not sent and get that
+  // code. INVALID_ARGUMENT when max_in_flight is outside 1..kMaxRecognizeInFlight (the
+  // server admits 8 Recognize calls at once by default, --max-concurrent-recognize, and
+  // refuses more with RESOURCE_EXHAUSTED).
+  static constexpr int kMaxRecognizeInFlight = 8;
   absl::StatusOr<std::vector<absl::StatusOr<Recognition>>> RecognizeAll(
       const std::vector<std::string_view>& images, const RecognizeOptions& options = {},
       int max_in_flight = 2);
