@@ -1712,7 +1712,15 @@ TEST(Server, ShutdownDrainsAndExitsZero) {
       if (s.error_code() == grpc::UNAVAILABLE) std::this_thread::sleep_for(20ms);
     }
   });
-  std::this_thread::sleep_for(500ms);
+  // SIGTERM once a call has been answered (not after a fixed time: a loaded machine may need
+  // longer for the first).
+  for (const Clock::time_point until = Clock::now() + 30s; Clock::now() < until;) {
+    {
+      std::lock_guard<std::mutex> lock(mu);
+      if (codes[grpc::OK] > 0) break;
+    }
+    std::this_thread::sleep_for(20ms);
+  }
   const Clock::time_point t0 = Clock::now();
   server->SignalTerm();
   bool saw_not_serving = false;
