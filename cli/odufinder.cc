@@ -220,6 +220,11 @@ int Main(int argc, char** argv) {
   rec->add_option("images", images, "image files")->required();
   rec->add_option("--annotate", annotate, "write the image with clusters, boxes and labels");
   rec->add_flag("--json", json, "JSON output");
+  int rec_in_flight = 2;
+  rec->add_option("--in-flight", rec_in_flight,
+                  "with the server: images recognized at once (1 = one by one)")
+      ->check(CLI::Range(1, client::Client::kMaxRecognizeInFlight))
+      ->capture_default_str();
   AddRecognizerFlags(rec, &settings.recognizer, &formula);
 
   // eval
@@ -309,7 +314,7 @@ int Main(int argc, char** argv) {
   if (*rec) {
     if (model_path.empty()) {
       online.json = json;
-      return RecognizeOnline(online, images, annotate, settings.recognizer.top_n);
+      return RecognizeOnline(online, images, annotate, settings.recognizer.top_n, rec_in_flight);
     }
     absl::StatusOr<std::unique_ptr<core::Model>> model = LoadModel(model_path);
     if (!model.ok()) return Fail(model.status());

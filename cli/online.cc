@@ -395,16 +395,24 @@ int RunOnline(const CLI::App& cmd, const OnlineFlags& f) {
 }
 
 int RecognizeOnline(const OnlineFlags& f, const std::vector<std::string>& images,
-                    const std::string& annotate, int top_n) {
+                    const std::string& annotate, int top_n, int in_flight) {
   absl::StatusOr<std::unique_ptr<client::Client>> c = Connect(f);
   if (!c.ok()) return Fail(c.status());
+  // All files first, so that a missing one fails before any call; then in_flight at a time.
+  std::vector<std::string> files;
+  for (const std::string& path : images) {
+    absl::StatusOr<std::string> bytes = ReadFile(path);
+    if (!bytes.ok()) return Fail(bytes.status());
+    files.push_back(*std::move(bytes));
+  }
+  client::RecognizeOptions o;
+  o.top_n = top_n;
+  absl::StatusOr<std::vector<absl::StatusOr<client::Recognition>>> results =
+      (*c)->RecognizeAll(std::vector<std::string_view>(files.begin(), files.end()), o, in_flight);
+  if (!results.ok()) return Fail(results.status());
   nlohmann::json all = nlohmann::json::array();
   for (size_t i = 0; i < images.size(); ++i) {
-    absl::StatusOr<std::string> bytes = ReadFile(images[i]);
-    if (!bytes.ok()) return Fail(bytes.status());
-    client::RecognizeOptions o;
-    o.top_n = top_n;
-    absl::StatusOr<client::Recognition> r = (*c)->Recognize(*bytes, o);
+    const absl::StatusOr<client::Recognition>& r = (*results)[i];
     if (!r.ok()) {
       return Fail(
           absl::Status(r.status().code(), images[i] + ": " + std::string(r.status().message())));

@@ -38,9 +38,10 @@ std::vector<CLI::App*> AddOnlineCommands(CLI::App& app, OnlineFlags& flags);
 // Runs the online command that was parsed; the exit status (0, or the gRPC status code).
 int RunOnline(const CLI::App& command, const OnlineFlags& flags);
 
-// `recognize IMAGE...` against the server (no --model); --annotate draws boxes and labels.
+// `recognize IMAGE...` against the server (no --model), in_flight images at a time
+// (Client::RecognizeAll); --annotate draws boxes and labels.
 int RecognizeOnline(const OnlineFlags& flags, const std::vector<std::string>& images,
-                    const std::string& annotate, int top_n);
+                    const std::string& annotate, int top_n, int in_flight);
 // `eval --queries Q` against the server; prints the same report as the offline eval.
 int EvalOnline(const OnlineFlags& flags, const std::string& queries_path,
                const std::string& json_out, bool with_outcomes, int threads);

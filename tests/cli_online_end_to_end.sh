@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # The online odufinder commands end to end against a real odufinder-server on a free port:
-# import (twice: the second adds nothing), retrain --wait, recognize --json, eval, objects,
-# views, stats, backup, delete-view, delete-object, health; the exit codes and messages on bad
-# input and on a stopped server. With ../shared/data (or $ODU_DATA): the same on a smvs-dvd
+# import (twice: the second adds nothing), retrain --wait, recognize --json (one image, and
+# three in flight), eval, objects, views, stats, backup, delete-view, delete-object, health; the
+# exit codes and messages on bad input and on a stopped server. With ../shared/data (or $ODU_DATA): the same on a smvs-dvd
 # subset (first 30 DVDs and their queries).
 # Usage: cli_online_end_to_end.sh ODUFINDER ODUFINDER_SERVER OPENCV_SAMPLES [DATA_DIR]
 set -euo pipefail
@@ -54,6 +54,20 @@ grep -q '"label": "box"' "$work/r.json" || fail "box not recognized: $(head -c 5
 grep -q '"unknown": false' "$work/r.json" || fail "box_in_scene called unknown"
 grep -q '"model_version": 1' "$work/r.json" || fail "no model version"
 [ -s "$work/a.jpg" ] || fail "no annotated image"
+# Several images, 3 in flight: one answer each, in the order given.
+"$cli" recognize --server "$S" "$samples/box_in_scene.png" "$samples/box.png" \
+  "$samples/box_in_scene.png" --json --in-flight 3 > "$work/r3.json" || fail "recognize x3 exited $?"
+python3 - "$work/r3.json" "$samples" <<'PY' || fail "recognize x3: $(head -c 800 "$work/r3.json")"
+import json, sys
+answers = json.load(open(sys.argv[1]))
+want = [sys.argv[2] + "/" + n for n in ("box_in_scene.png", "box.png", "box_in_scene.png")]
+assert [a["image"] for a in answers] == want, [a["image"] for a in answers]
+assert all(a["objects"][0]["label"] == "box" and not a["unknown"] for a in answers)
+PY
+set +e
+"$cli" recognize --server "$S" "$samples/box.png" --in-flight 0 2> "$work/err"; rc=$?
+set -e
+[ "$rc" != 0 ] && grep -q "in-flight" "$work/err" || fail "--in-flight 0 accepted ($rc)"
 
 {
   printf 'path\tlabel\n'
