@@ -2,8 +2,8 @@
 # The online odufinder commands end to end against a real odufinder-server on a free port:
 # import (twice: the second adds nothing), retrain --wait, recognize --json (one image, and
 # three in flight), eval, objects, views, stats, backup, delete-view, delete-object, health; the
-# exit codes and messages on bad input and on a stopped server. With ../shared/data (or $ODU_DATA): the same on a smvs-dvd
-# subset (first 30 DVDs and their queries).
+# exit codes and messages on bad input and on a stopped server. With ../shared/data (or
+# $ODU_DATA): the same on a smvs-dvd subset (first 30 DVDs and their queries).
 # Usage: cli_online_end_to_end.sh ODUFINDER ODUFINDER_SERVER OPENCV_SAMPLES [DATA_DIR]
 set -euo pipefail
 cli="$1"; srv="$2"; samples="$3"; data="${ODU_DATA:-${4:-}}"
