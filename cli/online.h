@@ -39,7 +39,8 @@ std::vector<CLI::App*> AddOnlineCommands(CLI::App& app, OnlineFlags& flags);
 int RunOnline(const CLI::App& command, const OnlineFlags& flags);
 
 // `recognize IMAGE...` against the server (no --model), in_flight images at a time
-// (Client::RecognizeAll); --annotate draws boxes and labels.
+// (Client::RecognizeAll: every image is sent unless the link goes down); the output stops at
+// the first image that failed, whose error is the exit status. --annotate draws boxes and labels.
 int RecognizeOnline(const OnlineFlags& flags, const std::vector<std::string>& images,
                     const std::string& annotate, int top_n, int in_flight);
 // `eval --queries Q` against the server; prints the same report as the offline eval.

@@ -54,15 +54,22 @@ grep -q '"label": "box"' "$work/r.json" || fail "box not recognized: $(head -c 5
 grep -q '"unknown": false' "$work/r.json" || fail "box_in_scene called unknown"
 grep -q '"model_version": 1' "$work/r.json" || fail "no model version"
 [ -s "$work/a.jpg" ] || fail "no annotated image"
-# Several images, 3 in flight: one answer each, in the order given.
+# Several images, 3 in flight: one answer each, in the order given (each answer's keypoint count
+# is the one a call with that image alone gets).
 "$cli" recognize --server "$S" "$samples/box_in_scene.png" "$samples/box.png" \
-  "$samples/box_in_scene.png" --json --in-flight 3 > "$work/r3.json" || fail "recognize x3 exited $?"
-python3 - "$work/r3.json" "$samples" <<'PY' || fail "recognize x3: $(head -c 800 "$work/r3.json")"
+  "$samples/graf3.png" --json --in-flight 3 > "$work/r3.json" || fail "recognize x3 exited $?"
+for n in box_in_scene.png box.png graf3.png; do
+  "$cli" recognize --server "$S" "$samples/$n" --json > "$work/one-$n.json" || fail "recognize $n"
+done
+python3 - "$work" <<'PY' || fail "recognize x3: $(head -c 800 "$work/r3.json")"
 import json, sys
-answers = json.load(open(sys.argv[1]))
-want = [sys.argv[2] + "/" + n for n in ("box_in_scene.png", "box.png", "box_in_scene.png")]
-assert [a["image"] for a in answers] == want, [a["image"] for a in answers]
-assert all(a["objects"][0]["label"] == "box" and not a["unknown"] for a in answers)
+w = sys.argv[1]
+answers = json.load(open(w + "/r3.json"))
+names = ("box_in_scene.png", "box.png", "graf3.png")
+alone = [json.load(open(w + "/one-" + n + ".json"))["keypoints"] for n in names]
+assert [a["keypoints"] for a in answers] == alone, ([a["keypoints"] for a in answers], alone)
+assert len(set(alone)) == 3, alone
+assert [a["image"].rsplit("/", 1)[1] for a in answers] == list(names)
 PY
 set +e
 "$cli" recognize --server "$S" "$samples/box.png" --in-flight 0 2> "$work/err"; rc=$?

@@ -266,7 +266,7 @@ absl::StatusOr<std::vector<absl::StatusOr<Recognition>>> Client::RecognizeAll(
         std::lock_guard<std::mutex> lock(mu);
         if (!link_down.ok()) {
           out[i] = absl::Status(link_down.code(),
-                                absl::StrCat("not sent, an earlier image failed: ",
+                                absl::StrCat("not sent, another image failed: ",
                                              link_down.message()));
           continue;
         }
@@ -281,6 +281,7 @@ absl::StatusOr<std::vector<absl::StatusOr<Recognition>>> Client::RecognizeAll(
   };
   const size_t helpers = std::min<size_t>(static_cast<size_t>(max_in_flight), images.size());
   std::vector<std::thread> pool;
+  pool.reserve(helpers);  // only a thread's start can throw below
   for (size_t t = 1; t < helpers; ++t) {
     try {
       pool.emplace_back(work);

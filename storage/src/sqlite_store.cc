@@ -454,8 +454,8 @@ class ReadPool {
 // cold against 8-10 s warm, docs/BENCHMARKS.md). Helpers on connections of their own read
 // the scan's rows (words, view and object) a range of view ids at a time, several ranges at
 // once, so that the scan finds the pages in the page cache. Each range is read by one helper;
-// they keep at most window_views ahead of the scan (the cache must still hold a page when the
-// scan gets there), skip what the scan has passed and jump over gaps in the view ids. A helper
+// they keep about window_views ahead of the scan (the cache must still hold a page when
+// the scan gets there), skip what the scan has passed and jump over gaps in the view ids. A helper
 // stops at its first error: it never changes what the scan returns, only how long it waits.
 
 constexpr absl::string_view kWordsRange =
@@ -481,6 +481,7 @@ class WordsPrefetch {
         geometry_(geometry),
         scanned_(first - 1),
         next_(first) {
+    threads_.reserve(static_cast<size_t>(threads));  // only a thread's start can throw below
     for (int t = 0; t < threads; ++t) {
       absl::StatusOr<std::unique_ptr<Connection>> c =
           Connection::Open(path, /*read_only=*/true, busy_timeout_ms);
@@ -505,6 +506,7 @@ class WordsPrefetch {
 
   // The scan has read the rows up to `view_id`.
   void Scanned(int64_t view_id) {
+    view_id = std::min(view_id, last_);  // a view added after the range was read: no overflow
     if (view_id < next_notify_) return;
     {
       std::lock_guard<std::mutex> lock(mu_);

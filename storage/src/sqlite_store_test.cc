@@ -599,13 +599,14 @@ TEST_F(SqliteStoreTest, ForEachWordsReadAheadChangesNoRow) {
                     ->ForEachWords(model,
                                    [&](const ViewRecord&, std::vector<uint32_t>&&) {
                                      ++seen;
-                                     std::this_thread::sleep_for(std::chrono::microseconds(300));
+                                     std::this_thread::sleep_for(std::chrono::milliseconds(1));
                                      return absl::OkStatus();
                                    })
                     .ok());
     EXPECT_EQ(seen, expected.size());
     EXPECT_LE(counters.rows, static_cast<int64_t>(expected.size())) << threads << " helpers";
-    EXPECT_GE(counters.rows, static_cast<int64_t>(expected.size() / 2)) << threads << " helpers";
+    // (A loose bound: the helpers start while the scan runs, on a machine that may be loaded.)
+    EXPECT_GE(counters.rows, static_cast<int64_t>(expected.size() / 4)) << threads << " helpers";
     int calls = 0;
     absl::Status stopped =
         store_->ForEachWords(model, [&](const ViewRecord&, std::vector<uint32_t>&&) {
