@@ -220,11 +220,14 @@ int Main(int argc, char** argv) {
   rec->add_option("images", images, "image files")->required();
   rec->add_option("--annotate", annotate, "write the image with clusters, boxes and labels");
   rec->add_flag("--json", json, "JSON output");
+  // Images (ROIs) one command sends at once (Client::RecognizeAll).
+  auto add_in_flight = [](CLI::App* command, int* in_flight, const std::string& what) {
+    command->add_option("--in-flight", *in_flight, what + " recognized at once (1 = one by one)")
+        ->check(CLI::Range(1, client::Client::kMaxRecognizeInFlight))
+        ->capture_default_str();
+  };
   int rec_in_flight = 2;
-  rec->add_option("--in-flight", rec_in_flight,
-                  "with the server: images recognized at once (1 = one by one)")
-      ->check(CLI::Range(1, client::Client::kMaxRecognizeInFlight))
-      ->capture_default_str();
+  add_in_flight(rec, &rec_in_flight, "with the server: images");
   AddRecognizerFlags(rec, &settings.recognizer, &formula);
 
   // eval
@@ -276,9 +279,7 @@ int Main(int argc, char** argv) {
   }
   rcloud->add_option("--server", online.server, "odufinder-server HOST:PORT")
       ->capture_default_str();
-  rcloud->add_option("--in-flight", cloud.in_flight, "ROIs recognized at once (1 = one by one)")
-      ->check(CLI::Range(1, client::Client::kMaxRecognizeInFlight))
-      ->capture_default_str();
+  add_in_flight(rcloud, &cloud.in_flight, "ROIs");
 
   try {
     app.parse(argc, argv);

@@ -265,6 +265,14 @@ absl::StatusOr<Recognition> Model::RecognizeFeatures(Features features,
 
 namespace {
 
+// Stronger evidence first: more inliers, then the higher retrieval score, then the lower object
+// id (a total order, so that results do not depend on the order candidates arrived in).
+bool StrongerEvidence(const Detection& a, const Detection& b) {
+  if (a.inliers != b.inliers) return a.inliers > b.inliers;
+  if (a.score != b.score) return a.score > b.score;
+  return a.object_id < b.object_id;
+}
+
 struct ViewEvidence {
   double sum = 0;
   std::vector<int> clusters;
@@ -436,12 +444,9 @@ absl::StatusOr<Recognition> Model::Run(Features features, const RecognizerOption
         std::vector<Detection*> order;
         for (Detection& d : out.objects) order.push_back(&d);
         const size_t n = std::min(order.size(), static_cast<size_t>(options.refine_top));
-        std::partial_sort(order.begin(), order.begin() + n, order.end(),
-                          [](const Detection* a, const Detection* b) {
-                            if (a->inliers != b->inliers) return a->inliers > b->inliers;
-                            if (a->score != b->score) return a->score > b->score;
-                            return a->object_id < b->object_id;
-                          });
+        std::partial_sort(
+            order.begin(), order.begin() + n, order.end(),
+            [](const Detection* a, const Detection* b) { return StrongerEvidence(*a, *b); });
         VerificationOptions fine = options.verification;
         fine.match_depth = options.refine_match_depth;
         for (size_t k = 0; k < n; ++k) {
@@ -478,9 +483,7 @@ absl::StatusOr<Recognition> Model::Run(Features features, const RecognizerOption
   // matches says little.
   std::sort(out.objects.begin(), out.objects.end(), [](const Detection& a, const Detection& b) {
     if (a.accepted != b.accepted) return a.accepted;
-    if (a.inliers != b.inliers) return a.inliers > b.inliers;
-    if (a.score != b.score) return a.score > b.score;
-    return a.object_id < b.object_id;
+    return StrongerEvidence(a, b);
   });
   if (static_cast<int>(out.objects.size()) > options.top_n) out.objects.resize(options.top_n);
   out.unknown = out.objects.empty() || !out.objects.front().accepted;
@@ -506,6 +509,7 @@ absl::StatusOr<size_t> Model::Calibrate(const std::vector<CalibrationQuery>& que
   // second look (RecognizerOptions::refine_top), which it decides; so that the result does not
   // depend on what the model was calibrated on before, a first fit starts from the uncalibrated
   // prior and a second fit is made with the second look decided by the first.
+  // (StrongerEvidence's order, but of exact ties the first in the result's order.)
   auto add_strongest = [&samples](const Recognition& r, uint32_t truth, bool known) {
     const Detection* top = nullptr;
     for (const Detection& d : r.objects) {
