@@ -1,6 +1,6 @@
 # odu_server: the gRPC service over core and storage; odufinder-server: the program.
 find_package(spdlog REQUIRED)
-add_library(odu_server STATIC src/input_check.cc src/library.cc src/service.cc)
+add_library(odu_server STATIC src/health.cc src/input_check.cc src/library.cc src/service.cc)
 add_library(odu::server ALIAS odu_server)
 target_include_directories(odu_server PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/src)
 target_link_libraries(odu_server
@@ -10,7 +10,7 @@ target_link_libraries(odu_server
   PRIVATE odu_warnings)
 
 add_executable(odufinder-server src/main.cc)
-target_link_libraries(odufinder-server PRIVATE odu_server CLI11::CLI11 gRPC::grpc++_reflection
+target_link_libraries(odufinder-server PRIVATE odu_server CLI11::CLI11 gRPC::grpc++_reflection absl::str_format
                                                odu_warnings)
 
 add_executable(input_check_test src/input_check_test.cc)

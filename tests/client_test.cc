@@ -272,6 +272,56 @@ TEST(ClientTest, RecognizeRetriesUntilTheServerIsBack) {
   EXPECT_EQ(r->detections[0].label, "box");
 }
 
+// An in-process stand-in for a server in its last instant of shutdown: the first `cancelled`
+// Recognize calls end CANCELLED, as gRPC ends a call that arrives after Server::Shutdown began
+// (grpc/grpc#41785), the next is answered.
+class ShuttingDownServer final : public odufinder::v1::Odufinder::Service {
+ public:
+  explicit ShuttingDownServer(int cancelled) : cancelled_(cancelled) {}
+  grpc::Status Recognize(grpc::ServerContext*, const odufinder::v1::RecognizeRequest*,
+                         odufinder::v1::RecognizeResponse* resp) override {
+    if (calls_.fetch_add(1) < cancelled_) return grpc::Status(grpc::CANCELLED, "CANCELLED");
+    odufinder::v1::Detection* d = resp->add_detections();
+    d->set_label("box");
+    d->set_score(0.9);
+    return grpc::Status::OK;
+  }
+  int calls() const { return calls_; }
+
+ private:
+  const int cancelled_;
+  std::atomic<int> calls_{0};
+};
+
+TEST(ClientTest, RecognizeCancelledByAServerShuttingDownIsRetried) {
+  for (const int attempts : {4, 1}) {
+    ShuttingDownServer fake(1);
+    grpc::ServerBuilder builder;
+    int port = 0;
+    builder.AddListeningPort("127.0.0.1:0", grpc::InsecureServerCredentials(), &port);
+    builder.RegisterService(&fake);
+    std::unique_ptr<grpc::Server> server = builder.BuildAndStart();
+    ASSERT_NE(server, nullptr);
+    client::ClientOptions co;
+    co.address = "127.0.0.1:" + std::to_string(port);
+    co.max_attempts = attempts;
+    co.initial_backoff_s = 0.01;
+    absl::StatusOr<std::unique_ptr<client::Client>> c = client::Client::Connect(co);
+    ASSERT_TRUE(c.ok()) << c.status();
+    absl::StatusOr<client::Recognition> r = (*c)->Recognize("not looked at by the stand-in");
+    if (attempts == 1) {
+      EXPECT_EQ(r.status().code(), absl::StatusCode::kCancelled) << r.status();
+      EXPECT_EQ(fake.calls(), 1);
+    } else {
+      ASSERT_TRUE(r.ok()) << r.status();
+      ASSERT_EQ(r->detections.size(), 1u);
+      EXPECT_EQ(r->detections[0].label, "box");
+      EXPECT_EQ(fake.calls(), 2);
+    }
+    server->Shutdown();
+  }
+}
+
 TEST(ClientTest, ApiEndToEnd) {
   std::unique_ptr<client::Client> c;
   std::unique_ptr<ServerProcess> server = TrainedServer(&c);

@@ -720,6 +720,41 @@ TEST(Server, ReflectionDescribesTheApi) {
   EXPECT_TRUE(stream->Finish().ok());
 }
 
+// The server's own grpc.health.v1.Health (server/src/health.h): "" and the service's full name
+// are known; any other name is NOT_FOUND for Check and SERVICE_UNKNOWN (stream kept open) for
+// Watch, as the health protocol says.
+TEST(Server, HealthKnowsTheServerAndItsService) {
+  std::unique_ptr<ServerProcess> server = StartEmpty();
+  ASSERT_NE(server, nullptr);
+  namespace health = grpc::health::v1;
+  for (const char* name : {"", "odufinder.v1.Odufinder"}) {
+    health::HealthCheckRequest req;
+    req.set_service(name);
+    health::HealthCheckResponse resp;
+    std::unique_ptr<grpc::ClientContext> ctx = ContextWithTimeout(kCallTimeout);
+    grpc::Status s = server->health().Check(ctx.get(), req, &resp);
+    ASSERT_TRUE(s.ok()) << "\"" << name << "\": " << s.error_message();
+    EXPECT_EQ(resp.status(), health::HealthCheckResponse::SERVING) << name;
+  }
+  health::HealthCheckRequest unknown;
+  unknown.set_service("no.such.Service");
+  health::HealthCheckResponse resp;
+  std::unique_ptr<grpc::ClientContext> ctx = ContextWithTimeout(kCallTimeout);
+  grpc::Status s = server->health().Check(ctx.get(), unknown, &resp);
+  EXPECT_EQ(s.error_code(), grpc::NOT_FOUND);
+  EXPECT_TRUE(Contains(s.error_message(), "no.such.Service")) << s.error_message();
+
+  grpc::ClientContext watch_ctx;
+  watch_ctx.set_deadline(std::chrono::system_clock::now() + 30s);
+  auto watch = server->health().Watch(&watch_ctx, unknown);
+  ASSERT_TRUE(watch->Read(&resp));
+  EXPECT_EQ(resp.status(), health::HealthCheckResponse::SERVICE_UNKNOWN);
+  watch_ctx.TryCancel();
+  while (watch->Read(&resp)) {
+  }
+  EXPECT_EQ(watch->Finish().error_code(), grpc::CANCELLED);
+}
+
 TEST(Server, AddViewIsIdempotentPerRequestId) {
   std::unique_ptr<ServerProcess> server = StartTrained();
   ASSERT_NE(server, nullptr);
@@ -1684,6 +1719,13 @@ TEST(Server, AcknowledgedViewsSurviveSigkill) {
   EXPECT_GE(CountRecognized(server->stub()), 9) << "the model survived the kills";
 }
 
+// Two robots loop on Recognize; SIGTERM comes as soon as one call was answered, so that calls
+// are running and others on their way. Each robot, like a well-behaved client, goes elsewhere
+// (here: waits for the exit) after its first UNAVAILABLE, then tries once more. Every call ends
+// OK (drained) or UNAVAILABLE: none gets CANCELLED, which gRPC 1.51 gives calls that reach it
+// after Server::Shutdown (grpc/grpc#41785) and which this test saw before Service::Drain. The
+// health watch ends with the server's own message instead of holding the exit to the drain
+// deadline (5 s here, which every exit took with gRPC's default health service).
 TEST(Server, ShutdownDrainsAndExitsZero) {
   std::unique_ptr<ServerProcess> server = StartTrained({"--drain-seconds", "5"});
   ASSERT_NE(server, nullptr);
@@ -1695,31 +1737,38 @@ TEST(Server, ShutdownDrainsAndExitsZero) {
   ASSERT_TRUE(watch->Read(&health));
   EXPECT_EQ(health.status(), grpc::health::v1::HealthCheckResponse::SERVING);
 
-  std::atomic<bool> stop{false};
+  std::atomic<bool> exited{false};
   std::mutex mu;
   std::map<grpc::StatusCode, int> codes;
   std::string unexpected;
-  std::thread client([&] {
+  int ok_after_unavailable = 0;
+  auto robot = [&](int r) {
     auto stub = v1::Odufinder::NewStub(server->NewChannel());
-    for (int i = 0; !stop; ++i) {
-      v1::RecognizeResponse r;
-      grpc::Status s = Recognize(*stub, Catalog()[i % Catalog().size()].query, &r);
+    bool refused = false;
+    for (int i = r;; i += 2) {
+      v1::RecognizeResponse resp;
+      grpc::Status s = Recognize(*stub, Catalog()[i % Catalog().size()].query, &resp);
       std::lock_guard<std::mutex> lock(mu);
       ++codes[s.error_code()];
       if (!s.ok() && s.error_code() != grpc::UNAVAILABLE && unexpected.empty()) {
         unexpected = std::to_string(s.error_code()) + " " + s.error_message();
       }
-      if (s.error_code() == grpc::UNAVAILABLE) std::this_thread::sleep_for(20ms);
+      if (s.ok() && refused) ++ok_after_unavailable;
+      if (s.error_code() != grpc::UNAVAILABLE) continue;
+      if (refused) return;  // the call after the exit
+      refused = true;
+      mu.unlock();
+      while (!exited) std::this_thread::sleep_for(5ms);
+      mu.lock();
     }
-  });
-  // SIGTERM once a call has been answered (not after a fixed time: a loaded machine may need
-  // longer for the first).
+  };
+  std::thread robot0(robot, 0), robot1(robot, 1);
   for (const Clock::time_point until = Clock::now() + 30s; Clock::now() < until;) {
     {
       std::lock_guard<std::mutex> lock(mu);
       if (codes[grpc::OK] > 0) break;
     }
-    std::this_thread::sleep_for(20ms);
+    std::this_thread::sleep_for(1ms);
   }
   const Clock::time_point t0 = Clock::now();
   server->SignalTerm();
@@ -1730,25 +1779,31 @@ TEST(Server, ShutdownDrainsAndExitsZero) {
     }
   }
   const grpc::Status watch_end = watch->Finish();
+  const double watch_seconds = SecondsSince(t0);
   const int code = server->Wait(15s);
   const double exit_seconds = SecondsSince(t0);
-  std::this_thread::sleep_for(200ms);  // calls after the exit
-  stop = true;
-  client.join();
+  exited = true;
+  robot0.join();
+  robot1.join();
 
   std::cout << "exit " << code << " " << exit_seconds << " s after SIGTERM; health watch "
-            << (saw_not_serving ? "saw NOT_SERVING" : "ended without NOT_SERVING") << " ("
-            << watch_end.error_code() << "); client codes:";
+            << (saw_not_serving ? "saw NOT_SERVING" : "ended without NOT_SERVING") << ", ended "
+            << watch_end.error_code() << " (" << watch_end.error_message() << ") after "
+            << watch_seconds << " s; client codes:";
   for (const auto& [c, n] : codes) std::cout << " " << c << "x" << n;
   std::cout << "\n";
   EXPECT_EQ(code, 0);
-  EXPECT_LT(exit_seconds, 5 + 3);
-  EXPECT_TRUE(saw_not_serving || !watch_end.ok());
+  EXPECT_LT(exit_seconds, 4) << "the exit waited for the drain deadline";
+  EXPECT_TRUE(saw_not_serving);
+  EXPECT_EQ(watch_end.error_code(), grpc::UNAVAILABLE);
+  EXPECT_TRUE(Contains(watch_end.error_message(), "shutting down")) << watch_end.error_message();
   EXPECT_TRUE(unexpected.empty()) << "a call during shutdown failed with " << unexpected;
+  EXPECT_EQ(ok_after_unavailable, 0);
   EXPECT_GT(codes[grpc::OK], 0);
-  EXPECT_GT(codes[grpc::UNAVAILABLE], 0);
+  EXPECT_GE(codes[grpc::UNAVAILABLE], 4);  // each robot: refused while draining, then after exit
   const std::string log = server->Log();
   EXPECT_TRUE(Contains(log, "SIGTERM: draining"));
+  EXPECT_TRUE(Contains(log, "drained in"));
   EXPECT_TRUE(Contains(log, "stopped"));
 }
 

@@ -155,8 +155,10 @@ struct Client::Impl {
     return FromGrpc((stub.get()->*method)(&ctx, req, resp), options.address);
   }
 
-  // Calls `rpc` until it returns something other than UNAVAILABLE, the attempts run out, or
-  // the next backoff would pass the deadline.
+  // Calls `rpc` until it returns something other than UNAVAILABLE or CANCELLED, the attempts
+  // run out, or the next backoff would pass the deadline. These contexts are never cancelled
+  // here, so a CANCELLED came from the server's side: gRPC gives it to a call that arrives
+  // while a server shuts down, before any handler ran it (grpc/grpc#41785).
   template <typename Rpc>
   grpc::Status WithRetry(double deadline_s, Rpc rpc) const {
     const double budget_ms = (deadline_s > 0 ? deadline_s : options.deadline_s) * 1000;
@@ -169,7 +171,9 @@ struct Client::Impl {
       const double left_ms = budget_ms - (NowMs() - start);
       ctx.set_deadline(DeadlineIn(std::max(0.001, left_ms / 1000)));
       s = rpc(&ctx);
-      if (s.error_code() != grpc::UNAVAILABLE || attempt >= options.max_attempts) return s;
+      const bool retryable =
+          s.error_code() == grpc::UNAVAILABLE || s.error_code() == grpc::CANCELLED;
+      if (!retryable || attempt >= options.max_attempts) return s;
       std::uniform_real_distribution<double> jitter(0.8, 1.2);
       const double sleep_ms = std::min(backoff, options.max_backoff_s) * 1000 * jitter(rng);
       if (NowMs() - start + sleep_ms >= budget_ms) return s;

@@ -2,16 +2,17 @@
 //
 // Start-up: open (or create) the database, load the active model and every view, then serve
 // health SERVING. SIGTERM / SIGINT: health NOT_SERVING, new calls UNAVAILABLE, in-flight calls
-// drained up to --drain-seconds, WAL checkpointed, exit 0.
+// drained up to --drain-seconds (then health watches end and gRPC stops), WAL checkpointed,
+// exit 0.
 #include <grpcpp/ext/proto_server_reflection_plugin.h>
 #include <grpcpp/grpcpp.h>
-#include <grpcpp/health_check_service_interface.h>
 #include <opencv2/core/utility.hpp>
 #include <signal.h>
 #include <spdlog/sinks/stdout_sinks.h>
 #include <spdlog/spdlog.h>
 
 #include <CLI/CLI.hpp>
+#include <algorithm>
 #include <chrono>
 #include <cstdio>
 #include <cstdlib>
@@ -22,6 +23,8 @@
 #include <string>
 #include <thread>
 
+#include "absl/strings/str_format.h"
+#include "health.h"
 #include "library.h"
 #include "log_format.h"
 #include "odu/storage/sqlite_store.h"
@@ -195,7 +198,7 @@ int Main(int argc, char** argv) {
       " s");
 
   odu::server::Service svc(**lib, service, log);
-  grpc::EnableDefaultHealthCheckService(true);
+  odu::server::HealthService health;  // ours, not gRPC's default (health.h says why)
   grpc::reflection::InitProtoReflectionServerBuilderPlugin();
   grpc::ServerBuilder builder;
   int port = 0;
@@ -203,13 +206,13 @@ int Main(int argc, char** argv) {
   builder.SetMaxReceiveMessageSize(static_cast<int>(max_message_bytes));
   builder.SetMaxSendMessageSize(static_cast<int>(max_message_bytes));
   builder.RegisterService(&svc);
+  builder.RegisterService(&health);
   std::unique_ptr<grpc::Server> server = builder.BuildAndStart();
   if (!server || port == 0) {
     std::cerr << "odufinder-server: cannot listen on " << listen << "\n";
     return 1;
   }
-  grpc::HealthCheckServiceInterface* health = server->GetHealthCheckService();
-  health->SetServingStatus(true);
+  health.SetServing(true);
   info("serving on port " + std::to_string(port) + " (" + listen + "), database " + db);
   if (!port_file.empty()) {
     // Written through a rename so a reader never sees half a number.
@@ -220,13 +223,35 @@ int Main(int argc, char** argv) {
   int sig = 0;
   sigwait(&signals, &sig);
   info(std::string("signal ") + (sig == SIGTERM ? "SIGTERM" : "SIGINT") + ": draining");
-  health->SetServingStatus(false);
-  svc.StartDraining();
+  const auto drain = std::chrono::milliseconds(static_cast<int64_t>(drain_seconds * 1000));
+  const auto drain_start = std::chrono::steady_clock::now();
+  health.SetServing(false);
   // A running retrain is abandoned (its model is never activated; the old one stays), so that
   // its progress streams end now instead of holding the drain to its deadline.
   (*lib)->CancelRetrain();
-  server->Shutdown(std::chrono::system_clock::now() +
-                   std::chrono::milliseconds(static_cast<int64_t>(drain_seconds * 1000)));
+  // Calls still arriving get UNAVAILABLE from our handlers while gRPC serves on; only once
+  // they have stopped (a quiet spell) or the deadline came does gRPC stop (service.h, Drain).
+  const int running = svc.Drain(drain_start + drain, std::chrono::milliseconds(250));
+  const double drained_s =
+      std::chrono::duration<double>(std::chrono::steady_clock::now() - drain_start).count();
+  if (running > 0) {
+    log->warn("{}", odu::server::MessageBody(
+                        service.json_logs,
+                        absl::StrFormat("%d call%s still running at the drain deadline (%.1f s); "
+                                        "gRPC cancels them",
+                                        running, running == 1 ? "" : "s", drain_seconds)));
+  } else {
+    info(absl::StrFormat("drained in %.2f s", drained_s));
+  }
+  health.Shutdown();  // watch streams end now
+  // No call of ours is running now (or the deadline came): what is left are idle connections
+  // and calls refused in microseconds. gRPC 1.51's Shutdown waits for every client connection
+  // to close, which idle robots never do, so each exit took the full --drain-seconds; give it
+  // half a second to flush the last answers, then it closes them.
+  const auto left = std::clamp<std::chrono::steady_clock::duration>(
+      drain_start + drain - std::chrono::steady_clock::now(),
+      std::chrono::steady_clock::duration::zero(), std::chrono::milliseconds(500));
+  server->Shutdown(std::chrono::system_clock::now() + left);
   server->Wait();
   if (absl::Status s = (*lib)->store().Checkpoint(); !s.ok()) {
     log->error("{}", odu::server::MessageBody(

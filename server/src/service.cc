@@ -193,6 +193,7 @@ grpc::ServerUnaryReactor* Service::Run(grpc::CallbackServerContext* ctx, const c
                                        std::function<grpc::Status(int64_t*)> work) {
   grpc::ServerUnaryReactor* reactor = ctx->DefaultReactor();
   auto log = std::make_shared<CallLog>(*this, ctx, method);
+  std::shared_ptr<void> call = BeginCall();
   if (draining_) {
     grpc::Status s(grpc::UNAVAILABLE, "the server is shutting down; retry on another replica");
     log->Done(s, library_.model_version());
@@ -208,7 +209,7 @@ grpc::ServerUnaryReactor* Service::Run(grpc::CallbackServerContext* ctx, const c
     reactor->Finish(s);
     return reactor;
   }
-  pool_.Submit([this, ctx, reactor, log, in_flight, work = std::move(work)] {
+  pool_.Submit([this, ctx, reactor, log, in_flight, call, work = std::move(work)]() mutable {
     grpc::Status s;
     int64_t version = library_.model_version();
     if (Expired(ctx)) {
@@ -220,8 +221,44 @@ grpc::ServerUnaryReactor* Service::Run(grpc::CallbackServerContext* ctx, const c
     in_flight->fetch_sub(1);
     log->Done(s, version);
     reactor->Finish(s);
+    call.reset();
   });
   return reactor;
+}
+
+std::shared_ptr<void> Service::BeginCall() {
+  // Counted before draining_ is read, and Drain sets draining_ before it reads the count (both
+  // sequentially consistent): a call that saw draining_ false is one Drain waits for.
+  active_calls_.fetch_add(1);
+  last_call_ns_ = std::chrono::duration_cast<std::chrono::nanoseconds>(
+                      std::chrono::steady_clock::now().time_since_epoch())
+                      .count();
+  return std::shared_ptr<void>(nullptr, [this](void*) {
+    if (active_calls_.fetch_sub(1) == 1) {
+      std::lock_guard<std::mutex> lock(calls_mu_);
+      calls_cv_.notify_all();
+    }
+  });
+}
+
+int Service::Drain(std::chrono::steady_clock::time_point deadline,
+                   std::chrono::milliseconds quiet) {
+  using Clock = std::chrono::steady_clock;
+  draining_ = true;
+  std::unique_lock<std::mutex> lock(calls_mu_);
+  for (;;) {
+    const Clock::time_point now = Clock::now();
+    if (now >= deadline) break;
+    if (active_calls_ > 0) {
+      calls_cv_.wait_until(lock, deadline);
+      continue;
+    }
+    const Clock::time_point quiet_from =
+        Clock::time_point(std::chrono::nanoseconds(last_call_ns_.load())) + quiet;
+    if (now >= quiet_from) break;
+    calls_cv_.wait_until(lock, std::min(quiet_from, deadline));
+  }
+  return active_calls_;
 }
 
 grpc::ServerUnaryReactor* Service::Recognize(grpc::CallbackServerContext* ctx,
@@ -446,8 +483,10 @@ namespace {
 
 class RetrainReactor : public grpc::ServerWriteReactor<v1::RetrainProgress> {
  public:
-  RetrainReactor(std::shared_ptr<RetrainJob> job, std::function<void(const grpc::Status&)> done)
-      : job_(std::move(job)), done_(std::move(done)) {}
+  // `call` is held until the stream is done (Service::Drain waits for it).
+  RetrainReactor(std::shared_ptr<RetrainJob> job, std::shared_ptr<void> call,
+                 std::function<void(const grpc::Status&)> done)
+      : job_(std::move(job)), call_(std::move(call)), done_(std::move(done)) {}
 
   void Start() {
     // The listener may outlive this reactor by one call (the job copies its listeners before
@@ -526,6 +565,7 @@ class RetrainReactor : public grpc::ServerWriteReactor<v1::RetrainProgress> {
   };
 
   std::shared_ptr<RetrainJob> job_;
+  std::shared_ptr<void> call_;
   std::function<void(const grpc::Status&)> done_;
   std::shared_ptr<State> state_ = std::make_shared<State>();
   uint64_t handle_ = 0;
@@ -542,6 +582,7 @@ class ImmediateWriteReactor : public grpc::ServerWriteReactor<v1::RetrainProgres
 grpc::ServerWriteReactor<v1::RetrainProgress>* Service::Retrain(grpc::CallbackServerContext* ctx,
                                                                 const v1::RetrainRequest* req) {
   auto log = std::make_shared<CallLog>(*this, ctx, "Retrain");
+  std::shared_ptr<void> call = BeginCall();
   auto fail = [&](const grpc::Status& s) {
     log->Done(s, library_.model_version());
     return new ImmediateWriteReactor(s);
@@ -577,8 +618,9 @@ grpc::ServerWriteReactor<v1::RetrainProgress>* Service::Retrain(grpc::CallbackSe
   if (!job.ok()) return fail(ToGrpc(job.status()));
   log_->info("{}", MessageBody(options_.json_logs, absl::StrCat("retrain ", (*job)->id(),
                                                                  " started by ", ctx->peer())));
-  auto* reactor = new RetrainReactor(
-      *job, [this, log](const grpc::Status& s) { log->Done(s, library_.model_version()); });
+  auto* reactor = new RetrainReactor(*job, std::move(call), [this, log](const grpc::Status& s) {
+    log->Done(s, library_.model_version());
+  });
   reactor->Start();
   return reactor;
 }

@@ -9,6 +9,7 @@
 #pragma once
 
 #include <atomic>
+#include <chrono>
 #include <condition_variable>
 #include <deque>
 #include <functional>
@@ -56,8 +57,14 @@ class Service final : public odufinder::v1::Odufinder::CallbackService {
   Service(Library& library, const ServiceOptions& options, std::shared_ptr<spdlog::logger> log);
   ~Service() override;
 
-  // New calls get UNAVAILABLE from now on (shutdown).
-  void StartDraining() { draining_ = true; }
+  // Shutdown's first half, while gRPC still hands calls to the handlers. From now on new calls
+  // get UNAVAILABLE; returns once no call is running and none has come in for `quiet`, or at
+  // `deadline`, with the number of calls still running. The quiet spell is for calls already on
+  // their way when the signal came: they still reach a handler and get a clean UNAVAILABLE.
+  // After Server::Shutdown they would get CANCELLED from gRPC itself, which kills calls it has
+  // received but not yet handed to a handler (gRPC 1.51; grpc/grpc#41785), so Shutdown must
+  // come after this.
+  int Drain(std::chrono::steady_clock::time_point deadline, std::chrono::milliseconds quiet);
 
   grpc::ServerUnaryReactor* Recognize(grpc::CallbackServerContext* ctx,
                                       const odufinder::v1::RecognizeRequest* req,
@@ -99,7 +106,15 @@ class Service final : public odufinder::v1::Odufinder::CallbackService {
   Library& library_;
   const ServiceOptions options_;
   std::shared_ptr<spdlog::logger> log_;
+  // A call counts from its handler's entry until its answer is handed to gRPC (Drain waits for
+  // it). The token's release ends it.
+  std::shared_ptr<void> BeginCall();
+
   std::atomic<bool> draining_{false};
+  std::mutex calls_mu_;  // with calls_cv_: Drain waits for active_calls_ to reach 0
+  std::condition_variable calls_cv_;
+  std::atomic<int> active_calls_{0};
+  std::atomic<int64_t> last_call_ns_{0};  // steady clock, the newest call's entry
   std::atomic<int> recognize_in_flight_{0};
   std::atomic<int> add_view_in_flight_{0};
   std::atomic<int> other_in_flight_{0};

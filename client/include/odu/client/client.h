@@ -4,7 +4,8 @@
 // Behaviour suited to robots on Wi-Fi:
 //   - every call has a deadline (ClientOptions::deadline_s unless the call sets one);
 //   - keepalive pings keep NAT / access-point state alive and detect a dead link;
-//   - Recognize and AddView are retried on UNAVAILABLE with exponential backoff and jitter,
+//   - Recognize and AddView are retried on UNAVAILABLE (and on CANCELLED, which only a server
+//     that is shutting down gives them) with exponential backoff and jitter,
 //     within their deadline; AddView is safe to retry because it carries a request_id (chosen
 //     once per call, automatically unless given), so a retry never adds a view twice;
 //   - every error is an absl::Status whose code is the gRPC code and whose message says what
@@ -28,7 +29,7 @@ namespace odu::client {
 struct ClientOptions {
   std::string address = "localhost:50051";  // HOST:PORT of odufinder-server
   double deadline_s = 10;                   // default per-call deadline (Retrain: none unless set)
-  int max_attempts = 4;                     // Recognize / AddView on UNAVAILABLE (1 = no retry)
+  int max_attempts = 4;                     // Recognize / AddView (1 = no retry)
   double initial_backoff_s = 0.1;           // doubled per attempt, +-20 % jitter
   double max_backoff_s = 2;
   // How long one connection attempt (TCP + HTTP/2 handshake) may take before it is abandoned.

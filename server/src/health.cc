@@ -1,0 +1,140 @@
+#include "health.h"
+
+#include <optional>
+
+#include "absl/strings/str_cat.h"
+
+namespace odu::server {
+namespace health = grpc::health::v1;
+namespace {
+
+constexpr const char* kOurService = "odufinder.v1.Odufinder";
+
+bool Known(const std::string& service) { return service.empty() || service == kOurService; }
+
+}  // namespace
+
+// One Watch stream. All its state is guarded by the service's mu_; gRPC runs the reactions
+// (OnWriteDone, OnCancel, OnDone) on its own threads, never inside StartWrite or Finish.
+class HealthService::Watcher final : public grpc::ServerWriteReactor<health::HealthCheckResponse> {
+ public:
+  Watcher(HealthService& service, std::string name) : service_(service), name_(std::move(name)) {}
+
+  // With mu_ held: send `s` if it differs from what the client was last sent (or will be).
+  void Update(Status s) {
+    if (finished_) return;
+    const std::optional<Status> last = pending_ ? pending_ : sent_;
+    if (last && *last == s) return;
+    pending_ = s;
+    Pump();
+  }
+  // With mu_ held: end the stream once what is pending is written.
+  void End() {
+    end_ = true;
+    Pump();
+  }
+
+  void OnWriteDone(bool ok) override {
+    std::lock_guard<std::mutex> lock(service_.mu_);
+    writing_ = false;
+    if (!ok) {
+      Finish(grpc::Status(grpc::CANCELLED, "the health watch could not be written"));
+      return;
+    }
+    Pump();
+  }
+  void OnCancel() override {
+    std::lock_guard<std::mutex> lock(service_.mu_);
+    Finish(grpc::Status(grpc::CANCELLED, "the client cancelled the watch"));
+  }
+  void OnDone() override {
+    {
+      std::lock_guard<std::mutex> lock(service_.mu_);
+      service_.watchers_.erase(this);
+    }
+    delete this;
+  }
+
+ private:
+  // With mu_ held.
+  void Pump() {
+    if (finished_ || writing_) return;
+    if (pending_) {
+      sent_ = pending_;
+      pending_.reset();
+      msg_.set_status(*sent_);
+      writing_ = true;
+      StartWrite(&msg_);
+      return;
+    }
+    if (end_) Finish(grpc::Status(grpc::UNAVAILABLE, "the server is shutting down"));
+  }
+  void Finish(const grpc::Status& s) {
+    if (finished_) return;
+    finished_ = true;
+    ServerWriteReactor::Finish(s);
+  }
+
+  HealthService& service_;
+  const std::string name_;
+  health::HealthCheckResponse msg_;  // the message being written
+  std::optional<Status> sent_;
+  std::optional<Status> pending_;
+  bool writing_ = false;
+  bool end_ = false;
+  bool finished_ = false;
+
+  friend class HealthService;
+};
+
+HealthService::~HealthService() = default;
+
+HealthService::Status HealthService::StatusOf(const std::string& service) const {
+  if (!Known(service)) return health::HealthCheckResponse::SERVICE_UNKNOWN;
+  return serving_ && !shut_down_ ? health::HealthCheckResponse::SERVING
+                                 : health::HealthCheckResponse::NOT_SERVING;
+}
+
+void HealthService::SetServing(bool serving) {
+  std::lock_guard<std::mutex> lock(mu_);
+  if (shut_down_) return;
+  serving_ = serving;
+  for (Watcher* w : watchers_) w->Update(StatusOf(w->name_));
+}
+
+void HealthService::Shutdown() {
+  std::lock_guard<std::mutex> lock(mu_);
+  shut_down_ = true;
+  for (Watcher* w : watchers_) {
+    w->Update(StatusOf(w->name_));
+    w->End();
+  }
+}
+
+grpc::ServerUnaryReactor* HealthService::Check(grpc::CallbackServerContext* ctx,
+                                               const health::HealthCheckRequest* req,
+                                               health::HealthCheckResponse* resp) {
+  grpc::ServerUnaryReactor* reactor = ctx->DefaultReactor();
+  std::lock_guard<std::mutex> lock(mu_);
+  if (!Known(req->service())) {
+    reactor->Finish(grpc::Status(
+        grpc::NOT_FOUND, absl::StrCat("unknown service \"", req->service(),
+                                      "\"; this server has \"\" and \"", kOurService, "\"")));
+    return reactor;
+  }
+  resp->set_status(StatusOf(req->service()));
+  reactor->Finish(grpc::Status::OK);
+  return reactor;
+}
+
+grpc::ServerWriteReactor<health::HealthCheckResponse>* HealthService::Watch(
+    grpc::CallbackServerContext*, const health::HealthCheckRequest* req) {
+  auto* w = new Watcher(*this, req->service());
+  std::lock_guard<std::mutex> lock(mu_);
+  watchers_.insert(w);
+  w->Update(StatusOf(w->name_));
+  if (shut_down_) w->End();
+  return w;
+}
+
+}  // namespace odu::server
