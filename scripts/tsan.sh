@@ -6,7 +6,7 @@
 # Recognize + AddView during a retrain's swap, idempotent AddView, a second retrain while one
 # runs, SIGKILL durability (its restarts load the library on --load-threads threads), and
 # recognitions across model swaps with the old models' words retired behind them (that one
-# alone takes ~4 min instrumented). Suppressions (tests/tsan.supp) cover only Debian's
+# alone takes ~4 min instrumented), the shutdown's drain and the health service's watches. Suppressions (tests/tsan.supp) cover only Debian's
 # uninstrumented gRPC, absl, protobuf, OpenCV/TBB and GDAL. Exit status: the first failure's.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -18,5 +18,5 @@ export TSAN_OPTIONS="suppressions=$PWD/tests/tsan.supp halt_on_error=1 second_de
 build/tsan/server/fair_shared_mutex_test
 build/tsan/core/inverted_index_test --gtest_filter='*AddBatch*:*Concurrent*'
 build/tsan/storage/sqlite_store_test
-build/tsan/tests/server_test --gtest_filter='Server.RecognizeAndAddViewDuringRetrainSwap:Server.AddViewIsIdempotentPerRequestId:Server.SecondRetrainWhileRunningThenCancel:Server.AcknowledgedViewsSurviveSigkill:Server.RecognizeAcrossSwapsWithoutFeatureCache'
+build/tsan/tests/server_test --gtest_filter='Server.RecognizeAndAddViewDuringRetrainSwap:Server.AddViewIsIdempotentPerRequestId:Server.SecondRetrainWhileRunningThenCancel:Server.AcknowledgedViewsSurviveSigkill:Server.RecognizeAcrossSwapsWithoutFeatureCache:Server.ShutdownDrainsAndExitsZero:Server.HealthKnowsTheServerAndItsService'
 echo "tsan: all passed"

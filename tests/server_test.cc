@@ -1720,7 +1720,8 @@ TEST(Server, AcknowledgedViewsSurviveSigkill) {
 }
 
 // Two robots loop on Recognize; SIGTERM comes as soon as one call was answered, so that calls
-// are running and others on their way. Each robot, like a well-behaved client, goes elsewhere
+// are running and others on their way, and a robot answered during the drain sends its next
+// call at once. Each robot, like a well-behaved client, goes elsewhere
 // (here: waits for the exit) after its first UNAVAILABLE, then tries once more. Every call ends
 // OK (drained) or UNAVAILABLE: none gets CANCELLED, which gRPC 1.51 gives calls that reach it
 // after Server::Shutdown (grpc/grpc#41785) and which this test saw before Service::Drain. The
@@ -1747,7 +1748,9 @@ TEST(Server, ShutdownDrainsAndExitsZero) {
     bool refused = false;
     for (int i = r;; i += 2) {
       v1::RecognizeResponse resp;
-      grpc::Status s = Recognize(*stub, Catalog()[i % Catalog().size()].query, &resp);
+      // Robot 1's big frames are still being recognized well after the last call came in.
+      grpc::Status s =
+          Recognize(*stub, r == 1 ? LargeQuery() : Catalog()[i % Catalog().size()].query, &resp);
       std::lock_guard<std::mutex> lock(mu);
       ++codes[s.error_code()];
       if (!s.ok() && s.error_code() != grpc::UNAVAILABLE && unexpected.empty()) {

@@ -231,7 +231,7 @@ int Main(int argc, char** argv) {
   (*lib)->CancelRetrain();
   // Calls still arriving get UNAVAILABLE from our handlers while gRPC serves on; only once
   // they have stopped (a quiet spell) or the deadline came does gRPC stop (service.h, Drain).
-  const int running = svc.Drain(drain_start + drain, std::chrono::milliseconds(250));
+  const int running = svc.Drain(drain_start + drain, std::chrono::milliseconds(500));
   const double drained_s =
       std::chrono::duration<double>(std::chrono::steady_clock::now() - drain_start).count();
   if (running > 0) {

@@ -230,10 +230,15 @@ std::shared_ptr<void> Service::BeginCall() {
   // Counted before draining_ is read, and Drain sets draining_ before it reads the count (both
   // sequentially consistent): a call that saw draining_ false is one Drain waits for.
   active_calls_.fetch_add(1);
-  last_call_ns_ = std::chrono::duration_cast<std::chrono::nanoseconds>(
-                      std::chrono::steady_clock::now().time_since_epoch())
-                      .count();
-  return std::shared_ptr<void>(nullptr, [this](void*) {
+  auto now_ns = [] {
+    return std::chrono::duration_cast<std::chrono::nanoseconds>(
+               std::chrono::steady_clock::now().time_since_epoch())
+        .count();
+  };
+  last_call_ns_ = now_ns();
+  return std::shared_ptr<void>(nullptr, [this, now_ns](void*) {
+    // An answer also restarts the quiet spell: its client may send the next call at once.
+    last_call_ns_ = now_ns();
     if (active_calls_.fetch_sub(1) == 1) {
       std::lock_guard<std::mutex> lock(calls_mu_);
       calls_cv_.notify_all();

@@ -59,8 +59,9 @@ class Service final : public odufinder::v1::Odufinder::CallbackService {
 
   // Shutdown's first half, while gRPC still hands calls to the handlers. From now on new calls
   // get UNAVAILABLE; returns once no call is running and none has come in for `quiet`, or at
-  // `deadline`, with the number of calls still running. The quiet spell is for calls already on
-  // their way when the signal came: they still reach a handler and get a clean UNAVAILABLE.
+  // `deadline`, with the number of calls still running. The quiet spell (from the last call's
+  // arrival or answer) is for calls on their way when the signal came and for the next call of
+  // a client answered just now: they still reach a handler and get a clean UNAVAILABLE.
   // After Server::Shutdown they would get CANCELLED from gRPC itself, which kills calls it has
   // received but not yet handed to a handler (gRPC 1.51; grpc/grpc#41785), so Shutdown must
   // come after this.
@@ -114,7 +115,7 @@ class Service final : public odufinder::v1::Odufinder::CallbackService {
   std::mutex calls_mu_;  // with calls_cv_: Drain waits for active_calls_ to reach 0
   std::condition_variable calls_cv_;
   std::atomic<int> active_calls_{0};
-  std::atomic<int64_t> last_call_ns_{0};  // steady clock, the newest call's entry
+  std::atomic<int64_t> last_call_ns_{0};  // steady clock, the newest call's entry or answer
   std::atomic<int> recognize_in_flight_{0};
   std::atomic<int> add_view_in_flight_{0};
   std::atomic<int> other_in_flight_{0};
