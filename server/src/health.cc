@@ -14,8 +14,10 @@ bool Known(const std::string& service) { return service.empty() || service == kO
 
 }  // namespace
 
-// One Watch stream. All its state is guarded by the service's mu_; gRPC runs the reactions
-// (OnWriteDone, OnCancel, OnDone) on its own threads, never inside StartWrite or Finish.
+// One Watch stream. All its state is guarded by the service's mu_, held also around StartWrite
+// and Finish: this relies on gRPC 1.51 running the reactions (OnWriteDone, OnCancel, OnDone) on
+// its executor threads, never inside StartWrite or Finish (not promised by its API; the retrain
+// stream in service.cc relies on it as well).
 class HealthService::Watcher final : public grpc::ServerWriteReactor<health::HealthCheckResponse> {
  public:
   Watcher(HealthService& service, std::string name) : service_(service), name_(std::move(name)) {}

@@ -226,11 +226,9 @@ int Main(int argc, char** argv) {
   const auto drain = std::chrono::milliseconds(static_cast<int64_t>(drain_seconds * 1000));
   const auto drain_start = std::chrono::steady_clock::now();
   health.SetServing(false);
-  // A running retrain is abandoned (its model is never activated; the old one stays), so that
-  // its progress streams end now instead of holding the drain to its deadline.
-  (*lib)->CancelRetrain();
-  // Calls still arriving get UNAVAILABLE from our handlers while gRPC serves on; only once
-  // they have stopped (a quiet spell) or the deadline came does gRPC stop (service.h, Drain).
+  // Calls still arriving get UNAVAILABLE from our handlers while gRPC serves on, a running
+  // retrain is abandoned; only once the calls are done and a quiet spell passed (or at the
+  // deadline) does gRPC stop (service.h, Drain).
   const int running = svc.Drain(drain_start + drain, std::chrono::milliseconds(500));
   const double drained_s =
       std::chrono::duration<double>(std::chrono::steady_clock::now() - drain_start).count();

@@ -178,6 +178,31 @@ class Service::CallLog {
   double start_;
 };
 
+class Service::CallToken {
+ public:
+  // Counted before draining_ is read, and Drain sets draining_ before it reads the count (both
+  // sequentially consistent): a call that saw draining_ false is one Drain waits for.
+  explicit CallToken(Service& service) : service_(service) { service_.active_calls_.fetch_add(1); }
+  ~CallToken() {
+    // An answer restarts the quiet spell too: its client may send the next call at once.
+    if (admitted_) service_.NoteActivity();
+    if (service_.active_calls_.fetch_sub(1) == 1) {
+      std::lock_guard<std::mutex> lock(service_.calls_mu_);
+      service_.calls_cv_.notify_all();
+    }
+  }
+  CallToken(const CallToken&) = delete;
+  CallToken& operator=(const CallToken&) = delete;
+  void Admit() {
+    admitted_ = true;
+    service_.NoteActivity();
+  }
+
+ private:
+  Service& service_;
+  bool admitted_ = false;
+};
+
 Service::Service(Library& library, const ServiceOptions& options,
                  std::shared_ptr<spdlog::logger> log)
     : library_(library),
@@ -193,13 +218,14 @@ grpc::ServerUnaryReactor* Service::Run(grpc::CallbackServerContext* ctx, const c
                                        std::function<grpc::Status(int64_t*)> work) {
   grpc::ServerUnaryReactor* reactor = ctx->DefaultReactor();
   auto log = std::make_shared<CallLog>(*this, ctx, method);
-  std::shared_ptr<void> call = BeginCall();
+  std::shared_ptr<CallToken> call = BeginCall();
   if (draining_) {
     grpc::Status s(grpc::UNAVAILABLE, "the server is shutting down; retry on another replica");
     log->Done(s, library_.model_version());
     reactor->Finish(s);
     return reactor;
   }
+  call->Admit();
   if (in_flight->fetch_add(1) >= limit) {
     in_flight->fetch_sub(1);
     grpc::Status s(grpc::RESOURCE_EXHAUSTED,
@@ -226,30 +252,26 @@ grpc::ServerUnaryReactor* Service::Run(grpc::CallbackServerContext* ctx, const c
   return reactor;
 }
 
-std::shared_ptr<void> Service::BeginCall() {
-  // Counted before draining_ is read, and Drain sets draining_ before it reads the count (both
-  // sequentially consistent): a call that saw draining_ false is one Drain waits for.
-  active_calls_.fetch_add(1);
-  auto now_ns = [] {
-    return std::chrono::duration_cast<std::chrono::nanoseconds>(
-               std::chrono::steady_clock::now().time_since_epoch())
-        .count();
-  };
-  last_call_ns_ = now_ns();
-  return std::shared_ptr<void>(nullptr, [this, now_ns](void*) {
-    // An answer also restarts the quiet spell: its client may send the next call at once.
-    last_call_ns_ = now_ns();
-    if (active_calls_.fetch_sub(1) == 1) {
-      std::lock_guard<std::mutex> lock(calls_mu_);
-      calls_cv_.notify_all();
-    }
-  });
+std::shared_ptr<Service::CallToken> Service::BeginCall() {
+  return std::make_shared<CallToken>(*this);
+}
+
+void Service::NoteActivity() {
+  const int64_t now = std::chrono::duration_cast<std::chrono::nanoseconds>(
+                          std::chrono::steady_clock::now().time_since_epoch())
+                          .count();
+  int64_t seen = last_activity_ns_.load();
+  while (seen < now && !last_activity_ns_.compare_exchange_weak(seen, now)) {
+  }
 }
 
 int Service::Drain(std::chrono::steady_clock::time_point deadline,
                    std::chrono::milliseconds quiet) {
   using Clock = std::chrono::steady_clock;
   draining_ = true;
+  // After draining_: a Retrain that started before it sees draining_ and cancels its own job.
+  library_.CancelRetrain();
+  NoteActivity();  // the quiet spell also runs from now: calls sent just before the signal
   std::unique_lock<std::mutex> lock(calls_mu_);
   for (;;) {
     const Clock::time_point now = Clock::now();
@@ -259,7 +281,7 @@ int Service::Drain(std::chrono::steady_clock::time_point deadline,
       continue;
     }
     const Clock::time_point quiet_from =
-        Clock::time_point(std::chrono::nanoseconds(last_call_ns_.load())) + quiet;
+        Clock::time_point(std::chrono::nanoseconds(last_activity_ns_.load())) + quiet;
     if (now >= quiet_from) break;
     calls_cv_.wait_until(lock, std::min(quiet_from, deadline));
   }
@@ -587,12 +609,13 @@ class ImmediateWriteReactor : public grpc::ServerWriteReactor<v1::RetrainProgres
 grpc::ServerWriteReactor<v1::RetrainProgress>* Service::Retrain(grpc::CallbackServerContext* ctx,
                                                                 const v1::RetrainRequest* req) {
   auto log = std::make_shared<CallLog>(*this, ctx, "Retrain");
-  std::shared_ptr<void> call = BeginCall();
+  std::shared_ptr<CallToken> call = BeginCall();
   auto fail = [&](const grpc::Status& s) {
     log->Done(s, library_.model_version());
     return new ImmediateWriteReactor(s);
   };
   if (draining_) return fail(grpc::Status(grpc::UNAVAILABLE, "the server is shutting down"));
+  call->Admit();
   if (req->branching() != 0 && (req->branching() < 2 || req->branching() > 64)) {
     return fail(grpc::Status(grpc::INVALID_ARGUMENT,
                              absl::StrCat("branching is ", req->branching(), ", must be 2..64")));
@@ -621,6 +644,9 @@ grpc::ServerWriteReactor<v1::RetrainProgress>* Service::Retrain(grpc::CallbackSe
   };
   absl::StatusOr<std::shared_ptr<RetrainJob>> job = library_.StartRetrain(p);
   if (!job.ok()) return fail(ToGrpc(job.status()));
+  // Drain cancels the running retrain after setting draining_; one that started meanwhile is
+  // cancelled here (its stream then ends like any cancelled retrain's).
+  if (draining_) library_.CancelRetrain();
   log_->info("{}", MessageBody(options_.json_logs, absl::StrCat("retrain ", (*job)->id(),
                                                                  " started by ", ctx->peer())));
   auto* reactor = new RetrainReactor(*job, std::move(call), [this, log](const grpc::Status& s) {

@@ -58,10 +58,13 @@ class Service final : public odufinder::v1::Odufinder::CallbackService {
   ~Service() override;
 
   // Shutdown's first half, while gRPC still hands calls to the handlers. From now on new calls
-  // get UNAVAILABLE; returns once no call is running and none has come in for `quiet`, or at
-  // `deadline`, with the number of calls still running. The quiet spell (from the last call's
-  // arrival or answer) is for calls on their way when the signal came and for the next call of
-  // a client answered just now: they still reach a handler and get a clean UNAVAILABLE.
+  // get UNAVAILABLE and a running retrain is abandoned (its model is never activated, so its
+  // progress streams end now). Returns once no call is running and `quiet` has passed since the
+  // drain began and since the last admitted call's arrival or answer, or at `deadline`, with
+  // the number of calls still running. The quiet spell is for calls on their way when the
+  // signal came and for the next call of a client answered just now: they still reach a
+  // handler and get a clean UNAVAILABLE. Refused calls do not extend it, so clients that keep
+  // retrying cannot hold the exit to the deadline.
   // After Server::Shutdown they would get CANCELLED from gRPC itself, which kills calls it has
   // received but not yet handed to a handler (gRPC 1.51; grpc/grpc#41785), so Shutdown must
   // come after this.
@@ -108,14 +111,17 @@ class Service final : public odufinder::v1::Odufinder::CallbackService {
   const ServiceOptions options_;
   std::shared_ptr<spdlog::logger> log_;
   // A call counts from its handler's entry until its answer is handed to gRPC (Drain waits for
-  // it). The token's release ends it.
-  std::shared_ptr<void> BeginCall();
+  // it). The token's release ends it. Admitted() marks it as one that is served (not refused
+  // while draining): its arrival and its answer restart Drain's quiet spell.
+  class CallToken;
+  std::shared_ptr<CallToken> BeginCall();
+  void NoteActivity();  // last_activity_ns_ = now, never backwards
 
   std::atomic<bool> draining_{false};
   std::mutex calls_mu_;  // with calls_cv_: Drain waits for active_calls_ to reach 0
   std::condition_variable calls_cv_;
   std::atomic<int> active_calls_{0};
-  std::atomic<int64_t> last_call_ns_{0};  // steady clock, the newest call's entry or answer
+  std::atomic<int64_t> last_activity_ns_{0};  // steady clock: an admitted call's entry or answer
   std::atomic<int> recognize_in_flight_{0};
   std::atomic<int> add_view_in_flight_{0};
   std::atomic<int> other_in_flight_{0};

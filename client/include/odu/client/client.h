@@ -4,8 +4,9 @@
 // Behaviour suited to robots on Wi-Fi:
 //   - every call has a deadline (ClientOptions::deadline_s unless the call sets one);
 //   - keepalive pings keep NAT / access-point state alive and detect a dead link;
-//   - Recognize and AddView are retried on UNAVAILABLE (and on CANCELLED, which only a server
-//     that is shutting down gives them) with exponential backoff and jitter,
+//   - Recognize and AddView are retried on UNAVAILABLE and CANCELLED (which gRPC gives a call
+//     that reaches a server as it shuts down; the client never cancels them itself) with
+//     exponential backoff and jitter,
 //     within their deadline; AddView is safe to retry because it carries a request_id (chosen
 //     once per call, automatically unless given), so a retry never adds a view twice;
 //   - every error is an absl::Status whose code is the gRPC code and whose message says what
