@@ -12,8 +12,11 @@
 #include <sys/wait.h>
 #include <unistd.h>
 
+#include <algorithm>
 #include <atomic>
 #include <chrono>
+#include <condition_variable>
+#include <mutex>
 #include <opencv2/imgcodecs.hpp>
 #include <set>
 #include <string>
@@ -27,6 +30,8 @@
 
 namespace odu::testing {
 namespace {
+using Clock = std::chrono::steady_clock;
+using namespace std::chrono_literals;
 
 std::string Jpeg(const cv::Mat& img) {
   std::vector<uint8_t> buf;
@@ -293,14 +298,19 @@ class ShuttingDownServer final : public odufinder::v1::Odufinder::Service {
   std::atomic<int> calls_{0};
 };
 
+// An in-process gRPC server for a stand-in service, on a free loopback port.
+std::unique_ptr<grpc::Server> StartInProcess(grpc::Service* service, int* port) {
+  grpc::ServerBuilder builder;
+  builder.AddListeningPort("127.0.0.1:0", grpc::InsecureServerCredentials(), port);
+  builder.RegisterService(service);
+  return builder.BuildAndStart();
+}
+
 TEST(ClientTest, RecognizeCancelledByAServerShuttingDownIsRetried) {
   for (const int attempts : {4, 1}) {
     ShuttingDownServer fake(1);
-    grpc::ServerBuilder builder;
     int port = 0;
-    builder.AddListeningPort("127.0.0.1:0", grpc::InsecureServerCredentials(), &port);
-    builder.RegisterService(&fake);
-    std::unique_ptr<grpc::Server> server = builder.BuildAndStart();
+    std::unique_ptr<grpc::Server> server = StartInProcess(&fake, &port);
     ASSERT_NE(server, nullptr);
     client::ClientOptions co;
     co.address = "127.0.0.1:" + std::to_string(port);
@@ -318,6 +328,69 @@ TEST(ClientTest, RecognizeCancelledByAServerShuttingDownIsRetried) {
       EXPECT_EQ(r->detections[0].label, "box");
       EXPECT_EQ(fake.calls(), 2);
     }
+    server->Shutdown();
+  }
+}
+
+// A stand-in that measures how many Recognize calls it holds at once. Each call waits (up to
+// 5 s) until `expected` calls are in, so a client that overlaps its calls reaches it at once
+// and one that does not is caught by the wait running out.
+class ConcurrencyProbe final : public odufinder::v1::Odufinder::Service {
+ public:
+  explicit ConcurrencyProbe(int expected) : expected_(expected) {}
+  grpc::Status Recognize(grpc::ServerContext*, const odufinder::v1::RecognizeRequest* req,
+                         odufinder::v1::RecognizeResponse* resp) override {
+    std::unique_lock<std::mutex> lock(mu_);
+    max_in_ = std::max(max_in_, ++in_);
+    cv_.notify_all();
+    cv_.wait_for(lock, 5s, [this] { return reached_ || in_ >= expected_; });
+    reached_ = reached_ || in_ >= expected_;
+    --in_;
+    resp->add_detections()->set_label(req->image());  // echo: the answer names its image
+    return grpc::Status::OK;
+  }
+  int max_in() {
+    std::lock_guard<std::mutex> lock(mu_);
+    return max_in_;
+  }
+
+ private:
+  const int expected_;
+  std::mutex mu_;
+  std::condition_variable cv_;
+  int in_ = 0, max_in_ = 0;
+  bool reached_ = false;
+};
+
+// RecognizeAll keeps exactly `max_in_flight` calls on the wire (not fewer: it overlaps them;
+// not more: the server's limit), and answers in input order.
+TEST(ClientTest, RecognizeAllOverlapsUpToMaxInFlight) {
+  std::vector<std::string> images;
+  for (int i = 0; i < 8; ++i) images.push_back("image " + std::to_string(i));
+  const std::vector<std::string_view> views(images.begin(), images.end());
+  for (const int in_flight : {1, 2, 4}) {
+    ConcurrencyProbe probe(in_flight);
+    int port = 0;
+    std::unique_ptr<grpc::Server> server = StartInProcess(&probe, &port);
+    ASSERT_NE(server, nullptr);
+    client::ClientOptions co;
+    co.address = "127.0.0.1:" + std::to_string(port);
+    absl::StatusOr<std::unique_ptr<client::Client>> c = client::Client::Connect(co);
+    ASSERT_TRUE(c.ok()) << c.status();
+    const Clock::time_point t0 = Clock::now();
+    absl::StatusOr<std::vector<absl::StatusOr<client::Recognition>>> all =
+        (*c)->RecognizeAll(views, {}, in_flight);
+    const double seconds = std::chrono::duration<double>(Clock::now() - t0).count();
+    ASSERT_TRUE(all.ok()) << all.status();
+    ASSERT_EQ(all->size(), images.size());
+    for (size_t i = 0; i < images.size(); ++i) {
+      ASSERT_TRUE((*all)[i].ok()) << (*all)[i].status();
+      ASSERT_EQ((*all)[i]->detections.size(), 1u);
+      EXPECT_EQ((*all)[i]->detections[0].label, images[i]);
+    }
+    EXPECT_EQ(probe.max_in(), in_flight);
+    EXPECT_LT(seconds, 4) << "calls waited for company that never came (in flight " << in_flight
+                          << ")";
     server->Shutdown();
   }
 }
