@@ -178,29 +178,21 @@ class Service::CallLog {
   double start_;
 };
 
+// A served call, from its handler's entry until its answer is handed to gRPC (Drain waits for
+// it); its arrival and its answer restart Drain's quiet spell.
 class Service::CallToken {
  public:
-  // Counted before draining_ is read, and Drain sets draining_ before it reads the count (both
-  // sequentially consistent): a call that saw draining_ false is one Drain waits for.
-  explicit CallToken(Service& service) : service_(service) { service_.active_calls_.fetch_add(1); }
+  explicit CallToken(Service& service) : service_(service) { service_.NoteActivity(); }
   ~CallToken() {
     // An answer restarts the quiet spell too: its client may send the next call at once.
-    if (admitted_) service_.NoteActivity();
-    if (service_.active_calls_.fetch_sub(1) == 1) {
-      std::lock_guard<std::mutex> lock(service_.calls_mu_);
-      service_.calls_cv_.notify_all();
-    }
+    service_.NoteActivity();
+    service_.EndCall();
   }
   CallToken(const CallToken&) = delete;
   CallToken& operator=(const CallToken&) = delete;
-  void Admit() {
-    admitted_ = true;
-    service_.NoteActivity();
-  }
 
  private:
   Service& service_;
-  bool admitted_ = false;
 };
 
 Service::Service(Library& library, const ServiceOptions& options,
@@ -218,14 +210,13 @@ grpc::ServerUnaryReactor* Service::Run(grpc::CallbackServerContext* ctx, const c
                                        std::function<grpc::Status(int64_t*)> work) {
   grpc::ServerUnaryReactor* reactor = ctx->DefaultReactor();
   auto log = std::make_shared<CallLog>(*this, ctx, method);
-  std::shared_ptr<CallToken> call = BeginCall();
-  if (draining_) {
-    grpc::Status s(grpc::UNAVAILABLE, "the server is shutting down; retry on another replica");
+  std::shared_ptr<CallToken> call = Enter();
+  if (call == nullptr) {
+    const grpc::Status s = ShuttingDown();
     log->Done(s, library_.model_version());
     reactor->Finish(s);
     return reactor;
   }
-  call->Admit();
   if (in_flight->fetch_add(1) >= limit) {
     in_flight->fetch_sub(1);
     grpc::Status s(grpc::RESOURCE_EXHAUSTED,
@@ -252,8 +243,26 @@ grpc::ServerUnaryReactor* Service::Run(grpc::CallbackServerContext* ctx, const c
   return reactor;
 }
 
-std::shared_ptr<Service::CallToken> Service::BeginCall() {
+std::shared_ptr<Service::CallToken> Service::Enter() {
+  // Counted before draining_ is read, and Drain sets draining_ before it reads the count (both
+  // sequentially consistent): a call that saw draining_ false is one Drain waits for.
+  active_calls_.fetch_add(1);
+  if (draining_) {
+    EndCall();
+    return nullptr;
+  }
   return std::make_shared<CallToken>(*this);
+}
+
+void Service::EndCall() {
+  if (active_calls_.fetch_sub(1) == 1) {
+    std::lock_guard<std::mutex> lock(calls_mu_);
+    calls_cv_.notify_all();
+  }
+}
+
+grpc::Status Service::ShuttingDown() {
+  return grpc::Status(grpc::UNAVAILABLE, "the server is shutting down; retry on another replica");
 }
 
 void Service::NoteActivity() {
@@ -609,13 +618,12 @@ class ImmediateWriteReactor : public grpc::ServerWriteReactor<v1::RetrainProgres
 grpc::ServerWriteReactor<v1::RetrainProgress>* Service::Retrain(grpc::CallbackServerContext* ctx,
                                                                 const v1::RetrainRequest* req) {
   auto log = std::make_shared<CallLog>(*this, ctx, "Retrain");
-  std::shared_ptr<CallToken> call = BeginCall();
+  std::shared_ptr<CallToken> call = Enter();
   auto fail = [&](const grpc::Status& s) {
     log->Done(s, library_.model_version());
     return new ImmediateWriteReactor(s);
   };
-  if (draining_) return fail(grpc::Status(grpc::UNAVAILABLE, "the server is shutting down"));
-  call->Admit();
+  if (call == nullptr) return fail(ShuttingDown());
   if (req->branching() != 0 && (req->branching() < 2 || req->branching() > 64)) {
     return fail(grpc::Status(grpc::INVALID_ARGUMENT,
                              absl::StrCat("branching is ", req->branching(), ", must be 2..64")));

@@ -110,18 +110,19 @@ class Service final : public odufinder::v1::Odufinder::CallbackService {
   Library& library_;
   const ServiceOptions options_;
   std::shared_ptr<spdlog::logger> log_;
-  // A call counts from its handler's entry until its answer is handed to gRPC (Drain waits for
-  // it). The token's release ends it. Admitted() marks it as one that is served (not refused
-  // while draining): its arrival and its answer restart Drain's quiet spell.
+  // A call to be served gets a token, held until its answer is handed to gRPC (Drain waits for
+  // it); while draining, Enter() refuses it with nullptr (answer ShuttingDown()).
   class CallToken;
-  std::shared_ptr<CallToken> BeginCall();
+  std::shared_ptr<CallToken> Enter();
+  void EndCall();
+  static grpc::Status ShuttingDown();
   void NoteActivity();  // last_activity_ns_ = now, never backwards
 
   std::atomic<bool> draining_{false};
   std::mutex calls_mu_;  // with calls_cv_: Drain waits for active_calls_ to reach 0
   std::condition_variable calls_cv_;
   std::atomic<int> active_calls_{0};
-  std::atomic<int64_t> last_activity_ns_{0};  // steady clock: an admitted call's entry or answer
+  std::atomic<int64_t> last_activity_ns_{0};  // steady clock: a served call's entry or answer
   std::atomic<int> recognize_in_flight_{0};
   std::atomic<int> add_view_in_flight_{0};
   std::atomic<int> other_in_flight_{0};
