@@ -5,7 +5,7 @@
 // ranked two ways: by ratio-test match count ("match_count") and by RANSAC inliers ("ransac").
 // No vocabulary tree, no odu_core recognizer: only the image-size handling is shared with the
 // engine (FeatureOptions::max_image_side / min_image_side), because small catalog thumbnails
-// need it (performance-notes.md).
+// need it (../shared/reference/performance-notes.md).
 //
 //   bruteforce_baseline --catalog CATALOG.tsv --queries QUERIES.tsv [--json OUT.json]
 //       [--max-side 1024] [--min-side 400] [--ratio 0.8] [--ransac-px 5] [--min-inliers 12]
@@ -645,7 +645,7 @@ int main(int argc, char** argv) {
   if (absl::Status s = options.Validate(); !s.ok()) return odu::bench::Fail(s);
   // glibc would otherwise mmap/munmap SIFT's ~2 MB pyramid buffers on every call and pay the
   // page faults each time (0.07-0.10 s vs 0.028 s per 348 px image, identical keypoints;
-  // performance-notes.md): keep them on the heap so that SIFT times measure SIFT.
+  // ../shared/reference/performance-notes.md): keep them on the heap so that SIFT times measure SIFT.
   mallopt(M_MMAP_THRESHOLD, 32 << 20);
   mallopt(M_TRIM_THRESHOLD, 256 << 20);
   // Parallelism is over images; OpenCV's own threads would oversubscribe the cores.

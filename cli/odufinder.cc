@@ -180,7 +180,7 @@ std::string AnnotationPath(const std::string& base, size_t index, size_t count) 
 
 int Main(int argc, char** argv) {
   // glibc otherwise maps and unmaps SIFT's pyramid buffers on every image
-  // (performance-notes.md: 0.07-0.10 s -> 0.028 s per 348 px photo).
+  // (../shared/reference/performance-notes.md: 0.07-0.10 s -> 0.028 s per 348 px photo).
   mallopt(M_MMAP_THRESHOLD, 32 << 20);
   mallopt(M_TRIM_THRESHOLD, 256 << 20);
 

@@ -3,7 +3,7 @@
 // Layout. Documents live in dense slots. Each slot keeps its raw bag of words as sorted
 // (word, tf) pairs (the forward index), which is the only source of truth: every posting weight
 // is derived from it and the IDF table, so a refresh can always recompute them and the original
-// bug (vectors frozen with whatever weights existed when they were inserted, anchors (b).3)
+// bug (vectors frozen with whatever weights existed when they were inserted, ../shared/reference/anchors.md (b).3)
 // cannot happen. Slots are handed out in increasing order and compacted on every rebuild, so
 // each posting list stays sorted by slot: a query then sweeps the accumulator forward (friendly
 // to the prefetcher on long lists) and Remove finds a posting by binary search.

@@ -122,7 +122,7 @@ VerificationResult VerifyView(const FeatureSet& query, std::span<const int> quer
     if (best < best_for_view[best_idx].first) best_for_view[best_idx] = {best, qi};
   }
   // Matches of one rigid object agree on the rotation between view and query; a histogram of
-  // orientation differences (Pastec, anchors.md b.8) drops most false matches before RANSAC,
+  // orientation differences (Pastec; ../shared/reference/anchors.md b.8) drops most false matches before RANSAC,
   // which otherwise runs all its iterations on every wrong candidate.
   struct Match {
     int view;

@@ -38,7 +38,7 @@ struct FeatureOptions {
   // coordinates of the original image.
   int max_image_side = 1024;
   // Smaller images are upscaled (cubic) until their longer side reaches this (0 = never).
-  // Web thumbnails (~200 px) give too few keypoints otherwise (performance-notes.md).
+  // Web thumbnails (~200 px) give too few keypoints otherwise (../shared/reference/performance-notes.md).
   int min_image_side = 400;
   // OpenCV always doubles the image for the first octave; turning this off runs SIFT on a
   // half-size copy instead, which yields the same octaves but the doubled one (about 4x faster).

@@ -7,7 +7,7 @@
 //      index; each of a query's top `votes_per_query` views gains 2 - L1 distance (the paper's
 //      summed evidence);
 //   3. a view's evidence is divided by the number of queries, so the score stays in [0, 2]
-//      whatever the number of clusters (anchors.md b.2), and an object's score is that of its
+//      whatever the number of clusters (../shared/reference/anchors.md b.2), and an object's score is that of its
 //      best view;
 //   4. the best views are verified geometrically (verification.h), which re-ranks them and
 //      gives each object its box; a crop no object has decided gets a second, exhaustive look

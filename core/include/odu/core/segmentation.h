@@ -16,7 +16,7 @@ enum class RadiusFormula {
   // The paper's eq. 1 as printed: r^2 = (r_max^2 - r_min^2) * K * (1 - logsig(x - A)) + r_min^2,
   // x = keypoints in the image, r_min/r_max in pixels.
   kPaperEq1,
-  // What the original code computes (anchors.md b.1): v = (1 - logsig((x - A) * K)) *
+  // What the original code computes (../shared/reference/anchors.md b.1): v = (1 - logsig((x - A) * K)) *
   // (r_max - r_min) + r_min, passed to ANN as a *squared* radius, so r = sqrt(v).
   kOriginalCode,
 };
