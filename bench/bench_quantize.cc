@@ -17,13 +17,12 @@
 #include <cstdlib>
 #include <cstring>
 #include <functional>
+#include <opencv2/core.hpp>
+#include <opencv2/features2d.hpp>
 #include <optional>
 #include <string>
 #include <thread>
 #include <vector>
-
-#include <opencv2/core.hpp>
-#include <opencv2/features2d.hpp>
 
 #include "byte_io.h"
 #include "odu/core/vocabulary_tree.h"

@@ -32,10 +32,14 @@
 //                     [--throughput-calls=40] [--latency-calls=120] [--warps=2]
 //                     [--query=graf1.png] [--jpeg-target-kb=100] [--dir=/tmp]
 //                     [--frames=10] [--sections=acde]
+#include <grpcpp/grpcpp.h>
+#include <spdlog/sinks/basic_file_sink.h>
+#include <spdlog/spdlog.h>
 #include <stdlib.h>
 #include <sys/resource.h>
 #include <unistd.h>
 
+#include <CLI/CLI.hpp>
 #include <algorithm>
 #include <atomic>
 #include <chrono>
@@ -47,26 +51,21 @@
 #include <iterator>
 #include <memory>
 #include <mutex>
+#include <opencv2/core/utility.hpp>
+#include <opencv2/imgcodecs.hpp>
+#include <opencv2/imgproc.hpp>
 #include <string>
 #include <string_view>
 #include <thread>
 #include <vector>
 
-#include <CLI/CLI.hpp>
-#include <grpcpp/grpcpp.h>
-#include <opencv2/core/utility.hpp>
-#include <opencv2/imgcodecs.hpp>
-#include <opencv2/imgproc.hpp>
-#include <spdlog/sinks/basic_file_sink.h>
-#include <spdlog/spdlog.h>
-
+#include "bench_stats.h"
 #include "input_check.h"
 #include "library.h"
 #include "odu/client/client.h"
 #include "odu/storage/sqlite_store.h"
 #include "odufinder/v1/odufinder.grpc.pb.h"
 #include "service.h"
-#include "bench_stats.h"
 #include "test_support.h"
 
 namespace {

@@ -25,6 +25,7 @@
 #include <sys/statvfs.h>
 #include <unistd.h>
 
+#include <CLI/CLI.hpp>
 #include <algorithm>
 #include <chrono>
 #include <cmath>
@@ -36,20 +37,18 @@
 #include <map>
 #include <memory>
 #include <numeric>
+#include <opencv2/imgcodecs.hpp>
+#include <opencv2/imgproc.hpp>
 #include <random>
 #include <sstream>
 #include <string>
 #include <vector>
 
-#include <CLI/CLI.hpp>
-#include <opencv2/imgcodecs.hpp>
-#include <opencv2/imgproc.hpp>
-
+#include "bench_stats.h"
 #include "library.h"
 #include "odu/core/vocabulary_tree.h"
 #include "odu/storage/sha256.h"
 #include "odu/storage/sqlite_store.h"
-#include "bench_stats.h"
 #include "test_support.h"
 
 namespace {

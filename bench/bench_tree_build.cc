@@ -15,11 +15,10 @@
 #include <cstdlib>
 #include <cstring>
 #include <functional>
+#include <opencv2/core.hpp>
 #include <optional>
 #include <string>
 #include <vector>
-
-#include <opencv2/core.hpp>
 
 #include "odu/core/vocabulary_tree.h"
 #include "test_support.h"

@@ -645,7 +645,8 @@ int main(int argc, char** argv) {
   if (absl::Status s = options.Validate(); !s.ok()) return odu::bench::Fail(s);
   // glibc would otherwise mmap/munmap SIFT's ~2 MB pyramid buffers on every call and pay the
   // page faults each time (0.07-0.10 s vs 0.028 s per 348 px image, identical keypoints;
-  // ../shared/reference/performance-notes.md): keep them on the heap so that SIFT times measure SIFT.
+  // ../shared/reference/performance-notes.md): keep them on the heap so that SIFT times measure
+  // SIFT.
   mallopt(M_MMAP_THRESHOLD, 32 << 20);
   mallopt(M_TRIM_THRESHOLD, 256 << 20);
   // Parallelism is over images; OpenCV's own threads would oversubscribe the cores.

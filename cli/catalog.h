@@ -12,7 +12,7 @@ namespace odu::cli {
 inline constexpr char kUnknownLabel[] = "__unknown__";
 
 struct ManifestEntry {
-  std::string path;   // absolute or relative to the working directory
+  std::string path;  // absolute or relative to the working directory
   std::string label;
 };
 

@@ -75,10 +75,10 @@ void Draw(cv::Mat& img, const client::Roi& r, const std::string& text) {
   const cv::Rect box(r.x, r.y, r.width, r.height);
   cv::rectangle(img, box, cv::Scalar(0, 200, 255), 2);
   if (text.empty()) return;
-  cv::putText(img, text, cv::Point(box.x, std::max(15, box.y - 5)), cv::FONT_HERSHEY_SIMPLEX,
-              0.5, cv::Scalar(0, 0, 0), 3);
-  cv::putText(img, text, cv::Point(box.x, std::max(15, box.y - 5)), cv::FONT_HERSHEY_SIMPLEX,
-              0.5, cv::Scalar(255, 255, 255), 1);
+  cv::putText(img, text, cv::Point(box.x, std::max(15, box.y - 5)), cv::FONT_HERSHEY_SIMPLEX, 0.5,
+              cv::Scalar(0, 0, 0), 3);
+  cv::putText(img, text, cv::Point(box.x, std::max(15, box.y - 5)), cv::FONT_HERSHEY_SIMPLEX, 0.5,
+              cv::Scalar(255, 255, 255), 1);
 }
 
 nlohmann::json RoiJson(const client::Roi& r) {

@@ -55,10 +55,9 @@ absl::StatusOr<EvalReport> Evaluate(const core::Model& model,
   });
 }
 
-absl::StatusOr<EvalReport> EvaluateWith(const std::vector<ManifestEntry>& queries,
-                                        const EvalOptions& options,
-                                        const std::function<absl::StatusOr<Answer>(
-                                            const ManifestEntry&)>& recognize) {
+absl::StatusOr<EvalReport> EvaluateWith(
+    const std::vector<ManifestEntry>& queries, const EvalOptions& options,
+    const std::function<absl::StatusOr<Answer>(const ManifestEntry&)>& recognize) {
   if (queries.empty()) return absl::InvalidArgumentError("the queries manifest lists no queries");
   EvalReport report;
   report.outcomes.resize(queries.size());
@@ -162,9 +161,14 @@ nlohmann::json EvalReport::ToJson(bool with_outcomes) const {
   if (with_outcomes) {
     nlohmann::json rows = nlohmann::json::array();
     for (const QueryOutcome& o : outcomes) {
-      rows.push_back({{"path", o.path}, {"truth", o.truth}, {"answer", o.answer},
-                      {"top_label", o.top_label}, {"confidence", o.confidence},
-                      {"score", o.score}, {"inliers", o.inliers}, {"ms", o.ms}});
+      rows.push_back({{"path", o.path},
+                      {"truth", o.truth},
+                      {"answer", o.answer},
+                      {"top_label", o.top_label},
+                      {"confidence", o.confidence},
+                      {"score", o.score},
+                      {"inliers", o.inliers},
+                      {"ms", o.ms}});
     }
     j["outcomes"] = rows;
   }
@@ -180,11 +184,12 @@ std::string EvalReport::ToTable() const {
   row("recall@1", absl::StrFormat("%.4f", recall_at_1));
   row("ranking recall@1", absl::StrFormat("%.4f", ranking_recall_at_1));
   row("recall@5", absl::StrFormat("%.4f", recall_at_5));
-  row("false accept rate", false_accept_rate >= 0 ? absl::StrFormat("%.4f", false_accept_rate) : "n/a");
+  row("false accept rate",
+      false_accept_rate >= 0 ? absl::StrFormat("%.4f", false_accept_rate) : "n/a");
   row("false reject rate", absl::StrFormat("%.4f", false_reject_rate));
   if (ukbench_score >= 0) row("ukbench score", absl::StrFormat("%.3f", ukbench_score));
-  row("median / p95 ms", absl::StrFormat("%.1f / %.1f (SIFT median %.1f)", median_ms, p95_ms,
-                                         median_features_ms));
+  row("median / p95 ms",
+      absl::StrFormat("%.1f / %.1f (SIFT median %.1f)", median_ms, p95_ms, median_features_ms));
   row("calibration ECE", absl::StrFormat("%.3f (Brier %.3f)", ece, brier));
   return s.str();
 }

@@ -5,10 +5,9 @@
 #include <filesystem>
 #include <fstream>
 #include <mutex>
+#include <opencv2/imgcodecs.hpp>
 #include <sstream>
 #include <thread>
-
-#include <opencv2/imgcodecs.hpp>
 
 #include "absl/strings/str_cat.h"
 #include "odu/core/model_io.h"
@@ -34,7 +33,9 @@ absl::Status SaveModel(const core::Model& model, const std::string& path) {
   }
   std::error_code ec;
   std::filesystem::rename(tmp, path, ec);
-  if (ec) return absl::InternalError(absl::StrCat("cannot rename ", tmp, " to ", path, ": ", ec.message()));
+  if (ec)
+    return absl::InternalError(
+        absl::StrCat("cannot rename ", tmp, " to ", path, ": ", ec.message()));
   return absl::OkStatus();
 }
 
@@ -51,7 +52,8 @@ absl::StatusOr<std::unique_ptr<core::Model>> LoadModel(const std::string& path) 
 }
 
 absl::StatusOr<cv::Mat> ReadImage(const std::string& path) {
-  if (!std::filesystem::exists(path)) return absl::NotFoundError(absl::StrCat("no such image: ", path));
+  if (!std::filesystem::exists(path))
+    return absl::NotFoundError(absl::StrCat("no such image: ", path));
   cv::Mat img;
   try {
     img = cv::imread(path, cv::IMREAD_COLOR);
@@ -103,8 +105,8 @@ absl::StatusOr<std::unique_ptr<core::Model>> BuildFromManifest(
     const std::vector<ManifestEntry>& catalog, const BuildSettings& settings,
     const std::function<void(const std::string&, uint64_t, uint64_t)>& progress) {
   if (catalog.empty()) return absl::InvalidArgumentError("the catalog lists no views");
-  absl::StatusOr<std::vector<core::Features>> features = ExtractAll(
-      catalog, settings.model.features, settings.threads, [&](size_t d, size_t t) {
+  absl::StatusOr<std::vector<core::Features>> features =
+      ExtractAll(catalog, settings.model.features, settings.threads, [&](size_t d, size_t t) {
         if (progress) progress("features", d, t);
       });
   if (!features.ok()) return features.status();

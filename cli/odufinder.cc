@@ -7,25 +7,24 @@
 #include <malloc.h>
 #include <unistd.h>
 
+#include <CLI/CLI.hpp>
 #include <cstdio>
 #include <fstream>
 #include <iostream>
-#include <string>
-#include <vector>
-
-#include <CLI/CLI.hpp>
 #include <nlohmann/json.hpp>
 #include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
+#include <string>
+#include <vector>
 
 #include "absl/strings/str_format.h"
 #include "catalog.h"
-#include "eval.h"
 #include "cloud.h"
+#include "eval.h"
 #include "model_file.h"
-#include "online.h"
 #include "odu/client/client.h"
 #include "odu/core/recognizer.h"
+#include "online.h"
 
 namespace odu::cli {
 namespace {
@@ -104,7 +103,8 @@ void AddRecognizerFlags(CLI::App* app, core::RecognizerOptions* r, std::string* 
       ->capture_default_str();
   app->add_option("--min-cluster-size", r->clusters.min_cluster_size, "S_cluster")
       ->capture_default_str();
-  app->add_option("--radius-formula", *formula, "adaptive radius: code (original code) or paper (eq. 1)")
+  app->add_option("--radius-formula", *formula,
+                  "adaptive radius: code (original code) or paper (eq. 1)")
       ->check(CLI::IsMember({"code", "paper"}))
       ->capture_default_str();
 }
@@ -115,16 +115,17 @@ void ApplyFormula(const std::string& formula, core::RecognizerOptions* r) {
 }
 
 nlohmann::json DetectionJson(const core::Detection& d) {
-  return {{"label", d.label},
-          {"object_id", d.object_id},
-          {"best_view", d.best_view},
-          {"score", d.score},
-          {"confidence", d.confidence},
-          {"accepted", d.accepted},
-          {"inliers", d.inliers},
-          {"matches", d.matches},
-          {"box", {{"x", d.box.x}, {"y", d.box.y}, {"width", d.box.width}, {"height", d.box.height}}},
-          {"clusters", d.clusters}};
+  return {
+      {"label", d.label},
+      {"object_id", d.object_id},
+      {"best_view", d.best_view},
+      {"score", d.score},
+      {"confidence", d.confidence},
+      {"accepted", d.accepted},
+      {"inliers", d.inliers},
+      {"matches", d.matches},
+      {"box", {{"x", d.box.x}, {"y", d.box.y}, {"width", d.box.width}, {"height", d.box.height}}},
+      {"clusters", d.clusters}};
 }
 
 void Annotate(const cv::Mat& image, const core::Recognition& r, const std::string& path) {
@@ -200,11 +201,14 @@ int Main(int argc, char** argv) {
       ->capture_default_str();
   build->add_option("--levels", settings.model.tree.levels, "depth L")->capture_default_str();
   build->add_option("--seed", settings.model.tree.seed, "k-means++ seed")->capture_default_str();
-  build->add_option("--iterations", settings.model.tree.max_iterations, "k-means iterations per node")
+  build
+      ->add_option("--iterations", settings.model.tree.max_iterations,
+                   "k-means iterations per node")
       ->capture_default_str();
   build->add_option("--threads", settings.threads, "worker threads")->capture_default_str();
-  build->add_option("--calibration", settings.calibration_queries,
-                    "warped catalog images used to calibrate confidences (0 = none)")
+  build
+      ->add_option("--calibration", settings.calibration_queries,
+                   "warped catalog images used to calibrate confidences (0 = none)")
       ->capture_default_str();
   AddFeatureFlags(build, &settings.model.features);
 
@@ -235,7 +239,8 @@ int Main(int argc, char** argv) {
   std::string queries_path, json_out, metric;
   EvalOptions eval_options;
   auto* model_opt = ev->add_option("--model", model_path, "model file");
-  auto* catalog_opt = ev->add_option("--catalog", catalog_path, "build from this catalog first (defaults)");
+  auto* catalog_opt =
+      ev->add_option("--catalog", catalog_path, "build from this catalog first (defaults)");
   ev->add_option("--server", online.server,
                  "without --model/--catalog: evaluate the model of this server")
       ->capture_default_str();
@@ -375,9 +380,9 @@ int Main(int argc, char** argv) {
     if (!model.ok()) return Fail(model.status());
     absl::StatusOr<std::vector<ManifestEntry>> queries = ReadManifest(cal_queries);
     if (!queries.ok()) return Fail(queries.status());
-    absl::StatusOr<std::vector<core::Features>> features = ExtractAll(
-        *queries, (*model)->options().features, settings.threads,
-        [&](size_t d, size_t t) { progress("features", d, t); });
+    absl::StatusOr<std::vector<core::Features>> features =
+        ExtractAll(*queries, (*model)->options().features, settings.threads,
+                   [&](size_t d, size_t t) { progress("features", d, t); });
     progress.Done();
     if (!features.ok()) return Fail(features.status());
     std::vector<core::Model::CalibrationQuery> cq;

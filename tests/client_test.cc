@@ -219,7 +219,7 @@ TEST(ClientTest, SlowHandshakeStillConnects) {
   ASSERT_TRUE(h.ok()) << h.status();
   EXPECT_TRUE(*h);
   EXPECT_EQ(proxy.connections(), 1);  // one patient attempt, not a series of abandoned ones
-  c->reset();  // close the channel before the proxy and the server go
+  c->reset();                         // close the channel before the proxy and the server go
 }
 
 // A connect timeout outside 0.1..300 s is refused with the value.

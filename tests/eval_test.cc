@@ -1,10 +1,11 @@
 // Accuracy on the real datasets (../shared/data or $ODU_DATA), with the shipped defaults.
 // Each test skips with a message when the data is absent. The bounds are regression guards a
 // little below what docs/EVALUATION.md reports, not the targets themselves.
+#include "eval.h"
+
 #include <gtest/gtest.h>
 
 #include "catalog.h"
-#include "eval.h"
 #include "model_file.h"
 #include "test_support.h"
 
@@ -32,23 +33,25 @@ EvalReport BuildAndEval(const std::string& catalog, const std::string& queries, 
   return *report;
 }
 
-#define REQUIRE_DATA(dir)                                                          \
-  std::optional<std::string> dir = odu::testing::DataDir();                       \
+#define REQUIRE_DATA(dir)                                   \
+  std::optional<std::string> dir = odu::testing::DataDir(); \
   if (!dir) GTEST_SKIP() << "real datasets not found (../shared/data or $ODU_DATA)"
 
 TEST(EvalOnRealData, SmvsDvdClosedSet) {
   REQUIRE_DATA(data);
-  EvalReport r = BuildAndEval(*data + "/smvs-dvd/catalog.tsv", *data + "/smvs-dvd/queries.tsv", false);
+  EvalReport r =
+      BuildAndEval(*data + "/smvs-dvd/catalog.tsv", *data + "/smvs-dvd/queries.tsv", false);
   EXPECT_EQ(r.queries, 100);
   EXPECT_GE(r.recall_at_1, 0.95);
 }
 
 TEST(EvalOnRealData, SmvsDvdOpenSet) {
   REQUIRE_DATA(data);
-  EvalReport r =
-      BuildAndEval(*data + "/smvs-dvd/catalog-open.tsv", *data + "/smvs-dvd/queries-open.tsv", false);
+  EvalReport r = BuildAndEval(*data + "/smvs-dvd/catalog-open.tsv",
+                              *data + "/smvs-dvd/queries-open.tsv", false);
   EXPECT_EQ(r.unknown, 20);
-  EXPECT_LE(r.false_accept_rate, 0.05);  // the target: FAR <= 5 % at FRR <= 5 % (measured 0 / 1.25 %)
+  EXPECT_LE(r.false_accept_rate,
+            0.05);  // the target: FAR <= 5 % at FRR <= 5 % (measured 0 / 1.25 %)
   EXPECT_LE(r.false_reject_rate, 0.05);
 }
 

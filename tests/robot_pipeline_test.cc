@@ -63,9 +63,9 @@ Frame MakeFrame() {
   for (int v = 0; v < kHeight; ++v) {
     for (int u = 0; u < kWidth; ++u) {
       const int shade = 150 + (u + v) / 40;
-      f.bgr.at<cv::Vec3b>(v, u) = cv::Vec3b(static_cast<uint8_t>(shade - 40),
-                                            static_cast<uint8_t>(shade - 10),
-                                            static_cast<uint8_t>(shade + 20));
+      f.bgr.at<cv::Vec3b>(v, u) =
+          cv::Vec3b(static_cast<uint8_t>(shade - 40), static_cast<uint8_t>(shade - 10),
+                    static_cast<uint8_t>(shade + 20));
     }
   }
   f.depth.assign(static_cast<size_t>(kWidth) * kHeight, static_cast<float>(kTableDepth));
@@ -144,8 +144,7 @@ Trained TrainedServer() {
   for (size_t i = 0; i < 6; ++i) {
     const std::string& name = SampleCatalog()[i];
     EXPECT_NE(name, "messi5.jpg");
-    absl::StatusOr<client::AddViewResult> r =
-        t.client->AddView(Stem(name), Jpeg(LoadSample(name)));
+    absl::StatusOr<client::AddViewResult> r = t.client->AddView(Stem(name), Jpeg(LoadSample(name)));
     EXPECT_TRUE(r.ok()) << r.status();
   }
   absl::StatusOr<client::ModelStats> m = t.client->Retrain({});
@@ -234,10 +233,10 @@ TEST(RobotPipelineTest, RecognizeCloudCommandLabelsEachRegion) {
   int rc = -1;
   const std::string intrinsics = "800,800,479.5,359.5";
   const std::string out =
-      RunCommand(std::string(ODU_CLI_BIN) + " recognize-cloud " + pcd + " --intrinsics " + intrinsics +
-              " --server 127.0.0.1:" + std::to_string(t.server->port()) + " --json --annotate " +
-              annotated,
-          &rc);
+      RunCommand(std::string(ODU_CLI_BIN) + " recognize-cloud " + pcd + " --intrinsics " +
+                     intrinsics + " --server 127.0.0.1:" + std::to_string(t.server->port()) +
+                     " --json --annotate " + annotated,
+                 &rc);
   ASSERT_EQ(rc, 0) << out;
   const nlohmann::json j = nlohmann::json::parse(out, nullptr, /*allow_exceptions=*/false);
   ASSERT_TRUE(j.is_object()) << out;
@@ -254,7 +253,8 @@ TEST(RobotPipelineTest, RecognizeCloudCommandLabelsEachRegion) {
   for (size_t k = 0; k < f.objects.size(); ++k) {
     const std::string& texture = f.objects[k].texture;
     EXPECT_EQ(label_of[static_cast<int>(k)], CatalogHas(texture) ? Stem(texture) : "")
-        << texture << "\n" << out;
+        << texture << "\n"
+        << out;
   }
   const cv::Mat a = cv::imread(annotated);
   EXPECT_EQ(a.cols, kWidth);
@@ -263,9 +263,9 @@ TEST(RobotPipelineTest, RecognizeCloudCommandLabelsEachRegion) {
   // A server that is not there: the exit code is UNAVAILABLE (14) and the message says so.
   t.server->Stop();
   const std::string down =
-      RunCommand(std::string(ODU_CLI_BIN) + " recognize-cloud " + pcd + " --intrinsics " + intrinsics +
-              " --server 127.0.0.1:1 2>&1",
-          &rc);
+      RunCommand(std::string(ODU_CLI_BIN) + " recognize-cloud " + pcd + " --intrinsics " +
+                     intrinsics + " --server 127.0.0.1:1 2>&1",
+                 &rc);
   EXPECT_EQ(rc, 14) << down;
   EXPECT_NE(down.find("127.0.0.1:1"), std::string::npos) << down;
   // ROIs in flight at once: 1..64.

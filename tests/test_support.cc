@@ -1,15 +1,14 @@
 #include "test_support.h"
 
+#include <gtest/gtest.h>
 #include <sys/wait.h>
 
 #include <cstdio>
 #include <cstdlib>
 #include <filesystem>
-#include <random>
-
-#include <gtest/gtest.h>
 #include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
+#include <random>
 
 namespace odu::testing {
 
@@ -58,8 +57,7 @@ cv::Mat RandomDescriptors(int n, int num_centers, uint64_t seed, int spread) {
   for (int i = 0; i < n; ++i) {
     int c = pick(rng);
     for (int j = 0; j < 128; ++j) {
-      out.at<uint8_t>(i, j) =
-          cv::saturate_cast<uint8_t>(centers.at<uint8_t>(c, j) + noise(rng));
+      out.at<uint8_t>(i, j) = cv::saturate_cast<uint8_t>(centers.at<uint8_t>(c, j) + noise(rng));
     }
   }
   return out;
@@ -94,8 +92,8 @@ core::ModelOptions SmallModelOptions() {
 
 const std::vector<std::string>& SampleCatalog() {
   static const std::vector<std::string> names = {
-      "graf1.png",    "box.png",     "baboon.jpg",  "building.jpg", "starry_night.jpg",
-      "leuvenA.jpg",  "fruits.jpg",  "home.jpg",    "messi5.jpg",   "butterfly.jpg"};
+      "graf1.png",   "box.png",    "baboon.jpg", "building.jpg", "starry_night.jpg",
+      "leuvenA.jpg", "fruits.jpg", "home.jpg",   "messi5.jpg",   "butterfly.jpg"};
   return names;
 }
 
@@ -110,7 +108,8 @@ std::unique_ptr<core::Model> BuildSampleModel(const std::vector<std::string>& na
     if (!f.ok()) return nullptr;
     views.push_back({name.substr(0, name.find('.')), *std::move(f)});
   }
-  absl::StatusOr<std::unique_ptr<core::Model>> model = core::Model::Build(std::move(views), options);
+  absl::StatusOr<std::unique_ptr<core::Model>> model =
+      core::Model::Build(std::move(views), options);
   EXPECT_TRUE(model.ok()) << model.status();
   return model.ok() ? *std::move(model) : nullptr;
 }

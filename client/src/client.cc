@@ -259,8 +259,7 @@ absl::StatusOr<std::vector<absl::StatusOr<Recognition>>> Client::RecognizeAll(
     return absl::InvalidArgumentError(absl::StrCat("max_in_flight is ", max_in_flight,
                                                    ", must be in 1..", kMaxRecognizeInFlight));
   }
-  std::vector<absl::StatusOr<Recognition>> out(images.size(),
-                                               absl::UnknownError("not recognized"));
+  std::vector<absl::StatusOr<Recognition>> out(images.size(), absl::UnknownError("not recognized"));
   std::atomic<size_t> next{0};
   std::mutex mu;
   absl::Status link_down;  // guarded by mu: the first UNAVAILABLE / DEADLINE_EXCEEDED
@@ -269,9 +268,8 @@ absl::StatusOr<std::vector<absl::StatusOr<Recognition>>> Client::RecognizeAll(
       {
         std::lock_guard<std::mutex> lock(mu);
         if (!link_down.ok()) {
-          out[i] = absl::Status(link_down.code(),
-                                absl::StrCat("not sent, another image failed: ",
-                                             link_down.message()));
+          out[i] = absl::Status(link_down.code(), absl::StrCat("not sent, another image failed: ",
+                                                               link_down.message()));
           continue;
         }
       }

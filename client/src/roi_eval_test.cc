@@ -17,6 +17,11 @@
 //   time         ExtractRois's total_ms (median over the clouds).
 // A scene "does not touch" when the smallest 3D distance between points of two different objects
 // (k-d tree) exceeds the cluster tolerance: only then can Euclidean clustering separate everything.
+#include <gtest/gtest.h>
+#include <pcl/kdtree/kdtree_flann.h>
+#include <pcl/point_cloud.h>
+#include <pcl/point_types.h>
+
 #include <algorithm>
 #include <cmath>
 #include <cstdio>
@@ -25,16 +30,11 @@
 #include <limits>
 #include <map>
 #include <memory>
-#include <string>
-#include <vector>
-
-#include <gtest/gtest.h>
 #include <opencv2/core.hpp>
 #include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
-#include <pcl/kdtree/kdtree_flann.h>
-#include <pcl/point_cloud.h>
-#include <pcl/point_types.h>
+#include <string>
+#include <vector>
 
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_format.h"

@@ -52,13 +52,15 @@ uint8_t ByteReader::U8() {
 uint32_t ByteReader::U32() {
   if (!Need(4)) return 0;
   uint32_t v = 0;
-  for (int i = 0; i < 4; ++i) v |= static_cast<uint32_t>(static_cast<uint8_t>(in_[pos_++])) << (8 * i);
+  for (int i = 0; i < 4; ++i)
+    v |= static_cast<uint32_t>(static_cast<uint8_t>(in_[pos_++])) << (8 * i);
   return v;
 }
 uint64_t ByteReader::U64() {
   if (!Need(8)) return 0;
   uint64_t v = 0;
-  for (int i = 0; i < 8; ++i) v |= static_cast<uint64_t>(static_cast<uint8_t>(in_[pos_++])) << (8 * i);
+  for (int i = 0; i < 8; ++i)
+    v |= static_cast<uint64_t>(static_cast<uint8_t>(in_[pos_++])) << (8 * i);
   return v;
 }
 float ByteReader::F32() {
@@ -91,14 +93,17 @@ std::string ByteReader::String() {
 }
 
 absl::Status VerifyChecksum(std::string_view* bytes, std::string_view what) {
-  if (bytes->size() < 8) return absl::DataLossError(absl::StrCat(std::string(what), ": truncated (", bytes->size(), " bytes)"));
+  if (bytes->size() < 8)
+    return absl::DataLossError(
+        absl::StrCat(std::string(what), ": truncated (", bytes->size(), " bytes)"));
   std::string_view body = bytes->substr(0, bytes->size() - 8);
   ByteReader tail(bytes->substr(bytes->size() - 8));
   uint64_t stored = tail.U64();
   uint64_t actual = Fnv1a64(body);
   if (stored != actual) {
-    return absl::DataLossError(absl::StrCat(std::string(what), ": checksum mismatch (stored ", absl::Hex(stored),
-                                            ", computed ", absl::Hex(actual), ")"));
+    return absl::DataLossError(absl::StrCat(std::string(what), ": checksum mismatch (stored ",
+                                            absl::Hex(stored), ", computed ", absl::Hex(actual),
+                                            ")"));
   }
   *bytes = body;
   return absl::OkStatus();

@@ -1,9 +1,8 @@
 #include "odu/core/calibration.h"
 
+#include <Eigen/Dense>
 #include <algorithm>
 #include <cmath>
-
-#include <Eigen/Dense>
 #include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
 
@@ -43,8 +42,8 @@ absl::StatusOr<ConfidenceModel> ConfidenceModel::Fit(std::span<const Sample> sam
   size_t positives = 0;
   for (const Sample& s : samples) positives += s.correct ? 1 : 0;
   if (positives == 0 || positives == samples.size()) {
-    return absl::InvalidArgumentError(absl::StrCat(
-        "calibration needs both outcomes; got ", positives, " correct of ", samples.size()));
+    return absl::InvalidArgumentError(absl::StrCat("calibration needs both outcomes; got ",
+                                                   positives, " correct of ", samples.size()));
   }
   const int n = static_cast<int>(samples.size());
   Eigen::MatrixXd x(n, kNumFeatures);
@@ -88,8 +87,8 @@ absl::StatusOr<ConfidenceModel> ConfidenceModel::Deserialize(std::string_view by
   const uint32_t version = in.U32();
   if (in.ok() && version != kCalibrationVersion) {
     return absl::DataLossError(absl::StrCat("calibration format version ", version,
-                                            " is not supported (expected ",
-                                            kCalibrationVersion, ")"));
+                                            " is not supported (expected ", kCalibrationVersion,
+                                            ")"));
   }
   ConfidenceModel m;
   m.calibrated_ = in.U8() != 0;
@@ -113,7 +112,8 @@ Reliability MeasureReliability(std::span<const double> confidence, std::span<con
   std::vector<double> sum_conf(r.bins.size(), 0), sum_acc(r.bins.size(), 0);
   for (size_t i = 0; i < n; ++i) {
     const double p = std::clamp(confidence[i], 0.0, 1.0);
-    const int b = std::min(static_cast<int>(p * r.bins.size()), static_cast<int>(r.bins.size()) - 1);
+    const int b =
+        std::min(static_cast<int>(p * r.bins.size()), static_cast<int>(r.bins.size()) - 1);
     sum_conf[b] += p;
     sum_acc[b] += correct[i] ? 1 : 0;
     r.bins[b].count++;

@@ -1,8 +1,8 @@
 #include "odu/core/calibration.h"
 
-#include <random>
-
 #include <gtest/gtest.h>
+
+#include <random>
 
 #include "test_support.h"
 

@@ -3,7 +3,6 @@
 #include <algorithm>
 #include <cmath>
 #include <numeric>
-
 #include <opencv2/features2d.hpp>
 #include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
@@ -80,9 +79,9 @@ absl::StatusOr<Features> ExtractFeatures(const cv::Mat& image, const FeatureOpti
   if (absl::Status s = options.Validate(); !s.ok()) return s;
   if (image.empty()) return absl::InvalidArgumentError("image is empty");
   if (image.depth() != CV_8U || (image.channels() != 1 && image.channels() != 3)) {
-    return absl::InvalidArgumentError(absl::StrCat(
-        "image must be 8-bit grayscale or BGR, got depth ", image.depth(), " with ",
-        image.channels(), " channels"));
+    return absl::InvalidArgumentError(
+        absl::StrCat("image must be 8-bit grayscale or BGR, got depth ", image.depth(), " with ",
+                     image.channels(), " channels"));
   }
   Features out;
   out.image_width = image.cols;

@@ -1,8 +1,8 @@
 #include "odu/core/features.h"
 
-#include <cmath>
-
 #include <gtest/gtest.h>
+
+#include <cmath>
 #include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
 
@@ -59,7 +59,8 @@ TEST(FeaturesTest, DownscaledKeypointsMapBackToOriginalPixels) {
   int close = 0;
   for (const Keypoint& kb : b->keypoints) {
     double best = 1e9;
-    for (const Keypoint& ka : a->keypoints) best = std::min<double>(best, std::hypot(ka.x - kb.x, ka.y - kb.y));
+    for (const Keypoint& ka : a->keypoints)
+      best = std::min<double>(best, std::hypot(ka.x - kb.x, ka.y - kb.y));
     close += best < 3.0 ? 1 : 0;
   }
   EXPECT_GT(close, static_cast<int>(b->size()) / 2);

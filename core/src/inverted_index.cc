@@ -3,16 +3,17 @@
 // Layout. Documents live in dense slots. Each slot keeps its raw bag of words as sorted
 // (word, tf) pairs (the forward index), which is the only source of truth: every posting weight
 // is derived from it and the IDF table, so a refresh can always recompute them and the original
-// bug (vectors frozen with whatever weights existed when they were inserted, ../shared/reference/anchors.md (b).3)
-// cannot happen. Slots are handed out in increasing order and compacted on every rebuild, so
-// each posting list stays sorted by slot: a query then sweeps the accumulator forward (friendly
-// to the prefetcher on long lists) and Remove finds a posting by binary search.
+// bug (vectors frozen with whatever weights existed when they were inserted,
+// ../shared/reference/anchors.md (b).3) cannot happen. Slots are handed out in increasing order and
+// compacted on every rebuild, so each posting list stays sorted by slot: a query then sweeps the
+// accumulator forward (friendly to the prefetcher on long lists) and Remove finds a posting by
+// binary search.
 #include "odu/core/inverted_index.h"
 
 #include <algorithm>
+#include <atomic>
 #include <cassert>
 #include <cmath>
-#include <atomic>
 #include <cstddef>
 #include <limits>
 #include <thread>
@@ -522,8 +523,7 @@ void InvertedIndexImpl::Rebuild(bool refresh_table) {
           const SlotInfo& si = info[s];
           for (; t != end && t->word < hi; ++t) {
             if (!from_forward[t->word]) continue;
-            postings_[t->word].push_back(
-                {si.new_slot, Weight(t->tf, idf_[t->word], si.new_norm)});
+            postings_[t->word].push_back({si.new_slot, Weight(t->tf, idf_[t->word], si.new_norm)});
             ++added;
           }
           cursor[s] = static_cast<uint32_t>(t - terms.data());

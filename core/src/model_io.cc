@@ -92,8 +92,8 @@ absl::StatusOr<std::unique_ptr<Model>> DeserializeModel(std::string_view bytes) 
   const uint32_t version = r.U32();
   if (version != kFormatVersion) {
     return absl::DataLossError(absl::StrCat("model format version ", version,
-                                            " is not supported (this build reads ",
-                                            kFormatVersion, ")"));
+                                            " is not supported (this build reads ", kFormatVersion,
+                                            ")"));
   }
   ModelOptions options = ReadOptions(&r);
   const std::string tree_bytes = r.String();
@@ -134,7 +134,8 @@ absl::StatusOr<std::unique_ptr<Model>> DeserializeModel(std::string_view bytes) 
       k.response = r.F32();
     }
     f.descriptors.create(static_cast<int>(n), kDescriptorSize, CV_8UC1);
-    for (uint32_t j = 0; j < n; ++j) r.Bytes(f.descriptors.ptr<uint8_t>(static_cast<int>(j)), kDescriptorSize);
+    for (uint32_t j = 0; j < n; ++j)
+      r.Bytes(f.descriptors.ptr<uint8_t>(static_cast<int>(j)), kDescriptorSize);
     std::vector<uint32_t> words(n);
     for (uint32_t& word : words) word = r.U32();
     if (!r.ok()) return absl::DataLossError(absl::StrCat("model view #", i, " is truncated"));

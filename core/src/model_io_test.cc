@@ -8,8 +8,8 @@ namespace odu::core {
 namespace {
 
 TEST(ModelIoTest, RoundTripGivesIdenticalRecognition) {
-  std::unique_ptr<Model> model =
-      testing::BuildSampleModel({"box.png", "graf1.png", "baboon.jpg"}, testing::SmallModelOptions());
+  std::unique_ptr<Model> model = testing::BuildSampleModel({"box.png", "graf1.png", "baboon.jpg"},
+                                                           testing::SmallModelOptions());
   ASSERT_NE(model, nullptr);
   const std::string bytes = SerializeModel(*model);
   absl::StatusOr<std::unique_ptr<Model>> back = DeserializeModel(bytes);

@@ -48,8 +48,8 @@ absl::Status ModelOptions::Validate() const {
   if (absl::Status s = tree.Validate(); !s.ok()) return s;
   if (absl::Status s = index.Validate(); !s.ok()) return s;
   if (max_training_descriptors < 1000) {
-    return absl::InvalidArgumentError(absl::StrCat(
-        "max_training_descriptors must be >= 1000, got ", max_training_descriptors));
+    return absl::InvalidArgumentError(
+        absl::StrCat("max_training_descriptors must be >= 1000, got ", max_training_descriptors));
   }
   return absl::OkStatus();
 }
@@ -93,8 +93,8 @@ absl::StatusOr<std::unique_ptr<Model>> Model::Build(std::vector<LabelledFeatures
     keys.push_back(DescriptorKey(v.features.descriptors));
     rows.push_back(v.features.descriptors.rows);
   }
-  absl::StatusOr<TrainingSample> sample = TrainingSample::Create(
-      keys, rows, static_cast<size_t>(options.max_training_descriptors));
+  absl::StatusOr<TrainingSample> sample =
+      TrainingSample::Create(keys, rows, static_cast<size_t>(options.max_training_descriptors));
   if (!sample.ok()) return sample.status();
   for (size_t i = 0; i < views.size(); ++i) {
     if (absl::Status s = sample->Take(i, views[i].features.descriptors); !s.ok()) return s;
@@ -102,8 +102,8 @@ absl::StatusOr<std::unique_ptr<Model>> Model::Build(std::vector<LabelledFeatures
   cv::Mat training = sample->Finish();
   VocabularyTree::ProgressCallback tree_progress;
   if (progress) tree_progress = [&](uint64_t d, uint64_t t) { progress("tree", d, t); };
-  absl::StatusOr<std::unique_ptr<VocabularyTree>> tree = VocabularyTree::Build(
-      training, options.tree, options.features.Hash(), tree_progress, cancel);
+  absl::StatusOr<std::unique_ptr<VocabularyTree>> tree =
+      VocabularyTree::Build(training, options.tree, options.features.Hash(), tree_progress, cancel);
   if (!tree.ok()) return tree.status();
   absl::StatusOr<std::unique_ptr<Model>> model =
       Create(std::shared_ptr<const VocabularyTree>(*std::move(tree)), options);
@@ -153,8 +153,8 @@ absl::StatusOr<uint64_t> Model::AddQuantizedView(const std::string& label, Featu
                                                  std::vector<uint32_t> words, uint64_t view_id) {
   if (label.empty()) return absl::InvalidArgumentError("view label is empty");
   if (words.size() != features.size()) {
-    return absl::InvalidArgumentError(absl::StrCat("view has ", features.size(),
-                                                   " keypoints but ", words.size(), " words"));
+    return absl::InvalidArgumentError(
+        absl::StrCat("view has ", features.size(), " keypoints but ", words.size(), " words"));
   }
   if (view_id == 0) view_id = next_view_id_;
   if (views_.count(view_id) != 0) {
@@ -241,8 +241,7 @@ size_t Model::MemoryBytes() const {
   return bytes;
 }
 
-absl::StatusOr<Recognition> Model::Recognize(const cv::Mat& image,
-                                             const RecognizerOptions& options,
+absl::StatusOr<Recognition> Model::Recognize(const cv::Mat& image, const RecognizerOptions& options,
                                              const Clock* clock) const {
   const double t0 = clock != nullptr ? clock->NowMs() : 0;
   absl::StatusOr<Features> features = ExtractFeatures(image, options_.features);
@@ -317,9 +316,9 @@ absl::StatusOr<Recognition> Model::Run(Features features, const RecognizerOption
   std::unordered_map<uint64_t, ViewEvidence> evidence;
   int num_queries = 0;
   auto run_query = [&](std::span<const uint32_t> query_words, int cluster) {
-    std::vector<InvertedIndex::Hit> hits = index_->Query(
-        query_words, static_cast<size_t>(options.votes_per_query),
-        filtered ? std::function<bool(uint64_t)>(allowed) : nullptr);
+    std::vector<InvertedIndex::Hit> hits =
+        index_->Query(query_words, static_cast<size_t>(options.votes_per_query),
+                      filtered ? std::function<bool(uint64_t)>(allowed) : nullptr);
     ++num_queries;
     for (const InvertedIndex::Hit& h : hits) {
       ViewEvidence& e = evidence[h.doc_id];
@@ -385,8 +384,8 @@ absl::StatusOr<Recognition> Model::Run(Features features, const RecognizerOption
     if (v.external) {
       absl::StatusOr<std::shared_ptr<const ExternalViewData>> f = loader_(view_id);
       if (!f.ok()) {
-        return absl::Status(f.status().code(), absl::StrCat("features of view ", view_id, ": ",
-                                                            f.status().message()));
+        return absl::Status(f.status().code(),
+                            absl::StrCat("features of view ", view_id, ": ", f.status().message()));
       }
       loaded = *std::move(f);
       if (loaded == nullptr || loaded->features.size() != loaded->words.size() ||
@@ -403,11 +402,10 @@ absl::StatusOr<Recognition> Model::Run(Features features, const RecognizerOption
     int& best_for_view = view_inliers[view_id];
     best_for_view = std::max(best_for_view, r.inliers);
     Detection& d = out.objects[det_of.at(v.object_id)];
-    const bool better =
-        by_confidence
-            ? r.inliers > 0 && calibration_.Predict({r.inliers, r.matches}) >
-                                   calibration_.Predict({d.inliers, d.matches})
-            : r.inliers > d.inliers || (d.inliers == 0 && r.matches > d.matches);
+    const bool better = by_confidence
+                            ? r.inliers > 0 && calibration_.Predict({r.inliers, r.matches}) >
+                                                   calibration_.Predict({d.inliers, d.matches})
+                            : r.inliers > d.inliers || (d.inliers == 0 && r.matches > d.matches);
     if (better) {
       d.inliers = r.inliers;
       d.matches = r.matches;
@@ -533,8 +531,8 @@ absl::StatusOr<size_t> Model::Calibrate(const std::vector<CalibrationQuery>& que
       absl::StatusOr<uint32_t> object = ObjectId(cq.label);
       if (!object.ok()) continue;  // its views had no keypoints: nothing to calibrate against
       const uint64_t source = cq.source_view;
-      const bool leave_one_out = source != 0 && views_.count(source) != 0 &&
-                                 views_per_object[*object] >= 2;
+      const bool leave_one_out =
+          source != 0 && views_.count(source) != 0 && views_per_object[*object] >= 2;
       std::function<bool(uint64_t)> known_filter;
       if (leave_one_out) known_filter = [source](uint64_t v) { return v != source; };
       absl::StatusOr<Recognition> known = Run(cq.features, opts, known_filter, nullptr);

@@ -1,12 +1,12 @@
 #include "odu/core/recognizer.h"
 
+#include <gtest/gtest.h>
+
 #include <atomic>
 #include <map>
+#include <opencv2/imgproc.hpp>
 #include <random>
 #include <set>
-
-#include <gtest/gtest.h>
-#include <opencv2/imgproc.hpp>
 
 #include "test_support.h"
 
@@ -16,8 +16,8 @@ namespace {
 class RecognizerTest : public ::testing::Test {
  protected:
   static void SetUpTestSuite() {
-    model_ = testing::BuildSampleModel(testing::SampleCatalog(), testing::SmallModelOptions())
-                 .release();
+    model_ =
+        testing::BuildSampleModel(testing::SampleCatalog(), testing::SmallModelOptions()).release();
   }
   static void TearDownTestSuite() {
     delete model_;
@@ -52,7 +52,8 @@ TEST_F(RecognizerTest, RecognizesWarpedViewsAndARealScene) {
     right += !r->unknown && r->objects[0].label == name.substr(0, name.find('.')) ? 1 : 0;
   }
   EXPECT_GE(right, 9);
-  absl::StatusOr<Recognition> scene = model_->Recognize(testing::LoadSample("box_in_scene.png"), {});
+  absl::StatusOr<Recognition> scene =
+      model_->Recognize(testing::LoadSample("box_in_scene.png"), {});
   ASSERT_TRUE(scene.ok());
   ASSERT_FALSE(scene->unknown);
   EXPECT_EQ(scene->objects[0].label, "box");
@@ -104,7 +105,8 @@ TEST_F(RecognizerTest, RandomAndUnseenImagesAreUnknown) {
       if (i % 2 == 0) {
         cv::circle(img, c, rng.uniform(3, 40), col, cv::FILLED);
       } else {
-        cv::rectangle(img, c, c + cv::Point(rng.uniform(5, 60), rng.uniform(5, 60)), col, cv::FILLED);
+        cv::rectangle(img, c, c + cv::Point(rng.uniform(5, 60), rng.uniform(5, 60)), col,
+                      cv::FILLED);
       }
     }
     absl::StatusOr<Recognition> r = model_->Recognize(img, {});
@@ -156,8 +158,7 @@ TEST(RecognizerAddViewTest, AddedViewIsVisibleWithoutRetraining) {
   absl::StatusOr<uint64_t> id = model->AddView("new-object", *f);
   ASSERT_TRUE(id.ok()) << id.status();
   EXPECT_EQ(model->tree().NumWords(), words_before);
-  absl::StatusOr<Recognition> after =
-      model->Recognize(testing::RandomWarp(squirrel, 5, 0.08), {});
+  absl::StatusOr<Recognition> after = model->Recognize(testing::RandomWarp(squirrel, 5, 0.08), {});
   ASSERT_TRUE(after.ok());
   ASSERT_FALSE(after->unknown);
   EXPECT_EQ(after->objects[0].label, "new-object");
@@ -229,7 +230,8 @@ TEST_F(RecognizerTest, ExternalViewsAnswerLikeInMemoryViews) {
   EXPECT_LT((*light)->MemoryBytes() - (*light)->index().MemoryBytes(),
             model_->MemoryBytes() - model_->index().MemoryBytes());
   for (size_t i = 0; i < 4; ++i) {
-    const cv::Mat img = testing::RandomWarp(testing::LoadSample(testing::SampleCatalog()[i]), 7 + i);
+    const cv::Mat img =
+        testing::RandomWarp(testing::LoadSample(testing::SampleCatalog()[i]), 7 + i);
     absl::StatusOr<Recognition> a = model_->Recognize(img, {});
     absl::StatusOr<Recognition> b = (*light)->Recognize(img, {});
     ASSERT_TRUE(a.ok() && b.ok());
@@ -295,7 +297,8 @@ TEST(RecognizerAddViewTest, BadViewsAndOptionsAreRejected) {
   std::unique_ptr<Model> model =
       testing::BuildSampleModel({"box.png", "graf1.png"}, testing::SmallModelOptions());
   ASSERT_NE(model, nullptr);
-  absl::StatusOr<Features> f = ExtractFeatures(testing::LoadSample("box.png"), model->options().features);
+  absl::StatusOr<Features> f =
+      ExtractFeatures(testing::LoadSample("box.png"), model->options().features);
   ASSERT_TRUE(f.ok());
   EXPECT_EQ(model->AddView("", *f).status().code(), absl::StatusCode::kInvalidArgument);
   EXPECT_EQ(model->AddView("x", Features{}).status().code(), absl::StatusCode::kInvalidArgument);

@@ -1,9 +1,9 @@
 #include "odu/core/segmentation.h"
 
+#include <gtest/gtest.h>
+
 #include <cmath>
 #include <random>
-
-#include <gtest/gtest.h>
 
 namespace odu::core {
 namespace {
@@ -19,7 +19,8 @@ TEST(AdaptiveRadiusTest, OriginalCodeFormula) {
   const ClusterOptions o = Unscaled(RadiusFormula::kOriginalCode);
   // At N = A the sigmoid is 1/2: v = (200 + 600) / 2 = 400, r = 20.
   EXPECT_NEAR(AdaptiveRadius(800, 0, o), 20.0, 1e-9);
-  // Few keypoints: the largest radius, sqrt(600); many: sqrt(200) (../shared/reference/anchors.md b.1: 14-24.5).
+  // Few keypoints: the largest radius, sqrt(600); many: sqrt(200) (../shared/reference/anchors.md
+  // b.1: 14-24.5).
   EXPECT_NEAR(AdaptiveRadius(0, 0, o), std::sqrt(600.0), 0.01);
   EXPECT_NEAR(AdaptiveRadius(5000, 0, o), std::sqrt(200.0), 0.01);
   EXPECT_GT(AdaptiveRadius(500, 0, o), AdaptiveRadius(1000, 0, o));

@@ -80,8 +80,8 @@ absl::Status TrainingSample::Take(size_t i, const cv::Mat& descriptors) {
     return absl::InvalidArgumentError(absl::StrCat("view ", i, " of ", rows_.size()));
   }
   if (taken_[i]) return absl::InvalidArgumentError(absl::StrCat("view ", i, " taken twice"));
-  if (descriptors.rows != rows_[i] || (rows_[i] > 0 && (descriptors.cols != kDescriptorSize ||
-                                                        descriptors.type() != CV_8UC1))) {
+  if (descriptors.rows != rows_[i] ||
+      (rows_[i] > 0 && (descriptors.cols != kDescriptorSize || descriptors.type() != CV_8UC1))) {
     return absl::InvalidArgumentError(absl::StrCat(
         "view ", i, ": descriptors ", descriptors.rows, "x", descriptors.cols, " type ",
         descriptors.type(), ", expected ", rows_[i], "x", kDescriptorSize, " CV_8UC1"));

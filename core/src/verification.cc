@@ -5,7 +5,6 @@
 #include <cstdint>
 #include <limits>
 #include <numeric>
-
 #include <opencv2/calib3d.hpp>
 #include <opencv2/imgproc.hpp>
 
@@ -33,8 +32,7 @@ absl::Status VerificationOptions::Validate() const {
         absl::StrCat("ransac_iterations must be >= 10, got ", ransac_iterations));
   }
   if (min_inliers < 4) {
-    return absl::InvalidArgumentError(
-        absl::StrCat("min_inliers must be >= 4, got ", min_inliers));
+    return absl::InvalidArgumentError(absl::StrCat("min_inliers must be >= 4, got ", min_inliers));
   }
   return absl::OkStatus();
 }
@@ -122,8 +120,8 @@ VerificationResult VerifyView(const FeatureSet& query, std::span<const int> quer
     if (best < best_for_view[best_idx].first) best_for_view[best_idx] = {best, qi};
   }
   // Matches of one rigid object agree on the rotation between view and query; a histogram of
-  // orientation differences (Pastec; ../shared/reference/anchors.md b.8) drops most false matches before RANSAC,
-  // which otherwise runs all its iterations on every wrong candidate.
+  // orientation differences (Pastec; ../shared/reference/anchors.md b.8) drops most false matches
+  // before RANSAC, which otherwise runs all its iterations on every wrong candidate.
   struct Match {
     int view;
     int query;
@@ -143,7 +141,8 @@ VerificationResult VerifyView(const FeatureSet& query, std::span<const int> quer
   }
   int peak = 0, peak_votes = -1;
   for (int b = 0; b < kAngleBins; ++b) {
-    const int votes = hist[(b + kAngleBins - 1) % kAngleBins] + hist[b] + hist[(b + 1) % kAngleBins];
+    const int votes =
+        hist[(b + kAngleBins - 1) % kAngleBins] + hist[b] + hist[(b + 1) % kAngleBins];
     if (votes > peak_votes) {
       peak_votes = votes;
       peak = b;
@@ -173,8 +172,8 @@ VerificationResult VerifyView(const FeatureSet& query, std::span<const int> quer
     // needs no more iterations than it takes to find such a set with 99.5 % confidence.
     const double w = static_cast<double>(options.min_inliers) / out.matches;
     const double needed = std::log(0.005) / std::log(std::max(1e-12, 1.0 - w * w * w * w));
-    const int iterations =
-        static_cast<int>(std::clamp(std::ceil(needed), 10.0, static_cast<double>(options.ransac_iterations)));
+    const int iterations = static_cast<int>(
+        std::clamp(std::ceil(needed), 10.0, static_cast<double>(options.ransac_iterations)));
     h = cv::findHomography(vp, qp, cv::RANSAC, options.ransac_threshold * diag, mask, iterations,
                            0.995);
   } catch (const cv::Exception&) {
@@ -183,11 +182,11 @@ VerificationResult VerifyView(const FeatureSet& query, std::span<const int> quer
   if (h.empty()) return out;
   h.convertTo(h, CV_64F);
   const cv::Matx33d hm(h.ptr<double>());
-  std::vector<cv::Point2f> outline = {{0, 0},
-                                      {static_cast<float>(view.image_width), 0},
-                                      {static_cast<float>(view.image_width),
-                                       static_cast<float>(view.image_height)},
-                                      {0, static_cast<float>(view.image_height)}};
+  std::vector<cv::Point2f> outline = {
+      {0, 0},
+      {static_cast<float>(view.image_width), 0},
+      {static_cast<float>(view.image_width), static_cast<float>(view.image_height)},
+      {0, static_cast<float>(view.image_height)}};
   std::vector<cv::Point2f> projected;
   cv::perspectiveTransform(outline, projected, cv::Mat(hm));
   std::array<cv::Point2f, 4> corners{projected[0], projected[1], projected[2], projected[3]};

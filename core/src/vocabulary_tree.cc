@@ -6,12 +6,11 @@
 #include <exception>
 #include <mutex>
 #include <new>
+#include <opencv2/core/check.hpp>
 #include <span>
 #include <system_error>
 #include <thread>
 #include <utility>
-
-#include <opencv2/core/check.hpp>
 
 #include "absl/base/thread_annotations.h"
 #include "absl/status/status.h"

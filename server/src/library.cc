@@ -267,8 +267,7 @@ absl::StatusOr<std::vector<storage::Store::ViewWords>> Library::IndexViewsWithou
     if (!v.ok()) return v.status();
     std::vector<uint32_t> words = model.tree().QuantizeAll(f->descriptors);
     made.push_back({id, words});
-    if (absl::Status a = model.AddExternalView(v->label, std::move(words), id).status();
-        !a.ok()) {
+    if (absl::Status a = model.AddExternalView(v->label, std::move(words), id).status(); !a.ok()) {
       return a;
     }
   }
@@ -366,7 +365,8 @@ absl::StatusOr<std::shared_ptr<Library::Snapshot>> Library::LoadSnapshot(
   m.SetIndexThreads(1);  // an AddView's occasional refresh stays on its own thread
   snap->model = *std::move(model);
   if (log) {
-    log(absl::StrFormat("model %d: %zu views, %zu objects, %u words (views read and counted in "
+    log(
+        absl::StrFormat("model %d: %zu views, %zu objects, %u words (views read and counted in "
                         "%.2f s, index built in %.2f s)",
                         record.id, m.views().size(), m.labels().size(), m.tree().NumWords(),
                         t_refresh - t_views, NowSeconds() - t_refresh));

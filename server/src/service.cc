@@ -164,10 +164,10 @@ class Service::CallLog {
                         {"model_version", model_version}};
     if (!status.ok()) j["message"] = status.error_message();
     if (!extra.empty()) j["detail"] = extra;
-    const std::string text = absl::StrFormat(
-        "%s %s %s %.1f ms model %d%s%s", method_, peer_, CodeName(status.error_code()), ms,
-        model_version, status.ok() ? "" : ": " + status.error_message(),
-        extra.empty() ? "" : " " + extra);
+    const std::string text = absl::StrFormat("%s %s %s %.1f ms model %d%s%s", method_, peer_,
+                                             CodeName(status.error_code()), ms, model_version,
+                                             status.ok() ? "" : ": " + status.error_message(),
+                                             extra.empty() ? "" : " " + extra);
     service_.log_->info("{}", CallBody(service_.options_.json_logs, j, text));
   }
 
@@ -656,7 +656,7 @@ grpc::ServerWriteReactor<v1::RetrainProgress>* Service::Retrain(grpc::CallbackSe
   // cancelled here (its stream then ends like any cancelled retrain's).
   if (draining_) library_.CancelRetrain();
   log_->info("{}", MessageBody(options_.json_logs, absl::StrCat("retrain ", (*job)->id(),
-                                                                 " started by ", ctx->peer())));
+                                                                " started by ", ctx->peer())));
   auto* reactor = new RetrainReactor(*job, std::move(call), [this, log](const grpc::Status& s) {
     log->Done(s, library_.model_version());
   });

@@ -476,11 +476,7 @@ class WordsPrefetch {
 
   WordsPrefetch(const std::string& path, int busy_timeout_ms, int64_t model_id, int64_t first,
                 int64_t last, int threads, const ReadAheadGeometry& geometry)
-      : model_id_(model_id),
-        last_(last),
-        geometry_(geometry),
-        scanned_(first - 1),
-        next_(first) {
+      : model_id_(model_id), last_(last), geometry_(geometry), scanned_(first - 1), next_(first) {
     threads_.reserve(static_cast<size_t>(threads));  // only a thread's start can throw below
     for (int t = 0; t < threads; ++t) {
       absl::StatusOr<std::unique_ptr<Connection>> c =

@@ -5,12 +5,11 @@
 #pragma once
 
 #include <array>
+#include <opencv2/core.hpp>
 #include <span>
 #include <string>
 #include <string_view>
 #include <vector>
-
-#include <opencv2/core.hpp>
 
 #include "absl/status/statusor.h"
 
@@ -38,8 +37,7 @@ class ConfidenceModel {
 
   // L2-regularized logistic regression by Newton's method. INVALID_ARGUMENT with fewer than
   // 10 samples or when all samples have the same outcome.
-  static absl::StatusOr<ConfidenceModel> Fit(std::span<const Sample> samples,
-                                             double l2 = 1e-4);
+  static absl::StatusOr<ConfidenceModel> Fit(std::span<const Sample> samples, double l2 = 1e-4);
 
   // P(correct) in [0, 1].
   double Predict(const CandidateEvidence& e) const;
@@ -55,16 +53,16 @@ class ConfidenceModel {
   bool calibrated_ = false;
 };
 
-// Reliability of probabilities against outcomes (correct[i] != 0 when right): expected calibration error over `bins`
-// equal-width bins, and the per-bin mean prediction / accuracy / count.
+// Reliability of probabilities against outcomes (correct[i] != 0 when right): expected calibration
+// error over `bins` equal-width bins, and the per-bin mean prediction / accuracy / count.
 struct ReliabilityBin {
   double mean_confidence = 0;
   double accuracy = 0;
   int count = 0;
 };
 struct Reliability {
-  double ece = 0;     // sum_b (n_b / n) |acc_b - conf_b|
-  double brier = 0;   // mean (p - y)^2
+  double ece = 0;    // sum_b (n_b / n) |acc_b - conf_b|
+  double brier = 0;  // mean (p - y)^2
   std::vector<ReliabilityBin> bins;
 };
 Reliability MeasureReliability(std::span<const double> confidence, std::span<const char> correct,

@@ -5,9 +5,8 @@
 #pragma once
 
 #include <cstdint>
-#include <vector>
-
 #include <opencv2/core.hpp>
+#include <vector>
 
 #include "absl/status/statusor.h"
 
@@ -16,7 +15,7 @@ namespace odu::core {
 inline constexpr int kDescriptorSize = 128;
 
 struct Keypoint {
-  float x = 0;         // pixels in the image given to Extract (full resolution)
+  float x = 0;  // pixels in the image given to Extract (full resolution)
   float y = 0;
   float scale = 0;     // keypoint diameter in the same pixels (cv::KeyPoint::size)
   float angle = 0;     // degrees in [0, 360)
@@ -27,7 +26,7 @@ struct Features {
   std::vector<Keypoint> keypoints;
   // keypoints.size() x 128, CV_8UC1, row i belongs to keypoints[i].
   cv::Mat descriptors;
-  int image_width = 0;   // size of the image given to Extract
+  int image_width = 0;  // size of the image given to Extract
   int image_height = 0;
   size_t size() const { return keypoints.size(); }
 };
@@ -38,7 +37,8 @@ struct FeatureOptions {
   // coordinates of the original image.
   int max_image_side = 1024;
   // Smaller images are upscaled (cubic) until their longer side reaches this (0 = never).
-  // Web thumbnails (~200 px) give too few keypoints otherwise (../shared/reference/performance-notes.md).
+  // Web thumbnails (~200 px) give too few keypoints otherwise
+  // (../shared/reference/performance-notes.md).
   int min_image_side = 400;
   // OpenCV always doubles the image for the first octave; turning this off runs SIFT on a
   // half-size copy instead, which yields the same octaves but the doubled one (about 4x faster).

@@ -7,8 +7,8 @@
 //      index; each of a query's top `votes_per_query` views gains 2 - L1 distance (the paper's
 //      summed evidence);
 //   3. a view's evidence is divided by the number of queries, so the score stays in [0, 2]
-//      whatever the number of clusters (../shared/reference/anchors.md b.2), and an object's score is that of its
-//      best view;
+//      whatever the number of clusters (../shared/reference/anchors.md b.2), and an object's score
+//      is that of its best view;
 //   4. the best views are verified geometrically (verification.h), which re-ranks them and
 //      gives each object its box; a crop no object has decided gets a second, exhaustive look
 //      at its best few candidates (RecognizerOptions::refine_top);
@@ -25,11 +25,10 @@
 #include <functional>
 #include <map>
 #include <memory>
+#include <opencv2/core.hpp>
 #include <string>
 #include <unordered_map>
 #include <vector>
-
-#include <opencv2/core.hpp>
 
 #include "absl/status/statusor.h"
 #include "odu/core/calibration.h"
@@ -49,14 +48,14 @@ class Clock {
 };
 
 struct RecognizerOptions {
-  bool use_clusters = true;      // over-segmentation (paper IV-B); off = whole crop only
+  bool use_clusters = true;  // over-segmentation (paper IV-B); off = whole crop only
   ClusterOptions clusters;
-  bool whole_image = true;       // the whole crop is one more query
-  int votes_per_query = 10;      // top views per query that gain evidence
-  bool verify = true;            // geometric verification of the best views
-  int verify_top = 20;           // views verified, at most 2 per object
+  bool whole_image = true;   // the whole crop is one more query
+  int votes_per_query = 10;  // top views per query that gain evidence
+  bool verify = true;        // geometric verification of the best views
+  int verify_top = 20;       // views verified, at most 2 per object
   VerificationOptions verification;
-  double min_confidence = 0.5;   // below: not accepted; no accepted object = "unknown"
+  double min_confidence = 0.5;  // below: not accepted; no accepted object = "unknown"
   // Second look (beyond the paper): when no object reaches min_confidence but the best has at
   // least refine_min_confidence, the best views of the refine_top objects with the most inliers
   // are verified again with exhaustive matching (verification.match_depth = refine_match_depth),
@@ -65,7 +64,7 @@ struct RecognizerOptions {
   int refine_top = 3;
   int refine_match_depth = 0;
   double refine_min_confidence = 0.05;
-  int top_n = 10;                // objects returned, best first (1..100)
+  int top_n = 10;  // objects returned, best first (1..100)
   // Only objects for which this returns true are considered (a scope); null = all.
   std::function<bool(uint32_t object_id)> scope;
   absl::Status Validate() const;
@@ -75,14 +74,14 @@ struct Detection {
   uint32_t object_id = 0;
   std::string label;
   uint64_t best_view = 0;
-  double score = 0;          // normalized evidence in [0, 2], higher is better
-  double confidence = 0;     // calibrated P(correct) in [0, 1]
-  bool accepted = false;     // confidence >= min_confidence
-  int inliers = 0;           // RANSAC inliers of the best verified view
-  int matches = 0;           // its ratio-test matches
-  cv::Rect box;              // query pixels; empty when unverified
+  double score = 0;                      // normalized evidence in [0, 2], higher is better
+  double confidence = 0;                 // calibrated P(correct) in [0, 1]
+  bool accepted = false;                 // confidence >= min_confidence
+  int inliers = 0;                       // RANSAC inliers of the best verified view
+  int matches = 0;                       // its ratio-test matches
+  cv::Rect box;                          // query pixels; empty when unverified
   std::array<cv::Point2f, 4> outline{};  // the view's outline in query pixels (when verified)
-  std::vector<int> clusters; // indices into Recognition::clusters that voted for it
+  std::vector<int> clusters;             // indices into Recognition::clusters that voted for it
 };
 
 struct StageTimes {
@@ -155,9 +154,10 @@ class Model {
       std::function<void(const std::string& phase, uint64_t done, uint64_t total)>;
 
   // Trains a tree on the views' descriptors and indexes every view (ids 1..N in order).
-  static absl::StatusOr<std::unique_ptr<Model>> Build(
-      std::vector<LabelledFeatures> views, const ModelOptions& options,
-      const ProgressCallback& progress = nullptr, const std::atomic<bool>* cancel = nullptr);
+  static absl::StatusOr<std::unique_ptr<Model>> Build(std::vector<LabelledFeatures> views,
+                                                      const ModelOptions& options,
+                                                      const ProgressCallback& progress = nullptr,
+                                                      const std::atomic<bool>* cancel = nullptr);
   // An empty library over an existing tree (its feature hash must match `options.features`).
   static absl::StatusOr<std::unique_ptr<Model>> Create(std::shared_ptr<const VocabularyTree> tree,
                                                        const ModelOptions& options);
@@ -200,8 +200,7 @@ class Model {
   absl::StatusOr<Recognition> Recognize(const cv::Mat& image, const RecognizerOptions& options,
                                         const Clock* clock = nullptr) const;
   // Recognition of already extracted features (the image step is skipped).
-  absl::StatusOr<Recognition> RecognizeFeatures(Features features,
-                                                const RecognizerOptions& options,
+  absl::StatusOr<Recognition> RecognizeFeatures(Features features, const RecognizerOptions& options,
                                                 const Clock* clock = nullptr) const;
 
   // A held-out query for calibration: features of an image of a catalog object that differs

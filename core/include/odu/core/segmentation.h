@@ -16,17 +16,18 @@ enum class RadiusFormula {
   // The paper's eq. 1 as printed: r^2 = (r_max^2 - r_min^2) * K * (1 - logsig(x - A)) + r_min^2,
   // x = keypoints in the image, r_min/r_max in pixels.
   kPaperEq1,
-  // What the original code computes (../shared/reference/anchors.md b.1): v = (1 - logsig((x - A) * K)) *
+  // What the original code computes (../shared/reference/anchors.md b.1): v = (1 - logsig((x - A) *
+  // K)) *
   // (r_max - r_min) + r_min, passed to ANN as a *squared* radius, so r = sqrt(v).
   kOriginalCode,
 };
 
 struct ClusterOptions {
   RadiusFormula formula = RadiusFormula::kOriginalCode;
-  double a = 800;       // A: keypoint count at the sigmoid's midpoint
-  double k = 0.02;      // K: slope
-  double r_min = 200;   // paper's r_min
-  double r_max = 600;   // paper's r_max
+  double a = 800;      // A: keypoint count at the sigmoid's midpoint
+  double k = 0.02;     // K: slope
+  double r_min = 200;  // paper's r_min
+  double r_max = 600;  // paper's r_max
   // The formula's radii hold for ~640x480 images ("valid for images of roughly similar
   // sizes"); the radius is scaled by (image diagonal / reference_diagonal). 0 = no scaling.
   double reference_diagonal = 800;
@@ -44,7 +45,7 @@ double AdaptiveRadius(int num_keypoints, double image_diagonal, const ClusterOpt
 // Clusters of keypoint indices (each ascending), largest first; keypoints in no cluster of at
 // least min_cluster_size are left out. O(n) expected with a uniform grid of cell = radius.
 // Deterministic. Thread-safe.
-std::vector<std::vector<int>> ClusterKeypoints(std::span<const Keypoint> keypoints,
-                                               double radius, const ClusterOptions& options);
+std::vector<std::vector<int>> ClusterKeypoints(std::span<const Keypoint> keypoints, double radius,
+                                               const ClusterOptions& options);
 
 }  // namespace odu::core

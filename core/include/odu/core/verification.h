@@ -9,10 +9,9 @@
 #pragma once
 
 #include <array>
+#include <opencv2/core.hpp>
 #include <span>
 #include <vector>
-
-#include <opencv2/core.hpp>
 
 #include "absl/status/status.h"
 #include "odu/core/features.h"
@@ -21,18 +20,18 @@
 namespace odu::core {
 
 struct VerificationOptions {
-  double ratio = 0.85;          // Lowe's ratio (distance best / second best)
+  double ratio = 0.85;  // Lowe's ratio (distance best / second best)
   // A lone candidate in its tree node (no second best) is kept when its distance is below
   // this, in descriptor units (RootSIFT and SIFT bytes both have norm ~255..512).
   double max_lone_distance = 110;
-  int match_depth = 2;          // tree depth of the candidate groups (clamped to the tree)
+  int match_depth = 2;  // tree depth of the candidate groups (clamped to the tree)
   // RANSAC reprojection threshold as a fraction of the query image's diagonal.
   double ransac_threshold = 0.006;
   int ransac_iterations = 1000;
   // Keep only matches whose orientation difference is within +-15 degrees of the dominant one
   // (in-plane rotation is common to one rigid object).
   bool orientation_filter = true;
-  int min_inliers = 12;         // fewer inliers: the view is not verified
+  int min_inliers = 12;  // fewer inliers: the view is not verified
   absl::Status Validate() const;
 };
 
@@ -46,8 +45,8 @@ struct FeatureSet {
 };
 
 struct VerificationResult {
-  int matches = 0;   // ratio-test matches that agree with the dominant rotation
-  int inliers = 0;   // RANSAC inliers of a non-degenerate homography; 0 otherwise
+  int matches = 0;        // ratio-test matches that agree with the dominant rotation
+  int inliers = 0;        // RANSAC inliers of a non-degenerate homography; 0 otherwise
   bool verified = false;  // inliers >= min_inliers
   cv::Matx33d homography = cv::Matx33d::eye();  // view pixels -> query pixels
   std::array<cv::Point2f, 4> corners{};         // view outline in query pixels
