@@ -11,11 +11,21 @@ endif()
 
 option(ODU_WERROR "Treat compiler warnings as errors (on in CI)" OFF)
 option(ODU_BUILD_BENCH "Build the benchmarks in bench/" ON)
+option(ODU_THREAD_SAFETY "clang's -Wthread-safety: the ABSL_GUARDED_BY / lock annotations" OFF)
 
 # Warnings for our own targets only; third-party headers come in as SYSTEM.
 add_library(odu_warnings INTERFACE)
-target_compile_options(odu_warnings INTERFACE -Wall -Wextra -Wpedantic -Wshadow=local
-                                              -Wnon-virtual-dtor -Wno-missing-field-initializers)
+target_compile_options(odu_warnings INTERFACE -Wall -Wextra -Wpedantic -Wnon-virtual-dtor
+                                              -Wno-missing-field-initializers)
+if(CMAKE_CXX_COMPILER_ID STREQUAL "GNU")
+  target_compile_options(odu_warnings INTERFACE -Wshadow=local)
+endif()
+if(ODU_THREAD_SAFETY)
+  if(NOT CMAKE_CXX_COMPILER_ID STREQUAL "Clang")
+    message(FATAL_ERROR "ODU_THREAD_SAFETY needs clang (the clang preset); gcc ignores the annotations")
+  endif()
+  target_compile_options(odu_warnings INTERFACE -Wthread-safety -Wthread-safety-beta)
+endif()
 if(ODU_WERROR)
   target_compile_options(odu_warnings INTERFACE -Werror)
 endif()

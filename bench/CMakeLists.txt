@@ -4,7 +4,6 @@ function(odu_bench name)
   add_executable(${name} ${name}.cc)
   target_link_libraries(${name} PRIVATE odu_core ${ARGN} odu_warnings)
   target_include_directories(${name} PRIVATE ${CMAKE_SOURCE_DIR}/core/src ${CMAKE_SOURCE_DIR}/tests)
-  target_compile_options(${name} PRIVATE -O3)
 endfunction()
 
 odu_bench(bench_quantize odu_test_support)
@@ -17,4 +16,4 @@ odu_bench(bruteforce_baseline CLI11::CLI11 nlohmann_json::nlohmann_json)
 # serves, in one process; start-up time and memory of a large library.
 find_package(spdlog REQUIRED)
 odu_bench(bench_server odu_server odu_client odu_test_support CLI11::CLI11 spdlog::spdlog)
-odu_bench(bench_startup odu_server odu_test_support CLI11::CLI11)
+odu_bench(bench_startup odu_library odu_test_support CLI11::CLI11)

@@ -25,7 +25,7 @@
 //       writer go before new readers). Interleaved blocks.
 //
 // The library: the 10 opencv-doc SampleCatalog images plus `--warps` warped copies of each as
-// extra views, added through odu::server::Library in a temporary SQLite database, then one
+// extra views, added through odu::library::Library in a temporary SQLite database, then one
 // Retrain (shipped defaults: K=10, L=6, 1500 keypoints, 200 calibration queries).
 //
 // Usage: bench_server [--rounds=7] [--calls=30] [--throughput-rounds=5]
@@ -61,8 +61,8 @@
 
 #include "bench_stats.h"
 #include "input_check.h"
-#include "library.h"
 #include "odu/client/client.h"
+#include "odu/library/library.h"
 #include "odu/storage/sqlite_store.h"
 #include "odufinder/v1/odufinder.grpc.pb.h"
 #include "service.h"
@@ -74,7 +74,7 @@ using odu::bench::Median;
 using odu::bench::Percentile;
 
 namespace v1 = odufinder::v1;
-using odu::server::Library;
+using odu::library::Library;
 
 double NowMs() {
   return std::chrono::duration<double, std::milli>(
@@ -126,8 +126,8 @@ Call InProcess(const Library& lib, const std::string& jpeg) {
   absl::StatusOr<cv::Mat> img = odu::server::DecodeChecked(jpeg, odu::server::ImageLimits{});
   if (!img.ok()) Die("decode: " + std::string(img.status().message()));
   const double t1 = NowMs();
-  absl::StatusOr<odu::server::RecognizeResult> r =
-      lib.Recognize(*img, odu::server::RecognizeParams{}, nullptr);
+  absl::StatusOr<odu::library::RecognizeResult> r =
+      lib.Recognize(*img, odu::library::RecognizeParams{}, nullptr);
   const double t2 = NowMs();
   if (!r.ok()) Die("Recognize: " + std::string(r.status().message()));
   Call c;
@@ -218,7 +218,7 @@ int main(int argc, char** argv) {
   // --- The library ---------------------------------------------------------------------------
   absl::StatusOr<std::unique_ptr<odu::storage::Store>> store = odu::storage::OpenSqliteStore(db);
   if (!store.ok()) Die(std::string(store.status().message()));
-  odu::server::LibraryOptions lib_options;  // the server's defaults
+  odu::library::LibraryOptions lib_options;  // the server's defaults
   absl::StatusOr<std::unique_ptr<Library>> opened =
       Library::Open(*std::move(store), lib_options, nullptr);
   if (!opened.ok()) Die(std::string(opened.status().message()));
@@ -228,13 +228,13 @@ int main(int argc, char** argv) {
   int added = 0;
   auto add = [&](const std::string& label, const std::string& request_id, const std::string& bytes,
                  const cv::Mat& image) {
-    odu::server::AddViewParams p;
+    odu::library::AddViewParams p;
     p.label = label;
     p.request_id = request_id;
     p.source = "bench";
     p.image_bytes = bytes;
     p.image = image;
-    absl::StatusOr<odu::server::AddViewResult> r = lib.AddView(p);
+    absl::StatusOr<odu::library::AddViewResult> r = lib.AddView(p);
     if (!r.ok()) Die("AddView " + request_id + ": " + std::string(r.status().message()));
     ++added;
   };
@@ -248,9 +248,9 @@ int main(int argc, char** argv) {
       add(Stem(name), "warp-" + std::to_string(k) + "-" + name, EncodeJpeg(w, 90), w);
     }
   }
-  absl::StatusOr<std::shared_ptr<odu::server::RetrainJob>> job = lib.StartRetrain({});
+  absl::StatusOr<std::shared_ptr<odu::library::RetrainJob>> job = lib.StartRetrain({});
   if (!job.ok()) Die(std::string(job.status().message()));
-  odu::server::RetrainStatus st;
+  odu::library::RetrainStatus st;
   while (!(st = (*job)->status()).finished) {
     std::this_thread::sleep_for(std::chrono::milliseconds(100));
   }
@@ -280,13 +280,18 @@ int main(int argc, char** argv) {
   log->flush_on(spdlog::level::info);
   odu::server::ServiceOptions svc_options;
   svc_options.workers = static_cast<int>(std::max(2u, std::thread::hardware_concurrency()));
-  odu::server::Service service(lib, svc_options, log);
+  absl::StatusOr<std::unique_ptr<odu::server::Service>> service =
+      odu::server::Service::Create(lib, svc_options, log);
+  if (!service.ok()) {
+    std::fprintf(stderr, "%s\n", std::string(service.status().message()).c_str());
+    return 1;
+  }
   grpc::ServerBuilder builder;
   int port = 0;
   builder.AddListeningPort("127.0.0.1:0", grpc::InsecureServerCredentials(), &port);
   builder.SetMaxReceiveMessageSize(16 << 20);
   builder.SetMaxSendMessageSize(16 << 20);
-  builder.RegisterService(&service);
+  builder.RegisterService(service->get());
   std::unique_ptr<grpc::Server> server = builder.BuildAndStart();
   if (!server || port == 0) Die("cannot listen on 127.0.0.1:0");
   std::shared_ptr<grpc::Channel> channel =
@@ -313,15 +318,17 @@ int main(int argc, char** argv) {
   if (wanted('a')) {
     // --- (a) vs (b) ------------------------------------------------------------------------------
     // Calls go in triples: (a) in-process on this thread, (a') in-process handed to a
-    // WorkerPool(2) and waited for (the thread hop the service makes, without gRPC), (b) gRPC; the
-    // order rotates from triple to triple, and differences are taken within a triple, so that the
-    // machine's load drifting between calls cancels out.
-    odu::server::WorkerPool hop_pool(2);
+    // core::ThreadPool(2) and waited for (the thread hop the service makes, without gRPC), (b)
+    // gRPC; the order rotates from triple to triple, and differences are taken within a triple, so
+    // that the machine's load drifting between calls cancels out.
+    absl::StatusOr<std::unique_ptr<odu::core::ThreadPool>> hop_pool =
+        odu::core::ThreadPool::Create(2);
+    if (!hop_pool.ok()) Die(std::string(hop_pool.status().message()));
     auto in_pool = [&]() {
       std::promise<Call> done;
       std::future<Call> result = done.get_future();
       const double t0 = NowMs();
-      hop_pool.Submit([&] { done.set_value(InProcess(lib, jpeg)); });
+      (*hop_pool)->Submit([&] { done.set_value(InProcess(lib, jpeg)); });
       Call c = result.get();
       c.wall_ms = NowMs() - t0;
       return c;
@@ -606,13 +613,13 @@ int main(int argc, char** argv) {
                     odu::core::ExtractFeatures(p.image, features);
                 if (!f.ok()) Die("ExtractFeatures failed");
               } else {
-                odu::server::AddViewParams ap;
+                odu::library::AddViewParams ap;
                 ap.label = p.label;
                 ap.request_id = "stall-" + std::to_string(request_seq++);
                 ap.source = "bench";
                 ap.image_bytes = p.bytes;
                 ap.image = p.image;
-                absl::StatusOr<odu::server::AddViewResult> r = lib.AddView(ap);
+                absl::StatusOr<odu::library::AddViewResult> r = lib.AddView(ap);
                 if (!r.ok()) Die("AddView: " + std::string(r.status().message()));
               }
               bg_op_ms[cond].push_back(NowMs() - t0);

@@ -45,8 +45,8 @@
 #include <vector>
 
 #include "bench_stats.h"
-#include "library.h"
 #include "odu/core/vocabulary_tree.h"
+#include "odu/library/library.h"
 #include "odu/storage/sha256.h"
 #include "odu/storage/sqlite_store.h"
 #include "test_support.h"
@@ -201,7 +201,7 @@ int RunChild(const std::string& db, Mode mode, int prefetch_threads, bool evict)
   const double t_store = NowS();
   uint64_t views = 0, index_bytes = 0;
   double tree_s = 0, words_s = 0, load_s = 0;
-  std::unique_ptr<odu::server::Library> lib;
+  std::unique_ptr<odu::library::Library> lib;
   if (scan_only) {
     absl::StatusOr<std::optional<odu::storage::ModelRecord>> m = (*store)->LoadActiveModel();
     if (!m.ok() || !m->has_value()) Die("no active model");
@@ -222,7 +222,7 @@ int RunChild(const std::string& db, Mode mode, int prefetch_threads, bool evict)
     absl::StatusOr<std::optional<odu::storage::ModelRecord>> m = (*store)->LoadActiveModel();
     if (!m.ok() || !m->has_value()) Die("no active model");
     absl::StatusOr<odu::core::ModelOptions> mo =
-        odu::server::ParseModelParameters((*m)->parameters_json);
+        odu::library::ParseModelParameters((*m)->parameters_json);
     if (!mo.ok()) Die(std::string(mo.status().message()));
     mo->index.idf_refresh_fraction = std::numeric_limits<double>::infinity();
     absl::StatusOr<std::unique_ptr<odu::core::VocabularyTree>> tree =
@@ -244,8 +244,8 @@ int RunChild(const std::string& db, Mode mode, int prefetch_threads, bool evict)
     (*model)->RefreshIdf();
     index_bytes = (*model)->MemoryBytes();
   } else {
-    absl::StatusOr<std::unique_ptr<odu::server::Library>> opened = odu::server::Library::Open(
-        *std::move(store), odu::server::LibraryOptions{},
+    absl::StatusOr<std::unique_ptr<odu::library::Library>> opened = odu::library::Library::Open(
+        *std::move(store), odu::library::LibraryOptions{},
         [](const std::string& m) { std::fprintf(stderr, "  [open] %s\n", m.c_str()); });
     if (!opened.ok()) Die(std::string(opened.status().message()));
     lib = *std::move(opened);
@@ -253,7 +253,7 @@ int RunChild(const std::string& db, Mode mode, int prefetch_threads, bool evict)
   const double seconds = NowS() - t0;
   const std::map<std::string, long> after = ProcStatus();
   if (lib) {
-    const odu::server::LibraryStats st = lib->Stats();
+    const odu::library::LibraryStats st = lib->Stats();
     views = st.views;
     index_bytes = st.memory_bytes;
   }
@@ -391,7 +391,7 @@ int main(int argc, char** argv) {
 
   absl::StatusOr<std::unique_ptr<odu::storage::Store>> store = odu::storage::OpenSqliteStore(db);
   if (!store.ok()) Die(std::string(store.status().message()));
-  odu::server::ModelInfo info;
+  odu::library::ModelInfo info;
   info.branching = options.tree.branching;
   info.levels = options.tree.levels;
   info.seed = options.tree.seed;
@@ -403,7 +403,7 @@ int main(int argc, char** argv) {
   odu::storage::ModelRecord record;
   record.tree = (*tree)->Serialize();
   record.sha256 = odu::storage::Sha256Hex(record.tree);
-  record.parameters_json = odu::server::ModelParametersJson(options, info);
+  record.parameters_json = odu::library::ModelParametersJson(options, info);
   record.feature_hash = feature_hash;
   record.created_at_ms = 1;
   absl::StatusOr<int64_t> model_id = (*store)->CreateModel(record);

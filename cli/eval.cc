@@ -5,12 +5,12 @@
 #include <cmath>
 #include <mutex>
 #include <sstream>
-#include <thread>
 
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_format.h"
 #include "model_file.h"
 #include "odu/core/calibration.h"
+#include "odu/core/thread_pool.h"
 
 namespace odu::cli {
 
@@ -62,10 +62,9 @@ absl::StatusOr<EvalReport> EvaluateWith(
   EvalReport report;
   report.outcomes.resize(queries.size());
   std::vector<absl::Status> status(queries.size());
-  std::atomic<size_t> next{0};
   SteadyClock clock;
-  auto worker = [&] {
-    for (size_t i = next++; i < queries.size(); i = next++) {
+  core::ParallelFor(queries.size(), options.threads, [&](size_t i, int) {
+    {
       QueryOutcome& o = report.outcomes[i];
       o.path = queries[i].path;
       o.truth = queries[i].label;
@@ -75,7 +74,7 @@ absl::StatusOr<EvalReport> EvaluateWith(
       if (!r.ok()) {
         status[i] = absl::Status(r.status().code(),
                                  absl::StrCat(queries[i].path, ": ", r.status().message()));
-        continue;
+        return;
       }
       o.features_ms = r->features_ms;
       o.answer = r->unknown || r->labels.empty() ? kUnknownLabel : r->labels.front();
@@ -93,10 +92,7 @@ absl::StatusOr<EvalReport> EvaluateWith(
         for (const std::string& l : r->view_labels) o.ukbench_hits += l == o.truth ? 1 : 0;
       }
     }
-  };
-  std::vector<std::thread> pool;
-  for (int t = 0; t < std::max(1, options.threads); ++t) pool.emplace_back(worker);
-  for (std::thread& t : pool) t.join();
+  });
   for (const absl::Status& s : status) {
     if (!s.ok()) return s;
   }

@@ -4,13 +4,14 @@
 #include <cstdio>
 #include <filesystem>
 #include <fstream>
-#include <mutex>
 #include <opencv2/imgcodecs.hpp>
 #include <sstream>
-#include <thread>
 
 #include "absl/strings/str_cat.h"
+#include "odu/core/calibration_queries.h"
 #include "odu/core/model_io.h"
+#include "odu/core/mutex.h"
+#include "odu/core/thread_pool.h"
 #include "odu/core/training_sample.h"
 
 namespace odu::cli {
@@ -69,32 +70,26 @@ absl::StatusOr<std::vector<core::Features>> ExtractAll(
     const std::function<void(size_t, size_t)>& progress) {
   std::vector<core::Features> out(entries.size());
   std::vector<absl::Status> status(entries.size());
-  std::atomic<size_t> next{0}, done{0};
-  std::mutex progress_mu;
-  auto worker = [&] {
-    for (size_t i = next++; i < entries.size(); i = next++) {
-      absl::StatusOr<cv::Mat> img = ReadImage(entries[i].path);
-      if (!img.ok()) {
-        status[i] = img.status();
+  core::Mutex progress_mu;
+  size_t done = 0;
+  core::ParallelFor(entries.size(), threads, [&](size_t i, int) {
+    absl::StatusOr<cv::Mat> img = ReadImage(entries[i].path);
+    if (!img.ok()) {
+      status[i] = img.status();
+    } else {
+      absl::StatusOr<core::Features> f = core::ExtractFeatures(*img, options);
+      if (f.ok()) {
+        out[i] = *std::move(f);
       } else {
-        absl::StatusOr<core::Features> f = core::ExtractFeatures(*img, options);
-        if (f.ok()) {
-          out[i] = *std::move(f);
-        } else {
-          status[i] = absl::Status(f.status().code(),
-                                   absl::StrCat(entries[i].path, ": ", f.status().message()));
-        }
-      }
-      const size_t d = ++done;
-      if (progress) {
-        std::lock_guard<std::mutex> lock(progress_mu);
-        progress(d, entries.size());
+        status[i] = absl::Status(f.status().code(),
+                                 absl::StrCat(entries[i].path, ": ", f.status().message()));
       }
     }
-  };
-  std::vector<std::thread> pool;
-  for (int t = 0; t < std::max(1, threads); ++t) pool.emplace_back(worker);
-  for (std::thread& t : pool) t.join();
+    if (progress) {
+      core::MutexLock lock(&progress_mu);
+      progress(++done, entries.size());
+    }
+  });
   for (const absl::Status& s : status) {
     if (!s.ok()) return s;
   }
@@ -123,48 +118,31 @@ absl::StatusOr<std::unique_ptr<core::Model>> BuildFromManifest(
   if (!model.ok()) return model.status();
   if (settings.calibration_queries <= 0) return model;
 
-  // Calibration: warped copies of an even sample of catalog images (view id = row + 1), taken
-  // in the canonical order, so that a reordered catalog calibrates the same.
-  // Small catalogs get several warps per view, so the fit always sees enough samples.
-  const size_t n = catalog.size();
-  const size_t k = static_cast<size_t>(settings.calibration_queries);
-  std::vector<ManifestEntry> picked;
-  std::vector<size_t> rows;
-  for (size_t j = 0; j < k; ++j) {
-    rows.push_back(canonical[k <= n ? j * n / k : j % n]);
-    picked.push_back(catalog[rows.back()]);
+  // Calibration as a retrain of the service does it (core/calibration_queries.h): warps of the
+  // catalog's images in canonical order; the model's view ids are the rows + 1.
+  std::vector<core::CalibrationSource> sources;
+  sources.reserve(canonical.size());
+  for (size_t row : canonical) sources.push_back({catalog[row].label, row + 1});
+  absl::StatusOr<std::vector<core::Model::CalibrationQuery>> queries = core::MakeCalibrationQueries(
+      sources, {settings.calibration_queries, settings.calibration_seed, settings.threads},
+      settings.model.features,
+      [&catalog](uint64_t view_id) { return ReadImage(catalog[view_id - 1].path); }, nullptr,
+      [&](size_t d, size_t t) {
+        if (progress) progress("calibration-features", d, t);
+      });
+  if (!queries.ok()) return queries.status();
+  absl::StatusOr<core::CalibrationFit> fit =
+      core::FitCalibration(**model, *queries, settings.recognizer);
+  if (!fit.ok()) {
+    return absl::Status(fit.status().code(),
+                        absl::StrCat("calibration failed: ", fit.status().message()));
   }
-  std::vector<core::Model::CalibrationQuery> queries(k);
-  std::atomic<size_t> next{0}, done{0};
-  std::mutex mu;
-  absl::Status failure;
-  auto worker = [&] {
-    for (size_t j = next++; j < k; j = next++) {
-      absl::StatusOr<cv::Mat> img = ReadImage(picked[j].path);
-      absl::StatusOr<core::Features> f =
-          img.ok() ? core::ExtractFeatures(
-                         core::MakeCalibrationImage(*img, settings.calibration_seed + j),
-                         settings.model.features)
-                   : absl::StatusOr<core::Features>(img.status());
-      std::lock_guard<std::mutex> lock(mu);
-      if (!f.ok()) {
-        failure = f.status();
-      } else {
-        queries[j] = {picked[j].label, *std::move(f), rows[j] + 1};
-      }
-      if (progress) progress("calibration-features", ++done, k);
-    }
-  };
-  std::vector<std::thread> pool;
-  for (int t = 0; t < std::max(1, settings.threads); ++t) pool.emplace_back(worker);
-  for (std::thread& t : pool) t.join();
-  if (!failure.ok()) return failure;
-  absl::StatusOr<size_t> samples = (*model)->Calibrate(queries, settings.recognizer);
-  if (!samples.ok()) {
-    return absl::Status(samples.status().code(),
-                        absl::StrCat("calibration failed: ", samples.status().message()));
+  if (!fit->fitted) {
+    // One outcome only (a catalog of one object, say): the model keeps the uncalibrated prior.
+    std::fprintf(stderr, "odufinder: calibration kept the uncalibrated prior: %s\n",
+                 fit->reason.c_str());
   }
-  if (progress) progress("calibration", *samples, *samples);
+  if (progress) progress("calibration", fit->samples, fit->samples);
   return model;
 }
 

@@ -23,6 +23,7 @@
 #include "eval.h"
 #include "model_file.h"
 #include "odu/client/client.h"
+#include "odu/core/model_options_flags.h"
 #include "odu/core/recognizer.h"
 #include "online.h"
 
@@ -62,20 +63,6 @@ class Progress {
   bool active_ = false;
   std::string phase_;
 };
-
-void AddFeatureFlags(CLI::App* app, core::FeatureOptions* f) {
-  app->add_option("--max-side", f->max_image_side, "downscale images to this longer side (px)")
-      ->capture_default_str();
-  app->add_option("--min-side", f->min_image_side, "upscale smaller images to this side (px)")
-      ->capture_default_str();
-  app->add_flag("!--no-upsample", f->upsample_first_octave,
-                "skip SIFT's doubled first octave (about 4x faster, fewer small features)");
-  app->add_option("--contrast", f->contrast_threshold, "SIFT contrast threshold")
-      ->capture_default_str();
-  app->add_option("--max-keypoints", f->max_keypoints, "strongest keypoints kept per image")
-      ->capture_default_str();
-  app->add_flag("!--no-rootsift", f->root_sift, "plain SIFT descriptors instead of RootSIFT");
-}
 
 void AddRecognizerFlags(CLI::App* app, core::RecognizerOptions* r, std::string* formula) {
   app->add_flag("!--no-clusters", r->use_clusters, "query the whole crop only");
@@ -197,20 +184,12 @@ int Main(int argc, char** argv) {
   build->add_option("--catalog", catalog_path, "catalog manifest (TSV: path<TAB>label)")
       ->required();
   build->add_option("--out", out_path, "model file to write")->required();
-  build->add_option("--k", settings.model.tree.branching, "branching factor K")
-      ->capture_default_str();
-  build->add_option("--levels", settings.model.tree.levels, "depth L")->capture_default_str();
-  build->add_option("--seed", settings.model.tree.seed, "k-means++ seed")->capture_default_str();
-  build
-      ->add_option("--iterations", settings.model.tree.max_iterations,
-                   "k-means iterations per node")
-      ->capture_default_str();
   build->add_option("--threads", settings.threads, "worker threads")->capture_default_str();
   build
       ->add_option("--calibration", settings.calibration_queries,
                    "warped catalog images used to calibrate confidences (0 = none)")
       ->capture_default_str();
-  AddFeatureFlags(build, &settings.model.features);
+  core::AddModelOptionFlags(build, &settings.model);
 
   // recognize
   CLI::App* rec = app.add_subcommand("recognize", "recognize objects in images");
@@ -251,7 +230,7 @@ int Main(int argc, char** argv) {
   ev->add_option("--threads", eval_options.threads, "queries in parallel")->capture_default_str();
   ev->add_flag("--outcomes", json, "include every query's outcome in the JSON");
   AddRecognizerFlags(ev, &settings.recognizer, &formula);
-  AddFeatureFlags(ev, &settings.model.features);
+  core::AddModelOptionFlags(ev, &settings.model);  // for --catalog
 
   // calibrate
   CLI::App* cal = app.add_subcommand(

@@ -7,17 +7,17 @@
 #include <filesystem>
 #include <fstream>
 #include <iostream>
-#include <mutex>
 #include <nlohmann/json.hpp>
 #include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
 #include <sstream>
-#include <thread>
 
 #include "absl/strings/str_format.h"
 #include "catalog.h"
 #include "eval.h"
 #include "odu/client/client.h"
+#include "odu/core/mutex.h"
+#include "odu/core/thread_pool.h"
 
 namespace odu::cli {
 namespace {
@@ -120,34 +120,38 @@ nlohmann::json ToJson(const client::ModelStats& m) {
 int Import(client::Client& c, const OnlineFlags& f) {
   absl::StatusOr<std::vector<ManifestEntry>> entries = ImportEntries(f.import_source);
   if (!entries.ok()) return Fail(entries.status());
-  std::atomic<size_t> next{0}, done{0}, added{0}, duplicate{0};
-  std::mutex mu;
-  std::vector<std::string> failures;
-  absl::Status fatal;
-  auto worker = [&] {
-    for (size_t i = next++; i < entries->size(); i = next++) {
+  std::atomic<size_t> done{0}, added{0}, duplicate{0};
+  std::atomic<bool> stop{false};
+  struct {
+    core::Mutex mu;
+    std::vector<std::string> failures ABSL_GUARDED_BY(mu);
+    absl::Status fatal ABSL_GUARDED_BY(mu);
+  } result;
+  core::ParallelFor(entries->size(), f.import_threads, [&](size_t i, int) {
+    if (stop) return;
+    {
       const ManifestEntry& e = (*entries)[i];
       absl::StatusOr<std::string> bytes = ReadFile(e.path);
       absl::StatusOr<client::AddViewResult> r =
           bytes.ok()
               ? c.AddView(e.label, *bytes, {ImportRequestId(e.label, *bytes), "", "import", "", 0})
               : absl::StatusOr<client::AddViewResult>(bytes.status());
-      std::lock_guard<std::mutex> lock(mu);
+      core::MutexLock lock(&result.mu);
       if (r.ok()) {
         (r->duplicate ? duplicate : added)++;
       } else if (absl::IsUnavailable(r.status()) || absl::IsDeadlineExceeded(r.status())) {
-        fatal = r.status();  // the server is gone: stop instead of failing every row
-        next = entries->size();
+        result.fatal = r.status();  // the server is gone: stop instead of failing every row
+        stop = true;
       } else {
-        failures.push_back(e.path + ": " + std::string(r.status().message()));
+        result.failures.push_back(e.path + ": " + std::string(r.status().message()));
       }
       Bar("import", ++done, entries->size());
     }
-  };
-  std::vector<std::thread> pool;
-  for (int t = 0; t < std::max(1, f.import_threads); ++t) pool.emplace_back(worker);
-  for (std::thread& t : pool) t.join();
-  if (!fatal.ok()) return Fail(fatal);
+  });
+  // Every worker has returned; the (uncontended) lock keeps the guarded reads checkable.
+  core::MutexLock lock(&result.mu);
+  const std::vector<std::string>& failures = result.failures;
+  if (!result.fatal.ok()) return Fail(result.fatal);
   if (f.json) {
     std::cout << nlohmann::json({{"views", entries->size()},
                                  {"added", added.load()},
@@ -187,10 +191,9 @@ std::vector<CLI::App*> AddOnlineCommands(CLI::App& app, OnlineFlags& f) {
   add->add_option("--request-id", f.request_id, "idempotency key (one image only)");
   CLI::App* rt = common(app.add_subcommand("retrain", "rebuild the tree and index on the server"));
   rt->add_flag("--wait", f.wait, "follow the progress until the new model is in use");
-  rt->add_option("--k", f.branching, "branching factor (0 = keep)");
-  rt->add_option("--levels", f.levels, "depth (0 = keep)");
-  rt->add_option("--seed", f.seed, "k-means seed (0 = keep)");
-  rt->add_option("--max-keypoints", f.max_keypoints, "SIFT keypoints per image (0 = keep)");
+  // The defaults shown are the server's for a first model; a retrain changes only the options
+  // given and keeps the current model's others.
+  f.retrain_flags = core::AddModelOptionFlags(rt, &f.retrain_values);
   common(app.add_subcommand("cancel-retrain", "cancel the running retrain"));
   common(app.add_subcommand("objects", "list the objects"));
   CLI::App* views = common(app.add_subcommand("views", "list the views of an object"));
@@ -205,6 +208,29 @@ std::vector<CLI::App*> AddOnlineCommands(CLI::App& app, OnlineFlags& f) {
   bk->add_option("path", f.backup_path, "absolute path on the server (must not exist)")->required();
   common(app.add_subcommand("health", "is the server serving? (exit 0 = SERVING)"));
   return cmds;
+}
+
+client::RetrainOptions RetrainOptionsFrom(const core::ModelOptions& v,
+                                          const core::ModelOptionFlags& given) {
+  client::RetrainOptions o;
+  auto set = [&given](const char* path, auto& to, const auto& value) {
+    if (core::Given(given, path)) to = value;
+  };
+  set("tree.branching", o.branching, v.tree.branching);
+  set("tree.levels", o.levels, v.tree.levels);
+  set("tree.seed", o.seed, v.tree.seed);
+  set("tree.max_iterations", o.max_iterations, v.tree.max_iterations);
+  set("features.max_image_side", o.max_image_side, v.features.max_image_side);
+  set("features.min_image_side", o.min_image_side, v.features.min_image_side);
+  set("features.upsample_first_octave", o.upsample_first_octave, v.features.upsample_first_octave);
+  set("features.contrast_threshold", o.contrast_threshold, v.features.contrast_threshold);
+  set("features.edge_threshold", o.edge_threshold, v.features.edge_threshold);
+  set("features.max_keypoints", o.max_keypoints, v.features.max_keypoints);
+  set("features.root_sift", o.root_sift, v.features.root_sift);
+  set("index.stop_word_fraction", o.stop_word_fraction, v.index.stop_word_fraction);
+  set("index.idf_refresh_fraction", o.idf_refresh_fraction, v.index.idf_refresh_fraction);
+  set("max_training_descriptors", o.max_training_descriptors, v.max_training_descriptors);
+  return o;
 }
 
 int RunOnline(const CLI::App& cmd, const OnlineFlags& f) {
@@ -252,11 +278,7 @@ int RunOnline(const CLI::App& cmd, const OnlineFlags& f) {
     return 0;
   }
   if (name == "retrain") {
-    client::RetrainOptions o;
-    o.branching = f.branching;
-    o.levels = f.levels;
-    o.seed = f.seed;
-    o.max_keypoints = f.max_keypoints;
+    const client::RetrainOptions o = RetrainOptionsFrom(f.retrain_values, f.retrain_flags);
     if (!f.wait) {
       absl::StatusOr<client::RetrainProgress> p = cl.StartRetrain(o);
       if (!p.ok()) return Fail(p.status());

@@ -6,6 +6,9 @@
 #include <string>
 #include <vector>
 
+#include "odu/client/client.h"
+#include "odu/core/model_options_flags.h"
+
 namespace odu::cli {
 
 struct OnlineFlags {
@@ -22,9 +25,9 @@ struct OnlineFlags {
   std::string request_id;
   // retrain
   bool wait = false;
-  int branching = 0, levels = 0;
-  uint64_t seed = 0;
-  int max_keypoints = 0;
+  // Every model option is a flag (core/model_options_flags.h); only those given are sent.
+  core::ModelOptions retrain_values;
+  core::ModelOptionFlags retrain_flags;
   // views / delete
   std::string target;
   uint64_t view_id = 0;
@@ -34,6 +37,10 @@ struct OnlineFlags {
 // Registers import, add-view, retrain, cancel-retrain, objects, views, delete-view,
 // delete-object, stats, backup and health on `app`; returns them for dispatch.
 std::vector<CLI::App*> AddOnlineCommands(CLI::App& app, OnlineFlags& flags);
+
+// The options of `retrain` that were given on the command line, as the client sends them.
+client::RetrainOptions RetrainOptionsFrom(const core::ModelOptions& values,
+                                          const core::ModelOptionFlags& given);
 
 // Runs the online command that was parsed; the exit status (0, or the gRPC status code).
 int RunOnline(const CLI::App& command, const OnlineFlags& flags);

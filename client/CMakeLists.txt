@@ -7,7 +7,7 @@ if(TARGET odu_proto)
   target_include_directories(odu_client PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/include)
   target_link_libraries(odu_client
     PUBLIC absl::status absl::statusor
-    PRIVATE odu_proto gRPC::grpc++ absl::strings absl::str_format odu_warnings)
+    PRIVATE odu_proto odu_concurrency gRPC::grpc++ absl::strings absl::str_format odu_warnings)
 endif()
 
 # ---------------------------------------------------------------------------------------------
@@ -42,7 +42,6 @@ target_compile_definitions(odu_client_roi PRIVATE ${ODU_PCL_DEFINITIONS})
 target_link_libraries(odu_client_roi
   PUBLIC absl::status absl::statusor
   PRIVATE ${ODU_PCL_LIBS} ${OpenCV_LIBS} absl::strings absl::flat_hash_map odu_warnings)
-target_compile_options(odu_client_roi PRIVATE -O3)
 
 if(NOT DEFINED ODU_DATA_DIR)
   set(ODU_DATA_DIR "${CMAKE_SOURCE_DIR}/../shared/data")
@@ -52,7 +51,7 @@ endif()
 add_executable(roi_test src/roi_test.cc)
 target_include_directories(roi_test SYSTEM PRIVATE ${OpenCV_INCLUDE_DIRS})
 target_link_libraries(roi_test PRIVATE odu_client_roi ${OpenCV_LIBS} GTest::gtest_main odu_warnings)
-gtest_discover_tests(roi_test DISCOVERY_TIMEOUT 60 PROPERTIES TIMEOUT 300)
+gtest_discover_tests(roi_test DISCOVERY_TIMEOUT 60 PROPERTIES TIMEOUT 300 LABELS unit)
 
 # Evaluation on the 18 mOSD clouds ($ODU_DATA or ODU_DATA_DIR); skips when they are absent.
 add_executable(roi_eval_test src/roi_eval_test.cc)
@@ -62,5 +61,4 @@ target_compile_definitions(roi_eval_test PRIVATE ${ODU_PCL_DEFINITIONS}
 target_link_libraries(roi_eval_test PRIVATE odu_client_roi ${ODU_PCL_LIBS} ${OpenCV_LIBS}
                                             absl::strings absl::str_format GTest::gtest_main
                                             odu_warnings)
-target_compile_options(roi_eval_test PRIVATE -O2)
 gtest_discover_tests(roi_eval_test DISCOVERY_TIMEOUT 60 PROPERTIES TIMEOUT 900)

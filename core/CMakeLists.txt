@@ -1,3 +1,12 @@
+# odu_concurrency: annotated locks (header only) and the thread pool, for every module; the
+# client library links it without the engine.
+add_library(odu_concurrency src/thread_pool.cc)
+add_library(odu::concurrency ALIAS odu_concurrency)
+target_include_directories(odu_concurrency PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/include)
+target_link_libraries(odu_concurrency
+  PUBLIC absl::status absl::statusor absl::core_headers Threads::Threads
+  PRIVATE absl::strings odu_warnings)
+
 # odu_core: the pure recognition engine (no files, sockets, SQL, clocks, env or logging).
 set(ODU_CORE_SOURCES
   src/features.cc
@@ -6,6 +15,8 @@ set(ODU_CORE_SOURCES
   src/segmentation.cc
   src/verification.cc
   src/calibration.cc
+  src/calibration_queries.cc
+  src/model_options.cc
   src/recognizer.cc
   src/training_sample.cc
   src/model_io.cc
@@ -17,15 +28,14 @@ target_include_directories(odu_core PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/include
                                     PRIVATE ${CMAKE_CURRENT_SOURCE_DIR}/src)
 target_include_directories(odu_core SYSTEM PUBLIC ${OpenCV_INCLUDE_DIRS})
 target_link_libraries(odu_core
-  PUBLIC ${OpenCV_LIBS} absl::status absl::statusor absl::strings absl::span
+  PUBLIC ${OpenCV_LIBS} odu_concurrency absl::status absl::statusor absl::strings absl::span
   PRIVATE Eigen3::Eigen Threads::Threads odu_warnings)
-target_compile_options(odu_core PRIVATE -O3)
 
 function(odu_core_test name)
   add_executable(${name} src/${name}.cc)
   target_link_libraries(${name} PRIVATE odu_core odu_test_support GTest::gtest_main odu_warnings)
   target_include_directories(${name} PRIVATE ${CMAKE_CURRENT_SOURCE_DIR}/src)
-  gtest_discover_tests(${name} DISCOVERY_TIMEOUT 60 PROPERTIES TIMEOUT 900)
+  gtest_discover_tests(${name} DISCOVERY_TIMEOUT 60 PROPERTIES TIMEOUT 900 LABELS unit)
 endfunction()
 
 odu_core_test(features_test)
@@ -37,3 +47,6 @@ odu_core_test(calibration_test)
 odu_core_test(recognizer_test)
 odu_core_test(model_io_test)
 odu_core_test(training_sample_test)
+odu_core_test(thread_pool_test)
+odu_core_test(mutex_test)
+odu_core_test(model_options_test)

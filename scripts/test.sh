@@ -1,8 +1,52 @@
 #!/usr/bin/env bash
-# Installs what is missing, builds, and runs every test (ctest). Tests that need the real
-# datasets read ../shared/data (or $ODU_DATA) and skip with a message when it is absent.
+# Installs what is missing, builds, and runs every check CI runs, each timed (a table at the end):
+#   format  clang-format --dry-run --Werror over every C++ file (scripts/check-format.sh)
+#   dev     the dev preset (gcc, RelWithDebInfo, warnings as errors): built, every test (ctest)
+#   asan    the asan preset (AddressSanitizer + UndefinedBehaviorSanitizer): the unit tests
+#           (ctest label "unit": core, storage, library, server input checks, ROI) built and run
+#   clang   the clang preset: clang-14 with -Wthread-safety -Werror over every target, so the
+#           lock annotations (ABSL_GUARDED_BY, ...) are checked (scripts/thread-safety.sh)
+#   tidy    clang-tidy with the checks of .clang-tidy, warnings as errors (scripts/tidy.sh)
+# Tests that read the real datasets use ../shared/data (or $ODU_DATA) and skip with a message
+# when it is absent. ODU_CHECKS="dev asan" runs some of them; ODU_PRESET (default dev) names
+# the preset of the "dev" step.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/install-deps.sh
-bash scripts/build.sh
-ctest --preset "${ODU_PRESET:-dev}" -j 2 --timeout 1200
+checks="${ODU_CHECKS:-format dev asan clang tidy}"
+preset="${ODU_PRESET:-dev}"
+timings=()
+report() {
+  echo "=== timings (s)"
+  for t in "${timings[@]}"; do echo "  $t"; done
+}
+trap report EXIT
+step() {
+  local name=$1 t0=$SECONDS
+  shift
+  echo "=== $name"
+  "$@"
+  timings+=("$(printf '%-6s %5d' "$name" $((SECONDS - t0)))")
+}
+unit_tests=(features_test vocabulary_tree_test inverted_index_test segmentation_test
+            verification_test calibration_test recognizer_test model_io_test training_sample_test
+            thread_pool_test mutex_test model_options_test sqlite_store_test sha256_test library_test
+            input_check_test roi_test)
+for check in $checks; do
+  case "$check" in
+    format) step format bash scripts/check-format.sh ;;
+    dev)
+      step build env ODU_PRESET="$preset" bash scripts/build.sh
+      step test ctest --preset "$preset" -j 2 --timeout 1200 ;;
+    asan)
+      step asan-build bash -c "cmake --preset asan >/dev/null &&
+                               cmake --build --preset asan --target ${unit_tests[*]}"
+      # Debian's libgrpc/libprotobuf are not built with ASan; nothing here links them.
+      step asan-test env ASAN_OPTIONS=detect_leaks=1:abort_on_error=1 \
+        UBSAN_OPTIONS=print_stacktrace=1:halt_on_error=1 \
+        ctest --preset asan -L unit -j 2 --timeout 1200 ;;
+    clang) step clang bash scripts/thread-safety.sh ;;
+    tidy) step tidy bash scripts/tidy.sh build/clang ;;
+    *) echo "unknown check $check (format dev asan clang tidy)"; exit 2 ;;
+  esac
+done

@@ -17,13 +17,19 @@ target_link_libraries(odu_storage
   PRIVATE SQLite::SQLite3 OpenSSL::Crypto absl::strings absl::synchronization
           absl::function_ref odu_warnings)
 
+# odu_storage_fake: the in-memory Store for tests of the modules above storage (fake_store.h).
+add_library(odu_storage_fake STATIC src/fake_store.cc)
+add_library(odu::storage_fake ALIAS odu_storage_fake)
+target_link_libraries(odu_storage_fake PUBLIC odu_storage odu_concurrency
+                                       PRIVATE absl::strings odu_warnings)
+
 function(odu_storage_test name)
   add_executable(${name} src/${name}.cc)
   # SQLite directly too: the tests inspect and forge database files by hand.
   target_link_libraries(${name} PRIVATE odu_storage SQLite::SQLite3 absl::strings
                                         GTest::gtest_main odu_warnings)
   target_include_directories(${name} PRIVATE ${CMAKE_CURRENT_SOURCE_DIR}/src)
-  gtest_discover_tests(${name} DISCOVERY_TIMEOUT 60)
+  gtest_discover_tests(${name} DISCOVERY_TIMEOUT 60 PROPERTIES LABELS unit)
 endfunction()
 
 odu_storage_test(sqlite_store_test)

@@ -31,6 +31,8 @@ add_custom_command(
           --plugin=protoc-gen-grpc=${ODU_GRPC_CPP_PLUGIN} grpc/reflection/v1alpha/reflection.proto
   DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/proto/grpc/reflection/v1alpha/reflection.proto
   COMMENT "protoc reflection.proto (tests)")
+add_custom_target(odu_test_reflection_proto_generated
+                  DEPENDS ${odu_refl_out}.pb.cc ${odu_refl_out}.grpc.pb.cc)
 add_library(odu_test_reflection_proto STATIC ${odu_refl_out}.pb.cc ${odu_refl_out}.grpc.pb.cc)
 target_include_directories(odu_test_reflection_proto SYSTEM PUBLIC ${CMAKE_CURRENT_BINARY_DIR}/proto)
 target_link_libraries(odu_test_reflection_proto PUBLIC protobuf::libprotobuf gRPC::grpc++)
@@ -76,3 +78,25 @@ target_compile_definitions(robot_pipeline_test PRIVATE ODU_SERVER_BIN="$<TARGET_
                                                        ODU_CLI_BIN="$<TARGET_FILE:odufinder>")
 add_dependencies(robot_pipeline_test odufinder-server odufinder)
 gtest_discover_tests(robot_pipeline_test DISCOVERY_TIMEOUT 60 PROPERTIES TIMEOUT 900)
+
+# The library module links no gRPC, protobuf or spdlog (its test, and bench_startup).
+set(odu_library_only_bins $<TARGET_FILE:library_test>)
+if(ODU_BUILD_BENCH)
+  list(APPEND odu_library_only_bins $<TARGET_FILE:bench_startup>)
+endif()
+add_test(NAME no_grpc_in_library
+         COMMAND ${CMAKE_CURRENT_SOURCE_DIR}/no_grpc_in_library.sh ${CMAKE_SOURCE_DIR}
+                 ${odu_library_only_bins})
+
+# Every surface of the model options (proto, service, client, CLI flags, server flags, manifest,
+# model file) agrees with core/model_options.h.
+add_executable(options_surfaces_test options_surfaces_test.cc)
+target_include_directories(options_surfaces_test PRIVATE ${CMAKE_SOURCE_DIR}/client/src
+                                                         ${CMAKE_SOURCE_DIR}/cli)
+target_link_libraries(options_surfaces_test PRIVATE odu_server odu_library odu_client odu_cli_lib
+                                                    odu_proto odu_test_support GTest::gtest_main
+                                                    odu_warnings)
+target_compile_definitions(options_surfaces_test PRIVATE
+  ODU_SERVER_BIN="$<TARGET_FILE:odufinder-server>" ODU_CLI_BIN="$<TARGET_FILE:odufinder>")
+add_dependencies(options_surfaces_test odufinder-server odufinder)
+gtest_discover_tests(options_surfaces_test DISCOVERY_TIMEOUT 60)

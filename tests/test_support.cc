@@ -3,12 +3,14 @@
 #include <gtest/gtest.h>
 #include <sys/wait.h>
 
+#include <chrono>
 #include <cstdio>
 #include <cstdlib>
 #include <filesystem>
 #include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
 #include <random>
+#include <thread>
 
 namespace odu::testing {
 
@@ -61,6 +63,15 @@ cv::Mat RandomDescriptors(int n, int num_centers, uint64_t seed, int spread) {
     }
   }
   return out;
+}
+
+bool WaitUntil(const std::function<bool()>& done, double seconds) {
+  const auto give_up = std::chrono::steady_clock::now() + std::chrono::duration<double>(seconds);
+  while (!done()) {
+    if (std::chrono::steady_clock::now() > give_up) return done();
+    std::this_thread::sleep_for(std::chrono::microseconds(200));
+  }
+  return true;
 }
 
 std::string RunCommand(const std::string& command, int* exit_code) {

@@ -1,7 +1,9 @@
 // Helpers shared by the tests: dataset locations and synthetic inputs.
 #pragma once
 
+#include <atomic>
 #include <cstdint>
+#include <functional>
 #include <opencv2/core.hpp>
 #include <optional>
 #include <string>
@@ -22,6 +24,12 @@ cv::Mat RandomDescriptors(int n, int num_centers, uint64_t seed, int spread = 12
 // Runs `command` through the shell and returns its stdout; *exit_code gets its exit status
 // (-1 when it did not exit normally, or the shell could not be started).
 std::string RunCommand(const std::string& command, int* exit_code);
+// Polls `done` (yielding in between) until it returns true or `seconds` passed; its last answer.
+bool WaitUntil(const std::function<bool()>& done, double seconds = 10);
+// WaitUntil `count` reaches `target` (threads meeting inside a lock or a parallel loop).
+inline bool AwaitCount(const std::atomic<int>& count, int target, double seconds = 10) {
+  return WaitUntil([&count, target] { return count.load() >= target; }, seconds);
+}
 
 }  // namespace odu::testing
 

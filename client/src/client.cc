@@ -5,15 +5,16 @@
 #include <algorithm>
 #include <atomic>
 #include <chrono>
-#include <mutex>
 #include <random>
-#include <system_error>
 #include <thread>
 
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_format.h"
 #include "grpc/health/v1/health.grpc.pb.h"
+#include "odu/core/mutex.h"
+#include "odu/core/thread_pool.h"
 #include "odufinder/v1/odufinder.grpc.pb.h"
+#include "retrain_request.h"
 
 namespace odu::client {
 namespace v1 = odufinder::v1;
@@ -260,39 +261,26 @@ absl::StatusOr<std::vector<absl::StatusOr<Recognition>>> Client::RecognizeAll(
                                                    ", must be in 1..", kMaxRecognizeInFlight));
   }
   std::vector<absl::StatusOr<Recognition>> out(images.size(), absl::UnknownError("not recognized"));
-  std::atomic<size_t> next{0};
-  std::mutex mu;
-  absl::Status link_down;  // guarded by mu: the first UNAVAILABLE / DEADLINE_EXCEEDED
-  auto work = [&] {
-    for (size_t i; (i = next.fetch_add(1)) < images.size();) {
-      {
-        std::lock_guard<std::mutex> lock(mu);
-        if (!link_down.ok()) {
-          out[i] = absl::Status(link_down.code(), absl::StrCat("not sent, another image failed: ",
-                                                               link_down.message()));
-          continue;
-        }
-      }
-      out[i] = Recognize(images[i], options);
-      const absl::StatusCode code = out[i].status().code();
-      if (code == absl::StatusCode::kUnavailable || code == absl::StatusCode::kDeadlineExceeded) {
-        std::lock_guard<std::mutex> lock(mu);
-        if (link_down.ok()) link_down = out[i].status();
+  struct {
+    core::Mutex mu;
+    absl::Status down ABSL_GUARDED_BY(mu);  // the first UNAVAILABLE / DEADLINE_EXCEEDED
+  } link;
+  core::ParallelFor(images.size(), max_in_flight, [&](size_t i, int) {
+    {
+      core::MutexLock lock(&link.mu);
+      if (!link.down.ok()) {
+        out[i] = absl::Status(link.down.code(), absl::StrCat("not sent, another image failed: ",
+                                                             link.down.message()));
+        return;
       }
     }
-  };
-  const size_t helpers = std::min<size_t>(static_cast<size_t>(max_in_flight), images.size());
-  std::vector<std::thread> pool;
-  pool.reserve(helpers);  // only a thread's start can throw below
-  for (size_t t = 1; t < helpers; ++t) {
-    try {
-      pool.emplace_back(work);
-    } catch (const std::system_error&) {
-      break;  // no more threads to be had: the calling thread still does the rest
+    out[i] = Recognize(images[i], options);
+    const absl::StatusCode code = out[i].status().code();
+    if (code == absl::StatusCode::kUnavailable || code == absl::StatusCode::kDeadlineExceeded) {
+      core::MutexLock lock(&link.mu);
+      if (link.down.ok()) link.down = out[i].status();
     }
-  }
-  work();
-  for (std::thread& t : pool) t.join();
+  });
   return out;
 }
 
@@ -315,25 +303,31 @@ absl::StatusOr<AddViewResult> Client::AddView(const std::string& label, std::str
                        resp.model_version(), resp.num_keypoints(), req.request_id()};
 }
 
-namespace {
-v1::RetrainRequest RetrainRequestOf(const RetrainOptions& options) {
+v1::RetrainRequest internal::RetrainRequestOf(const RetrainOptions& o) {
   v1::RetrainRequest req;
-  req.set_branching(options.branching);
-  req.set_levels(options.levels);
-  req.set_seed(options.seed);
-  v1::FeatureOptions* f = req.mutable_features();
-  f->set_max_image_side(options.max_image_side);
-  f->set_min_image_side(options.min_image_side);
-  f->set_contrast_threshold(options.contrast_threshold);
-  f->set_max_keypoints(options.max_keypoints);
-  if (options.root_sift) f->set_root_sift(*options.root_sift);
-  if (options.upsample_first_octave) f->set_upsample_first_octave(*options.upsample_first_octave);
+  if (o.branching) req.set_branching(*o.branching);
+  if (o.levels) req.set_levels(*o.levels);
+  if (o.seed) req.set_seed(*o.seed);
+  if (o.max_iterations) req.set_max_iterations(*o.max_iterations);
+  v1::FeatureOptions f;
+  if (o.max_image_side) f.set_max_image_side(*o.max_image_side);
+  if (o.min_image_side) f.set_min_image_side(*o.min_image_side);
+  if (o.upsample_first_octave) f.set_upsample_first_octave(*o.upsample_first_octave);
+  if (o.contrast_threshold) f.set_contrast_threshold(*o.contrast_threshold);
+  if (o.edge_threshold) f.set_edge_threshold(*o.edge_threshold);
+  if (o.max_keypoints) f.set_max_keypoints(*o.max_keypoints);
+  if (o.root_sift) f.set_root_sift(*o.root_sift);
+  if (f.ByteSizeLong() > 0) *req.mutable_features() = f;  // no empty message on the wire
+  v1::IndexOptions i;
+  if (o.stop_word_fraction) i.set_stop_word_fraction(*o.stop_word_fraction);
+  if (o.idf_refresh_fraction) i.set_idf_refresh_fraction(*o.idf_refresh_fraction);
+  if (i.ByteSizeLong() > 0) *req.mutable_index() = i;
+  if (o.max_training_descriptors) req.set_max_training_descriptors(*o.max_training_descriptors);
   return req;
 }
-}  // namespace
 
 absl::StatusOr<RetrainProgress> Client::StartRetrain(const RetrainOptions& options) {
-  const v1::RetrainRequest req = RetrainRequestOf(options);
+  const v1::RetrainRequest req = internal::RetrainRequestOf(options);
   grpc::ClientContext ctx;
   impl_->Prepare(&ctx, options.deadline_s);
   std::unique_ptr<grpc::ClientReader<v1::RetrainProgress>> reader = impl_->stub->Retrain(&ctx, req);
@@ -350,7 +344,7 @@ absl::StatusOr<RetrainProgress> Client::StartRetrain(const RetrainOptions& optio
 
 absl::StatusOr<ModelStats> Client::Retrain(
     const RetrainOptions& options, const std::function<void(const RetrainProgress&)>& progress) {
-  const v1::RetrainRequest req = RetrainRequestOf(options);
+  const v1::RetrainRequest req = internal::RetrainRequestOf(options);
   grpc::ClientContext ctx;
   if (options.deadline_s > 0) ctx.set_deadline(DeadlineIn(options.deadline_s));
   std::unique_ptr<grpc::ClientReader<v1::RetrainProgress>> reader = impl_->stub->Retrain(&ctx, req);

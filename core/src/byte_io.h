@@ -59,6 +59,17 @@ class ByteReader {
   bool ok_ = true;
 };
 
+// One option field (model_options.h) in the model formats and the feature hash: int as int32,
+// uint64 as uint64, double as float64, bool as one byte (0 or 1).
+inline void WriteOption(ByteWriter& w, int v) { w.I32(v); }
+inline void WriteOption(ByteWriter& w, uint64_t v) { w.U64(v); }
+inline void WriteOption(ByteWriter& w, double v) { w.F64(v); }
+inline void WriteOption(ByteWriter& w, bool v) { w.U8(v ? 1 : 0); }
+inline void ReadOption(ByteReader& r, int& v) { v = r.I32(); }
+inline void ReadOption(ByteReader& r, uint64_t& v) { v = r.U64(); }
+inline void ReadOption(ByteReader& r, double& v) { v = r.F64(); }
+inline void ReadOption(ByteReader& r, bool& v) { v = r.U8() != 0; }
+
 // Checks and strips the trailing checksum of `bytes`; DATA_LOSS naming `what` when it is wrong.
 absl::Status VerifyChecksum(std::string_view* bytes, std::string_view what);
 

@@ -12,47 +12,6 @@
 
 namespace odu::core {
 
-absl::Status FeatureOptions::Validate() const {
-  if (max_image_side < 0 || (max_image_side > 0 && max_image_side < 32)) {
-    return absl::InvalidArgumentError(
-        absl::StrCat("max_image_side must be 0 or >= 32, got ", max_image_side));
-  }
-  if (min_image_side < 0 || min_image_side > 4096) {
-    return absl::InvalidArgumentError(
-        absl::StrCat("min_image_side must be in [0, 4096], got ", min_image_side));
-  }
-  if (max_image_side > 0 && min_image_side > max_image_side) {
-    return absl::InvalidArgumentError(absl::StrCat("min_image_side ", min_image_side,
-                                                   " exceeds max_image_side ", max_image_side));
-  }
-  if (!(contrast_threshold > 0 && contrast_threshold < 1)) {
-    return absl::InvalidArgumentError(
-        absl::StrCat("contrast_threshold must be in (0, 1), got ", contrast_threshold));
-  }
-  if (!(edge_threshold > 1 && edge_threshold < 100)) {
-    return absl::InvalidArgumentError(
-        absl::StrCat("edge_threshold must be in (1, 100), got ", edge_threshold));
-  }
-  if (max_keypoints < 0) {
-    return absl::InvalidArgumentError(
-        absl::StrCat("max_keypoints must be >= 0, got ", max_keypoints));
-  }
-  return absl::OkStatus();
-}
-
-uint64_t FeatureOptions::Hash() const {
-  internal::ByteWriter w;
-  w.String("odu-sift-v1");
-  w.I32(max_image_side);
-  w.I32(min_image_side);
-  w.U8(upsample_first_octave ? 1 : 0);
-  w.F64(contrast_threshold);
-  w.F64(edge_threshold);
-  w.I32(max_keypoints);
-  w.U8(root_sift ? 1 : 0);
-  return internal::Fnv1a64(w.data());
-}
-
 namespace {
 
 // Scales a CV_32F SIFT descriptor row to uint8: RootSIFT is sqrt of the L1-normalized

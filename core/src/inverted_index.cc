@@ -16,11 +16,11 @@
 #include <cmath>
 #include <cstddef>
 #include <limits>
-#include <thread>
 #include <unordered_map>
 #include <utility>
 
 #include "absl/strings/str_cat.h"
+#include "odu/core/thread_pool.h"
 
 namespace odu::core {
 namespace {
@@ -133,24 +133,6 @@ void CountTerms(std::span<const uint32_t> words, uint32_t num_words, std::vector
       terms->push_back({w, 1});
     }
   }
-}
-
-// Runs fn(task) for task in [0, num_tasks) on up to `threads` threads (the caller's among
-// them), handing tasks out in order.
-void ParallelFor(size_t num_tasks, int threads, const std::function<void(size_t)>& fn) {
-  const size_t n = std::min<size_t>(num_tasks, static_cast<size_t>(std::max(1, threads)));
-  if (n <= 1) {
-    for (size_t t = 0; t < num_tasks; ++t) fn(t);
-    return;
-  }
-  std::atomic<size_t> next{0};
-  auto work = [&] {
-    for (size_t t = next++; t < num_tasks; t = next++) fn(t);
-  };
-  std::vector<std::thread> pool;
-  for (size_t i = 1; i < n; ++i) pool.emplace_back(work);
-  work();
-  for (std::thread& t : pool) t.join();
 }
 
 // Where a query is in one posting list, and the query's weight for that word.
@@ -310,7 +292,7 @@ absl::Status InvertedIndexImpl::AddBatch(std::span<const Document> documents) {
   std::vector<std::vector<TermCount>> terms(documents.size());
   constexpr size_t kChunk = 64;
   const uint32_t num_words = NumWords();
-  ParallelFor((documents.size() + kChunk - 1) / kChunk, threads_, [&](size_t chunk) {
+  ParallelFor((documents.size() + kChunk - 1) / kChunk, threads_, [&](size_t chunk, int) {
     std::vector<uint32_t> sorted, tmp;
     const size_t end = std::min(documents.size(), (chunk + 1) * kChunk);
     for (size_t i = chunk * kChunk; i < end; ++i) {
@@ -419,7 +401,7 @@ void InvertedIndexImpl::Rebuild(bool refresh_table) {
   // below sweeps every slot once per task (huge vocabularies get wider tasks).
   const size_t words_per_task = std::max<size_t>(8192, (num_words + 255) / 256);
   std::vector<SlotInfo> info(num_slots);
-  ParallelFor((num_slots + kSlotsPerTask - 1) / kSlotsPerTask, threads_, [&](size_t task) {
+  ParallelFor((num_slots + kSlotsPerTask - 1) / kSlotsPerTask, threads_, [&](size_t task, int) {
     const size_t end = std::min(num_slots, (task + 1) * kSlotsPerTask);
     for (size_t s = task * kSlotsPerTask; s < end; ++s) {
       if (forward_[s].empty()) continue;
@@ -438,7 +420,7 @@ void InvertedIndexImpl::Rebuild(bool refresh_table) {
   std::vector<uint8_t> from_forward(num_words, 0);
   std::vector<size_t> task_postings(num_word_tasks, 0);
   std::atomic<bool> any_from_forward{false};
-  ParallelFor(num_word_tasks, threads_, [&](size_t task) {
+  ParallelFor(num_word_tasks, threads_, [&](size_t task, int) {
     const size_t end = std::min(num_words, (task + 1) * words_per_task);
     for (size_t w = task * words_per_task; w < end; ++w) {
       std::vector<Posting>& list = postings_[w];
@@ -500,7 +482,7 @@ void InvertedIndexImpl::Rebuild(bool refresh_table) {
       }
     }
     run_begin.push_back(num_word_tasks);
-    ParallelFor(run_begin.size() - 1, threads_, [&](size_t run) {
+    ParallelFor(run_begin.size() - 1, threads_, [&](size_t run, int) {
       const size_t first = run_begin[run], last = run_begin[run + 1];
       if (first >= last) return;
       std::vector<uint32_t> cursor(num_slots);
@@ -713,18 +695,6 @@ size_t InvertedIndexImpl::MemoryBytes() const {
 }
 
 }  // namespace
-
-absl::Status InvertedIndex::Options::Validate() const {
-  if (!(stop_word_fraction > 0.0 && stop_word_fraction <= 1.0)) {
-    return absl::InvalidArgumentError(
-        absl::StrCat("stop_word_fraction is ", stop_word_fraction, ", must be in (0, 1]"));
-  }
-  if (!(idf_refresh_fraction >= 0.0)) {
-    return absl::InvalidArgumentError(
-        absl::StrCat("idf_refresh_fraction is ", idf_refresh_fraction, ", must be >= 0"));
-  }
-  return absl::OkStatus();
-}
 
 absl::StatusOr<std::unique_ptr<InvertedIndex>> InvertedIndex::Create(uint32_t num_words,
                                                                      const Options& options) {

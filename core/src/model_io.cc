@@ -4,49 +4,28 @@
 
 #include "absl/strings/str_cat.h"
 #include "byte_io.h"
+#include "odu/core/model_options.h"
 
 namespace odu::core {
 
 namespace {
 
 constexpr char kMagic[8] = {'O', 'D', 'U', 'M', 'O', 'D', 'E', 'L'};
-constexpr uint32_t kFormatVersion = 1;
+// Version 1 is the layout below with the option fields of version 1; a model option added
+// later raises it (model_options.h: ModelOptionsVersion) and files of older versions stay
+// readable.
+uint32_t FormatVersion() { return static_cast<uint32_t>(ModelOptionsVersion()); }
 
 void WriteOptions(const ModelOptions& o, internal::ByteWriter* w) {
-  const FeatureOptions& f = o.features;
-  w->I32(f.max_image_side);
-  w->I32(f.min_image_side);
-  w->U8(f.upsample_first_octave ? 1 : 0);
-  w->F64(f.contrast_threshold);
-  w->F64(f.edge_threshold);
-  w->I32(f.max_keypoints);
-  w->U8(f.root_sift ? 1 : 0);
-  w->I32(o.tree.branching);
-  w->I32(o.tree.levels);
-  w->U64(o.tree.seed);
-  w->I32(o.tree.max_iterations);
-  w->F64(o.index.stop_word_fraction);
-  w->F64(o.index.idf_refresh_fraction);
-  w->I32(o.max_training_descriptors);
+  ForEachModelOption(o, [w](const OptionSpec&, const auto& value) { WriteOption(*w, value); });
 }
 
-ModelOptions ReadOptions(internal::ByteReader* r) {
+// A file of format `version` has the fields added up to it; later ones keep their defaults.
+ModelOptions ReadOptions(internal::ByteReader* r, uint32_t version) {
   ModelOptions o;
-  FeatureOptions& f = o.features;
-  f.max_image_side = r->I32();
-  f.min_image_side = r->I32();
-  f.upsample_first_octave = r->U8() != 0;
-  f.contrast_threshold = r->F64();
-  f.edge_threshold = r->F64();
-  f.max_keypoints = r->I32();
-  f.root_sift = r->U8() != 0;
-  o.tree.branching = r->I32();
-  o.tree.levels = r->I32();
-  o.tree.seed = r->U64();
-  o.tree.max_iterations = r->I32();
-  o.index.stop_word_fraction = r->F64();
-  o.index.idf_refresh_fraction = r->F64();
-  o.max_training_descriptors = r->I32();
+  ForEachModelOption(o, [r, version](const OptionSpec& spec, auto& value) {
+    if (static_cast<uint32_t>(spec.since) <= version) ReadOption(*r, value);
+  });
   return o;
 }
 
@@ -55,7 +34,7 @@ ModelOptions ReadOptions(internal::ByteReader* r) {
 std::string SerializeModel(const Model& model) {
   internal::ByteWriter w;
   w.Bytes(kMagic, sizeof(kMagic));
-  w.U32(kFormatVersion);
+  w.U32(FormatVersion());
   WriteOptions(model.options(), &w);
   w.String(model.tree().Serialize());
   w.String(model.calibration().Serialize());
@@ -90,12 +69,12 @@ absl::StatusOr<std::unique_ptr<Model>> DeserializeModel(std::string_view bytes) 
   if (absl::Status s = internal::VerifyChecksum(&bytes, "model"); !s.ok()) return s;
   internal::ByteReader r(bytes.substr(sizeof(kMagic)));
   const uint32_t version = r.U32();
-  if (version != kFormatVersion) {
+  if (version < 1 || version > FormatVersion()) {
     return absl::DataLossError(absl::StrCat("model format version ", version,
-                                            " is not supported (this build reads ", kFormatVersion,
-                                            ")"));
+                                            " is not supported (this build reads 1 to ",
+                                            FormatVersion(), ")"));
   }
-  ModelOptions options = ReadOptions(&r);
+  ModelOptions options = ReadOptions(&r, version);
   const std::string tree_bytes = r.String();
   const std::string calibration_bytes = r.String();
   if (!r.ok()) return absl::DataLossError("model header is truncated");

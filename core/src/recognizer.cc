@@ -43,17 +43,6 @@ absl::Status RecognizerOptions::Validate() const {
   return absl::OkStatus();
 }
 
-absl::Status ModelOptions::Validate() const {
-  if (absl::Status s = features.Validate(); !s.ok()) return s;
-  if (absl::Status s = tree.Validate(); !s.ok()) return s;
-  if (absl::Status s = index.Validate(); !s.ok()) return s;
-  if (max_training_descriptors < 1000) {
-    return absl::InvalidArgumentError(
-        absl::StrCat("max_training_descriptors must be >= 1000, got ", max_training_descriptors));
-  }
-  return absl::OkStatus();
-}
-
 Model::Model(std::shared_ptr<const VocabularyTree> tree, std::unique_ptr<InvertedIndex> index,
              const ModelOptions& options)
     : tree_(std::move(tree)), index_(std::move(index)), options_(options) {}

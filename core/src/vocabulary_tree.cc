@@ -1,14 +1,11 @@
 #include "odu/core/vocabulary_tree.h"
 
 #include <algorithm>
-#include <condition_variable>
 #include <cstring>
 #include <exception>
-#include <mutex>
 #include <new>
 #include <opencv2/core/check.hpp>
 #include <span>
-#include <system_error>
 #include <thread>
 #include <utility>
 
@@ -17,6 +14,8 @@
 #include "absl/strings/str_cat.h"
 #include "byte_io.h"
 #include "l2_distance.h"
+#include "odu/core/mutex.h"
+#include "odu/core/thread_pool.h"
 
 namespace odu::core {
 namespace {
@@ -86,86 +85,6 @@ struct DescriptorView {
   const uint8_t* Row(uint32_t i) const { return data + static_cast<size_t>(i) * step; }
 };
 
-// A fixed set of threads that run indexed tasks; the calling thread works too (worker 0).
-class WorkerPool {
- public:
-  using Task = std::function<void(uint32_t task, int worker)>;
-
-  explicit WorkerPool(int num_threads) {
-    for (int w = 1; w < num_threads; ++w) threads_.emplace_back([this, w] { Loop(w); });
-  }
-  ~WorkerPool() {
-    {
-      std::lock_guard<std::mutex> lock(mu_);
-      stop_ = true;
-    }
-    start_.notify_all();
-    for (std::thread& t : threads_) t.join();
-  }
-  WorkerPool(const WorkerPool&) = delete;
-  WorkerPool& operator=(const WorkerPool&) = delete;
-
-  int size() const { return static_cast<int>(threads_.size()) + 1; }
-
-  // Runs fn(t, worker) for every t in [0, num_tasks) and returns when all are done.
-  void Run(uint32_t num_tasks, const Task& fn) {
-    if (threads_.empty() || num_tasks <= 1) {
-      for (uint32_t t = 0; t < num_tasks; ++t) fn(t, 0);
-      return;
-    }
-    {
-      std::lock_guard<std::mutex> lock(mu_);
-      task_ = &fn;
-      num_tasks_ = num_tasks;
-      next_.store(0, std::memory_order_relaxed);
-      pending_ = static_cast<int>(threads_.size());
-      ++generation_;
-    }
-    start_.notify_all();
-    Drain(fn, num_tasks, 0);
-    std::unique_lock<std::mutex> lock(mu_);
-    done_.wait(lock, [this] { return pending_ == 0; });
-    task_ = nullptr;
-  }
-
- private:
-  void Loop(int worker) {
-    uint64_t seen = 0;
-    for (;;) {
-      const Task* fn = nullptr;
-      uint32_t n = 0;
-      {
-        std::unique_lock<std::mutex> lock(mu_);
-        start_.wait(lock, [&] { return stop_ || generation_ != seen; });
-        if (stop_) return;
-        seen = generation_;
-        fn = task_;
-        n = num_tasks_;
-      }
-      Drain(*fn, n, worker);
-      std::lock_guard<std::mutex> lock(mu_);
-      if (--pending_ == 0) done_.notify_one();
-    }
-  }
-  void Drain(const Task& fn, uint32_t n, int worker) {
-    for (uint32_t t = next_.fetch_add(1, std::memory_order_relaxed); t < n;
-         t = next_.fetch_add(1, std::memory_order_relaxed)) {
-      fn(t, worker);
-    }
-  }
-
-  std::mutex mu_;
-  std::condition_variable start_;
-  std::condition_variable done_;
-  const Task* task_ ABSL_GUARDED_BY(mu_) = nullptr;
-  uint32_t num_tasks_ ABSL_GUARDED_BY(mu_) = 0;
-  uint64_t generation_ ABSL_GUARDED_BY(mu_) = 0;
-  int pending_ ABSL_GUARDED_BY(mu_) = 0;
-  bool stop_ ABSL_GUARDED_BY(mu_) = false;
-  std::atomic<uint32_t> next_{0};
-  std::vector<std::thread> threads_;
-};
-
 // Serializes progress reports and keeps them monotone; throttled to about 1000 calls a build.
 class ProgressReporter {
  public:
@@ -173,7 +92,7 @@ class ProgressReporter {
       : callback_(callback), total_(total), step_(std::max<uint64_t>(1, total / 1000)) {}
   void Add(uint64_t units) {
     if (callback_ == nullptr || !*callback_) return;
-    std::lock_guard<std::mutex> lock(mu_);
+    MutexLock lock(&mu_);
     done_ += units;
     if (done_ == total_ || done_ - last_reported_ >= step_) {
       last_reported_ = done_;
@@ -185,7 +104,7 @@ class ProgressReporter {
   const VocabularyTree::ProgressCallback* callback_;
   const uint64_t total_;
   const uint64_t step_;
-  std::mutex mu_;
+  Mutex mu_;
   uint64_t done_ ABSL_GUARDED_BY(mu_) = 0;
   uint64_t last_reported_ ABSL_GUARDED_BY(mu_) = 0;
 };
@@ -230,7 +149,7 @@ class NodeSplitter {
   // `pool` == nullptr: runs on the calling thread with accs[0]. Otherwise accs has one entry
   // per pool worker. `index` holds the node's rows of the input (identity for the root) and is
   // partitioned by child on success. Returns false when cancelled.
-  bool SplitNode(uint32_t* index, uint32_t n, uint32_t node_id, WorkerPool* pool,
+  bool SplitNode(uint32_t* index, uint32_t n, uint32_t node_id, ThreadPool* pool,
                  std::span<Accumulator> accs, Scratch& s, Split* out) const {
     out->num_children = 0;
     const int k_max = options_.branching;
@@ -243,7 +162,8 @@ class NodeSplitter {
       if (pool == nullptr) {
         for (uint32_t c = 0; c < num_chunks; ++c) task(c, 0);
       } else {
-        pool->Run(num_chunks, task);
+        pool->ParallelFor(num_chunks,
+                          [&](size_t c, int worker) { task(static_cast<uint32_t>(c), worker); });
       }
     };
 
@@ -509,21 +429,11 @@ class VocabularyTreeImpl final : public VocabularyTree {
       num_threads = std::clamp(static_cast<int>(std::thread::hardware_concurrency()), 1,
                                rows / (kParallelQuantizeRows / 2));
     }
-    std::vector<std::thread> threads;
-    int first_own = 0;  // rows [0, first_own) went to other threads
-    for (int t = 1; t < num_threads; ++t) {
-      const int begin = static_cast<int>(static_cast<int64_t>(rows) * (t - 1) / num_threads);
-      const int end = static_cast<int>(static_cast<int64_t>(rows) * t / num_threads);
-      try {
-        threads.emplace_back(
-            [this, &x, &words, begin, end] { QuantizeRange(x, begin, end, words.data()); });
-        first_own = end;
-      } catch (const std::system_error&) {
-        break;  // no more threads available: the calling thread does the rest
-      }
-    }
-    QuantizeRange(x, first_own, rows, words.data());
-    for (std::thread& t : threads) t.join();
+    ParallelFor(static_cast<size_t>(num_threads), num_threads, [&](size_t t, int) {
+      const int begin = static_cast<int>(static_cast<int64_t>(rows) * t / num_threads);
+      const int end = static_cast<int>(static_cast<int64_t>(rows) * (t + 1) / num_threads);
+      QuantizeRange(x, begin, end, words.data());
+    });
     return words;
   }
 
@@ -634,7 +544,9 @@ absl::StatusOr<std::unique_ptr<VocabularyTree>> BuildTree(
   if (num_threads == 0) num_threads = static_cast<int>(std::thread::hardware_concurrency());
   num_threads = std::clamp(num_threads, 1, 256);
 
-  WorkerPool pool(num_threads);
+  // The calling thread is worker 0 of every parallel loop below.
+  absl::StatusOr<std::unique_ptr<ThreadPool>> pool = ThreadPool::Create(num_threads - 1);
+  if (!pool.ok()) return pool.status();
   const NodeSplitter splitter(x, options, internal::BestL2Kernels(), cancel);
   ProgressReporter reporter(&progress, static_cast<uint64_t>(n) * levels);
   std::vector<Accumulator> accs(num_threads);
@@ -669,7 +581,7 @@ absl::StatusOr<std::unique_ptr<VocabularyTree>> BuildTree(
       const uint32_t size = level[i].end - level[i].begin;
       if (num_threads > 1 && size >= kInnerParallelMinPoints &&
           static_cast<uint64_t>(size) * 2 * num_threads >= n) {
-        if (!splitter.SplitNode(index.data() + level[i].begin, size, level[i].id, &pool, accs,
+        if (!splitter.SplitNode(index.data() + level[i].begin, size, level[i].id, pool->get(), accs,
                                 scratch[0], &splits[i])) {
           return absl::CancelledError("VocabularyTree::Build cancelled");
         }
@@ -683,7 +595,7 @@ absl::StatusOr<std::unique_ptr<VocabularyTree>> BuildTree(
       return level[a].end - level[a].begin > level[b].end - level[b].begin;
     });
     std::atomic<bool> any_cancelled{false};
-    pool.Run(static_cast<uint32_t>(small.size()), [&](uint32_t t, int worker) {
+    (*pool)->ParallelFor(small.size(), [&](size_t t, int worker) {
       if (any_cancelled.load(std::memory_order_relaxed)) return;
       const PendingNode& p = level[small[t]];
       if (!splitter.SplitNode(index.data() + p.begin, p.end - p.begin, p.id, nullptr,
@@ -722,26 +634,6 @@ absl::StatusOr<std::unique_ptr<VocabularyTree>> BuildTree(
 
 }  // namespace
 
-absl::Status VocabularyTree::Options::Validate() const {
-  if (branching < 2 || branching > kMaxBranching) {
-    return absl::InvalidArgumentError(absl::StrCat("VocabularyTree::Options: branching (K) is ",
-                                                   branching, ", must be in 2..256"));
-  }
-  if (levels < 1 || levels > kMaxLevels) {
-    return absl::InvalidArgumentError(
-        absl::StrCat("VocabularyTree::Options: levels (L) is ", levels, ", must be in 1..10"));
-  }
-  if (max_iterations < 1) {
-    return absl::InvalidArgumentError(absl::StrCat("VocabularyTree::Options: max_iterations is ",
-                                                   max_iterations, ", must be >= 1"));
-  }
-  if (num_threads < 0) {
-    return absl::InvalidArgumentError(absl::StrCat("VocabularyTree::Options: num_threads is ",
-                                                   num_threads, ", must be >= 0 (0 = all cores)"));
-  }
-  return absl::OkStatus();
-}
-
 absl::StatusOr<std::unique_ptr<VocabularyTree>> VocabularyTree::Build(
     const cv::Mat& descriptors, const Options& options, uint64_t feature_options_hash,
     const ProgressCallback& progress, const std::atomic<bool>* cancel) {
@@ -755,9 +647,6 @@ absl::StatusOr<std::unique_ptr<VocabularyTree>> VocabularyTree::Build(
   } catch (const std::bad_alloc&) {
     return absl::ResourceExhaustedError(absl::StrCat("VocabularyTree::Build: out of memory for ",
                                                      descriptors.rows, " descriptors"));
-  } catch (const std::system_error& e) {
-    return absl::ResourceExhaustedError(
-        absl::StrCat("VocabularyTree::Build: cannot start threads: ", e.what()));
   }
 }
 

@@ -22,22 +22,22 @@ class HealthService::Watcher final : public grpc::ServerWriteReactor<health::Hea
  public:
   Watcher(HealthService& service, std::string name) : service_(service), name_(std::move(name)) {}
 
-  // With mu_ held: send `s` if it differs from what the client was last sent (or will be).
-  void Update(Status s) {
+  // Sends `s` if it differs from what the client was last sent (or will be).
+  void Update(Status s) ABSL_EXCLUSIVE_LOCKS_REQUIRED(service_.mu_) {
     if (finished_) return;
     const std::optional<Status> last = pending_ ? pending_ : sent_;
     if (last && *last == s) return;
     pending_ = s;
     Pump();
   }
-  // With mu_ held: end the stream once what is pending is written.
-  void End() {
+  // Ends the stream once what is pending is written.
+  void End() ABSL_EXCLUSIVE_LOCKS_REQUIRED(service_.mu_) {
     end_ = true;
     Pump();
   }
 
   void OnWriteDone(bool ok) override {
-    std::lock_guard<std::mutex> lock(service_.mu_);
+    core::MutexLock lock(&service_.mu_);
     writing_ = false;
     if (!ok) {
       Finish(grpc::Status(grpc::CANCELLED, "the health watch could not be written"));
@@ -46,20 +46,19 @@ class HealthService::Watcher final : public grpc::ServerWriteReactor<health::Hea
     Pump();
   }
   void OnCancel() override {
-    std::lock_guard<std::mutex> lock(service_.mu_);
+    core::MutexLock lock(&service_.mu_);
     Finish(grpc::Status(grpc::CANCELLED, "the client cancelled the watch"));
   }
   void OnDone() override {
     {
-      std::lock_guard<std::mutex> lock(service_.mu_);
+      core::MutexLock lock(&service_.mu_);
       service_.watchers_.erase(this);
     }
     delete this;
   }
 
  private:
-  // With mu_ held.
-  void Pump() {
+  void Pump() ABSL_EXCLUSIVE_LOCKS_REQUIRED(service_.mu_) {
     if (finished_ || writing_) return;
     if (pending_) {
       sent_ = pending_;
@@ -71,7 +70,7 @@ class HealthService::Watcher final : public grpc::ServerWriteReactor<health::Hea
     }
     if (end_) Finish(grpc::Status(grpc::UNAVAILABLE, "the server is shutting down"));
   }
-  void Finish(const grpc::Status& s) {
+  void Finish(const grpc::Status& s) ABSL_EXCLUSIVE_LOCKS_REQUIRED(service_.mu_) {
     if (finished_) return;
     finished_ = true;
     ServerWriteReactor::Finish(s);
@@ -79,12 +78,12 @@ class HealthService::Watcher final : public grpc::ServerWriteReactor<health::Hea
 
   HealthService& service_;
   const std::string name_;
-  health::HealthCheckResponse msg_;  // the message being written
-  std::optional<Status> sent_;
-  std::optional<Status> pending_;
-  bool writing_ = false;
-  bool end_ = false;
-  bool finished_ = false;
+  health::HealthCheckResponse msg_ ABSL_GUARDED_BY(service_.mu_);  // the message being written
+  std::optional<Status> sent_ ABSL_GUARDED_BY(service_.mu_);
+  std::optional<Status> pending_ ABSL_GUARDED_BY(service_.mu_);
+  bool writing_ ABSL_GUARDED_BY(service_.mu_) = false;
+  bool end_ ABSL_GUARDED_BY(service_.mu_) = false;
+  bool finished_ ABSL_GUARDED_BY(service_.mu_) = false;
 
   friend class HealthService;
 };
@@ -98,14 +97,14 @@ HealthService::Status HealthService::StatusOf(const std::string& service) const 
 }
 
 void HealthService::SetServing(bool serving) {
-  std::lock_guard<std::mutex> lock(mu_);
+  core::MutexLock lock(&mu_);
   if (shut_down_) return;
   serving_ = serving;
   for (Watcher* w : watchers_) w->Update(StatusOf(w->name_));
 }
 
 void HealthService::Shutdown() {
-  std::lock_guard<std::mutex> lock(mu_);
+  core::MutexLock lock(&mu_);
   shut_down_ = true;
   for (Watcher* w : watchers_) {
     w->Update(StatusOf(w->name_));
@@ -117,7 +116,7 @@ grpc::ServerUnaryReactor* HealthService::Check(grpc::CallbackServerContext* ctx,
                                                const health::HealthCheckRequest* req,
                                                health::HealthCheckResponse* resp) {
   grpc::ServerUnaryReactor* reactor = ctx->DefaultReactor();
-  std::lock_guard<std::mutex> lock(mu_);
+  core::MutexLock lock(&mu_);
   if (!Known(req->service())) {
     reactor->Finish(grpc::Status(
         grpc::NOT_FOUND, absl::StrCat("unknown service \"", req->service(),
@@ -132,7 +131,7 @@ grpc::ServerUnaryReactor* HealthService::Check(grpc::CallbackServerContext* ctx,
 grpc::ServerWriteReactor<health::HealthCheckResponse>* HealthService::Watch(
     grpc::CallbackServerContext*, const health::HealthCheckRequest* req) {
   auto* w = new Watcher(*this, req->service());
-  std::lock_guard<std::mutex> lock(mu_);
+  core::MutexLock lock(&mu_);
   watchers_.insert(w);
   w->Update(StatusOf(w->name_));
   if (shut_down_) w->End();

@@ -25,8 +25,9 @@
 
 #include "absl/strings/str_format.h"
 #include "health.h"
-#include "library.h"
 #include "log_format.h"
+#include "odu/core/model_options_flags.h"
+#include "odu/library/library.h"
 #include "odu/storage/sqlite_store.h"
 #include "service.h"
 
@@ -62,7 +63,7 @@ int Main(int argc, char** argv) {
   double drain_seconds = 10;
   int64_t max_message_bytes = 16 << 20;
   odu::server::ServiceOptions service;
-  odu::server::LibraryOptions library;
+  odu::library::LibraryOptions library;
   service.workers = std::max(2u, std::thread::hardware_concurrency());
   app.set_config("--config", "", "TOML or INI file with any of these options (flags win)");
   app.allow_config_extras(false);  // a misspelt key is an error, not a silent default
@@ -132,17 +133,11 @@ int Main(int argc, char** argv) {
                  "confidence an object needs to be accepted")
       ->check(CLI::Range(0.0, 1.0))
       ->capture_default_str();
-  app.add_option("--branching", library.model.tree.branching, "tree branching K of the first model")
-      ->capture_default_str();
-  app.add_option("--levels", library.model.tree.levels, "tree depth L of the first model")
-      ->capture_default_str();
-  app.add_option("--max-keypoints", library.model.features.max_keypoints,
-                 "SIFT keypoints per image (strongest first) of the first model")
-      ->check(CLI::Range(0, 100000))
-      ->capture_default_str();
-  app.add_option("--upsample-first-octave", library.model.features.upsample_first_octave,
-                 "SIFT first-octave upsampling of the first model (true/false)")
-      ->capture_default_str();
+  // The first model's options (a retrain starts from the current model's and changes those its
+  // request sets): every model option, from core/model_options.h.
+  odu::core::AddModelOptionFlags(
+      app.add_option_group("first model", "options of the model the first retrain builds"),
+      &library.model);
   CLI11_PARSE(app, argc, argv);
 
   // Signals are taken synchronously by this thread; every thread started later inherits the
@@ -185,8 +180,8 @@ int Main(int argc, char** argv) {
               << "\n";
     return 1;
   }
-  absl::StatusOr<std::unique_ptr<odu::server::Library>> lib =
-      odu::server::Library::Open(*std::move(store), library, info);
+  absl::StatusOr<std::unique_ptr<odu::library::Library>> lib =
+      odu::library::Library::Open(*std::move(store), library, info);
   if (!lib.ok()) {
     std::cerr << "odufinder-server: cannot load the library from " << db << ": "
               << lib.status().message() << "\n";
@@ -197,7 +192,12 @@ int Main(int argc, char** argv) {
       std::to_string(std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count()) +
       " s");
 
-  odu::server::Service svc(**lib, service, log);
+  absl::StatusOr<std::unique_ptr<odu::server::Service>> svc =
+      odu::server::Service::Create(**lib, service, log);
+  if (!svc.ok()) {
+    std::cerr << "odufinder-server: " << svc.status().message() << "\n";
+    return 1;
+  }
   odu::server::HealthService health;  // ours, not gRPC's default (health.h says why)
   grpc::reflection::InitProtoReflectionServerBuilderPlugin();
   grpc::ServerBuilder builder;
@@ -205,7 +205,7 @@ int Main(int argc, char** argv) {
   builder.AddListeningPort(listen, grpc::InsecureServerCredentials(), &port);
   builder.SetMaxReceiveMessageSize(static_cast<int>(max_message_bytes));
   builder.SetMaxSendMessageSize(static_cast<int>(max_message_bytes));
-  builder.RegisterService(&svc);
+  builder.RegisterService(svc->get());
   builder.RegisterService(&health);
   std::unique_ptr<grpc::Server> server = builder.BuildAndStart();
   if (!server || port == 0) {
@@ -229,7 +229,7 @@ int Main(int argc, char** argv) {
   // Calls still arriving get UNAVAILABLE from our handlers while gRPC serves on, a running
   // retrain is abandoned; only once the calls are done and a quiet spell passed (or at the
   // deadline) does gRPC stop (service.h, Drain).
-  const int running = svc.Drain(drain_start + drain, std::chrono::milliseconds(500));
+  const int running = (*svc)->Drain(drain_start + drain, std::chrono::milliseconds(500));
   const double drained_s =
       std::chrono::duration<double>(std::chrono::steady_clock::now() - drain_start).count();
   if (running > 0) {

@@ -9,6 +9,7 @@
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_format.h"
 #include "log_format.h"
+#include "model_options_proto.h"
 
 namespace odu::server {
 namespace v1 = odufinder::v1;
@@ -83,7 +84,7 @@ void FillObject(const storage::ObjectRecord& o, v1::ObjectInfo* out) {
   out->set_created_at_unix_ms(o.created_at_ms);
 }
 
-void FillModel(const ModelInfo& m, v1::ModelStats* out) {
+void FillModel(const library::ModelInfo& m, v1::ModelStats* out) {
   out->set_version(m.version);
   out->set_branching(m.branching);
   out->set_levels(m.levels);
@@ -97,7 +98,7 @@ void FillModel(const ModelInfo& m, v1::ModelStats* out) {
   out->set_build_seconds(m.build_seconds);
 }
 
-void FillProgress(const RetrainStatus& s, v1::RetrainProgress* out) {
+void FillProgress(const library::RetrainStatus& s, v1::RetrainProgress* out) {
   out->set_phase(s.phase);
   out->set_done(s.done);
   out->set_total(s.total);
@@ -109,43 +110,6 @@ void FillProgress(const RetrainStatus& s, v1::RetrainProgress* out) {
 grpc::Status ToGrpc(const absl::Status& s) {
   if (s.ok()) return grpc::Status::OK;
   return grpc::Status(static_cast<grpc::StatusCode>(s.code()), std::string(s.message()));
-}
-
-// ---------------------------------------------------------------------------------------------
-
-WorkerPool::WorkerPool(int threads) {
-  for (int i = 0; i < std::max(1, threads); ++i) {
-    threads_.emplace_back([this] {
-      for (;;) {
-        std::function<void()> task;
-        {
-          std::unique_lock<std::mutex> lock(mu_);
-          cv_.wait(lock, [this] { return stop_ || !tasks_.empty(); });
-          if (tasks_.empty()) return;
-          task = std::move(tasks_.front());
-          tasks_.pop_front();
-        }
-        task();
-      }
-    });
-  }
-}
-
-WorkerPool::~WorkerPool() {
-  {
-    std::lock_guard<std::mutex> lock(mu_);
-    stop_ = true;
-  }
-  cv_.notify_all();
-  for (std::thread& t : threads_) t.join();
-}
-
-void WorkerPool::Submit(std::function<void()> task) {
-  {
-    std::lock_guard<std::mutex> lock(mu_);
-    tasks_.push_back(std::move(task));
-  }
-  cv_.notify_one();
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -195,13 +159,22 @@ class Service::CallToken {
   Service& service_;
 };
 
-Service::Service(Library& library, const ServiceOptions& options,
-                 std::shared_ptr<spdlog::logger> log)
+absl::StatusOr<std::unique_ptr<Service>> Service::Create(library::Library& library,
+                                                         const ServiceOptions& options,
+                                                         std::shared_ptr<spdlog::logger> log) {
+  absl::StatusOr<std::unique_ptr<core::ThreadPool>> pool =
+      core::ThreadPool::Create(std::max(1, options.workers));
+  if (!pool.ok()) return pool.status();
+  return std::unique_ptr<Service>(new Service(library, options, std::move(log), *std::move(pool)));
+}
+
+Service::Service(library::Library& library, const ServiceOptions& options,
+                 std::shared_ptr<spdlog::logger> log, std::unique_ptr<core::ThreadPool> pool)
     : library_(library),
       options_(options),
       log_(std::move(log)),
       started_(NowSeconds()),
-      pool_(options.workers) {}
+      pool_(std::move(pool)) {}
 
 Service::~Service() = default;
 
@@ -226,7 +199,7 @@ grpc::ServerUnaryReactor* Service::Run(grpc::CallbackServerContext* ctx, const c
     reactor->Finish(s);
     return reactor;
   }
-  pool_.Submit([this, ctx, reactor, log, in_flight, call, work = std::move(work)]() mutable {
+  pool_->Submit([this, ctx, reactor, log, in_flight, call, work = std::move(work)]() mutable {
     grpc::Status s;
     int64_t version = library_.model_version();
     if (Expired(ctx)) {
@@ -256,8 +229,8 @@ std::shared_ptr<Service::CallToken> Service::Enter() {
 
 void Service::EndCall() {
   if (active_calls_.fetch_sub(1) == 1) {
-    std::lock_guard<std::mutex> lock(calls_mu_);
-    calls_cv_.notify_all();
+    core::MutexLock lock(&calls_mu_);
+    calls_cv_.SignalAll();
   }
 }
 
@@ -281,18 +254,18 @@ int Service::Drain(std::chrono::steady_clock::time_point deadline,
   // After draining_: a Retrain that started before it sees draining_ and cancels its own job.
   library_.CancelRetrain();
   NoteActivity();  // the quiet spell also runs from now: calls sent just before the signal
-  std::unique_lock<std::mutex> lock(calls_mu_);
+  core::MutexLock lock(&calls_mu_);
   for (;;) {
     const Clock::time_point now = Clock::now();
     if (now >= deadline) break;
     if (active_calls_ > 0) {
-      calls_cv_.wait_until(lock, deadline);
+      calls_cv_.WaitUntil(&calls_mu_, deadline);
       continue;
     }
     const Clock::time_point quiet_from =
         Clock::time_point(std::chrono::nanoseconds(last_activity_ns_.load())) + quiet;
     if (now >= quiet_from) break;
-    calls_cv_.wait_until(lock, std::min(quiet_from, deadline));
+    calls_cv_.WaitUntil(&calls_mu_, std::min(quiet_from, deadline));
   }
   return active_calls_;
 }
@@ -314,12 +287,12 @@ grpc::ServerUnaryReactor* Service::Recognize(grpc::CallbackServerContext* ctx,
                absl::StatusOr<cv::Mat> img = DecodeChecked(req->image(), options_.image_limits);
                if (!img.ok()) return ToGrpc(img.status());
                const double t_decode = NowSeconds();
-               RecognizeParams p;
+               library::RecognizeParams p;
                p.top_n = req->top_n() == 0 ? kDefaultTopN : req->top_n();
                p.clusters = !req->disable_clusters();
                p.verify = !req->disable_verification();
                p.scope.assign(req->scope().begin(), req->scope().end());
-               absl::StatusOr<RecognizeResult> r =
+               absl::StatusOr<library::RecognizeResult> r =
                    library_.Recognize(*img, p, [ctx] { return Expired(ctx); });
                if (!r.ok()) return ToGrpc(r.status());
                *version = r->model_version;
@@ -377,7 +350,7 @@ grpc::ServerUnaryReactor* Service::AddView(grpc::CallbackServerContext* ctx,
                }
                absl::StatusOr<cv::Mat> img = DecodeChecked(req->image(), options_.image_limits);
                if (!img.ok()) return ToGrpc(img.status());
-               AddViewParams p;
+               library::AddViewParams p;
                if (!req->mask().empty()) {
                  absl::StatusOr<cv::Mat> mask =
                      DecodeMask(req->mask(), img->cols, img->rows, options_.image_limits);
@@ -390,7 +363,7 @@ grpc::ServerUnaryReactor* Service::AddView(grpc::CallbackServerContext* ctx,
                p.robot_id = req->robot_id();
                p.image_bytes = req->image();
                p.image = *std::move(img);
-               absl::StatusOr<AddViewResult> r = library_.AddView(p);
+               absl::StatusOr<library::AddViewResult> r = library_.AddView(p);
                if (!r.ok()) return ToGrpc(r.status());
                *version = r->model_version;
                resp->set_view_id(r->view_id);
@@ -467,7 +440,7 @@ grpc::ServerUnaryReactor* Service::GetStats(grpc::CallbackServerContext* ctx,
                                             const v1::GetStatsRequest*,
                                             v1::GetStatsResponse* resp) {
   return Run(ctx, "GetStats", &other_in_flight_, 64, [this, resp](int64_t* version) {
-    const LibraryStats s = library_.Stats();
+    const library::LibraryStats s = library_.Stats();
     *version = s.model_version;
     resp->set_objects(s.objects);
     resp->set_views(s.views);
@@ -520,7 +493,7 @@ namespace {
 class RetrainReactor : public grpc::ServerWriteReactor<v1::RetrainProgress> {
  public:
   // `call` is held until the stream is done (Service::Drain waits for it).
-  RetrainReactor(std::shared_ptr<RetrainJob> job, std::shared_ptr<void> call,
+  RetrainReactor(std::shared_ptr<library::RetrainJob> job, std::shared_ptr<void> call,
                  std::function<void(const grpc::Status&)> done)
       : job_(std::move(job)), call_(std::move(call)), done_(std::move(done)) {}
 
@@ -528,7 +501,7 @@ class RetrainReactor : public grpc::ServerWriteReactor<v1::RetrainProgress> {
     // The listener may outlive this reactor by one call (the job copies its listeners before
     // calling them), so it holds the state, not the reactor.
     std::weak_ptr<State> weak = state_;
-    handle_ = job_->Subscribe([weak](const RetrainStatus& s) {
+    handle_ = job_->Subscribe([weak](const library::RetrainStatus& s) {
       if (std::shared_ptr<State> st = weak.lock()) st->Push(s);
     });
     state_->Attach(this);
@@ -544,30 +517,30 @@ class RetrainReactor : public grpc::ServerWriteReactor<v1::RetrainProgress> {
 
  private:
   struct State {
-    std::mutex mu;
-    RetrainReactor* reactor = nullptr;
-    bool writing = false;
-    bool finished = false;  // Finish called
-    std::optional<RetrainStatus> pending;
-    v1::RetrainProgress msg;
+    core::Mutex mu;
+    RetrainReactor* reactor ABSL_GUARDED_BY(mu) = nullptr;
+    bool writing ABSL_GUARDED_BY(mu) = false;
+    bool finished ABSL_GUARDED_BY(mu) = false;  // Finish called
+    std::optional<library::RetrainStatus> pending ABSL_GUARDED_BY(mu);
+    v1::RetrainProgress msg ABSL_GUARDED_BY(mu);
 
     void Attach(RetrainReactor* r) {
-      std::lock_guard<std::mutex> lock(mu);
+      core::MutexLock lock(&mu);
       reactor = r;
       Pump();
     }
     void Detach() {
-      std::lock_guard<std::mutex> lock(mu);
+      core::MutexLock lock(&mu);
       reactor = nullptr;
     }
-    void Push(const RetrainStatus& s) {
-      std::lock_guard<std::mutex> lock(mu);
+    void Push(const library::RetrainStatus& s) {
+      core::MutexLock lock(&mu);
       if (pending && pending->finished) return;
       pending = s;
       Pump();
     }
     void WriteDone(bool ok) {
-      std::lock_guard<std::mutex> lock(mu);
+      core::MutexLock lock(&mu);
       if (ok) writing = false;
       if (!ok && reactor != nullptr && !finished) {
         finished = true;  // the client went away; the job goes on
@@ -576,17 +549,18 @@ class RetrainReactor : public grpc::ServerWriteReactor<v1::RetrainProgress> {
       }
       Pump();
     }
-    // With mu held.
-    void Pump() {
+    // gRPC 1.51 runs reactions on its own executor threads, so StartWrite / Finish under `mu`
+    // cannot re-enter this state on this thread.
+    void Pump() ABSL_EXCLUSIVE_LOCKS_REQUIRED(mu) {
       if (reactor == nullptr || writing || finished || !pending) return;
-      const RetrainStatus s = *pending;
+      const library::RetrainStatus s = *pending;
       if (s.finished && !s.status.ok()) {
         finished = true;
         reactor->done_(ToGrpc(s.status));
         reactor->Finish(ToGrpc(s.status));
         return;
       }
-      if (s.finished && msg.phase() == "done") {
+      if (s.finished && msg.phase() == library::kPhaseDone) {
         finished = true;
         reactor->done_(grpc::Status::OK);
         reactor->Finish(grpc::Status::OK);
@@ -600,7 +574,7 @@ class RetrainReactor : public grpc::ServerWriteReactor<v1::RetrainProgress> {
     }
   };
 
-  std::shared_ptr<RetrainJob> job_;
+  std::shared_ptr<library::RetrainJob> job_;
   std::shared_ptr<void> call_;
   std::function<void(const grpc::Status&)> done_;
   std::shared_ptr<State> state_ = std::make_shared<State>();
@@ -624,33 +598,11 @@ grpc::ServerWriteReactor<v1::RetrainProgress>* Service::Retrain(grpc::CallbackSe
     return new ImmediateWriteReactor(s);
   };
   if (call == nullptr) return fail(ShuttingDown());
-  if (req->branching() != 0 && (req->branching() < 2 || req->branching() > 64)) {
-    return fail(grpc::Status(grpc::INVALID_ARGUMENT,
-                             absl::StrCat("branching is ", req->branching(), ", must be 2..64")));
-  }
-  if (req->levels() != 0 && (req->levels() < 1 || req->levels() > 8)) {
-    return fail(grpc::Status(grpc::INVALID_ARGUMENT,
-                             absl::StrCat("levels is ", req->levels(), ", must be 1..8")));
-  }
-  const v1::FeatureOptions& f = req->features();
-  if (f.max_image_side() < 0 || f.min_image_side() < 0 || f.max_keypoints() < 0 ||
-      f.contrast_threshold() < 0) {
-    return fail(grpc::Status(grpc::INVALID_ARGUMENT,
-                             "feature options must not be negative (0 keeps the current value)"));
-  }
-  RetrainParams p;
-  p.branching = req->branching();
-  p.levels = req->levels();
-  p.seed = req->seed();
-  p.features = [f](core::FeatureOptions& o) {
-    if (f.max_image_side() != 0) o.max_image_side = f.max_image_side();
-    if (f.min_image_side() != 0) o.min_image_side = f.min_image_side();
-    if (f.contrast_threshold() != 0) o.contrast_threshold = f.contrast_threshold();
-    if (f.max_keypoints() != 0) o.max_keypoints = f.max_keypoints();
-    if (f.has_root_sift()) o.root_sift = f.root_sift();
-    if (f.has_upsample_first_octave()) o.upsample_first_octave = f.upsample_first_octave();
-  };
-  absl::StatusOr<std::shared_ptr<RetrainJob>> job = library_.StartRetrain(p);
+  // The options set in the request on top of the current model's; StartRetrain validates
+  // the result (core/model_options.h has the limits).
+  library::RetrainParams p;
+  p.change = [request = *req](core::ModelOptions& o) { return ApplyRetrainRequest(request, &o); };
+  absl::StatusOr<std::shared_ptr<library::RetrainJob>> job = library_.StartRetrain(p);
   if (!job.ok()) return fail(ToGrpc(job.status()));
   // Drain cancels the running retrain after setting draining_; one that started meanwhile is
   // cancelled here (its stream then ends like any cancelled retrain's).

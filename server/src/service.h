@@ -1,5 +1,5 @@
-// The gRPC service (proto/odufinder/v1/odufinder.proto) over a Library: decode and check the
-// request, run it on the worker pool, encode the answer. Callback API; handlers never block
+// The gRPC service (proto/odufinder/v1/odufinder.proto) over a library::Library: decode and check
+// the request, run it on the worker pool, encode the answer. Callback API; handlers never block
 // gRPC's threads: image decoding, features and SQLite writes run on `workers` own threads.
 //
 // Limits: at most `max_concurrent_recognize` Recognize calls are queued or running, the next
@@ -20,7 +20,8 @@
 #include <vector>
 
 #include "input_check.h"
-#include "library.h"
+#include "odu/core/thread_pool.h"
+#include "odu/library/library.h"
 #include "odufinder/v1/odufinder.grpc.pb.h"
 
 namespace spdlog {
@@ -37,24 +38,12 @@ struct ServiceOptions {
   bool json_logs = false;  // one JSON object per call
 };
 
-// A fixed pool of threads running submitted tasks in order.
-class WorkerPool {
- public:
-  explicit WorkerPool(int threads);
-  ~WorkerPool();  // finishes queued tasks, then joins
-  void Submit(std::function<void()> task);
-
- private:
-  std::mutex mu_;
-  std::condition_variable cv_;
-  std::deque<std::function<void()>> tasks_;
-  bool stop_ = false;
-  std::vector<std::thread> threads_;
-};
-
 class Service final : public odufinder::v1::Odufinder::CallbackService {
  public:
-  Service(Library& library, const ServiceOptions& options, std::shared_ptr<spdlog::logger> log);
+  // RESOURCE_EXHAUSTED when the workers' threads cannot be started.
+  static absl::StatusOr<std::unique_ptr<Service>> Create(library::Library& library,
+                                                         const ServiceOptions& options,
+                                                         std::shared_ptr<spdlog::logger> log);
   ~Service() override;
 
   // Shutdown's first half, while gRPC still hands calls to the handlers. From now on new calls
@@ -107,7 +96,10 @@ class Service final : public odufinder::v1::Odufinder::CallbackService {
                                 std::atomic<int>* in_flight, int limit,
                                 std::function<grpc::Status(int64_t* model_version)> work);
 
-  Library& library_;
+  Service(library::Library& library, const ServiceOptions& options,
+          std::shared_ptr<spdlog::logger> log, std::unique_ptr<core::ThreadPool> pool);
+
+  library::Library& library_;
   const ServiceOptions options_;
   std::shared_ptr<spdlog::logger> log_;
   // A call to be served gets a token, held until its answer is handed to gRPC (Drain waits for
@@ -119,8 +111,8 @@ class Service final : public odufinder::v1::Odufinder::CallbackService {
   void NoteActivity();  // last_activity_ns_ = now, never backwards
 
   std::atomic<bool> draining_{false};
-  std::mutex calls_mu_;  // with calls_cv_: Drain waits for active_calls_ to reach 0
-  std::condition_variable calls_cv_;
+  core::Mutex calls_mu_;  // with calls_cv_: Drain waits for active_calls_ to reach 0
+  core::CondVar calls_cv_;
   std::atomic<int> active_calls_{0};
   std::atomic<int64_t> last_activity_ns_{0};  // steady clock: a served call's entry or answer
   std::atomic<int> recognize_in_flight_{0};
@@ -129,7 +121,7 @@ class Service final : public odufinder::v1::Odufinder::CallbackService {
   std::atomic<uint64_t> recognize_calls_{0};
   std::atomic<uint64_t> add_view_calls_{0};
   const double started_;
-  WorkerPool pool_;
+  const std::unique_ptr<core::ThreadPool> pool_;  // the workers
 };
 
 // absl::Status -> grpc::Status (the codes are the same numbers).

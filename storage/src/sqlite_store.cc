@@ -263,6 +263,8 @@ constexpr absl::string_view kInsertModel =
 constexpr absl::string_view kSetActiveModel =
     "UPDATE models SET active = (id = ?1) WHERE active != (id = ?1)";
 constexpr absl::string_view kDeleteOlderWords = "DELETE FROM words WHERE model_id < ?1";
+constexpr absl::string_view kDeleteModelWords = "DELETE FROM words WHERE model_id = ?1";
+constexpr absl::string_view kModelIsActive = "SELECT 1 FROM models WHERE id = ?1 AND active = 1";
 constexpr absl::string_view kSetCalibration = "UPDATE models SET calibration = ?2 WHERE id = ?1";
 constexpr absl::string_view kLoadActiveModel =
     "SELECT id, parameters_json, feature_hash, sha256, created_at, calibration, tree"
@@ -603,6 +605,7 @@ class SqliteStore final : public Store {
   absl::Status PutWords(int64_t model_id, const std::vector<ViewWords>& words) override;
   absl::Status ActivateModel(int64_t model_id, const std::vector<ViewWords>& catch_up) override;
   absl::Status DeleteWordsBefore(int64_t model_id) override;
+  absl::Status DeleteModelWords(int64_t model_id) override;
   absl::Status SetCalibration(int64_t model_id, const std::string& calibration) override;
   absl::StatusOr<std::optional<ModelRecord>> LoadActiveModel() override;
   absl::Status ForEachWords(
@@ -1063,6 +1066,20 @@ absl::Status SqliteStore::DeleteWordsBefore(int64_t model_id) {
   return Write(kOp, [&](Connection& c) -> absl::Status {
     if (absl::Status found = RequireModel(c, model_id, kOp); !found.ok()) return found;
     return RunWithId(c, kDeleteOlderWords, kOp, model_id);
+  });
+}
+
+absl::Status SqliteStore::DeleteModelWords(int64_t model_id) {
+  static constexpr absl::string_view kOp = "DeleteModelWords";
+  return Write(kOp, [&](Connection& c) -> absl::Status {
+    if (absl::Status found = RequireModel(c, model_id, kOp); !found.ok()) return found;
+    absl::StatusOr<bool> active = Exists(c, kModelIsActive, kOp, model_id);
+    if (!active.ok()) return active.status();
+    if (*active) {
+      return absl::FailedPreconditionError(
+          absl::StrCat(kOp, ": model ", model_id, " is the active model; its words stay"));
+    }
+    return RunWithId(c, kDeleteModelWords, kOp, model_id);
   });
 }
 

@@ -810,6 +810,32 @@ TEST_F(SqliteStoreTest, ActivateModelSwitchesAndDeleteWordsBeforeDropsOlderWords
   EXPECT_EQ(AllWords(m2).size(), 3u);
 }
 
+TEST_F(SqliteStoreTest, DeleteModelWordsDropsOneRetiredModelsWordsOnly) {
+  const ViewRecord v1 = Add(MakeView("mug", "req-1", 5));
+  const ViewRecord v2 = Add(MakeView("cup", "req-2", 6));
+  const int64_t m1 = CreateModel("first tree");
+  ASSERT_TRUE(store_->PutWords(m1, {{v1.id, MakeWords(5, 1)}, {v2.id, MakeWords(6, 2)}}).ok());
+  const int64_t m2 = CreateModel("second tree");
+  ASSERT_TRUE(store_->PutWords(m2, {{v1.id, MakeWords(5, 21)}, {v2.id, MakeWords(6, 22)}}).ok());
+  const int64_t m3 = CreateModel("third tree");
+  ASSERT_TRUE(store_->PutWords(m3, {{v1.id, MakeWords(5, 31)}}).ok());
+  ASSERT_TRUE(store_->ActivateModel(m3, {{v2.id, MakeWords(6, 32)}}).ok());
+
+  // The active model's words are what the library loads: refused, and nothing deleted.
+  const absl::Status active = store_->DeleteModelWords(m3);
+  EXPECT_EQ(active.code(), absl::StatusCode::kFailedPrecondition) << active;
+  EXPECT_NE(active.message().find(absl::StrCat("model ", m3)), absl::string_view::npos) << active;
+  EXPECT_EQ(AllWords(m3).size(), 2u);
+
+  // The middle model goes; the older and the active keep theirs.
+  ASSERT_TRUE(store_->DeleteModelWords(m2).ok());
+  EXPECT_TRUE(AllWords(m2).empty());
+  EXPECT_EQ(AllWords(m1).size(), 2u);
+  EXPECT_EQ(AllWords(m3).size(), 2u);
+  ASSERT_TRUE(store_->DeleteModelWords(m2).ok());  // nothing left: still fine
+  EXPECT_EQ(store_->DeleteModelWords(42).code(), absl::StatusCode::kNotFound);
+}
+
 TEST_F(SqliteStoreTest, CreateModelChecksTheDigest) {
   ModelRecord model = MakeModel("tree");
   model.sha256 = Sha256Hex("another tree");

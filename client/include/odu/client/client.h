@@ -103,16 +103,28 @@ struct AddViewResult {
   std::string request_id;  // the one used
 };
 
+// The model options a retrain changes; unset ones keep the current model's. Their meanings,
+// defaults and limits are those of the server's core/include/odu/core/model_options.h (the
+// server checks them: INVALID_ARGUMENT naming the field).
 struct RetrainOptions {
-  int branching = 0;  // 0 = keep the current
-  int levels = 0;
-  uint64_t seed = 0;
-  int max_image_side = 0;
-  int min_image_side = 0;
-  double contrast_threshold = 0;
-  int max_keypoints = 0;
-  std::optional<bool> root_sift;
+  // Vocabulary tree.
+  std::optional<int> branching;  // K
+  std::optional<int> levels;     // L
+  std::optional<uint64_t> seed;
+  std::optional<int> max_iterations;
+  // Features.
+  std::optional<int> max_image_side;
+  std::optional<int> min_image_side;
   std::optional<bool> upsample_first_octave;
+  std::optional<double> contrast_threshold;
+  std::optional<double> edge_threshold;
+  std::optional<int> max_keypoints;
+  std::optional<bool> root_sift;
+  // Index.
+  std::optional<double> stop_word_fraction;
+  std::optional<double> idf_refresh_fraction;
+  std::optional<int> max_training_descriptors;
+
   double deadline_s = 0;  // 0 = none (a retrain of a big library takes long)
 };
 

@@ -34,6 +34,7 @@
 #include "odu/core/calibration.h"
 #include "odu/core/features.h"
 #include "odu/core/inverted_index.h"
+#include "odu/core/model_options.h"
 #include "odu/core/segmentation.h"
 #include "odu/core/verification.h"
 #include "odu/core/vocabulary_tree.h"
@@ -133,15 +134,6 @@ struct ExternalViewData {
 // Recognize calls; an error fails the recognition that needed it.
 using FeatureLoader =
     std::function<absl::StatusOr<std::shared_ptr<const ExternalViewData>>(uint64_t view_id)>;
-
-struct ModelOptions {
-  FeatureOptions features;
-  VocabularyTree::Options tree;
-  InvertedIndex::Options index;
-  // At most this many descriptors train the tree (an even, deterministic subsample of all).
-  int max_training_descriptors = 2'000'000;
-  absl::Status Validate() const;
-};
 
 class Model {
  public:

@@ -141,6 +141,10 @@ class Store {
   // Deletes the words of every model older (smaller id) than `model_id`; a newer model still
   // being trained keeps its words. NOT_FOUND for an unknown model.
   virtual absl::Status DeleteWordsBefore(int64_t model_id) = 0;
+  // Deletes every word stored under `model_id`: a model retired by a newer one once its last
+  // recognition ended, or a retrain that failed. NOT_FOUND for an unknown model;
+  // FAILED_PRECONDITION for the active model (its words are what the library is loaded from).
+  virtual absl::Status DeleteModelWords(int64_t model_id) = 0;
   // Replaces a model's calibration blob. NOT_FOUND for an unknown model.
   virtual absl::Status SetCalibration(int64_t model_id, const std::string& calibration) = 0;
   // The active model, or nullopt for a library never trained. DATA_LOSS when the stored tree

@@ -1,0 +1,72 @@
+// Command-line flags for every model option (model_options.h), for the programs that take
+// them (odufinder build/eval/retrain, odufinder-server): the names, help and limits come from
+// the option list, so a field added there is a flag everywhere. Header only, over CLI11: the
+// program's target links CLI11::CLI11; odu_core itself does not use it.
+//
+// Flags: --FLAG VALUE for each field (booleans take true/false), --no-... for the booleans
+// that default to true, and the field's older alias (--k for --branching).
+#pragma once
+
+#include <CLI/CLI.hpp>
+#include <map>
+#include <string>
+#include <type_traits>
+#include <vector>
+
+#include "odu/core/model_options.h"
+
+namespace odu::core {
+
+// The flags a ModelOptions was filled from, by option path ("tree.branching"), to tell which
+// were given (a retrain changes only those).
+using ModelOptionFlags = std::map<std::string, std::vector<CLI::Option*>>;
+
+namespace internal {
+
+inline CLI::Validator OptionValidator(const OptionSpec& spec) {
+  return CLI::Validator(
+      [spec](std::string& text) -> std::string {
+        double v = 0;
+        if (!CLI::detail::lexical_cast(text, v)) return "not a number: " + text;
+        absl::Status s = CheckOption(spec, v);
+        return s.ok() ? std::string() : std::string(s.message());
+      },
+      "", "model option");
+}
+
+}  // namespace internal
+
+// Adds the flags to `app`, writing into `options` (whose current values are the defaults shown).
+inline ModelOptionFlags AddModelOptionFlags(CLI::App* app, ModelOptions* options) {
+  ModelOptionFlags flags;
+  ForEachModelOption(*options, [&](const OptionSpec& spec, auto& value) {
+    using T = std::decay_t<decltype(value)>;
+    std::string names = "--" + std::string(spec.flag);
+    if (!spec.alias.empty()) names += ",--" + std::string(spec.alias);
+    std::vector<CLI::Option*>& mine = flags[OptionPath(spec)];
+    CLI::Option* o = app->add_option(names, value, std::string(spec.help))->capture_default_str();
+    if constexpr (std::is_same_v<T, int> || std::is_same_v<T, double>) {
+      o->check(internal::OptionValidator(spec));
+    }
+    mine.push_back(o);
+    if constexpr (std::is_same_v<T, bool>) {
+      if (!spec.negation_flag.empty()) {
+        mine.push_back(app->add_flag("!--" + std::string(spec.negation_flag), value,
+                                     "the same as --" + std::string(spec.flag) + " false"));
+      }
+    }
+  });
+  return flags;
+}
+
+// Whether the flags of option `path` were given on the command line.
+inline bool Given(const ModelOptionFlags& flags, const std::string& path) {
+  auto it = flags.find(path);
+  if (it == flags.end()) return false;
+  for (const CLI::Option* o : it->second) {
+    if (o->count() > 0) return true;
+  }
+  return false;
+}
+
+}  // namespace odu::core

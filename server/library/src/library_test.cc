@@ -1,0 +1,414 @@
+// The library module over the in-memory FakeStore: AddView, Recognize, retrains with writes and
+// cancels in every phase, retirement of old models' words, start-up repair. No server process,
+// no files; images are opencv-doc samples and perspective warps of them.
+#include "odu/library/library.h"
+
+#include <gtest/gtest.h>
+
+#include <atomic>
+#include <chrono>
+#include <condition_variable>
+#include <future>
+#include <mutex>
+#include <opencv2/imgcodecs.hpp>
+#include <string>
+#include <thread>
+#include <vector>
+
+#include "odu/storage/fake_store.h"
+#include "test_support.h"
+
+namespace odu::library {
+namespace {
+
+using std::chrono::milliseconds;
+using std::chrono::steady_clock;
+
+// Holds a thread at a point until released; reports when one got there.
+class Gate {
+ public:
+  void Arrive() {
+    std::unique_lock<std::mutex> l(mu_);
+    arrived_ = true;
+    cv_.notify_all();
+    cv_.wait(l, [this] { return open_; });
+  }
+  bool AwaitArrival() {
+    std::unique_lock<std::mutex> l(mu_);
+    return cv_.wait_for(l, std::chrono::seconds(60), [this] { return arrived_; });
+  }
+  void Open() {
+    std::lock_guard<std::mutex> l(mu_);
+    open_ = true;
+    cv_.notify_all();
+  }
+
+ private:
+  std::mutex mu_;
+  std::condition_variable cv_;
+  bool arrived_ = false;
+  bool open_ = false;
+};
+
+// Holds `job` at the first status of `phase` reported by the retrain's own thread (Subscribe
+// also calls the listener at once, on the caller's thread, which must not block).
+void HoldAt(RetrainJob& job, const std::string& phase, Gate& gate) {
+  const std::thread::id caller = std::this_thread::get_id();
+  auto held = std::make_shared<std::atomic<bool>>(false);
+  job.Subscribe([&gate, phase, caller, held](const RetrainStatus& s) {
+    if (s.phase == phase && std::this_thread::get_id() != caller && !held->exchange(true)) {
+      gate.Arrive();
+    }
+  });
+}
+
+LibraryOptions TestOptions() {
+  LibraryOptions o;
+  o.model = testing::SmallModelOptions();
+  o.calibration_queries = 24;
+  o.load_threads = 2;
+  o.retrain_threads = 2;
+  return o;
+}
+
+std::string Png(const cv::Mat& image) {
+  std::vector<uint8_t> buf;
+  EXPECT_TRUE(cv::imencode(".png", image, buf));
+  return std::string(buf.begin(), buf.end());
+}
+
+std::string Stem(const std::string& name) { return name.substr(0, name.find('.')); }
+
+// Waits for a job to finish (at most 120 s) and returns its last status.
+RetrainStatus Wait(RetrainJob& job) {
+  std::promise<RetrainStatus> done;
+  std::atomic<bool> set{false};
+  const uint64_t h = job.Subscribe([&](const RetrainStatus& s) {
+    if (s.finished && !set.exchange(true)) done.set_value(s);
+  });
+  std::future<RetrainStatus> f = done.get_future();
+  const bool ready = f.wait_for(std::chrono::seconds(120)) == std::future_status::ready;
+  job.Unsubscribe(h);
+  EXPECT_TRUE(ready) << "the retrain did not finish";
+  return ready ? f.get() : RetrainStatus{};
+}
+
+// A retrain that does work in every phase: only a change of feature options gives the
+// features phase any.
+RetrainParams ParamsReaching(const std::string& phase) {
+  RetrainParams params;
+  if (phase == kPhaseFeatures) {
+    params.change = [](core::ModelOptions& o) {
+      o.features.max_keypoints = 500;
+      return absl::OkStatus();
+    };
+  }
+  return params;
+}
+
+// gtest names for the phases ("tree-sample" -> "tree_sample").
+std::string PhaseName(const ::testing::TestParamInfo<const char*>& info) {
+  std::string n = info.param;
+  for (char& c : n) c = c == '-' ? '_' : c;
+  return n;
+}
+
+class LibraryTest : public ::testing::Test {
+ protected:
+  void SetUp() override { Open(TestOptions()); }
+
+  void Open(const LibraryOptions& options) {
+    library_.reset();
+    auto store = std::make_unique<storage::FakeStore>(state_);
+    fake_ = store.get();
+    absl::StatusOr<std::unique_ptr<Library>> lib = Library::Open(std::move(store), options);
+    ASSERT_TRUE(lib.ok()) << lib.status();
+    library_ = *std::move(lib);
+  }
+
+  AddViewResult Add(const std::string& label, const cv::Mat& image, const std::string& request) {
+    AddViewParams p;
+    p.label = label;
+    p.request_id = request;
+    p.image_bytes = Png(image);
+    p.image = image;
+    absl::StatusOr<AddViewResult> r = library_->AddView(p);
+    EXPECT_TRUE(r.ok()) << r.status();
+    return r.ok() ? *r : AddViewResult{};
+  }
+
+  // The first `n` samples of the catalog, one view each; their view ids.
+  std::vector<uint64_t> AddCatalog(size_t n) {
+    std::vector<uint64_t> ids;
+    for (size_t i = 0; i < n; ++i) {
+      const std::string& name = testing::SampleCatalog()[i];
+      ids.push_back(Add(Stem(name), testing::LoadSample(name), "req-" + name).view_id);
+    }
+    return ids;
+  }
+
+  RetrainStatus RetrainAndWait(const RetrainParams& params = {}) {
+    absl::StatusOr<std::shared_ptr<RetrainJob>> job = library_->StartRetrain(params);
+    EXPECT_TRUE(job.ok()) << job.status();
+    if (!job.ok()) return {};
+    return Wait(**job);
+  }
+
+  // The best accepted label for a warp of `image`, or "" for unknown.
+  std::string Recognize(const cv::Mat& image, uint64_t seed = 3) {
+    absl::StatusOr<RecognizeResult> r =
+        library_->Recognize(testing::RandomWarp(image, seed), RecognizeParams{}, nullptr);
+    EXPECT_TRUE(r.ok()) << r.status();
+    if (!r.ok() || r->recognition.objects.empty() || !r->recognition.objects[0].accepted) {
+      return "";
+    }
+    return r->recognition.objects[0].label;
+  }
+
+  std::shared_ptr<storage::FakeStore::State> state_ =
+      storage::FakeStore().state();  // shared by every FakeStore this test opens
+  storage::FakeStore* fake_ = nullptr;
+  std::unique_ptr<Library> library_;
+};
+
+TEST_F(LibraryTest, RecognizeBeforeTheFirstRetrainAsksForOne) {
+  AddCatalog(2);
+  absl::StatusOr<RecognizeResult> r =
+      library_->Recognize(testing::LoadSample("graf1.png"), {}, nullptr);
+  ASSERT_FALSE(r.ok());
+  EXPECT_EQ(r.status().code(), absl::StatusCode::kFailedPrecondition);
+  EXPECT_NE(r.status().message().find("2 views"), absl::string_view::npos) << r.status();
+}
+
+TEST_F(LibraryTest, AddViewIsVisibleToTheNextRecognize) {
+  AddCatalog(6);
+  const RetrainStatus trained = RetrainAndWait();
+  ASSERT_TRUE(trained.status.ok()) << trained.status;
+  EXPECT_EQ(trained.phase, kPhaseDone);
+  const cv::Mat fruits = testing::LoadSample("fruits.jpg");
+  EXPECT_NE(Recognize(fruits), "fruits");
+  const AddViewResult added = Add("fruits", fruits, "req-fruits");
+  EXPECT_FALSE(added.duplicate);
+  EXPECT_EQ(added.model_version, trained.model.version);
+  EXPECT_EQ(Recognize(fruits), "fruits");  // no retrain in between
+  EXPECT_EQ(library_->model_version(), trained.model.version);
+  // The same request again: nothing added.
+  EXPECT_TRUE(Add("fruits", fruits, "req-fruits").duplicate);
+  EXPECT_EQ(library_->Stats().views, 7u);
+}
+
+// A retrain held in its index phase while a view is added and another deleted: the new model
+// has the added one and not the deleted one.
+TEST_F(LibraryTest, ViewsAddedAndDeletedDuringARetrainAreCaughtUpAtTheSwap) {
+  const std::vector<uint64_t> ids = AddCatalog(6);
+  ASSERT_TRUE(RetrainAndWait().status.ok());
+  absl::StatusOr<std::shared_ptr<RetrainJob>> job = library_->StartRetrain({});
+  ASSERT_TRUE(job.ok()) << job.status();
+  Gate gate;
+  HoldAt(**job, kPhaseIndex, gate);
+  ASSERT_TRUE(gate.AwaitArrival());
+  const cv::Mat fruits = testing::LoadSample("fruits.jpg");
+  Add("fruits", fruits, "req-fruits");
+  absl::StatusOr<bool> deleted = library_->DeleteView(ids[1]);  // box.png, its object's only view
+  ASSERT_TRUE(deleted.ok()) << deleted.status();
+  EXPECT_TRUE(*deleted);
+  gate.Open();
+  const RetrainStatus done = Wait(**job);
+  ASSERT_TRUE(done.status.ok()) << done.status;
+  EXPECT_EQ(done.model.views, 6u);  // 6 - 1 + 1
+  EXPECT_EQ(done.model.objects, 6u);
+  EXPECT_EQ(Recognize(fruits), "fruits");
+  EXPECT_NE(Recognize(testing::LoadSample("box.png")), "box");
+  EXPECT_EQ(Recognize(testing::LoadSample("graf1.png")), "graf1");
+}
+
+// A delete in each phase of a retrain, the phase held while it happens: the retrain succeeds and
+// the deleted view is in neither the store nor the new model.
+class DeleteDuringPhase : public LibraryTest, public ::testing::WithParamInterface<const char*> {};
+
+TEST_P(DeleteDuringPhase, LeavesTheViewOutAndSucceeds) {
+  const std::string phase = GetParam();
+  const std::vector<uint64_t> ids = AddCatalog(6);
+  ASSERT_TRUE(RetrainAndWait().status.ok());
+  const int64_t before = library_->model_version();
+  const RetrainParams params = ParamsReaching(phase);
+  absl::StatusOr<std::shared_ptr<RetrainJob>> job = library_->StartRetrain(params);
+  ASSERT_TRUE(job.ok()) << job.status();
+  Gate gate;
+  HoldAt(**job, phase, gate);
+  ASSERT_TRUE(gate.AwaitArrival()) << "the retrain never reached " << phase;
+  // The last view in id order: not yet reached by the phases that walk the views.
+  absl::StatusOr<bool> deleted = library_->DeleteView(ids.back());
+  ASSERT_TRUE(deleted.ok()) << deleted.status();
+  gate.Open();
+  const RetrainStatus done = Wait(**job);
+  ASSERT_TRUE(done.status.ok()) << phase << ": " << done.status;
+  EXPECT_GT(done.model.version, before);
+  EXPECT_EQ(done.model.views, 5u);
+  EXPECT_EQ(library_->model_version(), done.model.version);
+  EXPECT_NE(Recognize(testing::LoadSample(testing::SampleCatalog()[5])),
+            Stem(testing::SampleCatalog()[5]));
+  EXPECT_EQ(Recognize(testing::LoadSample("graf1.png")), "graf1");
+}
+
+INSTANTIATE_TEST_SUITE_P(EveryPhase, DeleteDuringPhase,
+                         ::testing::Values(kPhaseFeatures, kPhaseTreeSample, kPhaseTree,
+                                           kPhaseIndex, kPhaseCalibration, kPhaseSwap),
+                         PhaseName);
+
+// Cancel in each phase before the swap: CANCELLED, the old model serves on, the cancelled
+// model's words are deleted. Once the swap has begun it completes.
+class CancelDuringPhase : public LibraryTest, public ::testing::WithParamInterface<const char*> {};
+
+TEST_P(CancelDuringPhase, EndsCancelledAndKeepsTheModel) {
+  const std::string phase = GetParam();
+  AddCatalog(6);
+  ASSERT_TRUE(RetrainAndWait().status.ok());
+  const int64_t before = library_->model_version();
+  const RetrainParams params = ParamsReaching(phase);
+  absl::StatusOr<std::shared_ptr<RetrainJob>> job = library_->StartRetrain(params);
+  ASSERT_TRUE(job.ok()) << job.status();
+  std::shared_ptr<RetrainJob> j = *job;
+  std::atomic<bool> cancelled{false};
+  j->Subscribe([&](const RetrainStatus& s) {
+    if (s.phase == phase && !cancelled.exchange(true)) {
+      EXPECT_TRUE(library_->CancelRetrain());
+    }
+  });
+  const RetrainStatus done = Wait(*j);
+  ASSERT_TRUE(cancelled.load()) << "the retrain never reached " << phase;
+  if (phase == kPhaseSwap) {
+    EXPECT_TRUE(done.status.ok()) << done.status;
+    EXPECT_EQ(done.phase, kPhaseDone);
+    EXPECT_GT(library_->model_version(), before);
+    return;
+  }
+  EXPECT_EQ(done.status.code(), absl::StatusCode::kCancelled) << phase << ": " << done.status;
+  EXPECT_EQ(done.phase, kPhaseCancelled);
+  EXPECT_EQ(library_->model_version(), before);
+  EXPECT_FALSE(library_->CancelRetrain());  // nothing runs now
+  EXPECT_EQ(Recognize(testing::LoadSample("graf1.png")), "graf1");
+  // Every model row but the served one has no words left.
+  const int64_t newest = static_cast<int64_t>(fake_->NumModels());
+  EXPECT_TRUE(testing::WaitUntil([&] {
+    return newest == before || fake_->WordRowsOf(newest) == 0;
+  })) << fake_->WordRowsOf(newest)
+      << " word rows left under cancelled model " << newest;
+  EXPECT_EQ(fake_->WordRowsOf(before), 6u);
+  // And the next retrain runs.
+  const RetrainStatus again = RetrainAndWait();
+  EXPECT_TRUE(again.status.ok()) << again.status;
+}
+
+INSTANTIATE_TEST_SUITE_P(EveryPhase, CancelDuringPhase,
+                         ::testing::Values(kPhaseFeatures, kPhaseTreeSample, kPhaseTree,
+                                           kPhaseIndex, kPhaseCalibration, kPhaseSwap),
+                         PhaseName);
+
+// The replaced model's words stay while a recognition still uses it and go once it ends.
+TEST_F(LibraryTest, RetiredModelsWordsGoWhenItsLastRecognitionEnds) {
+  LibraryOptions o = TestOptions();
+  o.feature_cache_views = 0;  // every verification reads the store
+  Open(o);
+  AddCatalog(6);
+  ASSERT_TRUE(RetrainAndWait().status.ok());
+  const int64_t old_model = library_->model_version();
+  ASSERT_EQ(fake_->WordRowsOf(old_model), 6u);
+
+  // A recognition held inside its first feature read (verification, under the old model).
+  Gate gate;
+  std::atomic<std::thread::id> held_thread{};
+  std::atomic<bool> held{false};
+  fake_->SetHook([&](absl::string_view method) {
+    if (method == "LoadFeatures" && std::this_thread::get_id() == held_thread.load() &&
+        !held.exchange(true)) {
+      gate.Arrive();
+    }
+    return absl::OkStatus();
+  });
+  std::string label;
+  std::thread recognition([&] {
+    held_thread = std::this_thread::get_id();
+    label = Recognize(testing::LoadSample("graf1.png"));
+  });
+  ASSERT_TRUE(gate.AwaitArrival());
+  const RetrainStatus done = RetrainAndWait();
+  ASSERT_TRUE(done.status.ok()) << done.status;
+  EXPECT_GT(done.model.version, old_model);
+  // Still in use: kept (a deletion would make the held recognition fail with NOT_FOUND).
+  std::this_thread::sleep_for(milliseconds(100));
+  EXPECT_EQ(fake_->WordRowsOf(old_model), 6u);
+  gate.Open();
+  recognition.join();
+  EXPECT_EQ(label, "graf1");
+  EXPECT_TRUE(testing::WaitUntil([&] { return fake_->WordRowsOf(old_model) == 0; }))
+      << fake_->WordRowsOf(old_model) << " word rows left under retired model " << old_model;
+  EXPECT_EQ(fake_->WordRowsOf(done.model.version), 6u);
+}
+
+TEST_F(LibraryTest, AFailedRetrainsWordsAreDeletedAndTheModelServesOn) {
+  AddCatalog(6);
+  ASSERT_TRUE(RetrainAndWait().status.ok());
+  const int64_t before = library_->model_version();
+  fake_->SetHook([](absl::string_view method) {
+    return method == "SetCalibration" ? absl::UnavailableError("disk went away") : absl::OkStatus();
+  });
+  const RetrainStatus failed = RetrainAndWait();
+  EXPECT_EQ(failed.status.code(), absl::StatusCode::kUnavailable) << failed.status;
+  EXPECT_EQ(failed.phase, kPhaseFailed);
+  fake_->SetHook(nullptr);
+  EXPECT_EQ(library_->model_version(), before);
+  const int64_t failed_model = static_cast<int64_t>(fake_->NumModels());
+  ASSERT_GT(failed_model, before);
+  EXPECT_TRUE(testing::WaitUntil([&] { return fake_->WordRowsOf(failed_model) == 0; }));
+  EXPECT_EQ(Recognize(testing::LoadSample("graf1.png")), "graf1");
+}
+
+// A view stored without words under the active model (a restore, a manual edit) is quantized
+// and indexed when the library opens, and its words stored.
+TEST_F(LibraryTest, StartUpIndexesViewsThatLackWords) {
+  AddCatalog(6);
+  ASSERT_TRUE(RetrainAndWait().status.ok());
+  const int64_t model = library_->model_version();
+  const cv::Mat fruits = testing::LoadSample("fruits.jpg");
+  absl::StatusOr<core::Features> f =
+      core::ExtractFeatures(fruits, testing::SmallModelOptions().features);
+  ASSERT_TRUE(f.ok()) << f.status();
+  storage::NewView nv;
+  nv.label = "fruits";
+  nv.request_id = "restored-fruits";
+  nv.image = Png(fruits);
+  nv.feature_hash = testing::SmallModelOptions().features.Hash();
+  nv.features = *f;
+  absl::StatusOr<storage::AddViewResult> stored = fake_->AddView(nv);  // behind the library
+  ASSERT_TRUE(stored.ok()) << stored.status();
+  EXPECT_NE(Recognize(fruits), "fruits");
+
+  Open(TestOptions());  // a restart over the same data
+  EXPECT_EQ(library_->model_version(), model);
+  EXPECT_EQ(Recognize(fruits), "fruits");
+  absl::StatusOr<std::vector<uint64_t>> missing = fake_->ViewsWithoutWords(model);
+  ASSERT_TRUE(missing.ok()) << missing.status();
+  EXPECT_TRUE(missing->empty());
+  EXPECT_EQ(fake_->WordRowsOf(model), 7u);
+}
+
+TEST_F(LibraryTest, ASecondRetrainWhileOneRunsNamesTheRunningOne) {
+  AddCatalog(4);
+  absl::StatusOr<std::shared_ptr<RetrainJob>> job = library_->StartRetrain({});
+  ASSERT_TRUE(job.ok()) << job.status();
+  Gate gate;
+  HoldAt(**job, kPhaseIndex, gate);
+  ASSERT_TRUE(gate.AwaitArrival());
+  absl::StatusOr<std::shared_ptr<RetrainJob>> second = library_->StartRetrain({});
+  ASSERT_FALSE(second.ok());
+  EXPECT_EQ(second.status().code(), absl::StatusCode::kFailedPrecondition);
+  EXPECT_NE(second.status().message().find(absl::StrCat("retrain ", (*job)->id())),
+            absl::string_view::npos)
+      << second.status();
+  gate.Open();
+  EXPECT_TRUE(Wait(**job).status.ok());
+}
+
+}  // namespace
+}  // namespace odu::library
