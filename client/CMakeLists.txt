@@ -13,7 +13,9 @@ endif()
 # ---------------------------------------------------------------------------------------------
 # odu_client_roi: ROI extraction from organized point clouds (ODUfinder paper, sec. IV-A).
 # PCL is a PRIVATE dependency: its types never reach include/odu/client/roi.h, and its headers
-# (slow, noisy) are compiled only in src/roi.cc and roi_eval_test.cc, as SYSTEM includes.
+# (slow, noisy) are compiled only in the library's sources (src/roi.cc, the extraction's stages;
+# src/roi_geometry.cc, src/roi_clusters.cc and their private headers; src/pcd_io.cc, LoadPcd) and
+# in roi_eval_test.cc, as SYSTEM includes.
 # Expects from the top level: the odu_warnings INTERFACE target, find_package(GTest),
 # include(GoogleTest), enable_testing(); optionally ODU_DATA_DIR (the real datasets).
 # Debian's VTK 9.1 config, which PCLConfig loads for pcl_io, looks for MPI's C bindings.
@@ -27,11 +29,11 @@ find_package(PCL 1.13 REQUIRED
 find_package(OpenCV 4 REQUIRED COMPONENTS core imgproc imgcodecs)
 find_package(absl REQUIRED)
 # The PCL libraries themselves, not ${PCL_LIBRARIES}: that list also holds VTK, Qt, OpenNI and
-# Boost (for pcl_visualization's users), none of which roi.cc needs.
+# Boost (for pcl_visualization's users), none of which the library needs.
 set(ODU_PCL_LIBS pcl_common pcl_io pcl_segmentation pcl_search pcl_kdtree pcl_sample_consensus
                  FLANN::FLANN)
 
-add_library(odu_client_roi src/roi.cc)
+add_library(odu_client_roi src/roi.cc src/roi_geometry.cc src/roi_clusters.cc src/pcd_io.cc)
 add_library(odu::client_roi ALIAS odu_client_roi)
 target_include_directories(odu_client_roi PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/include)
 target_include_directories(odu_client_roi SYSTEM PRIVATE ${PCL_INCLUDE_DIRS} ${OpenCV_INCLUDE_DIRS})

@@ -1,51 +1,55 @@
-// ROI extraction (ODUfinder paper, sec. IV-A). PCL and OpenCV stay in this file; see roi.h for the
-// contract.
+// ROI extraction (ODUfinder paper, sec. IV-A): the options' and inputs' validation and the
+// stages of ExtractRois, from the range filter to the JPEG crops; see roi.h for the contract. The
+// table's geometry is in roi_geometry.cc, the clustering and occlusion merge in roi_clusters.cc,
+// PCD reading in pcd_io.cc. PCL and OpenCV stay in these files.
 #include "odu/client/roi.h"
 
 #include <pcl/ModelCoefficients.h>
-#include <pcl/PCLPointCloud2.h>
 #include <pcl/PointIndices.h>
-#include <pcl/conversions.h>
-#include <pcl/io/pcd_io.h>
 #include <pcl/point_cloud.h>
 #include <pcl/point_types.h>
 #include <pcl/sample_consensus/method_types.h>
 #include <pcl/sample_consensus/model_types.h>
-#include <pcl/search/kdtree.h>
-#include <pcl/segmentation/euclidean_cluster_comparator.h>
-#include <pcl/segmentation/extract_clusters.h>
-#include <pcl/segmentation/organized_connected_component_segmentation.h>
 #include <pcl/segmentation/sac_segmentation.h>
 
 #include <Eigen/Core>
-#include <Eigen/Eigenvalues>
 #include <algorithm>
 #include <chrono>
 #include <cmath>
 #include <cstddef>
-#include <cstring>
 #include <exception>
-#include <filesystem>
 #include <limits>
 #include <memory>
+#include <new>
 #include <numbers>
 #include <opencv2/core.hpp>
 #include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
-#include <system_error>
-#include <type_traits>
+#include <optional>
 #include <utility>
 
-#include "absl/container/flat_hash_map.h"
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_format.h"
 #include "absl/strings/string_view.h"
+#include "roi_clusters.h"
+#include "roi_geometry.h"
 
 namespace odu::client {
 namespace {
 
+using internal::AngleDeg;
+using internal::Cloud;
+using internal::ConvexPolygon;
+using internal::FitPlane;
+using internal::GridClusters;
+using internal::KdTreeClusters;
+using internal::kNaN;
+using internal::OccludedGroups;
+using internal::PclOrganizedClusters;
+using internal::Plane;
+using internal::PlaneInliers;
+
 using Clock = std::chrono::steady_clock;
-using Cloud = pcl::PointCloud<pcl::PointXYZ>;
 
 double MsSince(Clock::time_point start) {
   return std::chrono::duration<double, std::milli>(Clock::now() - start).count();
@@ -57,8 +61,6 @@ absl::Status BadOption(absl::string_view field, double value, absl::string_view 
   return absl::InvalidArgumentError(
       absl::StrCat("RoiOptions.", field, " is ", value, "; must be ", rule));
 }
-
-constexpr float kNaN = std::numeric_limits<float>::quiet_NaN();
 
 // camera_from_cloud as R, t (identity when unset).
 struct Rigid {
@@ -118,294 +120,6 @@ absl::Status ValidateGrid(absl::string_view what, int width, int height) {
   return absl::OkStatus();
 }
 
-// The table plane n . p + d = 0 (n unit) and its inliers among the valid points.
-struct Plane {
-  Eigen::Vector3d n = Eigen::Vector3d::UnitZ();
-  double d = 0;
-  double Height(const pcl::PointXYZ& p) const {
-    return n.x() * p.x + n.y() * p.y + n.z() * p.z + d;
-  }
-};
-
-std::vector<int> PlaneInliers(const Cloud& cloud, const std::vector<int>& valid, const Plane& plane,
-                              double distance) {
-  std::vector<int> inliers;
-  inliers.reserve(valid.size());
-  for (int i : valid) {
-    if (std::abs(plane.Height(cloud[i])) <= distance) inliers.push_back(i);
-  }
-  return inliers;
-}
-
-// Least-squares plane through the points (the eigenvector of the smallest covariance eigenvalue).
-Plane FitPlane(const Cloud& cloud, const std::vector<int>& indices) {
-  Eigen::Vector3d mean = Eigen::Vector3d::Zero();
-  for (int i : indices) mean += cloud[i].getVector3fMap().cast<double>();
-  mean /= static_cast<double>(indices.size());
-  Eigen::Matrix3d cov = Eigen::Matrix3d::Zero();
-  for (int i : indices) {
-    const Eigen::Vector3d q = cloud[i].getVector3fMap().cast<double>() - mean;
-    cov += q * q.transpose();
-  }
-  Eigen::SelfAdjointEigenSolver<Eigen::Matrix3d> solver(cov);
-  Plane plane;
-  plane.n = solver.eigenvectors().col(0).normalized();
-  plane.d = -plane.n.dot(mean);
-  return plane;
-}
-
-double AngleDeg(const Eigen::Vector3d& a, const Eigen::Vector3d& b) {
-  const double c = std::clamp(std::abs(a.normalized().dot(b.normalized())), 0.0, 1.0);
-  return std::acos(c) * 180.0 / std::numbers::pi;
-}
-
-// A convex polygon as the intersection of its edges' inner half-planes: a point is inside with a
-// margin when it is at least that far inside every edge. O(vertices), exits at the first edge.
-class ConvexPolygon {
- public:
-  explicit ConvexPolygon(const std::vector<cv::Point2f>& vertices) {
-    const size_t n = vertices.size();
-    double area2 = 0;
-    for (size_t k = 0; k < n; ++k) {
-      const cv::Point2f& a = vertices[k];
-      const cv::Point2f& b = vertices[(k + 1) % n];
-      area2 += static_cast<double>(a.x) * b.y - static_cast<double>(b.x) * a.y;
-    }
-    const double sign = area2 >= 0 ? 1 : -1;  // counter-clockwise: the inside is on the left
-    for (size_t k = 0; k < n && n >= 3; ++k) {
-      const cv::Point2f& a = vertices[k];
-      const cv::Point2f& b = vertices[(k + 1) % n];
-      const double dx = b.x - a.x, dy = b.y - a.y, length = std::hypot(dx, dy);
-      if (length == 0) continue;
-      Edge e;
-      e.nx = -sign * dy / length;  // unit normal pointing inside
-      e.ny = sign * dx / length;
-      e.c = e.nx * a.x + e.ny * a.y;
-      edges_.push_back(e);
-    }
-  }
-  bool Inside(const cv::Point2f& p, double margin) const {
-    if (edges_.empty()) return false;
-    for (const Edge& e : edges_) {
-      if (e.nx * p.x + e.ny * p.y - e.c < margin) return false;
-    }
-    return true;
-  }
-
- private:
-  struct Edge {
-    double nx, ny, c;
-  };
-  std::vector<Edge> edges_;
-};
-
-// Union-find with path halving, over point indices.
-int FindRoot(std::vector<int>& parent, int i) {
-  while (parent[i] != i) {
-    parent[i] = parent[parent[i]];
-    i = parent[i];
-  }
-  return i;
-}
-
-void Unite(std::vector<int>& parent, int a, int b) {
-  a = FindRoot(parent, a);
-  b = FindRoot(parent, b);
-  if (a == b) return;
-  if (a < b) std::swap(a, b);
-  parent[a] = b;  // the smaller index is the root: clusters come out in scan order
-}
-
-// kOrganizedGrid: a candidate joins the candidates within `window` pixels (half the window is
-// scanned; the other half scans it) that are closer than the tolerance in 3D.
-std::vector<std::vector<int>> GridClusters(const Cloud& cloud,
-                                           const std::vector<uint8_t>& candidate, double tolerance,
-                                           int window) {
-  const int width = static_cast<int>(cloud.width);
-  const int height = static_cast<int>(cloud.height);
-  const float tol2 = static_cast<float>(tolerance * tolerance);
-  std::vector<int> parent(candidate.size(), -1);
-  for (std::size_t i = 0; i < candidate.size(); ++i) {
-    if (candidate[i]) parent[i] = static_cast<int>(i);
-  }
-  for (int v = 0; v < height; ++v) {
-    for (int u = 0; u < width; ++u) {
-      const int i = v * width + u;
-      if (!candidate[i]) continue;
-      const Eigen::Vector3f p = cloud[i].getVector3fMap();
-      for (int dv = 0; dv <= window && v + dv < height; ++dv) {
-        for (int du = dv == 0 ? 1 : -window; du <= window; ++du) {
-          const int uu = u + du;
-          if (uu < 0 || uu >= width) continue;
-          const int j = i + dv * width + du;
-          if (!candidate[j]) continue;
-          if ((cloud[j].getVector3fMap() - p).squaredNorm() < tol2) Unite(parent, i, j);
-        }
-      }
-    }
-  }
-  std::vector<std::vector<int>> clusters;
-  std::vector<int> cluster_of(candidate.size(), -1);
-  for (std::size_t i = 0; i < candidate.size(); ++i) {
-    if (!candidate[i]) continue;
-    const int root = FindRoot(parent, static_cast<int>(i));
-    if (cluster_of[root] < 0) {
-      cluster_of[root] = static_cast<int>(clusters.size());
-      clusters.emplace_back();
-    }
-    clusters[cluster_of[root]].push_back(static_cast<int>(i));
-  }
-  return clusters;
-}
-
-// Occlusion merge (beyond the paper). An object partly hidden behind a nearer one is seen as two
-// (or more) clusters, one each side of the occluder. Each grid row and column is cut into runs of
-// one label (a cluster, or "other": the table, a point outside the prism or the depth range),
-// skipping missing depth (NaN: the sensor's shadow beside an occluder neither proves nor
-// disproves anything). Runs A, ..., B of two clusters make a *bridge* between A and B when the
-// runs between them (at most kMaxRunsBetween) are of other clusters and at least kFrontShare of
-// those points lie in front of the straight line from A's last point to B's first (nearer to the
-// camera by more than `margin`). Seeing the table or anything behind between A and B proves they
-// are apart; seeing only nearer objects means they may continue behind them. A and B are joined
-// when at least `min_lines` rows and columns (each counted once per pair) bridge them. Returns
-// the groups of two or more joined clusters (transitively), each ascending, in order of its first
-// cluster.
-constexpr double kFrontShare = 0.8;
-constexpr int kMaxRunsBetween = 3;
-
-struct Run {
-  int label = -1;  // cluster, -1 for "other"
-  int begin = 0;   // its points in the line's point list: [begin, end)
-  int end = 0;
-};
-
-std::vector<std::vector<int>> OccludedGroups(const std::vector<std::vector<int>>& clusters,
-                                             const std::vector<float>& depth, int width, int height,
-                                             double margin, int min_lines) {
-  const int n = static_cast<int>(clusters.size());
-  if (n < 2) return {};
-  std::vector<int> label(depth.size(), -1);
-  for (int c = 0; c < n; ++c) {
-    for (int i : clusters[c]) label[i] = c;
-  }
-  absl::flat_hash_map<std::pair<int, int>, int> bridges;
-  std::vector<std::pair<int, float>> points;  // (position along the line, depth), valid only
-  std::vector<Run> runs;
-  std::vector<std::pair<int, int>> line_pairs;  // the pairs one line bridges
-  // One row (step 1) or column (step width) of `length` pixels from `first`.
-  auto scan_line = [&](int first, int step, int length) {
-    points.clear();
-    runs.clear();
-    line_pairs.clear();
-    for (int pos = 0; pos < length; ++pos) {
-      const int i = first + pos * step;
-      if (!std::isfinite(depth[i])) continue;
-      const int c = label[i];
-      if (runs.empty() || runs.back().label != c) {
-        runs.push_back({c, static_cast<int>(points.size()), static_cast<int>(points.size())});
-      }
-      points.emplace_back(pos, depth[i]);
-      runs.back().end = static_cast<int>(points.size());
-    }
-    const int num_runs = static_cast<int>(runs.size());
-    for (int a = 0; a < num_runs; ++a) {
-      if (runs[a].label < 0) continue;
-      for (int b = a + 2; b < num_runs && b <= a + 1 + kMaxRunsBetween; ++b) {
-        const int la = runs[a].label, lb = runs[b].label;
-        const int lprev = runs[b - 1].label;
-        if (lprev < 0 || lprev == la) break;  // the table, or A again, in between
-        if (lb < 0) break;
-        if (lb == la) break;
-        bool between_ok = true;
-        for (int k = a + 1; k < b; ++k) between_ok = between_ok && runs[k].label != lb;
-        if (!between_ok) break;  // B seen before: the first sighting was the pair
-        const auto [pa, za] = points[runs[a].end - 1];
-        const auto [pb, zb] = points[runs[b].begin];
-        const double slope = static_cast<double>(zb - za) / static_cast<double>(pb - pa);
-        int front = 0;
-        const int gap_begin = runs[a].end, gap_end = runs[b].begin;
-        for (int g = gap_begin; g < gap_end; ++g) {
-          const double line = za + slope * (points[g].first - pa);
-          if (points[g].second < line - margin) ++front;
-        }
-        if (front >= kFrontShare * (gap_end - gap_begin)) line_pairs.push_back(std::minmax(la, lb));
-      }
-    }
-    std::sort(line_pairs.begin(), line_pairs.end());
-    line_pairs.erase(std::unique(line_pairs.begin(), line_pairs.end()), line_pairs.end());
-    for (const auto& pair : line_pairs) ++bridges[pair];
-  };
-  for (int v = 0; v < height; ++v) scan_line(v * width, 1, width);
-  for (int u = 0; u < width; ++u) scan_line(u, width, height);
-
-  std::vector<int> parent(n);
-  for (int c = 0; c < n; ++c) parent[c] = c;
-  for (const auto& [pair, count] : bridges) {
-    if (count >= min_lines) Unite(parent, pair.first, pair.second);
-  }
-  std::vector<std::vector<int>> groups;
-  std::vector<int> slot(n, -1);
-  for (int c = 0; c < n; ++c) {
-    const int root = FindRoot(parent, c);
-    if (root == c) continue;
-    if (slot[root] < 0) {
-      slot[root] = static_cast<int>(groups.size());
-      groups.push_back({root});
-    }
-    groups[slot[root]].push_back(c);
-  }
-  return groups;
-}
-
-// kOrganizedPcl. The comparator's label filter is not used: in PCL 1.13 its "exclude" set acts as
-// an include set (compare() returns false for labels *not* in it), so the non-candidates are
-// masked out as NaN instead, which every comparison rejects.
-std::vector<std::vector<int>> PclOrganizedClusters(const Cloud& cloud,
-                                                   const std::vector<int>& candidates,
-                                                   double tolerance) {
-  pcl::PointXYZ nan_point;
-  nan_point.x = nan_point.y = nan_point.z = kNaN;
-  auto masked = std::make_shared<Cloud>(cloud.width, cloud.height, nan_point);
-  for (int i : candidates) (*masked)[i] = cloud[i];
-  auto comparator = std::make_shared<pcl::EuclideanClusterComparator<pcl::PointXYZ, pcl::Label>>();
-  comparator->setInputCloud(masked);
-  comparator->setDistanceThreshold(static_cast<float>(tolerance), /*depth_dependent=*/false);
-  pcl::OrganizedConnectedComponentSegmentation<pcl::PointXYZ, pcl::Label> segmentation(comparator);
-  segmentation.setInputCloud(masked);
-  pcl::PointCloud<pcl::Label> labels;
-  std::vector<pcl::PointIndices> label_indices;
-  segmentation.segment(labels, label_indices);
-  std::vector<std::vector<int>> clusters;
-  for (auto& indices : label_indices) {
-    if (!indices.indices.empty()) clusters.push_back(std::move(indices.indices));
-  }
-  return clusters;
-}
-
-// kKdTree.
-std::vector<std::vector<int>> KdTreeClusters(const Cloud::ConstPtr& cloud,
-                                             const std::vector<int>& candidates,
-                                             const RoiOptions& options) {
-  auto indices = std::make_shared<pcl::Indices>(candidates.begin(), candidates.end());
-  auto tree = std::make_shared<pcl::search::KdTree<pcl::PointXYZ>>();
-  pcl::EuclideanClusterExtraction<pcl::PointXYZ> extraction;
-  extraction.setClusterTolerance(options.cluster_tolerance);
-  extraction.setMinClusterSize(options.min_cluster_points);
-  extraction.setMaxClusterSize(options.max_cluster_points);
-  extraction.setSearchMethod(tree);
-  extraction.setInputCloud(cloud);
-  extraction.setIndices(indices);
-  std::vector<pcl::PointIndices> found;
-  extraction.extract(found);
-  std::vector<std::vector<int>> clusters;
-  clusters.reserve(found.size());
-  for (auto& c : found) {
-    std::sort(c.indices.begin(), c.indices.end());
-    clusters.push_back(std::move(c.indices));
-  }
-  return clusters;
-}
-
 absl::StatusOr<std::string> EncodeCrop(const CloudView& view, const cv::Rect& rect, int quality) {
   try {
     const cv::Mat image(view.height, view.width, CV_8UC3, const_cast<uint8_t*>(view.rgb));
@@ -423,30 +137,39 @@ absl::StatusOr<std::string> EncodeCrop(const CloudView& view, const cv::Rect& re
   }
 }
 
-absl::StatusOr<RoiResult> ExtractRoisUnchecked(const CloudView& view, const Intrinsics& intrinsics,
-                                               const RoiOptions& options) {
-  const auto start = Clock::now();
-  RoiResult result;
+// --- ExtractRoisUnchecked's stages, in the order it runs them. Each hands its output to the later
+// stages as a small struct, which they borrow (or, the clusters, take over): nothing is copied.
+
+// The range filter's output.
+struct FilteredCloud {
+  // Organized, in the cloud's frame; NaN where there is no point or it is out of the depth range.
+  std::shared_ptr<Cloud> cloud;
+  std::vector<int> valid;  // the points in range, ascending
+  // For the occlusion merge (empty without it): every point's depth along the camera's axis, NaN
+  // where there is no point. Points the range filter drops keep theirs: they are "other" (seen
+  // between two clusters, they keep them apart).
+  std::vector<float> depth;
+};
+
+// Range filter, into an organized PCL cloud (NaN = dropped) in the cloud's frame.
+FilteredCloud FilterRange(const CloudView& view, const Rigid& camera_from_cloud,
+                          const RoiOptions& options) {
   const int width = view.width;
   const int height = view.height;
   const int num_pixels = width * height;
-  const Rigid camera_from_cloud = ToRigid(view.camera_from_cloud);
-
-  // --- Range filter, into an organized PCL cloud (NaN = dropped) in the cloud's frame.
-  auto stage = Clock::now();
+  FilteredCloud filtered;
   pcl::PointXYZ nan_point;
   nan_point.x = nan_point.y = nan_point.z = kNaN;
-  auto cloud = std::make_shared<Cloud>(width, height, nan_point);
-  cloud->is_dense = false;
-  std::vector<int> valid;
+  filtered.cloud = std::make_shared<Cloud>(width, height, nan_point);
+  Cloud& cloud = *filtered.cloud;
+  cloud.is_dense = false;
+  std::vector<int>& valid = filtered.valid;
   valid.reserve(num_pixels);
   const Eigen::Vector3d depth_row = camera_from_cloud.r.row(2).transpose();
   const double depth_offset = camera_from_cloud.t.z();
-  // For the occlusion merge: every point's depth along the camera's axis, NaN where there is no
-  // point. Points the range filter drops keep theirs: they are "other" (seen between two
-  // clusters, they keep them apart).
   const bool merge = options.occlusion_merge != OcclusionMerge::kOff;
-  std::vector<float> depth(merge ? num_pixels : 0, kNaN);
+  std::vector<float>& depth = filtered.depth;
+  depth.assign(merge ? num_pixels : 0, kNaN);
   for (int i = 0; i < num_pixels; ++i) {
     const float* p = view.xyz + 3 * static_cast<std::ptrdiff_t>(i);
     if (!std::isfinite(p[0]) || !std::isfinite(p[1]) || !std::isfinite(p[2])) continue;
@@ -454,16 +177,21 @@ absl::StatusOr<RoiResult> ExtractRoisUnchecked(const CloudView& view, const Intr
         depth_row.x() * p[0] + depth_row.y() * p[1] + depth_row.z() * p[2] + depth_offset;
     if (merge) depth[i] = static_cast<float>(z);
     if (!(z > 0) || z < options.min_depth || z > options.max_depth) continue;
-    pcl::PointXYZ& q = (*cloud)[i];
+    pcl::PointXYZ& q = cloud[i];
     q.x = p[0];
     q.y = p[1];
     q.z = p[2];
     valid.push_back(i);
   }
-  result.timings.filter_ms = MsSince(stage);
+  return filtered;
+}
 
-  // --- Table plane.
-  stage = Clock::now();
+// The table plane's first estimate: RANSAC on every k-th valid point (at most plane_samples), its
+// coefficients as they come (FindTable refits them to all the inliers). `up` is unit, or zero when
+// options.up is unset. FAILED_PRECONDITION when there are too few points or RANSAC finds no plane.
+absl::StatusOr<Plane> RansacPlane(const FilteredCloud& filtered, const Eigen::Vector3d& up,
+                                  const RoiOptions& options) {
+  const std::vector<int>& valid = filtered.valid;
   const int num_valid = static_cast<int>(valid.size());
   if (num_valid < options.min_table_points) {
     return absl::FailedPreconditionError(absl::StrCat(
@@ -473,12 +201,9 @@ absl::StatusOr<RoiResult> ExtractRoisUnchecked(const CloudView& view, const Intr
   auto sample = std::make_shared<pcl::Indices>();
   const int stride = (num_valid + options.plane_samples - 1) / options.plane_samples;
   for (int k = 0; k < num_valid; k += stride) sample->push_back(valid[k]);
-  Eigen::Vector3d up = Eigen::Vector3d::Zero();
-  if (options.up)
-    up = Eigen::Vector3d((*options.up)[0], (*options.up)[1], (*options.up)[2]).normalized();
 
   pcl::SACSegmentation<pcl::PointXYZ> ransac;
-  ransac.setOptimizeCoefficients(false);  // refit below on all points, not on the sample
+  ransac.setOptimizeCoefficients(false);  // FindTable refits on all points, not the sample
   if (options.up) {
     ransac.setModelType(pcl::SACMODEL_PERPENDICULAR_PLANE);  // normal parallel to the axis
     ransac.setAxis(up.cast<float>());
@@ -489,7 +214,7 @@ absl::StatusOr<RoiResult> ExtractRoisUnchecked(const CloudView& view, const Intr
   ransac.setMethodType(pcl::SAC_RANSAC);
   ransac.setDistanceThreshold(options.plane_distance);
   ransac.setMaxIterations(options.plane_iterations);
-  ransac.setInputCloud(cloud);
+  ransac.setInputCloud(filtered.cloud);
   ransac.setIndices(sample);
   pcl::PointIndices sample_inliers;
   pcl::ModelCoefficients coefficients;
@@ -504,18 +229,44 @@ absl::StatusOr<RoiResult> ExtractRoisUnchecked(const CloudView& view, const Intr
   const double norm = plane.n.norm();
   plane.n /= norm;
   plane.d = coefficients.values[3] / norm;
-  std::vector<int> table = PlaneInliers(*cloud, valid, plane, options.plane_distance);
-  if (table.size() >= 3) {
-    const Plane refit = FitPlane(*cloud, table);
+  return plane;
+}
+
+// The table found.
+struct Table {
+  Plane plane;               // its normal points to the objects' side
+  std::vector<int> inliers;  // the valid points within plane_distance of it, ascending
+};
+
+// Table plane: RANSAC, a least-squares refit to its inliers among all the valid points (kept when
+// it is still within max_tilt_deg of `up`), and the normal turned to the objects' side.
+// FAILED_PRECONDITION when there is no table.
+absl::StatusOr<Table> FindTable(const FilteredCloud& filtered, const Rigid& camera_from_cloud,
+                                const RoiOptions& options) {
+  Eigen::Vector3d up = Eigen::Vector3d::Zero();
+  if (options.up)
+    up = Eigen::Vector3d((*options.up)[0], (*options.up)[1], (*options.up)[2]).normalized();
+  absl::StatusOr<Plane> ransac_plane = RansacPlane(filtered, up, options);
+  if (!ransac_plane.ok()) return ransac_plane.status();
+
+  const Cloud& cloud = *filtered.cloud;
+  const std::vector<int>& valid = filtered.valid;
+  Table found;
+  Plane& plane = found.plane;
+  plane = *ransac_plane;
+  std::vector<int>& inliers = found.inliers;
+  inliers = PlaneInliers(cloud, valid, plane, options.plane_distance);
+  if (inliers.size() >= 3) {
+    const Plane refit = FitPlane(cloud, inliers);
     if (!options.up || AngleDeg(refit.n, up) <= options.max_tilt_deg) {
       plane = refit;
-      table = PlaneInliers(*cloud, valid, plane, options.plane_distance);
+      inliers = PlaneInliers(cloud, valid, plane, options.plane_distance);
     }
   }
-  if (static_cast<int>(table.size()) < options.min_table_points) {
+  if (static_cast<int>(inliers.size()) < options.min_table_points) {
     return absl::FailedPreconditionError(absl::StrCat(
         "no table: the best plane", options.up ? " within max_tilt_deg of `up`" : "", " has ",
-        table.size(), " inliers, fewer than min_table_points (", options.min_table_points, ")"));
+        inliers.size(), " inliers, fewer than min_table_points (", options.min_table_points, ")"));
   }
   // "Above" is the objects' side: along `up`, or else towards the camera.
   const Eigen::Vector3d camera_centre = -camera_from_cloud.r.transpose() * camera_from_cloud.t;
@@ -524,25 +275,29 @@ absl::StatusOr<RoiResult> ExtractRoisUnchecked(const CloudView& view, const Intr
     plane.n = -plane.n;
     plane.d = -plane.d;
   }
-  result.table.normal = {plane.n.x(), plane.n.y(), plane.n.z()};
-  result.table.offset = plane.d;
-  result.table.num_inliers = static_cast<int>(table.size());
-  result.timings.plane_ms = MsSince(stage);
+  return found;
+}
 
-  // --- Prism over the table's convex hull, in 2D plane coordinates (e1, e2) about the table's
-  // first inlier (keeps the floats small).
-  stage = Clock::now();
-  const Eigen::Vector3d e1 = plane.n.unitOrthogonal();
-  const Eigen::Vector3d e2 = plane.n.cross(e1);
-  const Eigen::Vector3d origin = (*cloud)[table.front()].getVector3fMap().cast<double>();
-  auto to_plane = [&](const pcl::PointXYZ& p) {
+// 2D coordinates (e1, e2) in the table's plane about a point of the table (keeps the floats small).
+struct PlaneFrame {
+  Eigen::Vector3d origin;
+  Eigen::Vector3d e1;
+  Eigen::Vector3d e2;
+  cv::Point2f ToPlane(const pcl::PointXYZ& p) const {
     const Eigen::Vector3d q = p.getVector3fMap().cast<double>() - origin;
     return cv::Point2f(static_cast<float>(q.dot(e1)), static_cast<float>(q.dot(e2)));
-  };
-  // Only the first and last table point of every grid row and column can be a hull vertex: the
-  // table is (nearly) a plane seen through a perspective camera, a projective map of the plane
-  // that keeps it convex, so a vertex of its hull is extreme along its row. This gives the hull
-  // of <= 2 (width + height) points instead of all of them (~150k).
+  }
+};
+
+// The convex hull of the table's inliers, in `frame`. Only the first and last table point of
+// every grid row and column can be a hull vertex: the table is (nearly) a plane seen through a
+// perspective camera, a projective map of the plane that keeps it convex, so a vertex of its hull
+// is extreme along its row. This gives the hull of <= 2 (width + height) points instead of all of
+// them (~150k).
+std::vector<cv::Point2f> TableHull(const Cloud& cloud, const std::vector<int>& table,
+                                   const PlaneFrame& frame) {
+  const int width = static_cast<int>(cloud.width);
+  const int height = static_cast<int>(cloud.height);
   std::vector<int> row_first(height, -1), row_last(height, -1);
   std::vector<int> col_first(width, -1), col_last(width, -1);
   for (int i : table) {  // ascending: row-major order
@@ -555,53 +310,84 @@ absl::StatusOr<RoiResult> ExtractRoisUnchecked(const CloudView& view, const Intr
   std::vector<cv::Point2f> extremes;
   for (const std::vector<int>* side : {&row_first, &row_last, &col_first, &col_last}) {
     for (int i : *side) {
-      if (i >= 0) extremes.push_back(to_plane((*cloud)[i]));
+      if (i >= 0) extremes.push_back(frame.ToPlane(cloud[i]));
     }
   }
   std::vector<cv::Point2f> hull;
   cv::convexHull(extremes, hull);
-  result.table.hull_vertices = static_cast<int>(hull.size());
-  const ConvexPolygon hull_test(hull);
-  std::vector<uint8_t> candidate(num_pixels, 0);
-  std::vector<int> candidates;
-  for (int i : valid) {
-    const double h = plane.Height((*cloud)[i]);
-    if (h < options.min_height || h > options.max_height) continue;
-    if (!hull_test.Inside(to_plane((*cloud)[i]), options.hull_margin)) continue;
-    candidate[i] = 1;
-    candidates.push_back(i);
-  }
-  result.timings.prism_ms = MsSince(stage);
+  return hull;
+}
 
-  // --- Euclidean clusters.
-  stage = Clock::now();
+// The object candidates: the valid points in the prism over the table's convex hull.
+struct Prism {
+  std::vector<uint8_t> candidate;  // one flag per point: 1 = in the prism
+  std::vector<int> candidates;     // the same as indices, ascending
+  int hull_vertices = 0;
+};
+
+// Prism over the table's convex hull, in 2D plane coordinates about the table's first inlier.
+Prism PointsAboveTable(const FilteredCloud& filtered, const Table& table,
+                       const RoiOptions& options) {
+  const Cloud& cloud = *filtered.cloud;
+  const Plane& plane = table.plane;
+  PlaneFrame frame;
+  frame.e1 = plane.n.unitOrthogonal();
+  frame.e2 = plane.n.cross(frame.e1);
+  frame.origin = cloud[table.inliers.front()].getVector3fMap().cast<double>();
+  const std::vector<cv::Point2f> hull = TableHull(cloud, table.inliers, frame);
+  Prism prism;
+  prism.hull_vertices = static_cast<int>(hull.size());
+  const ConvexPolygon hull_test(hull);
+  prism.candidate.assign(cloud.size(), 0);
+  for (int i : filtered.valid) {
+    const double h = plane.Height(cloud[i]);
+    if (h < options.min_height || h > options.max_height) continue;
+    if (!hull_test.Inside(frame.ToPlane(cloud[i]), options.hull_margin)) continue;
+    prism.candidate[i] = 1;
+    prism.candidates.push_back(i);
+  }
+  return prism;
+}
+
+// Euclidean clusters of the candidates, by options.cluster_method.
+std::vector<std::vector<int>> Clusters(const FilteredCloud& filtered, const Prism& prism,
+                                       const RoiOptions& options) {
   std::vector<std::vector<int>> clusters;
   switch (options.cluster_method) {
     case ClusterMethod::kOrganizedGrid:
-      clusters =
-          GridClusters(*cloud, candidate, options.cluster_tolerance, options.organized_window);
+      clusters = GridClusters(*filtered.cloud, prism.candidate, options.cluster_tolerance,
+                              options.organized_window);
       break;
     case ClusterMethod::kOrganizedPcl:
-      clusters = PclOrganizedClusters(*cloud, candidates, options.cluster_tolerance);
+      clusters = PclOrganizedClusters(*filtered.cloud, prism.candidates, options.cluster_tolerance);
       break;
     case ClusterMethod::kKdTree:
-      clusters = KdTreeClusters(cloud, candidates, options);
+      clusters = KdTreeClusters(filtered.cloud, prism.candidates, options);
       break;
   }
-  // Occlusion merge: the groups of clusters seen round a nearer object (before the size filter:
-  // the parts of an object may each be small).
+  return clusters;
+}
+
+// What becomes a ROI: each cluster (unless replaced by its group's union), and each group's
+// union; `parts` are the clusters a union joins.
+struct Candidate {
+  std::vector<int> indices;
+  std::vector<int> parts;  // a union's clusters
+  int cluster = -1;        // the cluster it is; -1 for a union
+};
+
+// Occlusion merge and size filter: the candidates, largest first; a union before its parts; then
+// in the order of the first point. Consumes the clusters.
+std::vector<Candidate> ChooseCandidates(std::vector<std::vector<int>> clusters,
+                                        const FilteredCloud& filtered, const RoiOptions& options) {
+  // The groups of clusters seen round a nearer object (before the size filter: the parts of an
+  // object may each be small).
   std::vector<std::vector<int>> groups;
-  if (merge) {
-    groups = OccludedGroups(clusters, depth, width, height, options.cluster_tolerance,
+  if (options.occlusion_merge != OcclusionMerge::kOff) {
+    groups = OccludedGroups(clusters, filtered.depth, static_cast<int>(filtered.cloud->width),
+                            static_cast<int>(filtered.cloud->height), options.cluster_tolerance,
                             options.occlusion_min_lines);
   }
-  // What becomes a ROI: each cluster (unless replaced by its group's union), and each group's
-  // union; `parts` are the clusters a union joins.
-  struct Candidate {
-    std::vector<int> indices;
-    std::vector<int> parts;  // a union's clusters
-    int cluster = -1;        // the cluster it is; -1 for a union
-  };
   std::vector<Candidate> chosen;
   std::vector<uint8_t> replaced(clusters.size(), 0);
   for (const std::vector<int>& group : groups) {
@@ -621,133 +407,136 @@ absl::StatusOr<RoiResult> ExtractRoisUnchecked(const CloudView& view, const Intr
     const int n = static_cast<int>(c.indices.size());
     return n < options.min_cluster_points || n > options.max_cluster_points;
   });
-  // Largest first; a union before its parts; then the order of the first point.
   std::sort(chosen.begin(), chosen.end(), [](const Candidate& a, const Candidate& b) {
     if (a.indices.size() != b.indices.size()) return a.indices.size() > b.indices.size();
     return a.indices.front() < b.indices.front();
   });
-  result.timings.clusters_ms = MsSince(stage);
+  return chosen;
+}
 
-  // --- Boxes, crops.
-  stage = Clock::now();
-  std::vector<int> roi_of_cluster(clusters.size(), -1);
+// The ROI of one candidate's points, without its JPEG, occlusion_union or parts: the box of their
+// pixels (kPointIndex) or projections (kProjection), padded and clamped to the image. Takes the
+// indices; nullopt (and the indices left alone) when the box misses the image.
+std::optional<Roi> BoxRoi(const Cloud& cloud, std::vector<int>& cluster, int width, int height,
+                          const Intrinsics& intrinsics, const Rigid& camera_from_cloud,
+                          const RoiOptions& options) {
+  int u0 = std::numeric_limits<int>::max(), v0 = u0;
+  int u1 = std::numeric_limits<int>::min(), v1 = u1;
+  Eigen::Vector3d sum = Eigen::Vector3d::Zero();
+  for (int i : cluster) {
+    const Eigen::Vector3d p = cloud[i].getVector3fMap().cast<double>();
+    sum += p;
+    int u = i % width;
+    int v = i / width;
+    if (options.box_source == BoxSource::kProjection) {
+      const Eigen::Vector3d c = camera_from_cloud.r * p + camera_from_cloud.t;
+      // z >= min_depth > 0 here; clamp before the int conversion so far-off points stay defined.
+      const double pu = std::clamp(intrinsics.fx * c.x() / c.z() + intrinsics.cx, -1e6, 1e6);
+      const double pv = std::clamp(intrinsics.fy * c.y() / c.z() + intrinsics.cy, -1e6, 1e6);
+      u = static_cast<int>(std::lround(pu));
+      v = static_cast<int>(std::lround(pv));
+    }
+    u0 = std::min(u0, u);
+    u1 = std::max(u1, u);
+    v0 = std::min(v0, v);
+    v1 = std::max(v1, v);
+  }
+  // The tight box, clamped (projected points may fall outside the image).
+  const int bx0 = std::max(u0, 0), by0 = std::max(v0, 0);
+  const int bx1 = std::min(u1 + 1, width), by1 = std::min(v1 + 1, height);
+  if (bx1 <= bx0 || by1 <= by0) return std::nullopt;  // the cluster is not in the image
+  Roi roi;
+  roi.points_box = {bx0, by0, bx1 - bx0, by1 - by0};
+  const int pad_x =
+      options.padding_px + static_cast<int>(std::lround(options.padding_fraction * (u1 + 1 - u0)));
+  const int pad_y =
+      options.padding_px + static_cast<int>(std::lround(options.padding_fraction * (v1 + 1 - v0)));
+  roi.x = std::max(bx0 - pad_x, 0);
+  roi.y = std::max(by0 - pad_y, 0);
+  roi.width = std::min(bx1 + pad_x, width) - roi.x;
+  roi.height = std::min(by1 + pad_y, height) - roi.y;
+  roi.num_points = static_cast<int>(cluster.size());
+  const Eigen::Vector3d centroid = sum / static_cast<double>(cluster.size());
+  roi.centroid = {static_cast<float>(centroid.x()), static_cast<float>(centroid.y()),
+                  static_cast<float>(centroid.z())};
+  roi.indices = std::move(cluster);
+  return roi;
+}
+
+// Boxes, crops: the ROIs of the chosen candidates in their order (those outside the image are
+// none), each with its JPEG when the view has rgb, and each union's parts as ROI indices.
+// `num_clusters`: how many clusters the candidates came from.
+absl::StatusOr<std::vector<Roi>> CropRois(const CloudView& view, const Intrinsics& intrinsics,
+                                          const Rigid& camera_from_cloud, const Cloud& cloud,
+                                          std::vector<Candidate>& chosen, int num_clusters,
+                                          const RoiOptions& options) {
+  std::vector<Roi> rois;
+  std::vector<int> roi_of_cluster(num_clusters, -1);
   std::vector<std::vector<int>> parts_of_roi;
   for (Candidate& chosen_one : chosen) {
-    std::vector<int>& cluster = chosen_one.indices;
-    int u0 = std::numeric_limits<int>::max(), v0 = u0;
-    int u1 = std::numeric_limits<int>::min(), v1 = u1;
-    Eigen::Vector3d sum = Eigen::Vector3d::Zero();
-    for (int i : cluster) {
-      const Eigen::Vector3d p = (*cloud)[i].getVector3fMap().cast<double>();
-      sum += p;
-      int u = i % width;
-      int v = i / width;
-      if (options.box_source == BoxSource::kProjection) {
-        const Eigen::Vector3d c = camera_from_cloud.r * p + camera_from_cloud.t;
-        // z >= min_depth > 0 here; clamp before the int conversion so far-off points stay defined.
-        const double pu = std::clamp(intrinsics.fx * c.x() / c.z() + intrinsics.cx, -1e6, 1e6);
-        const double pv = std::clamp(intrinsics.fy * c.y() / c.z() + intrinsics.cy, -1e6, 1e6);
-        u = static_cast<int>(std::lround(pu));
-        v = static_cast<int>(std::lround(pv));
-      }
-      u0 = std::min(u0, u);
-      u1 = std::max(u1, u);
-      v0 = std::min(v0, v);
-      v1 = std::max(v1, v);
-    }
-    // The tight box, clamped (projected points may fall outside the image).
-    const int bx0 = std::max(u0, 0), by0 = std::max(v0, 0);
-    const int bx1 = std::min(u1 + 1, width), by1 = std::min(v1 + 1, height);
-    if (bx1 <= bx0 || by1 <= by0) continue;  // the cluster is not in the image
-    Roi roi;
-    roi.points_box = {bx0, by0, bx1 - bx0, by1 - by0};
-    const int pad_x = options.padding_px +
-                      static_cast<int>(std::lround(options.padding_fraction * (u1 + 1 - u0)));
-    const int pad_y = options.padding_px +
-                      static_cast<int>(std::lround(options.padding_fraction * (v1 + 1 - v0)));
-    roi.x = std::max(bx0 - pad_x, 0);
-    roi.y = std::max(by0 - pad_y, 0);
-    roi.width = std::min(bx1 + pad_x, width) - roi.x;
-    roi.height = std::min(by1 + pad_y, height) - roi.y;
-    roi.num_points = static_cast<int>(cluster.size());
-    const Eigen::Vector3d centroid = sum / static_cast<double>(cluster.size());
-    roi.centroid = {static_cast<float>(centroid.x()), static_cast<float>(centroid.y()),
-                    static_cast<float>(centroid.z())};
-    roi.indices = std::move(cluster);
+    std::optional<Roi> roi = BoxRoi(cloud, chosen_one.indices, view.width, view.height, intrinsics,
+                                    camera_from_cloud, options);
+    if (!roi) continue;
     if (view.rgb != nullptr) {
       absl::StatusOr<std::string> jpeg =
-          EncodeCrop(view, cv::Rect(roi.x, roi.y, roi.width, roi.height), options.jpeg_quality);
+          EncodeCrop(view, cv::Rect(roi->x, roi->y, roi->width, roi->height), options.jpeg_quality);
       if (!jpeg.ok()) return jpeg.status();
-      roi.jpeg = *std::move(jpeg);
+      roi->jpeg = *std::move(jpeg);
     }
     if (chosen_one.cluster >= 0) {
-      roi_of_cluster[chosen_one.cluster] = static_cast<int>(result.rois.size());
+      roi_of_cluster[chosen_one.cluster] = static_cast<int>(rois.size());
     }
-    roi.occlusion_union = chosen_one.cluster < 0;
+    roi->occlusion_union = chosen_one.cluster < 0;
     parts_of_roi.push_back(std::move(chosen_one.parts));
-    result.rois.push_back(std::move(roi));
+    rois.push_back(*std::move(roi));
   }
   // A union's parts as ROI indices (parts dropped by the size filter are not listed).
-  for (std::size_t r = 0; r < result.rois.size(); ++r) {
+  for (std::size_t r = 0; r < rois.size(); ++r) {
     for (int c : parts_of_roi[r]) {
-      if (roi_of_cluster[c] >= 0) result.rois[r].parts.push_back(roi_of_cluster[c]);
+      if (roi_of_cluster[c] >= 0) rois[r].parts.push_back(roi_of_cluster[c]);
     }
-    std::sort(result.rois[r].parts.begin(), result.rois[r].parts.end());
+    std::sort(rois[r].parts.begin(), rois[r].parts.end());
   }
+  return rois;
+}
+
+absl::StatusOr<RoiResult> ExtractRoisUnchecked(const CloudView& view, const Intrinsics& intrinsics,
+                                               const RoiOptions& options) {
+  const auto start = Clock::now();
+  RoiResult result;
+  const Rigid camera_from_cloud = ToRigid(view.camera_from_cloud);
+
+  auto stage = Clock::now();
+  const FilteredCloud filtered = FilterRange(view, camera_from_cloud, options);
+  result.timings.filter_ms = MsSince(stage);
+
+  stage = Clock::now();
+  absl::StatusOr<Table> table = FindTable(filtered, camera_from_cloud, options);
+  if (!table.ok()) return table.status();
+  result.table.normal = {table->plane.n.x(), table->plane.n.y(), table->plane.n.z()};
+  result.table.offset = table->plane.d;
+  result.table.num_inliers = static_cast<int>(table->inliers.size());
+  result.timings.plane_ms = MsSince(stage);
+
+  stage = Clock::now();
+  const Prism prism = PointsAboveTable(filtered, *table, options);
+  result.table.hull_vertices = prism.hull_vertices;
+  result.timings.prism_ms = MsSince(stage);
+
+  stage = Clock::now();
+  std::vector<std::vector<int>> clusters = Clusters(filtered, prism, options);
+  const int num_clusters = static_cast<int>(clusters.size());
+  std::vector<Candidate> chosen = ChooseCandidates(std::move(clusters), filtered, options);
+  result.timings.clusters_ms = MsSince(stage);
+
+  stage = Clock::now();
+  absl::StatusOr<std::vector<Roi>> rois =
+      CropRois(view, intrinsics, camera_from_cloud, *filtered.cloud, chosen, num_clusters, options);
+  if (!rois.ok()) return rois.status();
+  result.rois = *std::move(rois);
   result.timings.crop_ms = MsSince(stage);
   result.timings.total_ms = MsSince(start);
   return result;
-}
-
-// The `label` field, whatever its integer type (mOSD's is U4; other tools write U2 or F4).
-absl::Status ReadLabels(const pcl::PCLPointCloud2& blob, std::vector<uint32_t>& labels) {
-  const auto field = std::find_if(blob.fields.begin(), blob.fields.end(),
-                                  [](const pcl::PCLPointField& f) { return f.name == "label"; });
-  const std::size_t n = static_cast<std::size_t>(blob.width) * blob.height;
-  labels.assign(n, 0);
-  const uint8_t* data = blob.data.data() + field->offset;
-  auto read = [&]<typename T>(T) {
-    for (std::size_t i = 0; i < n; ++i) {
-      T value;
-      std::memcpy(&value, data + i * blob.point_step, sizeof(T));
-      // Negative and NaN labels read as 0, "no label".
-      if constexpr (std::is_floating_point_v<T>) {
-        labels[i] = value >= 0 && value < 4e9f ? static_cast<uint32_t>(value) : 0;
-      } else if constexpr (std::is_signed_v<T>) {
-        labels[i] = value >= 0 ? static_cast<uint32_t>(value) : 0;
-      } else {
-        labels[i] = value;
-      }
-    }
-  };
-  switch (field->datatype) {
-    case pcl::PCLPointField::UINT8:
-      read(uint8_t{});
-      break;
-    case pcl::PCLPointField::UINT16:
-      read(uint16_t{});
-      break;
-    case pcl::PCLPointField::UINT32:
-      read(uint32_t{});
-      break;
-    case pcl::PCLPointField::INT8:
-      read(int8_t{});
-      break;
-    case pcl::PCLPointField::INT16:
-      read(int16_t{});
-      break;
-    case pcl::PCLPointField::INT32:
-      read(int32_t{});
-      break;
-    case pcl::PCLPointField::FLOAT32:
-      read(float{});
-      break;
-    default:
-      return absl::InvalidArgumentError(absl::StrCat("the label field has PCL datatype ",
-                                                     static_cast<int>(field->datatype),
-                                                     "; expected an integer or float32"));
-  }
-  return absl::OkStatus();
 }
 
 }  // namespace
@@ -904,89 +693,6 @@ absl::StatusOr<RoiResult> ExtractRoisFromDepth(const DepthView& depth, const Int
     result->timings.total_ms += conversion_ms;
   }
   return result;
-}
-
-CloudView LoadedCloud::View() const {
-  CloudView view;
-  view.width = width;
-  view.height = height;
-  view.xyz = xyz.data();
-  view.rgb = rgb.empty() ? nullptr : rgb.data();
-  return view;
-}
-
-absl::StatusOr<LoadedCloud> LoadPcd(const std::string& path) {
-  std::error_code error;
-  if (!std::filesystem::is_regular_file(path, error)) {
-    return absl::NotFoundError(absl::StrCat("no PCD file at ", path));
-  }
-  try {
-    pcl::PCDReader reader;
-    pcl::PCLPointCloud2 header;
-    Eigen::Vector4f origin;
-    Eigen::Quaternionf orientation;
-    int version = 0, data_type = 0;
-    unsigned int data_index = 0;
-    // The header first: an unorganized cloud is refused without reading its points.
-    if (reader.readHeader(path, header, origin, orientation, version, data_type, data_index) < 0) {
-      return absl::DataLossError(absl::StrCat(path, ": not a readable PCD header"));
-    }
-    if (header.fields.empty() || header.width == 0 || header.height == 0) {
-      return absl::DataLossError(absl::StrCat(path, ": no fields or no points in the PCD header (",
-                                              header.fields.size(), " fields, WIDTH ", header.width,
-                                              " HEIGHT ", header.height, ")"));
-    }
-    if (header.height == 1) {
-      return absl::FailedPreconditionError(absl::StrCat(
-          path, " is unorganized (WIDTH ", header.width, " HEIGHT ", header.height,
-          "): ROI extraction needs an organized cloud, whose point index is its pixel"));
-    }
-    auto has_field = [&](absl::string_view name) {
-      return std::any_of(header.fields.begin(), header.fields.end(),
-                         [&](const pcl::PCLPointField& f) { return f.name == name; });
-    };
-    if (!has_field("x") || !has_field("y") || !has_field("z")) {
-      return absl::FailedPreconditionError(absl::StrCat(path, " has no x y z fields"));
-    }
-    pcl::PCLPointCloud2 blob;
-    if (reader.read(path, blob) < 0) {
-      return absl::DataLossError(absl::StrCat(path, ": PCL could not read the points"));
-    }
-    LoadedCloud loaded;
-    loaded.width = static_cast<int>(blob.width);
-    loaded.height = static_cast<int>(blob.height);
-    const std::size_t n = static_cast<std::size_t>(blob.width) * blob.height;
-    loaded.xyz.resize(3 * n);
-    if (has_field("rgb") || has_field("rgba")) {
-      pcl::PointCloud<pcl::PointXYZRGBA> points;
-      pcl::fromPCLPointCloud2(blob, points);
-      loaded.rgb.resize(3 * n);
-      for (std::size_t i = 0; i < n; ++i) {
-        const auto& p = points[i];
-        loaded.xyz[3 * i] = p.x;
-        loaded.xyz[3 * i + 1] = p.y;
-        loaded.xyz[3 * i + 2] = p.z;
-        loaded.rgb[3 * i] = p.r;
-        loaded.rgb[3 * i + 1] = p.g;
-        loaded.rgb[3 * i + 2] = p.b;
-      }
-    } else {
-      pcl::PointCloud<pcl::PointXYZ> points;
-      pcl::fromPCLPointCloud2(blob, points);
-      for (std::size_t i = 0; i < n; ++i) {
-        loaded.xyz[3 * i] = points[i].x;
-        loaded.xyz[3 * i + 1] = points[i].y;
-        loaded.xyz[3 * i + 2] = points[i].z;
-      }
-    }
-    if (has_field("label")) {
-      absl::Status s = ReadLabels(blob, loaded.labels);
-      if (!s.ok()) return absl::Status(s.code(), absl::StrCat(path, ": ", s.message()));
-    }
-    return loaded;
-  } catch (const std::exception& e) {
-    return absl::DataLossError(absl::StrCat(path, ": reading failed: ", e.what()));
-  }
 }
 
 }  // namespace odu::client
