@@ -277,7 +277,24 @@ struct ViewEvidence {
   std::vector<int> clusters;
 };
 
+struct ScoredView {
+  uint64_t view;
+  uint32_t object;
+  double score;  // normalized evidence
+};
+
 }  // namespace
+
+struct Model::QueryEvidence {
+  std::unordered_map<uint64_t, ViewEvidence> views;
+  int num_queries = 0;
+};
+
+struct Model::Candidates {
+  std::vector<ScoredView> scored;                  // by normalized evidence, best first
+  std::unordered_map<uint32_t, size_t> det_of;     // object id -> index of its detection
+  std::unordered_map<uint64_t, int> view_inliers;  // the most inliers of each verified view
+};
 
 absl::StatusOr<Recognition> Model::Run(Features features, const RecognizerOptions& options,
                                        const std::function<bool(uint64_t)>& view_filter,
@@ -304,6 +321,30 @@ absl::StatusOr<Recognition> Model::Run(Features features, const RecognizerOption
   }
   const double t_cluster = now();
 
+  const QueryEvidence evidence = QueryIndex(words, out.clusters, options, view_filter);
+  const double t_query = now();
+
+  Candidates candidates = Vote(evidence, &out.objects);
+  const FeatureSet query_set{q.keypoints, &q.descriptors, words, q.image_width, q.image_height};
+  if (options.verify && options.verify_top > 0) {
+    if (absl::Status s = Verify(query_set, options, &candidates, &out.objects); !s.ok()) return s;
+    if (absl::Status s = SecondLook(query_set, options, &candidates, &out); !s.ok()) return s;
+  }
+  const double t_verify = now();
+  Decide(candidates, options, &out);
+
+  out.times.quantize_ms = t_quant - t_start;
+  out.times.cluster_ms = t_cluster - t_quant;
+  out.times.query_ms = t_query - t_cluster;
+  out.times.verify_ms = t_verify - t_query;
+  out.times.total_ms = now() - t_start;
+  return out;
+}
+
+Model::QueryEvidence Model::QueryIndex(const std::vector<uint32_t>& words,
+                                       const std::vector<std::vector<int>>& clusters,
+                                       const RecognizerOptions& options,
+                                       const std::function<bool(uint64_t)>& view_filter) const {
   auto allowed = [&](uint64_t view_id) {
     if (view_filter && !view_filter(view_id)) return false;
     if (options.scope) {
@@ -313,165 +354,182 @@ absl::StatusOr<Recognition> Model::Run(Features features, const RecognizerOption
     return true;
   };
   const bool filtered = view_filter != nullptr || options.scope != nullptr;
-  std::unordered_map<uint64_t, ViewEvidence> evidence;
-  int num_queries = 0;
+  QueryEvidence evidence;
   auto run_query = [&](std::span<const uint32_t> query_words, int cluster) {
     std::vector<InvertedIndex::Hit> hits =
         index_->Query(query_words, static_cast<size_t>(options.votes_per_query),
                       filtered ? std::function<bool(uint64_t)>(allowed) : nullptr);
-    ++num_queries;
+    ++evidence.num_queries;
     for (const InvertedIndex::Hit& h : hits) {
-      ViewEvidence& e = evidence[h.doc_id];
+      ViewEvidence& e = evidence.views[h.doc_id];
       e.sum += 2.0 - h.distance;
       if (cluster >= 0) e.clusters.push_back(cluster);
     }
   };
-  if (options.whole_image || out.clusters.empty()) run_query(words, -1);
+  if (options.whole_image || clusters.empty()) run_query(words, -1);
   std::vector<uint32_t> cluster_words;
-  for (size_t c = 0; c < out.clusters.size(); ++c) {
+  for (size_t c = 0; c < clusters.size(); ++c) {
     cluster_words.clear();
-    for (int i : out.clusters[c]) cluster_words.push_back(words[i]);
+    for (int i : clusters[c]) cluster_words.push_back(words[i]);
     run_query(cluster_words, static_cast<int>(c));
   }
-  const double t_query = now();
+  return evidence;
+}
 
-  // Views by normalized evidence, best first.
-  struct Scored {
-    uint64_t view;
-    uint32_t object;
-    double score;
-  };
-  std::vector<Scored> scored;
-  scored.reserve(evidence.size());
-  for (const auto& [view_id, e] : evidence) {
-    scored.push_back({view_id, views_.at(view_id).object_id, e.sum / num_queries});
+Model::Candidates Model::Vote(const QueryEvidence& evidence,
+                              std::vector<Detection>* objects) const {
+  Candidates candidates;
+  std::vector<ScoredView>& scored = candidates.scored;
+  scored.reserve(evidence.views.size());
+  for (const auto& [view_id, e] : evidence.views) {
+    scored.push_back({view_id, views_.at(view_id).object_id, e.sum / evidence.num_queries});
   }
-  std::sort(scored.begin(), scored.end(), [](const Scored& a, const Scored& b) {
+  std::sort(scored.begin(), scored.end(), [](const ScoredView& a, const ScoredView& b) {
     return a.score != b.score ? a.score > b.score : a.view < b.view;
   });
 
   // One detection per object; its score is that of its best view.
-  std::unordered_map<uint32_t, size_t> det_of;
-  for (const Scored& s : scored) {
+  std::unordered_map<uint32_t, size_t>& det_of = candidates.det_of;
+  for (const ScoredView& s : scored) {
     if (det_of.count(s.object) != 0) continue;
-    det_of[s.object] = out.objects.size();
+    det_of[s.object] = objects->size();
     Detection d;
     d.object_id = s.object;
     d.label = labels_[s.object];
     d.best_view = s.view;
     d.score = s.score;
-    out.objects.push_back(std::move(d));
+    objects->push_back(std::move(d));
   }
-  for (const auto& [view_id, e] : evidence) {
-    Detection& d = out.objects[det_of.at(views_.at(view_id).object_id)];
+  for (const auto& [view_id, e] : evidence.views) {
+    Detection& d = (*objects)[det_of.at(views_.at(view_id).object_id)];
     d.clusters.insert(d.clusters.end(), e.clusters.begin(), e.clusters.end());
   }
-  for (Detection& d : out.objects) {
+  for (Detection& d : *objects) {
     std::sort(d.clusters.begin(), d.clusters.end());
     d.clusters.erase(std::unique(d.clusters.begin(), d.clusters.end()), d.clusters.end());
   }
+  return candidates;
+}
 
-  std::unordered_map<uint64_t, int> view_inliers;
-  const FeatureSet query_set{q.keypoints, &q.descriptors, words, q.image_width, q.image_height};
-  // Verifies one view; its object's detection keeps the view with the most inliers.
-  // With `by_confidence` (the second look) a new result replaces the detection's evidence only
-  // when it gives a higher confidence: exhaustive matching finds more matches, which lowers the
-  // inlier ratio, so more inliers alone need not mean stronger evidence.
-  auto verify_view = [&](uint64_t view_id, const VerificationOptions& vo,
-                         bool by_confidence) -> absl::Status {
-    const View& v = views_.at(view_id);
-    std::shared_ptr<const ExternalViewData> loaded;
-    if (v.external) {
-      absl::StatusOr<std::shared_ptr<const ExternalViewData>> f = loader_(view_id);
-      if (!f.ok()) {
-        return absl::Status(f.status().code(),
-                            absl::StrCat("features of view ", view_id, ": ", f.status().message()));
-      }
-      loaded = *std::move(f);
-      if (loaded == nullptr || loaded->features.size() != loaded->words.size() ||
-          loaded->features.descriptors.rows != static_cast<int>(loaded->words.size())) {
-        return absl::DataLossError(absl::StrCat(
-            "features of view ", view_id, " have ", loaded ? loaded->features.size() : 0,
-            " keypoints, its words ", loaded ? loaded->words.size() : 0));
-      }
-    }
-    const Features& vf = v.external ? loaded->features : v.features;
-    const FeatureSet view_set{vf.keypoints, &vf.descriptors, v.external ? loaded->words : v.words,
-                              vf.image_width, vf.image_height};
-    VerificationResult r = VerifyView(query_set, {}, view_set, *tree_, vo);
-    int& best_for_view = view_inliers[view_id];
-    best_for_view = std::max(best_for_view, r.inliers);
-    Detection& d = out.objects[det_of.at(v.object_id)];
-    const bool better = by_confidence
-                            ? r.inliers > 0 && calibration_.Predict({r.inliers, r.matches}) >
-                                                   calibration_.Predict({d.inliers, d.matches})
-                            : r.inliers > d.inliers || (d.inliers == 0 && r.matches > d.matches);
-    if (better) {
-      d.inliers = r.inliers;
-      d.matches = r.matches;
-      if (r.inliers > 0) {
-        d.best_view = view_id;
-        d.box = r.box;
-        d.outline = r.corners;
-      }
-    }
-    return absl::OkStatus();
-  };
-  if (options.verify && options.verify_top > 0) {
-    std::unordered_map<uint32_t, int> per_object;
-    int verified = 0;
-    for (const Scored& s : scored) {
-      if (verified >= options.verify_top) break;
-      if (per_object[s.object]++ >= 2) continue;
-      ++verified;
-      if (absl::Status st = verify_view(s.view, options.verification, false); !st.ok()) return st;
-    }
-    // The second look, for a crop nothing has decided yet.
-    // (Verification clamps the depth to the tree's: equal clamped depths would repeat the pass.)
-    const int levels = tree_->levels();
-    if (options.refine_top > 0 &&
-        std::min(options.refine_match_depth, levels) !=
-            std::min(options.verification.match_depth, levels) &&
-        !out.objects.empty()) {
-      double best = 0;
-      for (const Detection& d : out.objects) {
-        best = std::max(best, calibration_.Predict({d.inliers, d.matches}));
-      }
-      if (best < options.min_confidence && best >= options.refine_min_confidence) {
-        // The refine_top objects with the most inliers (then the best score).
-        std::vector<Detection*> order;
-        for (Detection& d : out.objects) order.push_back(&d);
-        const size_t n = std::min(order.size(), static_cast<size_t>(options.refine_top));
-        std::partial_sort(
-            order.begin(), order.begin() + n, order.end(),
-            [](const Detection* a, const Detection* b) { return StrongerEvidence(*a, *b); });
-        VerificationOptions fine = options.verification;
-        fine.match_depth = options.refine_match_depth;
-        for (size_t k = 0; k < n; ++k) {
-          // Its view with the most inliers, else its best-scored one.
-          if (absl::Status st = verify_view(order[k]->best_view, fine, true); !st.ok()) return st;
-        }
-        out.refined = static_cast<int>(n);
-      }
+absl::Status Model::Verify(const FeatureSet& query, const RecognizerOptions& options,
+                           Candidates* candidates, std::vector<Detection>* objects) const {
+  std::unordered_map<uint32_t, int> per_object;
+  int verified = 0;
+  for (const ScoredView& s : candidates->scored) {
+    if (verified >= options.verify_top) break;
+    if (per_object[s.object]++ >= 2) continue;
+    ++verified;
+    if (absl::Status st =
+            VerifyCandidate(query, s.view, options.verification, false, candidates, objects);
+        !st.ok()) {
+      return st;
     }
   }
-  const double t_verify = now();
-  out.views.reserve(scored.size());
-  for (const Scored& s : scored) {
-    auto it = view_inliers.find(s.view);
-    out.views.push_back({s.view, s.object, s.score, it == view_inliers.end() ? 0 : it->second});
+  return absl::OkStatus();
+}
+
+absl::Status Model::SecondLook(const FeatureSet& query, const RecognizerOptions& options,
+                               Candidates* candidates, Recognition* out) const {
+  // (Verification clamps the depth to the tree's: equal clamped depths would repeat the pass.)
+  const int levels = tree_->levels();
+  if (options.refine_top <= 0 ||
+      std::min(options.refine_match_depth, levels) ==
+          std::min(options.verification.match_depth, levels) ||
+      out->objects.empty()) {
+    return absl::OkStatus();
+  }
+  double best = 0;
+  for (const Detection& d : out->objects) {
+    best = std::max(best, calibration_.Predict({d.inliers, d.matches}));
+  }
+  const bool undecided = best < options.min_confidence && best >= options.refine_min_confidence;
+  if (!undecided) return absl::OkStatus();
+  // The refine_top objects with the most inliers (then the best score).
+  std::vector<Detection*> order;
+  for (Detection& d : out->objects) order.push_back(&d);
+  const size_t n = std::min(order.size(), static_cast<size_t>(options.refine_top));
+  std::partial_sort(
+      order.begin(), order.begin() + n, order.end(),
+      [](const Detection* a, const Detection* b) { return StrongerEvidence(*a, *b); });
+  VerificationOptions fine = options.verification;
+  fine.match_depth = options.refine_match_depth;
+  for (size_t k = 0; k < n; ++k) {
+    // Its view with the most inliers, else its best-scored one.
+    if (absl::Status st =
+            VerifyCandidate(query, order[k]->best_view, fine, true, candidates, &out->objects);
+        !st.ok()) {
+      return st;
+    }
+  }
+  out->refined = static_cast<int>(n);
+  return absl::OkStatus();
+}
+
+// With `by_confidence` (the second look) a new result replaces the detection's evidence only
+// when it gives a higher confidence: exhaustive matching finds more matches, which lowers the
+// inlier ratio, so more inliers alone need not mean stronger evidence. Without it the detection
+// keeps the view with the most inliers.
+absl::Status Model::VerifyCandidate(const FeatureSet& query, uint64_t view_id,
+                                    const VerificationOptions& verification, bool by_confidence,
+                                    Candidates* candidates, std::vector<Detection>* objects) const {
+  const View& v = views_.at(view_id);
+  std::shared_ptr<const ExternalViewData> loaded;
+  if (v.external) {
+    absl::StatusOr<std::shared_ptr<const ExternalViewData>> f = loader_(view_id);
+    if (!f.ok()) {
+      return absl::Status(f.status().code(),
+                          absl::StrCat("features of view ", view_id, ": ", f.status().message()));
+    }
+    loaded = *std::move(f);
+    if (loaded == nullptr || loaded->features.size() != loaded->words.size() ||
+        loaded->features.descriptors.rows != static_cast<int>(loaded->words.size())) {
+      return absl::DataLossError(
+          absl::StrCat("features of view ", view_id, " have ", loaded ? loaded->features.size() : 0,
+                       " keypoints, its words ", loaded ? loaded->words.size() : 0));
+    }
+  }
+  const Features& vf = v.external ? loaded->features : v.features;
+  const FeatureSet view_set{vf.keypoints, &vf.descriptors, v.external ? loaded->words : v.words,
+                            vf.image_width, vf.image_height};
+  VerificationResult r = VerifyView(query, {}, view_set, *tree_, verification);
+  int& best_for_view = candidates->view_inliers[view_id];
+  best_for_view = std::max(best_for_view, r.inliers);
+  Detection& d = (*objects)[candidates->det_of.at(v.object_id)];
+  const bool better = by_confidence
+                          ? r.inliers > 0 && calibration_.Predict({r.inliers, r.matches}) >
+                                                 calibration_.Predict({d.inliers, d.matches})
+                          : r.inliers > d.inliers || (d.inliers == 0 && r.matches > d.matches);
+  if (better) {
+    d.inliers = r.inliers;
+    d.matches = r.matches;
+    if (r.inliers > 0) {
+      d.best_view = view_id;
+      d.box = r.box;
+      d.outline = r.corners;
+    }
+  }
+  return absl::OkStatus();
+}
+
+void Model::Decide(const Candidates& candidates, const RecognizerOptions& options,
+                   Recognition* out) const {
+  out->views.reserve(candidates.scored.size());
+  for (const ScoredView& s : candidates.scored) {
+    auto it = candidates.view_inliers.find(s.view);
+    out->views.push_back(
+        {s.view, s.object, s.score, it == candidates.view_inliers.end() ? 0 : it->second});
   }
   // Verified views first, by inliers; then the rest by retrieval score (a few chance inliers
   // say less than a high score).
   const int min_inliers = options.verification.min_inliers;
-  std::stable_sort(out.views.begin(), out.views.end(),
+  std::stable_sort(out->views.begin(), out->views.end(),
                    [min_inliers](const RankedView& a, const RankedView& b) {
                      const int va = a.inliers >= min_inliers ? a.inliers : 0;
                      const int vb = b.inliers >= min_inliers ? b.inliers : 0;
                      return va > vb;
                    });
 
-  for (Detection& d : out.objects) {
+  for (Detection& d : out->objects) {
     d.confidence = calibration_.Predict({d.inliers, d.matches});
     d.accepted = d.confidence >= options.min_confidence;
   }
@@ -479,19 +537,12 @@ absl::StatusOr<Recognition> Model::Run(Features features, const RecognizerOption
   // confidence instead gave a top-candidate recall of 0.49 against 0.60 on grocery-packages
   // queries-val: the calibrated model weighs the inlier ratio, which on a handful of chance
   // matches says little.
-  std::sort(out.objects.begin(), out.objects.end(), [](const Detection& a, const Detection& b) {
+  std::sort(out->objects.begin(), out->objects.end(), [](const Detection& a, const Detection& b) {
     if (a.accepted != b.accepted) return a.accepted;
     return StrongerEvidence(a, b);
   });
-  if (static_cast<int>(out.objects.size()) > options.top_n) out.objects.resize(options.top_n);
-  out.unknown = out.objects.empty() || !out.objects.front().accepted;
-
-  out.times.quantize_ms = t_quant - t_start;
-  out.times.cluster_ms = t_cluster - t_quant;
-  out.times.query_ms = t_query - t_cluster;
-  out.times.verify_ms = t_verify - t_query;
-  out.times.total_ms = now() - t_start;
-  return out;
+  if (static_cast<int>(out->objects.size()) > options.top_n) out->objects.resize(options.top_n);
+  out->unknown = out->objects.empty() || !out->objects.front().accepted;
 }
 
 absl::StatusOr<size_t> Model::Calibrate(const std::vector<CalibrationQuery>& queries,

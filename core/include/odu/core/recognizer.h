@@ -245,6 +245,30 @@ class Model {
   absl::StatusOr<Recognition> Run(Features features, const RecognizerOptions& options,
                                   const std::function<bool(uint64_t view_id)>& view_filter,
                                   const Clock* clock) const;
+  // The stages of Run, steps 2 to 5 at the top of this file; what passes between them is
+  // defined in recognizer.cc.
+  struct QueryEvidence;  // every view the queries reached, with its summed evidence
+  struct Candidates;     // those views scored, and what verification learned of them
+  // Step 2: the whole crop and each cluster (indices into `words`) query the index.
+  QueryEvidence QueryIndex(const std::vector<uint32_t>& words,
+                           const std::vector<std::vector<int>>& clusters,
+                           const RecognizerOptions& options,
+                           const std::function<bool(uint64_t view_id)>& view_filter) const;
+  // Step 3: views by normalized evidence, best first; appends one detection per object.
+  Candidates Vote(const QueryEvidence& evidence, std::vector<Detection>* objects) const;
+  // Step 4: the best views verified, at most 2 per object.
+  absl::Status Verify(const FeatureSet& query, const RecognizerOptions& options,
+                      Candidates* candidates, std::vector<Detection>* objects) const;
+  // Step 4, for a crop no object has decided: the best few verified again, exhaustively.
+  absl::Status SecondLook(const FeatureSet& query, const RecognizerOptions& options,
+                          Candidates* candidates, Recognition* out) const;
+  // One view verified; its object's detection keeps the better evidence (see recognizer.cc).
+  absl::Status VerifyCandidate(const FeatureSet& query, uint64_t view_id,
+                               const VerificationOptions& verification, bool by_confidence,
+                               Candidates* candidates, std::vector<Detection>* objects) const;
+  // Step 5: the ranked views, each object's confidence, the order of objects and the verdict.
+  void Decide(const Candidates& candidates, const RecognizerOptions& options,
+              Recognition* out) const;
 
   std::shared_ptr<const VocabularyTree> tree_;
   std::unique_ptr<InvertedIndex> index_;
