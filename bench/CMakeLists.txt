@@ -1,8 +1,9 @@
 # Benchmarks: each prints ratios measured side by side in one run (ours / baseline), with the
 # median of several repetitions. Figures and the commands that reproduce them: docs/BENCHMARKS.md.
+# Every benchmark parses its flags with CLI11 (bench_flags.h).
 function(odu_bench name)
   add_executable(${name} ${name}.cc)
-  target_link_libraries(${name} PRIVATE odu_core ${ARGN} odu_warnings)
+  target_link_libraries(${name} PRIVATE odu_core CLI11::CLI11 ${ARGN} odu_warnings)
   target_include_directories(${name} PRIVATE ${CMAKE_SOURCE_DIR}/core/src ${CMAKE_SOURCE_DIR}/tests)
 endfunction()
 
@@ -10,10 +11,10 @@ odu_bench(bench_quantize odu_test_support)
 odu_bench(bench_tree_build odu_test_support)
 odu_bench(bench_index)
 odu_bench(bench_recognition odu_test_support)
-odu_bench(bruteforce_baseline CLI11::CLI11 nlohmann_json::nlohmann_json)
+odu_bench(bruteforce_baseline nlohmann_json::nlohmann_json)
 
 # Service benchmarks (docs/BENCHMARKS.md, "Service"): the gRPC server against the library it
 # serves, in one process; start-up time and memory of a large library.
 find_package(spdlog REQUIRED)
-odu_bench(bench_server odu_server odu_client odu_test_support CLI11::CLI11 spdlog::spdlog)
-odu_bench(bench_startup odu_library odu_test_support CLI11::CLI11)
+odu_bench(bench_server odu_server odu_client odu_test_support spdlog::spdlog)
+odu_bench(bench_startup odu_library odu_test_support)

@@ -18,19 +18,21 @@
 #include <unistd.h>
 
 #include <algorithm>
+#include <cctype>
 #include <chrono>
 #include <cmath>
 #include <cstdint>
 #include <cstdio>
 #include <cstdlib>
-#include <cstring>
 #include <fstream>
 #include <limits>
 #include <memory>
 #include <numeric>
+#include <optional>
 #include <string>
 #include <vector>
 
+#include "bench_flags.h"
 #include "odu/core/inverted_index.h"
 
 namespace {
@@ -283,35 +285,62 @@ struct Options {
   double refresh_fraction = std::numeric_limits<double>::infinity();
 };
 
-Options ParseArgs(int argc, char** argv) {
-  Options o;
-  for (int i = 1; i < argc; ++i) {
-    const std::string a = argv[i];
-    const auto value = [&](const char* name) -> const char* {
-      const size_t n = std::strlen(name);
-      return a.compare(0, n, name) == 0 ? a.c_str() + n : nullptr;
-    };
-    if (const char* v = value("--sweeps=")) {
-      o.sweeps.clear();
-      for (char* c = const_cast<char*>(v); *c != '\0';) {
-        Sweep sweep{std::strtod(c, &c), 0};
-        if (*c == ':') sweep.max_docs = std::strtoull(c + 1, &c, 10);
-        o.sweeps.push_back(sweep);
-        if (*c == ',') ++c;
-      }
-    } else if (const char* v3 = value("--linear_max=")) {
-      o.linear_max = std::strtoull(v3, nullptr, 10);
-    } else if (const char* v4 = value("--refresh_fraction=")) {
-      o.refresh_fraction = std::strtod(v4, nullptr);
-    } else {
-      std::fprintf(stderr,
-                   "usage: %s [--sweeps=ZIPF:MAX_DOCS[,...]] [--linear_max=N] "
-                   "[--refresh_fraction=F]\n",
-                   argv[0]);
-      std::exit(2);  // NOLINT(concurrency-mt-unsafe): single-threaded argument parsing
+// "ZIPF:MAX_DOCS[,ZIPF:MAX_DOCS...]", e.g. "0.8:1000000,0.6:100000"; nullopt when the text is
+// not that.
+std::optional<std::vector<Sweep>> ParseSweeps(const std::string& text) {
+  std::vector<Sweep> sweeps;
+  const char* c = text.c_str();
+  while (true) {
+    char* end = nullptr;
+    Sweep sweep{std::strtod(c, &end), 0};
+    if (end == c || *end != ':' || !std::isdigit(static_cast<unsigned char>(end[1]))) {
+      return std::nullopt;
     }
+    c = end + 1;
+    sweep.max_docs = std::strtoull(c, &end, 10);
+    sweeps.push_back(sweep);
+    if (*end == '\0') return sweeps;
+    if (*end != ',') return std::nullopt;
+    c = end + 1;
   }
-  return o;
+}
+
+// The sweeps as --sweeps spells them, for --help ("%g" may round: the defaults are not read back).
+std::string SweepsText(const std::vector<Sweep>& sweeps) {
+  std::string text;
+  for (const Sweep& sweep : sweeps) {
+    char item[64];
+    std::snprintf(item, sizeof(item), "%s%g:%zu", text.empty() ? "" : ",", sweep.zipf,
+                  sweep.max_docs);
+    text += item;
+  }
+  return text;
+}
+
+// nullopt: go on; otherwise main's exit code (0 after --help, 2 after CLI11's message).
+std::optional<int> ParseArgs(int argc, char** argv, Options* o) {
+  CLI::App app{"bench_index: InvertedIndex scoring time and memory vs a linear L1 scan"};
+  std::string sweeps = SweepsText(o->sweeps);
+  const CLI::Option* sweeps_flag =
+      app.add_option("--sweeps", sweeps,
+                     "per sweep, the Zipf exponent and the largest index (1k, 10k, ... up to it)")
+          ->check(CLI::Validator(
+              [](std::string& value) -> std::string {
+                return ParseSweeps(value) ? "" : "'" + value + "' is not ZIPF:MAX_DOCS[,...]";
+              },
+              ""))
+          ->type_name("ZIPF:MAX_DOCS[,...]")
+          ->capture_default_str();
+  app.add_option("--linear_max", o->linear_max, "documents up to which the linear scan runs")
+      ->capture_default_str();
+  app.add_option("--refresh_fraction", o->refresh_fraction,
+                 "InvertedIndex idf_refresh_fraction (inf: RefreshIdf once per point)")
+      ->capture_default_str();
+  if (const std::optional<int> exit_code = odu::bench::ParseFlags(app, argc, argv)) {
+    return exit_code;
+  }
+  if (sweeps_flag->count() > 0) o->sweeps = *ParseSweeps(sweeps);
+  return std::nullopt;
 }
 
 // One sweep 1k..max_docs for one word distribution; prints its table. False on an error.
@@ -461,7 +490,8 @@ bool RunSweep(const Options& opt, double exponent, size_t max_docs) {
 }  // namespace
 
 int main(int argc, char** argv) {
-  const Options opt = ParseArgs(argc, argv);
+  Options opt;
+  if (const std::optional<int> exit_code = ParseArgs(argc, argv, &opt)) return *exit_code;
   const auto t_start = Clock::now();
   std::printf(
       "bench_index: %u words; documents of %d-%d distinct Zipf words; queries of %zu words "

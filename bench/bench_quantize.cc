@@ -14,7 +14,6 @@
 #include <algorithm>
 #include <chrono>
 #include <cstdio>
-#include <cstdlib>
 #include <cstring>
 #include <functional>
 #include <opencv2/core.hpp>
@@ -24,6 +23,7 @@
 #include <thread>
 #include <vector>
 
+#include "bench_flags.h"
 #include "byte_io.h"
 #include "odu/core/vocabulary_tree.h"
 #include "test_support.h"
@@ -42,42 +42,35 @@ struct Args {
   int flann_queries = 20000;
 };
 
-// nullopt (after a message) on a bad command line.
-std::optional<Args> ParseArgs(int argc, char** argv) {
-  Args a;
-  for (int i = 1; i < argc; ++i) {
-    const std::string flag = argv[i];
-    if (i + 1 >= argc) {
-      std::fprintf(stderr, "missing value for %s\n", flag.c_str());
-      return std::nullopt;
-    }
-    const int v = std::atoi(argv[++i]);
-    if (flag == "--train") {
-      a.train = v;
-    } else if (flag == "--queries") {
-      a.queries = v;
-    } else if (flag == "--k") {
-      a.k = v;
-    } else if (flag == "--l") {
-      a.l = v;
-    } else if (flag == "--reps") {
-      a.reps = v;
-    } else if (flag == "--bf-queries") {
-      a.bf_queries = v;
-    } else if (flag == "--flann-queries") {
-      a.flann_queries = v;
-    } else {
-      std::fprintf(stderr, "unknown flag %s\n", flag.c_str());
-      return std::nullopt;
-    }
+// nullopt: go on; otherwise main's exit code (0 after --help, 2 after CLI11's message).
+std::optional<int> ParseArgs(int argc, char** argv, Args* a) {
+  CLI::App app{"bench_quantize: VocabularyTree quantization vs flat BFMatcher / FLANN"};
+  const CLI::Validator positive = odu::bench::Positive();
+  app.add_option("--train", a->train, "training descriptors (the tree is built on them)")
+      ->check(positive)
+      ->capture_default_str();
+  app.add_option("--queries", a->queries, "query descriptors, from the same centres")
+      ->check(positive)
+      ->capture_default_str();
+  app.add_option("--k", a->k, "branching factor K")->capture_default_str();
+  app.add_option("--l", a->l, "levels L")->capture_default_str();
+  app.add_option("--reps", a->reps, "repetitions of each timing (median)")
+      ->check(positive)
+      ->capture_default_str();
+  app.add_option("--bf-queries", a->bf_queries,
+                 "queries for cv::BFMatcher (and the exact-NN check), at most --queries")
+      ->check(positive)
+      ->capture_default_str();
+  app.add_option("--flann-queries", a->flann_queries,
+                 "queries for cv::FlannBasedMatcher, at most --queries")
+      ->check(positive)
+      ->capture_default_str();
+  if (const std::optional<int> exit_code = odu::bench::ParseFlags(app, argc, argv)) {
+    return exit_code;
   }
-  if (a.train < 1 || a.queries < 1 || a.reps < 1 || a.bf_queries < 1 || a.flann_queries < 1) {
-    std::fprintf(stderr, "counts must be >= 1\n");
-    return std::nullopt;
-  }
-  a.bf_queries = std::min(a.bf_queries, a.queries);
-  a.flann_queries = std::min(a.flann_queries, a.queries);
-  return a;
+  a->bf_queries = std::min(a->bf_queries, a->queries);
+  a->flann_queries = std::min(a->flann_queries, a->queries);
+  return std::nullopt;
 }
 
 double Median(std::vector<double> v) {
@@ -138,9 +131,8 @@ cv::Mat LeafCentroids(const std::string& bytes) {
 }  // namespace
 
 int main(int argc, char** argv) {
-  const std::optional<Args> parsed = ParseArgs(argc, argv);
-  if (!parsed) return 2;
-  const Args& a = *parsed;
+  Args a;
+  if (const std::optional<int> exit_code = ParseArgs(argc, argv, &a)) return *exit_code;
   const int hw = static_cast<int>(std::thread::hardware_concurrency());
   cv::setNumThreads(2);
   std::printf(

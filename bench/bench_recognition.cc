@@ -9,9 +9,11 @@
 #include <cstdio>
 #include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
+#include <optional>
 #include <string>
 #include <vector>
 
+#include "bench_flags.h"
 #include "odu/core/recognizer.h"
 #include "test_support.h"
 
@@ -31,11 +33,22 @@ double Median(std::vector<double> v) {
 }  // namespace
 
 int main(int argc, char** argv) {
+  CLI::App app{"bench_recognition: whole recognition / SIFT alone on one photo"};
+  std::string image_path;
+  int reps = 9;
+  app.add_option("image", image_path,
+                 "the photo (default: opencv-doc box_in_scene.png resized to 640x480)");
+  app.add_option("repetitions", reps, "repetitions after one warm-up (fewer count as 3)")
+      ->capture_default_str();
+  if (const std::optional<int> exit_code = odu::bench::ParseFlags(app, argc, argv)) {
+    return *exit_code;
+  }
+  reps = std::max(3, reps);
   mallopt(M_MMAP_THRESHOLD, 32 << 20);
   mallopt(M_TRIM_THRESHOLD, 256 << 20);
   cv::Mat image;
-  if (argc > 1) {
-    image = cv::imread(argv[1], cv::IMREAD_COLOR);
+  if (!image_path.empty()) {
+    image = cv::imread(image_path, cv::IMREAD_COLOR);
   } else {
     image = cv::imread(odu::testing::OpenCvSamplesDir() + "/box_in_scene.png", cv::IMREAD_COLOR);
     if (!image.empty()) cv::resize(image, image, cv::Size(640, 480), 0, 0, cv::INTER_CUBIC);
@@ -44,7 +57,6 @@ int main(int argc, char** argv) {
     std::fprintf(stderr, "cannot read the image\n");
     return 2;
   }
-  const int reps = argc > 2 ? std::max(3, std::atoi(argv[2])) : 9;
   odu::core::ModelOptions options;  // the shipped defaults
   std::unique_ptr<odu::core::Model> model =
       odu::testing::BuildSampleModel(odu::testing::SampleCatalog(), options);

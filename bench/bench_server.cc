@@ -50,18 +50,21 @@
 #include <future>
 #include <iterator>
 #include <memory>
-#include <mutex>
 #include <opencv2/core/utility.hpp>
 #include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
+#include <optional>
 #include <string>
 #include <string_view>
 #include <thread>
 #include <vector>
 
+#include "bench_flags.h"
 #include "bench_stats.h"
 #include "input_check.h"
 #include "odu/client/client.h"
+#include "odu/core/mutex.h"
+#include "odu/core/thread_pool.h"
 #include "odu/library/library.h"
 #include "odu/storage/sqlite_store.h"
 #include "odufinder/v1/odufinder.grpc.pb.h"
@@ -180,9 +183,12 @@ int main(int argc, char** argv) {
   int jpeg_target_kb = 100;
   std::string query_name = "graf1.png";
   std::string dir = std::filesystem::temp_directory_path().string();
+  const CLI::Validator positive = odu::bench::Positive();
   app.add_option("--rounds", rounds, "(a)/(b) rounds")->capture_default_str();
   app.add_option("--calls", calls, "calls of each of (a) and (b) per round")->capture_default_str();
-  app.add_option("--throughput-rounds", tp_rounds, "(c) rounds")->capture_default_str();
+  app.add_option("--throughput-rounds", tp_rounds, "(c) and (e) rounds")
+      ->check(positive)
+      ->capture_default_str();
   app.add_option("--throughput-calls", tp_calls,
                  "(c) calls per configuration and round (split "
                  "over the client threads)")
@@ -197,17 +203,22 @@ int main(int argc, char** argv) {
   app.add_option("--dir", dir, "where the temporary database goes")->capture_default_str();
   int frames = 10;
   app.add_option("--frames", frames, "(e) frames per configuration and round")
+      ->check(positive)
       ->capture_default_str();
   std::string sections = "acde";
   app.add_option("--sections", sections,
                  "which parts run: a = (a)/(b) overhead, c = throughput, d = reader stall, "
                  "e = a lone robot's frame of ROIs")
+      ->check(CLI::Validator(
+          [](std::string& value) -> std::string {
+            if (!value.empty() && value.find_first_not_of("acde") == std::string::npos) return "";
+            return "'" + value + "': letters from acde";
+          },
+          ""))
       ->capture_default_str();
-  CLI11_PARSE(app, argc, argv);
-  if (sections.empty() || sections.find_first_not_of("acde") != std::string::npos) {
-    Die("--sections '" + sections + "': letters from acde");
+  if (const std::optional<int> exit_code = odu::bench::ParseFlags(app, argc, argv)) {
+    return *exit_code;
   }
-  if (frames < 1 || tp_rounds < 1) Die("--frames and --throughput-rounds must be >= 1");
   auto wanted = [&](char section) { return sections.find(section) != std::string::npos; };
 
   std::string tmpl = dir + "/bench_server.XXXXXX";
@@ -404,23 +415,19 @@ int main(int argc, char** argv) {
              1e-6 * static_cast<double>(u.ru_utime.tv_usec + u.ru_stime.tv_usec);
     };
     auto throughput = [&](int threads, bool grpc_path) {
-      std::atomic<int> next{0};
-      std::vector<std::thread> pool;
+      // Each client thread has its own stub on the shared channel, made by its first call.
+      std::vector<std::unique_ptr<v1::Odufinder::Stub>> stubs(threads);
       const double cpu0 = cpu_seconds();
       const double t0 = NowMs();
-      for (int t = 0; t < threads; ++t) {
-        pool.emplace_back([&] {
-          std::unique_ptr<v1::Odufinder::Stub> own = v1::Odufinder::NewStub(channel);
-          while (next.fetch_add(1) < tp_calls) {
-            if (grpc_path) {
-              OverGrpc(*own, req);
-            } else {
-              InProcess(lib, jpeg);
-            }
-          }
-        });
-      }
-      for (std::thread& t : pool) t.join();
+      odu::core::ParallelFor(tp_calls, threads, [&](size_t, int worker) {
+        if (grpc_path) {
+          std::unique_ptr<v1::Odufinder::Stub>& own = stubs[worker];
+          if (own == nullptr) own = v1::Odufinder::NewStub(channel);
+          OverGrpc(*own, req);
+        } else {
+          InProcess(lib, jpeg);
+        }
+      });
       const double wall_s = (NowMs() - t0) / 1000;
       last_cores = (cpu_seconds() - cpu0) / wall_s;
       return tp_calls / wall_s;
@@ -585,7 +592,14 @@ int main(int argc, char** argv) {
     enum Background { kNone, kExtract, kAddView };
     const char* bg_names[] = {"alone", "beside ExtractFeatures loop", "beside AddView loop"};
     constexpr int kConditions = 6;
-    std::vector<double> lat[kConditions], gap[kConditions], bg_op_ms[kConditions];
+    // Recognize latencies and their time outside the stages, from every reader thread.
+    struct Results {
+      odu::core::Mutex mu;
+      std::vector<double> lat[kConditions] ABSL_GUARDED_BY(mu);
+      std::vector<double> gap[kConditions] ABSL_GUARDED_BY(mu);
+    } results;
+    // Written by the background thread alone, read after it joined.
+    std::vector<double> bg_op_ms[kConditions];
     double bg_wall_ms[kConditions] = {};
     const int blocks = 5;
     const int per_block = std::max(1, latency_calls / blocks);
@@ -599,6 +613,8 @@ int main(int argc, char** argv) {
         const int cond = (b % 2 == 0) ? k : kConditions - 1 - k;
         const int readers = cond / 3 + 1;
         const int background = cond % 3;
+        // The background load: one thread looping until the readers are done (not a loop over
+        // indices, so no ParallelFor).
         std::atomic<bool> stop{false};
         std::thread bg;
         const double t_bg0 = NowMs();
@@ -626,20 +642,12 @@ int main(int argc, char** argv) {
             }
           });
         }
-        std::atomic<int> next{0};
-        std::mutex results_mu;
-        std::vector<std::thread> clients;
-        for (int t = 0; t < readers; ++t) {
-          clients.emplace_back([&, cond] {
-            while (next.fetch_add(1) < per_block) {
-              const Call c = InProcess(lib, jpeg);
-              std::lock_guard<std::mutex> lock(results_mu);
-              lat[cond].push_back(c.wall_ms);
-              gap[cond].push_back(c.wall_ms - c.server_ms);
-            }
-          });
-        }
-        for (std::thread& t : clients) t.join();
+        odu::core::ParallelFor(per_block, readers, [&, cond](size_t, int) {
+          const Call c = InProcess(lib, jpeg);
+          odu::core::MutexLock lock(&results.mu);
+          results.lat[cond].push_back(c.wall_ms);
+          results.gap[cond].push_back(c.wall_ms - c.server_ms);
+        });
         stop = true;
         if (bg.joinable()) bg.join();
         bg_wall_ms[cond] += NowMs() - t_bg0;
@@ -648,11 +656,15 @@ int main(int argc, char** argv) {
     std::printf(
         "readers | condition                     | calls |  p50 ms |  p99 ms |  max ms | "
         "outside stages p50 / p99 / max ms | background ops/s, median op ms\n");
+    // The readers are done; the lock is for the analysis, which cannot see that.
+    odu::core::MutexLock lock(&results.mu);
     for (int c = 0; c < kConditions; ++c) {
+      const std::vector<double>& lat = results.lat[c];
+      const std::vector<double>& gap = results.gap[c];
       std::printf("%7d | %-29s | %5zu | %7.2f | %7.2f | %7.2f | %7.3f / %7.3f / %7.3f | ",
-                  c / 3 + 1, bg_names[c % 3], lat[c].size(), Percentile(lat[c], 0.5),
-                  Percentile(lat[c], 0.99), Percentile(lat[c], 1.0), Percentile(gap[c], 0.5),
-                  Percentile(gap[c], 0.99), Percentile(gap[c], 1.0));
+                  c / 3 + 1, bg_names[c % 3], lat.size(), Percentile(lat, 0.5),
+                  Percentile(lat, 0.99), Percentile(lat, 1.0), Percentile(gap, 0.5),
+                  Percentile(gap, 0.99), Percentile(gap, 1.0));
       if (c % 3 == kNone) {
         std::printf("-\n");
       } else {

@@ -39,11 +39,13 @@
 #include <numeric>
 #include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
+#include <optional>
 #include <random>
 #include <sstream>
 #include <string>
 #include <vector>
 
+#include "bench_flags.h"
 #include "bench_stats.h"
 #include "odu/core/vocabulary_tree.h"
 #include "odu/library/library.h"
@@ -317,10 +319,14 @@ int main(int argc, char** argv) {
   bool keep_db = false;
   std::string dir = std::filesystem::temp_directory_path().string();
   std::string open_only, scan_only, bulk_only;
-  app.add_option("--views", views, "views written")->capture_default_str();
+  const CLI::Validator positive = odu::bench::Positive();
+  app.add_option("--views", views, "views written")->check(positive)->capture_default_str();
   app.add_option("--keypoints", keypoints, "keypoints (descriptor rows, words) per view")
+      ->check(positive)
       ->capture_default_str();
-  app.add_option("--views-per-object", views_per_object, "views per label")->capture_default_str();
+  app.add_option("--views-per-object", views_per_object, "views per label")
+      ->check(positive)
+      ->capture_default_str();
   app.add_option("--zipf", zipf, "exponent of the word distribution")->capture_default_str();
   app.add_option("--train-descriptors", train_descriptors, "descriptors the tree is built on")
       ->capture_default_str();
@@ -329,6 +335,7 @@ int main(int argc, char** argv) {
   app.add_option("--image-bytes", image_bytes, "stored image size (0: a 64x48 JPEG as is)")
       ->capture_default_str();
   app.add_option("--opens", opens, "Library::Open runs (each in a fresh process)")
+      ->check(positive)
       ->capture_default_str();
   app.add_option("--dir", dir, "where the database goes")->capture_default_str();
   app.add_option("--min-free-gb", min_free_gb, "refuse to start unless this much disk stays free")
@@ -345,11 +352,12 @@ int main(int argc, char** argv) {
   bool evict = false;
   app.add_flag("--evict", evict,
                "with --open-only / --scan-only: drop the database from the page cache first");
-  CLI11_PARSE(app, argc, argv);
+  if (const std::optional<int> exit_code = odu::bench::ParseFlags(app, argc, argv)) {
+    return *exit_code;
+  }
   if (!open_only.empty()) return RunChild(open_only, Mode::kOpen, prefetch_threads, evict);
   if (!scan_only.empty()) return RunChild(scan_only, Mode::kScan, prefetch_threads, evict);
   if (!bulk_only.empty()) return RunChild(bulk_only, Mode::kBulk, prefetch_threads, evict);
-  if (views < 1 || keypoints < 1 || views_per_object < 1 || opens < 1) Die("bad arguments");
 
   // --- Disk ------------------------------------------------------------------------------------
   const double per_view =

@@ -12,7 +12,6 @@
 #include <algorithm>
 #include <chrono>
 #include <cstdio>
-#include <cstdlib>
 #include <cstring>
 #include <functional>
 #include <opencv2/core.hpp>
@@ -20,6 +19,7 @@
 #include <string>
 #include <vector>
 
+#include "bench_flags.h"
 #include "odu/core/vocabulary_tree.h"
 #include "test_support.h"
 
@@ -38,45 +38,30 @@ struct Args {
   bool full_baseline = false;
 };
 
-// nullopt (after a message) on a bad command line.
-std::optional<Args> ParseArgs(int argc, char** argv) {
-  Args a;
-  for (int i = 1; i < argc; ++i) {
-    const std::string flag = argv[i];
-    if (flag == "--full-baseline") {
-      a.full_baseline = true;
-      continue;
-    }
-    if (i + 1 >= argc) {
-      std::fprintf(stderr, "missing value for %s\n", flag.c_str());
-      return std::nullopt;
-    }
-    const int v = std::atoi(argv[++i]);
-    if (flag == "--n") {
-      a.n = v;
-    } else if (flag == "--subset") {
-      a.subset = v;
-    } else if (flag == "--k") {
-      a.k = v;
-    } else if (flag == "--l") {
-      a.l = v;
-    } else if (flag == "--iterations") {
-      a.iterations = v;
-    } else if (flag == "--threads") {
-      a.threads = v;
-    } else if (flag == "--reps") {
-      a.reps = v;
-    } else {
-      std::fprintf(stderr, "unknown flag %s\n", flag.c_str());
-      return std::nullopt;
-    }
+// nullopt: go on; otherwise main's exit code (0 after --help, 2 after CLI11's message).
+std::optional<int> ParseArgs(int argc, char** argv, Args* a) {
+  CLI::App app{"bench_tree_build: VocabularyTree::Build vs per-node cv::kmeans"};
+  const CLI::Validator positive = odu::bench::Positive();
+  app.add_option("--n", a->n, "descriptors ours is built on")
+      ->check(positive)
+      ->capture_default_str();
+  app.add_option("--subset", a->subset, "first rows both are built on (at most --n)")
+      ->check(positive)
+      ->capture_default_str();
+  app.add_option("--k", a->k, "branching factor K")->capture_default_str();
+  app.add_option("--l", a->l, "levels L")->capture_default_str();
+  app.add_option("--iterations", a->iterations, "k-means iteration cap per node")
+      ->capture_default_str();
+  app.add_option("--threads", a->threads, "threads of ours and of OpenCV")->capture_default_str();
+  app.add_option("--reps", a->reps, "repetitions of each build (median)")
+      ->check(positive)
+      ->capture_default_str();
+  app.add_flag("--full-baseline", a->full_baseline, "also run cv::kmeans on all --n rows");
+  if (const std::optional<int> exit_code = odu::bench::ParseFlags(app, argc, argv)) {
+    return exit_code;
   }
-  if (a.n < 1 || a.subset < 1 || a.reps < 1) {
-    std::fprintf(stderr, "--n, --subset and --reps must be >= 1\n");
-    return std::nullopt;
-  }
-  a.subset = std::min(a.subset, a.n);
-  return a;
+  a->subset = std::min(a->subset, a->n);
+  return std::nullopt;
 }
 
 double Median(std::vector<double> v) {
@@ -175,9 +160,8 @@ OursResult BuildCvKmeans(const cv::Mat& data_f32, const Args& a) {
 }  // namespace
 
 int main(int argc, char** argv) {
-  const std::optional<Args> parsed = ParseArgs(argc, argv);
-  if (!parsed) return 2;
-  const Args& a = *parsed;
+  Args a;
+  if (const std::optional<int> exit_code = ParseArgs(argc, argv, &a)) return *exit_code;
   cv::setNumThreads(a.threads);
   std::printf("bench_tree_build: K=%d L=%d max_iterations=%d threads=%d reps=%d (median)\n", a.k,
               a.l, a.iterations, a.threads, a.reps);

@@ -13,8 +13,9 @@
 //
 // Cost: O(queries x sum over views of |query features| x |view features| x 128) for matching;
 // the whole catalog's float descriptors stay in memory (512 B per feature).
-// Work is spread over --threads std::threads, one image per task, with OpenCV's own threading
-// off, so every per-image time is a single-core latency; results do not depend on --threads.
+// Work is spread over --threads threads (core::ParallelFor), one image per task, with OpenCV's
+// own threading off, so every per-image time is a single-core latency; results do not depend on
+// --threads.
 // Exit codes: 0 ok, 2 bad arguments, manifest or image (the message names the file and line).
 
 #include <malloc.h>
@@ -30,21 +31,23 @@
 #include <fstream>
 #include <functional>
 #include <iostream>
-#include <mutex>
 #include <nlohmann/json.hpp>
 #include <opencv2/calib3d.hpp>
 #include <opencv2/core.hpp>
 #include <opencv2/features2d.hpp>
 #include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
+#include <optional>
 #include <set>
 #include <string>
-#include <thread>
 #include <vector>
 
 #include "absl/status/status.h"
 #include "absl/status/statusor.h"
 #include "absl/strings/str_cat.h"
+#include "bench_flags.h"
+#include "odu/core/mutex.h"
+#include "odu/core/thread_pool.h"
 
 namespace odu::bench {
 namespace {
@@ -242,26 +245,24 @@ absl::StatusOr<ImageFeatures> Extract(const Entry& entry, const Options& options
   return out;
 }
 
-// Runs task(i) for i in [0, n) on `threads` threads (dynamic scheduling). The first error by
-// index wins, so the message does not depend on timing; after an error no new task starts.
-absl::Status ParallelFor(int n, int threads, const std::function<absl::Status(int)>& task) {
-  std::atomic<int> next{0};
+// Runs task(i) for i in [0, n) on `threads` threads (core::ParallelFor: dynamic scheduling, the
+// calling thread works too). The first error by index wins, so the message does not depend on
+// timing; after an error the tasks not yet started are skipped. An exception becomes an error:
+// none may leave a ParallelFor task.
+absl::Status ParallelForFirstError(int n, int threads,
+                                   const std::function<absl::Status(int)>& task) {
   std::atomic<bool> failed{false};
   std::vector<absl::Status> status(n);
-  auto worker = [&] {
-    for (int i; !failed.load() && (i = next.fetch_add(1)) < n;) {
-      try {
-        status[i] = task(i);
-      } catch (const std::exception& e) {
-        status[i] = absl::InternalError(e.what());
-      }
-      if (!status[i].ok()) failed.store(true);
+  odu::core::ParallelFor(n, threads, [&](size_t index, int) {
+    if (failed.load()) return;
+    const int i = static_cast<int>(index);
+    try {
+      status[i] = task(i);
+    } catch (const std::exception& e) {
+      status[i] = absl::InternalError(e.what());
     }
-  };
-  std::vector<std::thread> pool;
-  for (int t = 1; t < std::min(threads, n); ++t) pool.emplace_back(worker);
-  worker();
-  for (std::thread& t : pool) t.join();
+    if (!status[i].ok()) failed.store(true);
+  });
   for (const absl::Status& s : status) {
     if (!s.ok()) return s;
   }
@@ -492,7 +493,7 @@ int Run(const Options& options) {
   const int n_queries = static_cast<int>(queries->size());
   std::vector<ImageFeatures> views(n_views);
   Clock::time_point start = Clock::now();
-  absl::Status status = ParallelFor(n_views, options.threads, [&](int i) -> absl::Status {
+  absl::Status status = ParallelForFirstError(n_views, options.threads, [&](int i) -> absl::Status {
     absl::StatusOr<ImageFeatures> f = Extract((*catalog)[i], options);
     if (!f.ok()) return f.status();
     views[i] = *std::move(f);
@@ -510,10 +511,12 @@ int Run(const Options& options) {
   }
 
   std::vector<QueryResult> results(n_queries);
-  std::mutex progress_mu;
-  int done = 0;
+  struct Progress {
+    odu::core::Mutex mu;
+    int done ABSL_GUARDED_BY(mu) = 0;
+  } progress;
   start = Clock::now();
-  status = ParallelFor(n_queries, options.threads, [&](int i) -> absl::Status {
+  status = ParallelForFirstError(n_queries, options.threads, [&](int i) -> absl::Status {
     absl::StatusOr<ImageFeatures> f = Extract((*queries)[i], options);
     if (!f.ok()) return f.status();
     absl::StatusOr<QueryResult> r;
@@ -528,8 +531,9 @@ int Run(const Options& options) {
     r->sift_ms = f->sift_ms;
     r->sift_cpu_ms = f->sift_cpu_ms;
     results[i] = *std::move(r);
-    std::lock_guard<std::mutex> lock(progress_mu);
-    if (++done % 50 == 0 || done == n_queries) {
+    odu::core::MutexLock lock(&progress.mu);
+    const int done = ++progress.done;
+    if (done % 50 == 0 || done == n_queries) {
       std::cerr << "  " << done << "/" << n_queries << " queries, "
                 << static_cast<int>(MsSince(start) / 1000) << " s\n";
     }
@@ -636,11 +640,8 @@ int main(int argc, char** argv) {
       ->capture_default_str();
   app.add_option("--metric", options.metric, "recognition, or ukbench (adds the UKBench score)")
       ->capture_default_str();
-  try {
-    app.parse(argc, argv);
-  } catch (const CLI::ParseError& e) {
-    const int rc = app.exit(e);
-    return rc == 0 ? 0 : odu::bench::kExitBadInput;
+  if (const std::optional<int> exit_code = odu::bench::ParseFlags(app, argc, argv)) {
+    return *exit_code;
   }
   if (absl::Status s = options.Validate(); !s.ok()) return odu::bench::Fail(s);
   // glibc would otherwise mmap/munmap SIFT's ~2 MB pyramid buffers on every call and pay the
