@@ -4,17 +4,20 @@ find_package(SQLite3 REQUIRED)
 find_package(OpenSSL REQUIRED)
 
 add_library(odu_storage
+  src/blob_codec.cc
+  src/read_pool.cc
   src/sha256.cc
   src/sqlite_connection.cc
   src/sqlite_schema.cc
   src/sqlite_store.cc
+  src/words_prefetch.cc
 )
 add_library(odu::storage ALIAS odu_storage)
 target_include_directories(odu_storage PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/include
                                        PRIVATE ${CMAKE_CURRENT_SOURCE_DIR}/src)
 target_link_libraries(odu_storage
   PUBLIC odu_core absl::status absl::statusor
-  PRIVATE SQLite::SQLite3 OpenSSL::Crypto absl::strings absl::synchronization
+  PRIVATE SQLite::SQLite3 OpenSSL::Crypto odu_concurrency absl::strings absl::synchronization
           absl::function_ref odu_warnings)
 
 # odu_storage_fake: the in-memory Store for tests of the modules above storage (fake_store.h).

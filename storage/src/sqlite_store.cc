@@ -4,171 +4,43 @@
 #include <sqlite3.h>
 #include <unistd.h>
 
-#include <algorithm>
-#include <bit>
 #include <cerrno>
 #include <chrono>
-#include <condition_variable>
 #include <cstring>
 #include <filesystem>
-#include <limits>
-#include <mutex>
+#include <memory>
 #include <optional>
 #include <system_error>
-#include <thread>
-#include <type_traits>
 #include <utility>
 #include <vector>
 
+#include "absl/base/thread_annotations.h"
 #include "absl/functional/function_ref.h"
 #include "absl/strings/ascii.h"
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_join.h"
+#include "blob_codec.h"
+#include "odu/core/mutex.h"
 #include "odu/storage/sha256.h"
+#include "read_pool.h"
 #include "sqlite_connection.h"
 #include "sqlite_schema.h"
 #include "sqlite_store_testing.h"
+#include "words_prefetch.h"
 
 namespace odu::storage {
 namespace {
 
 using internal::Connection;
+using internal::DecodeFeatures;
+using internal::DecodeWords;
+using internal::DescriptorBlob;
+using internal::Le32Blob;
+using internal::ReadAheadGeometry;
+using internal::ReadPool;
 using internal::Statement;
-
-// ---------------------------------------------------------------------------------------------
-// Blob encoding (little-endian, sqlite_store.h). On little-endian hosts the in-memory layout
-// already is the stored one, so encoding binds the caller's memory and decoding is one memcpy:
-// ForEachWords decodes ~1500 words per view for 100 k views at start-up.
-
-constexpr bool kLittleEndian = std::endian::native == std::endian::little;
-constexpr size_t kKeypointBytes = 5 * sizeof(float);
-
-static_assert(sizeof(core::Keypoint) == kKeypointBytes &&
-                  std::is_trivially_copyable_v<core::Keypoint> &&
-                  std::is_standard_layout_v<core::Keypoint>,
-              "the keypoint blob is Keypoint's five floats in declaration order");
-static_assert(sizeof(float) == sizeof(uint32_t));
-
-// Copies `count` 32-bit values, converting between host order and little-endian (the same
-// operation both ways).
-void CopyLe32(const void* from, size_t count, void* to) {
-  if constexpr (kLittleEndian) {
-    if (count != 0) std::memcpy(to, from, count * 4);
-  } else {
-    const auto* in = static_cast<const unsigned char*>(from);
-    auto* out = static_cast<unsigned char*>(to);
-    for (size_t i = 0; i < count; ++i) {
-      uint32_t v;
-      std::memcpy(&v, in + 4 * i, 4);
-      v = __builtin_bswap32(v);
-      std::memcpy(out + 4 * i, &v, 4);
-    }
-  }
-}
-
-// The little-endian bytes of `count` 32-bit values at `values`, borrowed when the host is
-// little-endian (so `values` must outlive it), converted into an own buffer otherwise.
-class Le32Blob {
- public:
-  Le32Blob(const void* values, size_t count) : size_(4 * count) {
-    if constexpr (kLittleEndian) {
-      data_ = values;
-    } else {
-      converted_.resize(size_);
-      CopyLe32(values, count, converted_.data());
-      data_ = converted_.data();
-    }
-  }
-  const void* data() const { return data_; }
-  size_t size() const { return size_; }
-
- private:
-  const void* data_ = nullptr;
-  size_t size_;
-  std::string converted_;
-};
-
-// Descriptor rows are bytes (no byte order); a non-continuous Mat (a ROI) is gathered.
-class DescriptorBlob {
- public:
-  explicit DescriptorBlob(const cv::Mat& descriptors) {
-    if (descriptors.empty()) return;
-    size_ = descriptors.total() * descriptors.elemSize();
-    if (descriptors.isContinuous()) {
-      data_ = descriptors.data;
-      return;
-    }
-    gathered_.reserve(size_);
-    for (int r = 0; r < descriptors.rows; ++r) {
-      gathered_.append(descriptors.ptr<char>(r), static_cast<size_t>(core::kDescriptorSize));
-    }
-    data_ = gathered_.data();
-  }
-  const void* data() const { return data_; }
-  size_t size() const { return size_; }
-
- private:
-  const void* data_ = nullptr;
-  size_t size_ = 0;
-  std::string gathered_;
-};
-
-absl::StatusOr<std::vector<uint32_t>> DecodeWords(absl::string_view blob, uint64_t view_id,
-                                                  int64_t model_id) {
-  if (blob.size() % 4 != 0) {
-    return absl::DataLossError(absl::StrCat("words of view ", view_id, " under model ", model_id,
-                                            " are ", blob.size(), " bytes, not a multiple of 4"));
-  }
-  std::vector<uint32_t> words(blob.size() / 4);
-  CopyLe32(blob.data(), words.size(), words.data());
-  return words;
-}
-
-absl::StatusOr<core::Features> DecodeFeatures(absl::string_view keypoints,
-                                              absl::string_view descriptors, int64_t width,
-                                              int64_t height, uint64_t view_id) {
-  if (keypoints.size() % kKeypointBytes != 0) {
-    return absl::DataLossError(absl::StrCat("keypoints of view ", view_id, " are ",
-                                            keypoints.size(), " bytes, not a multiple of ",
-                                            kKeypointBytes));
-  }
-  const size_t n = keypoints.size() / kKeypointBytes;
-  if (descriptors.size() != n * core::kDescriptorSize) {
-    return absl::DataLossError(absl::StrCat("descriptors of view ", view_id, " are ",
-                                            descriptors.size(), " bytes for ", n,
-                                            " keypoints, expected ", n * core::kDescriptorSize));
-  }
-  core::Features features;
-  features.image_width = static_cast<int>(width);
-  features.image_height = static_cast<int>(height);
-  features.keypoints.resize(n);
-  CopyLe32(keypoints.data(), 5 * n, features.keypoints.data());
-  if (n != 0) {
-    features.descriptors.create(static_cast<int>(n), core::kDescriptorSize, CV_8UC1);
-    std::memcpy(features.descriptors.data, descriptors.data(), descriptors.size());
-  }
-  return features;
-}
-
-absl::Status ValidateFeatures(const core::Features& features, absl::string_view op) {
-  const size_t n = features.keypoints.size();
-  const cv::Mat& d = features.descriptors;
-  if (n > static_cast<size_t>(std::numeric_limits<int>::max())) {
-    return absl::InvalidArgumentError(absl::StrCat(op, ": ", n, " keypoints"));
-  }
-  const bool empty_ok = n == 0 && d.empty();
-  if (!empty_ok && (d.dims != 2 || d.type() != CV_8UC1 || d.cols != core::kDescriptorSize ||
-                    static_cast<size_t>(d.rows) != n)) {
-    return absl::InvalidArgumentError(
-        absl::StrCat(op, ": descriptors are ", d.rows, "x", d.cols, " of type ", d.type(), " for ",
-                     n, " keypoints; expected ", n, "x", core::kDescriptorSize, " CV_8UC1"));
-  }
-  if (features.image_width < 0 || features.image_height < 0) {
-    return absl::InvalidArgumentError(
-        absl::StrCat(op, ": image size ", features.image_width, "x", features.image_height));
-  }
-  return absl::OkStatus();
-}
+using internal::ValidateFeatures;
+using internal::WordsPrefetch;
 
 int64_t NowMs() {
   return std::chrono::duration_cast<std::chrono::milliseconds>(
@@ -206,7 +78,8 @@ constexpr absl::string_view kForEachWords =
     "SELECT " ODU_VIEW_COLUMNS
     ", w.words FROM words w JOIN views v ON v.id = w.view_id JOIN objects o ON o.id = v.object_id"
     " WHERE w.model_id = ?1 ORDER BY w.view_id";
-// ForEachWords's read-ahead (WordsPrefetch): the same rows, a range of view ids at a time.
+// ForEachWords's read-ahead (words_prefetch.h): the same rows, a range of view ids at a time;
+// beside kForEachWords so that the two stay alike and read the same pages.
 constexpr absl::string_view kPrefetchWords =
     "SELECT " ODU_VIEW_COLUMNS
     ", w.words FROM words w JOIN views v ON v.id = w.view_id JOIN objects o ON o.id = v.object_id"
@@ -380,203 +253,6 @@ absl::Status InsertWords(Connection& c, int64_t model_id, const std::vector<Stor
   return absl::OkStatus();
 }
 
-// ---------------------------------------------------------------------------------------------
-// Read connections. A call takes an idle one or, when all are busy, opens another rather than
-// wait: a ForEach callback that reads the store again must not deadlock on the pool. Beyond
-// `capacity` idle ones, returned connections are closed.
-
-class ReadPool {
- public:
-  class Lease {
-   public:
-    Lease(ReadPool* pool, std::unique_ptr<Connection> connection)
-        : pool_(pool), connection_(std::move(connection)) {}
-    Lease(Lease&&) = default;
-    Lease& operator=(Lease&&) = delete;
-    ~Lease() {
-      if (connection_ != nullptr) pool_->Release(std::move(connection_));
-    }
-    Connection& operator*() const { return *connection_; }
-    Connection* operator->() const { return connection_.get(); }
-
-   private:
-    ReadPool* pool_;
-    std::unique_ptr<Connection> connection_;
-  };
-
-  ReadPool(std::string path, size_t capacity, int busy_timeout_ms)
-      : path_(std::move(path)), capacity_(capacity), busy_timeout_ms_(busy_timeout_ms) {}
-
-  // Opens the idle connections up front, so that open fails now rather than at the first read.
-  absl::Status Fill() {
-    for (size_t i = 0; i < capacity_; ++i) {
-      absl::StatusOr<std::unique_ptr<Connection>> c = OpenOne();
-      if (!c.ok()) return c.status();
-      std::lock_guard<std::mutex> lock(mu_);
-      idle_.push_back(*std::move(c));
-    }
-    return absl::OkStatus();
-  }
-
-  absl::StatusOr<Lease> Acquire() {
-    {
-      std::lock_guard<std::mutex> lock(mu_);
-      if (!idle_.empty()) {
-        std::unique_ptr<Connection> c = std::move(idle_.back());
-        idle_.pop_back();
-        return Lease(this, std::move(c));
-      }
-    }
-    absl::StatusOr<std::unique_ptr<Connection>> c = OpenOne();
-    if (!c.ok()) return c.status();
-    return Lease(this, *std::move(c));
-  }
-
- private:
-  absl::StatusOr<std::unique_ptr<Connection>> OpenOne() {
-    return Connection::Open(path_, /*read_only=*/true, busy_timeout_ms_);
-  }
-
-  void Release(std::unique_ptr<Connection> c) {
-    std::lock_guard<std::mutex> lock(mu_);
-    if (idle_.size() < capacity_) idle_.push_back(std::move(c));
-  }
-
-  const std::string path_;
-  const size_t capacity_;
-  const int busy_timeout_ms_;
-  std::mutex mu_;  // guards idle_
-  std::vector<std::unique_ptr<Connection>> idle_;
-};
-
-// ---------------------------------------------------------------------------------------------
-// Read-ahead for ForEachWords. A library whose views were added one by one since its last
-// retrain has each view's words beside its features, spread over the whole file; a scan that
-// reads them one page at a time then waits on the disk for every page (100 k views: 34.7 s
-// cold against 8-10 s warm, docs/BENCHMARKS.md). Helpers on connections of their own read
-// the scan's rows (words, view and object) a range of view ids at a time, several ranges at
-// once, so that the scan finds the pages in the page cache. Each range is read by one helper;
-// they keep about window_views ahead of the scan (the cache must still hold a page when
-// the scan gets there), skip what the scan has passed and jump over gaps in the view ids. A helper
-// stops at its first error: it never changes what the scan returns, only how long it waits.
-
-constexpr absl::string_view kWordsRange =
-    "SELECT min(view_id), max(view_id) FROM words WHERE model_id = ?1";
-constexpr absl::string_view kNextWords =
-    "SELECT min(view_id) FROM words WHERE model_id = ?1 AND view_id > ?2";
-
-struct ReadAheadGeometry {
-  int64_t chunk_views = 256;         // view ids a helper reads in one statement
-  int64_t window_views = 32 * 1024;  // how far ahead of the scan: ~200 MB of 1500-word views
-  internal::ReadAheadCounters* counters = nullptr;  // tests only
-};
-
-class WordsPrefetch {
- public:
-  // View ids in [first, last], 1 <= first <= last <= kMaxViewId.
-  static constexpr int64_t kMaxViewId = int64_t{1} << 62;
-
-  WordsPrefetch(const std::string& path, int busy_timeout_ms, int64_t model_id, int64_t first,
-                int64_t last, int threads, const ReadAheadGeometry& geometry)
-      : model_id_(model_id), last_(last), geometry_(geometry), scanned_(first - 1), next_(first) {
-    threads_.reserve(static_cast<size_t>(threads));  // only a thread's start can throw below
-    for (int t = 0; t < threads; ++t) {
-      absl::StatusOr<std::unique_ptr<Connection>> c =
-          Connection::Open(path, /*read_only=*/true, busy_timeout_ms);
-      if (!c.ok()) break;  // fewer helpers: slower, not wrong
-      try {
-        threads_.emplace_back([this, conn = *std::move(c)] { Run(*conn); });
-      } catch (const std::system_error&) {
-        break;  // no thread to be had (a pids limit): likewise
-      }
-    }
-  }
-  ~WordsPrefetch() {
-    {
-      std::lock_guard<std::mutex> lock(mu_);
-      stop_ = true;
-    }
-    cv_.notify_all();
-    for (std::thread& t : threads_) t.join();
-  }
-  WordsPrefetch(const WordsPrefetch&) = delete;
-  WordsPrefetch& operator=(const WordsPrefetch&) = delete;
-
-  // The scan has read the rows up to `view_id`.
-  void Scanned(int64_t view_id) {
-    view_id = std::min(view_id, last_);  // a view added after the range was read: no overflow
-    if (view_id < next_notify_) return;
-    {
-      std::lock_guard<std::mutex> lock(mu_);
-      scanned_ = view_id;
-    }
-    next_notify_ = view_id + geometry_.chunk_views;
-    cv_.notify_all();
-  }
-
- private:
-  void Run(Connection& c) {
-    while (true) {
-      int64_t from = 0, to = 0;
-      {
-        std::unique_lock<std::mutex> lock(mu_);
-        // The range is claimed before waiting, so that no two helpers read the same one.
-        next_ = std::max(next_, scanned_ + 1);
-        if (stop_ || next_ > last_) return;
-        from = next_;
-        to = last_ - from < geometry_.chunk_views ? last_ : from + geometry_.chunk_views - 1;
-        next_ = to + 1;
-        cv_.wait(lock, [&] { return stop_ || from - scanned_ <= geometry_.window_views; });
-        if (stop_) return;
-        if (to <= scanned_) continue;  // the scan got there first
-      }
-      absl::StatusOr<Statement> s = c.Prepare(kPrefetchWords, "ForEachWords read-ahead");
-      if (!s.ok()) return;
-      s->BindInt(1, model_id_);
-      s->BindInt(2, from);
-      s->BindInt(3, to);
-      int64_t rows = 0;
-      while (true) {
-        absl::StatusOr<bool> row = s->Step();
-        if (!row.ok()) return;
-        if (!*row) break;
-        ++rows;
-      }
-      Count(rows);
-      if (rows > 0) continue;
-      // A gap in the view ids: go on at the next view that has words.
-      absl::StatusOr<Statement> n = c.Prepare(kNextWords, "ForEachWords read-ahead");
-      if (!n.ok()) return;
-      n->BindInt(1, model_id_);
-      n->BindInt(2, to);
-      absl::StatusOr<bool> row = n->Step();
-      if (!row.ok()) return;
-      Count(0);
-      const int64_t found = *row && !n->ColumnNull(0) ? n->ColumnInt(0) : last_ + 1;
-      std::lock_guard<std::mutex> lock(mu_);
-      next_ = std::max(next_, found);
-    }
-  }
-
-  void Count(int64_t rows) const {
-    if (geometry_.counters == nullptr) return;
-    geometry_.counters->statements += 1;
-    geometry_.counters->rows += rows;
-  }
-
-  const int64_t model_id_, last_;
-  const ReadAheadGeometry geometry_;
-  int64_t next_notify_ = 0;  // the scan's thread only
-  std::mutex mu_;            // guards the members below
-  std::condition_variable cv_;
-  int64_t scanned_;  // the scan has read every row up to this view id
-  int64_t next_;     // the first view id no helper has claimed
-  bool stop_ = false;
-  std::vector<std::thread> threads_;
-};
-
-// ---------------------------------------------------------------------------------------------
-
 class SqliteStore final : public Store {
  public:
   static absl::StatusOr<std::unique_ptr<SqliteStore>> Open(const std::string& path,
@@ -632,10 +308,10 @@ class SqliteStore final : public Store {
 
   const std::string path_;
   const SqliteOptions options_;
-  std::mutex write_mu_;  // guards writer_
+  core::Mutex write_mu_;
   // Declared before readers_ so that it closes last: the last connection to close checkpoints
   // and removes the WAL, which read-only connections cannot.
-  std::unique_ptr<Connection> writer_;
+  std::unique_ptr<Connection> writer_ ABSL_GUARDED_BY(write_mu_);
   ReadPool readers_;
   ReadAheadGeometry read_ahead_;  // fixed but for tests
 };
@@ -703,7 +379,7 @@ absl::StatusOr<std::unique_ptr<SqliteStore>> SqliteStore::Open(const std::string
 
 absl::Status SqliteStore::Write(absl::string_view op,
                                 absl::FunctionRef<absl::Status(Connection&)> body) {
-  std::lock_guard<std::mutex> lock(write_mu_);
+  core::MutexLock lock(&write_mu_);
   Connection& c = *writer_;
   if (absl::Status begun = c.BeginImmediate(op); !begun.ok()) return begun;
   absl::Status status = body(c);
@@ -1130,24 +806,14 @@ absl::Status SqliteStore::ForEachWords(
   absl::StatusOr<ReadPool::Lease> c = readers_.Acquire();
   if (!c.ok()) return c.status();
   if (absl::Status found = RequireModel(**c, model_id, kOp); !found.ok()) return found;
-  // The read-ahead's range; should it fail, the scan goes on without read-ahead (the scan's
-  // own statement then reports what is wrong).
-  std::optional<WordsPrefetch> prefetch;
+  std::unique_ptr<WordsPrefetch> prefetch;
   if (options_.prefetch_threads > 0) {
-    int64_t first = 0, last = 0;
-    if (absl::StatusOr<Statement> range = (*c)->Prepare(kWordsRange, kOp); range.ok()) {
-      range->BindInt(1, model_id);
-      if (absl::StatusOr<bool> row = range->Step(); row.ok() && *row && !range->ColumnNull(0)) {
-        first = range->ColumnInt(0);
-        last = range->ColumnInt(1);
-      }
-    }
-    // Small libraries are read in a moment without help.
-    if (first >= 1 && last <= WordsPrefetch::kMaxViewId &&
-        last - first >= 4 * read_ahead_.chunk_views) {
-      prefetch.emplace(path_, options_.busy_timeout_ms, model_id, first, last,
-                       options_.prefetch_threads, read_ahead_);
-    }
+    absl::StatusOr<std::unique_ptr<WordsPrefetch>> started =
+        WordsPrefetch::Start(**c, kPrefetchWords, model_id, options_.prefetch_threads,
+                             options_.busy_timeout_ms, read_ahead_);
+    // Without it the scan is slower, never different: its error is dropped (should the file be
+    // at fault, the scan's own statement reports that).
+    if (started.ok()) prefetch = *std::move(started);
   }
   // One statement, one read transaction (see ForEachFeatures). Rows come in view order from
   // the primary key (model_id, view_id) without a sort.
@@ -1260,7 +926,7 @@ absl::Status SqliteStore::Backup(const std::string& path) {
 }
 
 absl::Status SqliteStore::Checkpoint() {
-  std::lock_guard<std::mutex> lock(write_mu_);
+  core::MutexLock lock(&write_mu_);
   absl::StatusOr<Statement> s = writer_->Prepare(kCheckpoint, "Checkpoint");
   if (!s.ok()) return s.status();
   absl::StatusOr<bool> row = s->Step();
@@ -1309,7 +975,7 @@ absl::StatusOr<std::string> SqliteStore::IntegrityCheck() {
 }
 
 absl::StatusOr<std::string> SqliteStore::WriterPragma(absl::string_view name) {
-  std::lock_guard<std::mutex> lock(write_mu_);
+  core::MutexLock lock(&write_mu_);
   return writer_->QueryText(absl::StrCat("PRAGMA ", name), "WriterPragma");
 }
 
