@@ -17,6 +17,24 @@ using std::chrono::steady_clock;
 
 using testing::AwaitCount;
 
+// Whether a try-lock in that mode succeeds now (released at once if so). The outcome is what the
+// tests look at, which the analysis cannot follow; these are outside it.
+bool CanLockShared(FairSharedMutex& mu) ABSL_NO_THREAD_SAFETY_ANALYSIS {
+  if (!mu.try_lock_shared()) return false;
+  mu.unlock_shared();
+  return true;
+}
+bool CanLock(FairSharedMutex& mu) ABSL_NO_THREAD_SAFETY_ANALYSIS {
+  if (!mu.try_lock()) return false;
+  mu.unlock();
+  return true;
+}
+bool CanLock(Mutex& mu) ABSL_NO_THREAD_SAFETY_ANALYSIS {
+  if (!mu.TryLock()) return false;
+  mu.Unlock();
+  return true;
+}
+
 // Two readers that each wait, inside the lock, for the other to be inside: they only both
 // get there if readers really share the lock.
 TEST(FairSharedMutexTest, ReadersOverlap) {
@@ -40,15 +58,14 @@ TEST(FairSharedMutexTest, AWriterExcludesReadersAndWriters) {
   mu.lock();
   std::atomic<bool> shared_got{true}, exclusive_got{true};
   std::thread other([&] {
-    shared_got = mu.try_lock_shared();
-    exclusive_got = mu.try_lock();
+    shared_got = CanLockShared(mu);
+    exclusive_got = CanLock(mu);
   });
   other.join();
   EXPECT_FALSE(shared_got.load());
   EXPECT_FALSE(exclusive_got.load());
   mu.unlock();
-  EXPECT_TRUE(mu.try_lock_shared());
-  mu.unlock_shared();
+  EXPECT_TRUE(CanLockShared(mu));
 }
 
 TEST(FairSharedMutexTest, AReaderExcludesWritersButNotReaders) {
@@ -56,16 +73,14 @@ TEST(FairSharedMutexTest, AReaderExcludesWritersButNotReaders) {
   mu.lock_shared();
   std::atomic<bool> shared_got{false}, exclusive_got{true};
   std::thread other([&] {
-    exclusive_got = mu.try_lock();
-    shared_got = mu.try_lock_shared();
-    if (shared_got) mu.unlock_shared();
+    exclusive_got = CanLock(mu);
+    shared_got = CanLockShared(mu);
   });
   other.join();
   EXPECT_FALSE(exclusive_got.load());
   EXPECT_TRUE(shared_got.load());
   mu.unlock_shared();
-  EXPECT_TRUE(mu.try_lock());
-  mu.unlock();
+  EXPECT_TRUE(CanLock(mu));
 }
 
 // A writer blocked on a reader gets in when the reader leaves, and no reader is inside with it:
@@ -111,8 +126,7 @@ TEST(FairSharedMutexTest, AWaitingWriterGoesBeforeNewReaders) {
   const auto give_up = steady_clock::now() + std::chrono::seconds(10);
   bool blocked = false;
   while (!blocked && steady_clock::now() < give_up) {
-    if (mu.try_lock_shared()) {
-      mu.unlock_shared();
+    if (CanLockShared(mu)) {
       std::this_thread::sleep_for(milliseconds(1));
     } else {
       blocked = true;
@@ -170,10 +184,7 @@ TEST(MutexTest, CondVarWakesAWaiterAndWaitUntilTimesOut) {
   EXPECT_FALSE(cv.WaitUntil(&mu, steady_clock::now() + milliseconds(5)));
   // Still held after the wait: another thread cannot take it.
   std::atomic<bool> other_got{true};
-  std::thread other([&] {
-    other_got = mu.TryLock();
-    if (other_got) mu.Unlock();
-  });
+  std::thread other([&] { other_got = CanLock(mu); });
   other.join();
   EXPECT_FALSE(other_got.load());
 }
