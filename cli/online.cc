@@ -150,8 +150,8 @@ int Import(client::Client& c, const OnlineFlags& f) {
   });
   // Every worker has returned; the (uncontended) lock keeps the guarded reads checkable.
   core::MutexLock lock(&result.mu);
-  const std::vector<std::string>& failures = result.failures;
   if (!result.fatal.ok()) return Fail(result.fatal);
+  const std::vector<std::string> failures = result.failures;
   if (f.json) {
     std::cout << nlohmann::json({{"views", entries->size()},
                                  {"added", added.load()},

@@ -199,18 +199,21 @@ TEST(OptionsSurfaces, EveryOptionIsARetrainFlagAndReachesTheRequest) {
   EXPECT_EQ(empty.ByteSizeLong(), 0u) << empty.ShortDebugString();
 }
 
-TEST(OptionsSurfaces, FlagsRefuseValuesOutsideTheLimitsNamingTheField) {
-  CLI::App app;
-  core::ModelOptions values;
-  core::AddModelOptionFlags(&app, &values);
-  try {
-    app.parse(std::vector<std::string>{"1", "--branching"});
-    FAIL() << "--branching 1 was accepted";
-  } catch (const CLI::ParseError& e) {
-    EXPECT_NE(std::string(e.what()).find("tree.branching is 1, must be in [2, 256]"),
-              std::string::npos)
-        << e.what();
-  }
+// A value outside the limits: each program refuses it the way it refuses any bad argument,
+// naming the field and its limits.
+TEST(OptionsSurfaces, ProgramsRefuseValuesOutsideTheLimitsNamingTheField) {
+  int code = -1;
+  std::string out = testing::RunCommand(
+      std::string(ODU_SERVER_BIN) + " --db /nonexistent/x.db --branching 1 2>&1", &code);
+  EXPECT_EQ(code, 2) << out;
+  EXPECT_NE(out.find("tree.branching is 1, must be in [2, 256]"), std::string::npos) << out;
+  out = testing::RunCommand(
+      std::string(ODU_SERVER_BIN) + " --db /nonexistent/x.db --max-side 300 --min-side 400 2>&1",
+      &code);
+  EXPECT_EQ(code, 2) << out;
+  EXPECT_NE(out.find("features.min_image_side 400 exceeds features.max_image_side 300"),
+            std::string::npos)
+      << out;
 }
 
 TEST(OptionsSurfaces, ManifestJsonKeepsEveryOption) {

@@ -1172,15 +1172,21 @@ TEST(Server, RetrainBadParameters) {
     v1::RetrainRequest req;
     std::string message;
   };
-  std::vector<Case> cases(4);
+  // The limits of core/include/odu/core/model_options.h, named with the field.
+  std::vector<Case> cases(6);
   cases[0].req.set_branching(1);
-  cases[0].message = "branching is 1";
+  cases[0].message = "tree.branching is 1, must be in [2, 256]";
   cases[1].req.set_levels(99);
-  cases[1].message = "levels is 99";
-  cases[2].req.set_branching(65);
-  cases[2].message = "branching is 65";
+  cases[1].message = "tree.levels is 99, must be in [1, 10]";
+  cases[2].req.set_branching(257);
+  cases[2].message = "tree.branching is 257";
   cases[3].req.mutable_features()->set_max_keypoints(-5);
-  cases[3].message = "negative";
+  cases[3].message = "features.max_keypoints is -5, must be in [0, 100000]";
+  // Set to 0 explicitly: not "keep" any more (the field has presence), so refused.
+  cases[4].req.set_branching(0);
+  cases[4].message = "tree.branching is 0";
+  cases[5].req.mutable_index()->set_stop_word_fraction(1.5);
+  cases[5].message = "index.stop_word_fraction is 1.5, must be in (0, 1]";
   for (const Case& c : cases) {
     RetrainRun run = Retrain(stub, c.req);
     EXPECT_EQ(run.status.error_code(), grpc::INVALID_ARGUMENT) << run.status.error_message();

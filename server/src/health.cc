@@ -100,13 +100,17 @@ void HealthService::SetServing(bool serving) {
   core::MutexLock lock(&mu_);
   if (shut_down_) return;
   serving_ = serving;
-  for (Watcher* w : watchers_) w->Update(StatusOf(w->name_));
+  for (Watcher* w : watchers_) {
+    w->service_.mu_.AssertHeld();  // w->service_ is this service: mu_ is held
+    w->Update(StatusOf(w->name_));
+  }
 }
 
 void HealthService::Shutdown() {
   core::MutexLock lock(&mu_);
   shut_down_ = true;
   for (Watcher* w : watchers_) {
+    w->service_.mu_.AssertHeld();  // w->service_ is this service: mu_ is held
     w->Update(StatusOf(w->name_));
     w->End();
   }
@@ -133,6 +137,7 @@ grpc::ServerWriteReactor<health::HealthCheckResponse>* HealthService::Watch(
   auto* w = new Watcher(*this, req->service());
   core::MutexLock lock(&mu_);
   watchers_.insert(w);
+  w->service_.mu_.AssertHeld();  // made with *this just above
   w->Update(StatusOf(w->name_));
   if (shut_down_) w->End();
   return w;

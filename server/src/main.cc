@@ -164,6 +164,10 @@ int Main(int argc, char** argv) {
     std::cerr << "odufinder-server: " << s.message() << "\n";
     return 2;
   }
+  if (absl::Status s = library.model.Validate(); !s.ok()) {
+    std::cerr << "odufinder-server: " << s.message() << "\n";
+    return 2;
+  }
 
   info(HugePagesReport());
   // OpenCV's thread pool is the process's: the setting holds for every call (docs/BENCHMARKS.md,

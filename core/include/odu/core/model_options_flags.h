@@ -4,7 +4,9 @@
 // program's target links CLI11::CLI11; odu_core itself does not use it.
 //
 // Flags: --FLAG VALUE for each field (booleans take true/false), --no-... for the booleans
-// that default to true, and the field's older alias (--k for --branching).
+// that default to true, and the field's older alias (--k for --branching). Values are checked
+// where the options are used, by ModelOptions::Validate (an INVALID_ARGUMENT naming the field,
+// each program's usual error path), not by CLI11.
 #pragma once
 
 #include <CLI/CLI.hpp>
@@ -21,21 +23,6 @@ namespace odu::core {
 // were given (a retrain changes only those).
 using ModelOptionFlags = std::map<std::string, std::vector<CLI::Option*>>;
 
-namespace internal {
-
-inline CLI::Validator OptionValidator(const OptionSpec& spec) {
-  return CLI::Validator(
-      [spec](std::string& text) -> std::string {
-        double v = 0;
-        if (!CLI::detail::lexical_cast(text, v)) return "not a number: " + text;
-        absl::Status s = CheckOption(spec, v);
-        return s.ok() ? std::string() : std::string(s.message());
-      },
-      "", "model option");
-}
-
-}  // namespace internal
-
 // Adds the flags to `app`, writing into `options` (whose current values are the defaults shown).
 inline ModelOptionFlags AddModelOptionFlags(CLI::App* app, ModelOptions* options) {
   ModelOptionFlags flags;
@@ -44,11 +31,7 @@ inline ModelOptionFlags AddModelOptionFlags(CLI::App* app, ModelOptions* options
     std::string names = "--" + std::string(spec.flag);
     if (!spec.alias.empty()) names += ",--" + std::string(spec.alias);
     std::vector<CLI::Option*>& mine = flags[OptionPath(spec)];
-    CLI::Option* o = app->add_option(names, value, std::string(spec.help))->capture_default_str();
-    if constexpr (std::is_same_v<T, int> || std::is_same_v<T, double>) {
-      o->check(internal::OptionValidator(spec));
-    }
-    mine.push_back(o);
+    mine.push_back(app->add_option(names, value, std::string(spec.help))->capture_default_str());
     if constexpr (std::is_same_v<T, bool>) {
       if (!spec.negation_flag.empty()) {
         mine.push_back(app->add_flag("!--" + std::string(spec.negation_flag), value,
