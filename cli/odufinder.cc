@@ -164,91 +164,111 @@ std::string AnnotationPath(const std::string& base, size_t index, size_t count) 
   return absl::StrFormat("%s-%zu%s", stem, index + 1, ext);
 }
 
-}  // namespace
-
-int Main(int argc, char** argv) {
-  // glibc otherwise maps and unmaps SIFT's pyramid buffers on every image
-  // (../shared/reference/performance-notes.md: 0.07-0.10 s -> 0.028 s per 348 px photo).
-  mallopt(M_MMAP_THRESHOLD, 32 << 20);
-  mallopt(M_TRIM_THRESHOLD, 256 << 20);
-
+// Everything the command line binds to. CLI11 writes into these members while parsing, so they
+// live beside the App that refers to them. Some are shared by several subcommands (--model of
+// recognize and eval, --threads of build and calibrate, the recognizer flags, ...), as they
+// always were: exactly one subcommand runs, so the sharing is harmless and --help shows one
+// default under each.
+struct CommandLine {
   CLI::App app{"odufinder: recognize textured objects of daily use with a SIFT vocabulary tree"};
-  app.require_subcommand(1);
-
   BuildSettings settings;
   std::string formula = "code";
-
-  // build
-  CLI::App* build = app.add_subcommand("build", "build a model file from a catalog manifest");
+  OnlineFlags online;
+  // build (and eval --catalog)
+  CLI::App* build = nullptr;
   std::string catalog_path, out_path;
-  build->add_option("--catalog", catalog_path, "catalog manifest (TSV: path<TAB>label)")
-      ->required();
-  build->add_option("--out", out_path, "model file to write")->required();
-  build->add_option("--threads", settings.threads, "worker threads")->capture_default_str();
-  build
-      ->add_option("--calibration", settings.calibration_queries,
-                   "warped catalog images used to calibrate confidences (0 = none)")
-      ->capture_default_str();
-  core::AddModelOptionFlags(build, &settings.model);
-
-  // recognize
-  CLI::App* rec = app.add_subcommand("recognize", "recognize objects in images");
+  // recognize (and eval --model; --json doubles as eval's --outcomes)
+  CLI::App* recognize = nullptr;
   std::string model_path, annotate;
   std::vector<std::string> images;
   bool json = false;
-  OnlineFlags online;
-  rec->add_option("--model", model_path, "model file (without it: ask the server)");
-  rec->add_option("--server", online.server, "odufinder-server HOST:PORT when no --model")
-      ->capture_default_str();
-  rec->add_option("images", images, "image files")->required();
-  rec->add_option("--annotate", annotate, "write the image with clusters, boxes and labels");
-  rec->add_flag("--json", json, "JSON output");
-  // Images (ROIs) one command sends at once (Client::RecognizeAll).
-  auto add_in_flight = [](CLI::App* command, int* in_flight, const std::string& what) {
-    command->add_option("--in-flight", *in_flight, what + " recognized at once (1 = one by one)")
-        ->check(CLI::Range(1, client::Client::kMaxRecognizeInFlight))
-        ->capture_default_str();
-  };
-  int rec_in_flight = 2;
-  add_in_flight(rec, &rec_in_flight, "with the server: images");
-  AddRecognizerFlags(rec, &settings.recognizer, &formula);
-
+  int recognize_in_flight = 2;
   // eval
-  CLI::App* ev = app.add_subcommand("eval", "evaluate on a queries manifest");
+  CLI::App* eval = nullptr;
   std::string queries_path, json_out, metric;
   EvalOptions eval_options;
-  auto* model_opt = ev->add_option("--model", model_path, "model file");
+  // calibrate
+  CLI::App* calibrate = nullptr;
+  std::string cal_model, cal_queries, cal_out;
+  // import, add-view, retrain, ... (online.h)
+  std::vector<CLI::App*> online_commands;
+  // rois, recognize-cloud
+  CloudFlags cloud;
+  CLI::App* rois = nullptr;
+  CLI::App* recognize_cloud = nullptr;
+};
+
+// Images (ROIs) one command sends at once (Client::RecognizeAll).
+void AddInFlightFlag(CLI::App* command, int* in_flight, const std::string& what) {
+  command->add_option("--in-flight", *in_flight, what + " recognized at once (1 = one by one)")
+      ->check(CLI::Range(1, client::Client::kMaxRecognizeInFlight))
+      ->capture_default_str();
+}
+
+void AddBuildCommand(CommandLine* cl) {
+  CLI::App* build = cl->app.add_subcommand("build", "build a model file from a catalog manifest");
+  build->add_option("--catalog", cl->catalog_path, "catalog manifest (TSV: path<TAB>label)")
+      ->required();
+  build->add_option("--out", cl->out_path, "model file to write")->required();
+  build->add_option("--threads", cl->settings.threads, "worker threads")->capture_default_str();
+  build
+      ->add_option("--calibration", cl->settings.calibration_queries,
+                   "warped catalog images used to calibrate confidences (0 = none)")
+      ->capture_default_str();
+  core::AddModelOptionFlags(build, &cl->settings.model);
+  cl->build = build;
+}
+
+void AddRecognizeCommand(CommandLine* cl) {
+  CLI::App* rec = cl->app.add_subcommand("recognize", "recognize objects in images");
+  rec->add_option("--model", cl->model_path, "model file (without it: ask the server)");
+  rec->add_option("--server", cl->online.server, "odufinder-server HOST:PORT when no --model")
+      ->capture_default_str();
+  rec->add_option("images", cl->images, "image files")->required();
+  rec->add_option("--annotate", cl->annotate, "write the image with clusters, boxes and labels");
+  rec->add_flag("--json", cl->json, "JSON output");
+  AddInFlightFlag(rec, &cl->recognize_in_flight, "with the server: images");
+  AddRecognizerFlags(rec, &cl->settings.recognizer, &cl->formula);
+  cl->recognize = rec;
+}
+
+void AddEvalCommand(CommandLine* cl) {
+  CLI::App* ev = cl->app.add_subcommand("eval", "evaluate on a queries manifest");
+  auto* model_opt = ev->add_option("--model", cl->model_path, "model file");
   auto* catalog_opt =
-      ev->add_option("--catalog", catalog_path, "build from this catalog first (defaults)");
-  ev->add_option("--server", online.server,
+      ev->add_option("--catalog", cl->catalog_path, "build from this catalog first (defaults)");
+  ev->add_option("--server", cl->online.server,
                  "without --model/--catalog: evaluate the model of this server")
       ->capture_default_str();
   model_opt->excludes(catalog_opt);
-  ev->add_option("--queries", queries_path, "queries manifest")->required();
-  ev->add_option("--json", json_out, "write the report as JSON here");
-  ev->add_option("--metric", metric, "extra metric")->check(CLI::IsMember({"ukbench"}));
-  ev->add_option("--threads", eval_options.threads, "queries in parallel")->capture_default_str();
-  ev->add_flag("--outcomes", json, "include every query's outcome in the JSON");
-  AddRecognizerFlags(ev, &settings.recognizer, &formula);
-  core::AddModelOptionFlags(ev, &settings.model);  // for --catalog
+  ev->add_option("--queries", cl->queries_path, "queries manifest")->required();
+  ev->add_option("--json", cl->json_out, "write the report as JSON here");
+  ev->add_option("--metric", cl->metric, "extra metric")->check(CLI::IsMember({"ukbench"}));
+  ev->add_option("--threads", cl->eval_options.threads, "queries in parallel")
+      ->capture_default_str();
+  ev->add_flag("--outcomes", cl->json, "include every query's outcome in the JSON");
+  AddRecognizerFlags(ev, &cl->settings.recognizer, &cl->formula);
+  core::AddModelOptionFlags(ev, &cl->settings.model);  // for --catalog
+  cl->eval = ev;
+}
 
-  // calibrate
-  CLI::App* cal = app.add_subcommand(
+void AddCalibrateCommand(CommandLine* cl) {
+  CLI::App* cal = cl->app.add_subcommand(
       "calibrate", "fit the confidence model on labelled held-out photos (e.g. a validation set)");
-  std::string cal_model, cal_queries, cal_out;
-  cal->add_option("--model", cal_model, "model file")->required();
-  cal->add_option("--queries", cal_queries, "held-out photos (manifest; __unknown__ allowed)")
+  cal->add_option("--model", cl->cal_model, "model file")->required();
+  cal->add_option("--queries", cl->cal_queries, "held-out photos (manifest; __unknown__ allowed)")
       ->required();
-  cal->add_option("--out", cal_out, "model file to write (may be --model)")->required();
-  cal->add_option("--threads", settings.threads, "worker threads")->capture_default_str();
+  cal->add_option("--out", cl->cal_out, "model file to write (may be --model)")->required();
+  cal->add_option("--threads", cl->settings.threads, "worker threads")->capture_default_str();
+  cl->calibrate = cal;
+}
 
-  std::vector<CLI::App*> online_cmds = AddOnlineCommands(app, online);
-
-  // rois, recognize-cloud: regions of interest from an organized RGB-D cloud (paper IV-A).
-  CloudFlags cloud;
-  CLI::App* rois = app.add_subcommand("rois", "print the object regions of an organized PCD");
-  CLI::App* rcloud = app.add_subcommand(
+// rois, recognize-cloud: regions of interest from an organized RGB-D cloud (paper IV-A).
+void AddCloudCommands(CommandLine* cl) {
+  CLI::App* rois = cl->app.add_subcommand("rois", "print the object regions of an organized PCD");
+  CLI::App* rcloud = cl->app.add_subcommand(
       "recognize-cloud", "extract the regions of a PCD and recognize each on the server");
+  CloudFlags& cloud = cl->cloud;
   for (CLI::App* c : {rois, rcloud}) {
     c->add_option("cloud", cloud.cloud, "organized XYZRGB(A) PCD file")->required();
     c->add_option("--intrinsics", cloud.intrinsics, "fx,fy,cx,cy of the camera")
@@ -261,159 +281,197 @@ int Main(int argc, char** argv) {
         ->check(CLI::IsMember({"add", "replace", "off"}))
         ->capture_default_str();
   }
-  rcloud->add_option("--server", online.server, "odufinder-server HOST:PORT")
+  rcloud->add_option("--server", cl->online.server, "odufinder-server HOST:PORT")
       ->capture_default_str();
-  add_in_flight(rcloud, &cloud.in_flight, "ROIs");
+  AddInFlightFlag(rcloud, &cloud.in_flight, "ROIs");
+  cl->rois = rois;
+  cl->recognize_cloud = rcloud;
+}
 
-  try {
-    app.parse(argc, argv);
-  } catch (const CLI::ParseError& e) {
-    return app.exit(e);
+// Reads the catalog manifest and builds a model from it, with a progress bar.
+absl::StatusOr<std::unique_ptr<core::Model>> BuildFromCatalog(const std::string& catalog_path,
+                                                              const BuildSettings& settings,
+                                                              Progress& progress) {
+  absl::StatusOr<std::vector<ManifestEntry>> catalog = ReadManifest(catalog_path);
+  if (!catalog.ok()) return catalog.status();
+  absl::StatusOr<std::unique_ptr<core::Model>> model = BuildFromManifest(
+      *catalog, settings, [&](const std::string& p, uint64_t d, uint64_t t) { progress(p, d, t); });
+  progress.Done();
+  return model;
+}
+
+int RunBuild(const CommandLine& cl, Progress& progress) {
+  absl::StatusOr<std::unique_ptr<core::Model>> model =
+      BuildFromCatalog(cl.catalog_path, cl.settings, progress);
+  if (!model.ok()) return Fail(model.status());
+  if (absl::Status s = SaveModel(**model, cl.out_path); !s.ok()) return Fail(s);
+  std::cout << absl::StrFormat(
+      "model %s: %zu views, %zu objects, %u words (K=%d, L=%d), %s confidence\n", cl.out_path,
+      (*model)->views().size(), (*model)->labels().size(), (*model)->tree().NumWords(),
+      (*model)->tree().branching(), (*model)->tree().levels(),
+      (*model)->calibration().calibrated() ? "calibrated" : "uncalibrated");
+  return 0;
+}
+
+nlohmann::json RecognitionJson(const std::string& image, const core::Recognition& r) {
+  nlohmann::json objects = nlohmann::json::array();
+  for (const core::Detection& d : r.objects) objects.push_back(DetectionJson(d));
+  return {{"image", image},
+          {"unknown", r.unknown},
+          {"objects", objects},
+          {"keypoints", r.num_keypoints},
+          {"clusters", r.clusters.size()},
+          {"radius", r.radius},
+          {"times_ms",
+           {{"features", r.times.features_ms},
+            {"quantize", r.times.quantize_ms},
+            {"cluster", r.times.cluster_ms},
+            {"query", r.times.query_ms},
+            {"verify", r.times.verify_ms},
+            {"total", r.times.total_ms}}}};
+}
+
+void PrintRecognition(const std::string& image, const core::Recognition& r) {
+  std::cout << image << ": ";
+  if (r.unknown) {
+    std::cout << "unknown";
+    if (!r.objects.empty()) {
+      std::cout << absl::StrFormat(" (best guess %s, confidence %.2f)", r.objects[0].label,
+                                   r.objects[0].confidence);
+    }
+    std::cout << "\n";
+  } else {
+    std::cout << "\n";
   }
-  ApplyFormula(formula, &settings.recognizer);
-  Progress progress;
-  auto on_progress = [&](const std::string& p, uint64_t d, uint64_t t) { progress(p, d, t); };
-
-  if (*build) {
-    absl::StatusOr<std::vector<ManifestEntry>> catalog = ReadManifest(catalog_path);
-    if (!catalog.ok()) return Fail(catalog.status());
-    absl::StatusOr<std::unique_ptr<core::Model>> model =
-        BuildFromManifest(*catalog, settings, on_progress);
-    progress.Done();
-    if (!model.ok()) return Fail(model.status());
-    if (absl::Status s = SaveModel(**model, out_path); !s.ok()) return Fail(s);
+  for (const core::Detection& d : r.objects) {
+    if (!d.accepted) continue;
     std::cout << absl::StrFormat(
-        "model %s: %zu views, %zu objects, %u words (K=%d, L=%d), %s confidence\n", out_path,
-        (*model)->views().size(), (*model)->labels().size(), (*model)->tree().NumWords(),
-        (*model)->tree().branching(), (*model)->tree().levels(),
-        (*model)->calibration().calibrated() ? "calibrated" : "uncalibrated");
-    return 0;
+        "  %-24s confidence %.2f  score %.3f  inliers %3d  box %dx%d+%d+%d\n", d.label,
+        d.confidence, d.score, d.inliers, d.box.width, d.box.height, d.box.x, d.box.y);
   }
+  std::cout << absl::StrFormat("  %d keypoints, %zu clusters, %.1f ms (SIFT %.1f ms)\n",
+                               r.num_keypoints, r.clusters.size(), r.times.total_ms,
+                               r.times.features_ms);
+}
 
-  for (CLI::App* c : online_cmds) {
-    if (*c) return RunOnline(*c, online);
+// recognize: with --model here, without it on the server.
+int RunRecognize(const CommandLine& cl) {
+  if (cl.model_path.empty()) {
+    OnlineFlags online = cl.online;
+    online.json = cl.json;
+    return RecognizeOnline(online, cl.images, cl.annotate, cl.settings.recognizer.top_n,
+                           cl.recognize_in_flight);
   }
-  if (*rois) return RoisCommand(cloud);
-  if (*rcloud) return RecognizeCloudCommand(cloud, online);
-
-  if (*rec) {
-    if (model_path.empty()) {
-      online.json = json;
-      return RecognizeOnline(online, images, annotate, settings.recognizer.top_n, rec_in_flight);
+  absl::StatusOr<std::unique_ptr<core::Model>> model = LoadModel(cl.model_path);
+  if (!model.ok()) return Fail(model.status());
+  const std::vector<std::string>& images = cl.images;
+  SteadyClock clock;
+  nlohmann::json all = nlohmann::json::array();
+  for (size_t i = 0; i < images.size(); ++i) {
+    absl::StatusOr<cv::Mat> img = ReadImage(images[i]);
+    if (!img.ok()) return Fail(img.status());
+    absl::StatusOr<core::Recognition> r = (*model)->Recognize(*img, cl.settings.recognizer, &clock);
+    if (!r.ok()) return Fail(r.status());
+    if (!cl.annotate.empty()) {
+      Annotate(*img, *r, AnnotationPath(cl.annotate, i, images.size()));
     }
-    absl::StatusOr<std::unique_ptr<core::Model>> model = LoadModel(model_path);
-    if (!model.ok()) return Fail(model.status());
-    SteadyClock clock;
-    nlohmann::json all = nlohmann::json::array();
-    for (size_t i = 0; i < images.size(); ++i) {
-      absl::StatusOr<cv::Mat> img = ReadImage(images[i]);
-      if (!img.ok()) return Fail(img.status());
-      absl::StatusOr<core::Recognition> r = (*model)->Recognize(*img, settings.recognizer, &clock);
-      if (!r.ok()) return Fail(r.status());
-      if (!annotate.empty()) Annotate(*img, *r, AnnotationPath(annotate, i, images.size()));
-      if (json) {
-        nlohmann::json objects = nlohmann::json::array();
-        for (const core::Detection& d : r->objects) objects.push_back(DetectionJson(d));
-        all.push_back({{"image", images[i]},
-                       {"unknown", r->unknown},
-                       {"objects", objects},
-                       {"keypoints", r->num_keypoints},
-                       {"clusters", r->clusters.size()},
-                       {"radius", r->radius},
-                       {"times_ms",
-                        {{"features", r->times.features_ms},
-                         {"quantize", r->times.quantize_ms},
-                         {"cluster", r->times.cluster_ms},
-                         {"query", r->times.query_ms},
-                         {"verify", r->times.verify_ms},
-                         {"total", r->times.total_ms}}}});
-        continue;
-      }
-      std::cout << images[i] << ": ";
-      if (r->unknown) {
-        std::cout << "unknown";
-        if (!r->objects.empty()) {
-          std::cout << absl::StrFormat(" (best guess %s, confidence %.2f)", r->objects[0].label,
-                                       r->objects[0].confidence);
-        }
-        std::cout << "\n";
-      } else {
-        std::cout << "\n";
-      }
-      for (const core::Detection& d : r->objects) {
-        if (!d.accepted) continue;
-        std::cout << absl::StrFormat(
-            "  %-24s confidence %.2f  score %.3f  inliers %3d  box %dx%d+%d+%d\n", d.label,
-            d.confidence, d.score, d.inliers, d.box.width, d.box.height, d.box.x, d.box.y);
-      }
-      std::cout << absl::StrFormat("  %d keypoints, %zu clusters, %.1f ms (SIFT %.1f ms)\n",
-                                   r->num_keypoints, r->clusters.size(), r->times.total_ms,
-                                   r->times.features_ms);
-    }
-    if (json) std::cout << (images.size() == 1 ? all[0] : all).dump(2) << "\n";
-    return 0;
-  }
-
-  if (*cal) {
-    absl::StatusOr<std::unique_ptr<core::Model>> model = LoadModel(cal_model);
-    if (!model.ok()) return Fail(model.status());
-    absl::StatusOr<std::vector<ManifestEntry>> queries = ReadManifest(cal_queries);
-    if (!queries.ok()) return Fail(queries.status());
-    absl::StatusOr<std::vector<core::Features>> features =
-        ExtractAll(*queries, (*model)->options().features, settings.threads,
-                   [&](size_t d, size_t t) { progress("features", d, t); });
-    progress.Done();
-    if (!features.ok()) return Fail(features.status());
-    std::vector<core::Model::CalibrationQuery> cq;
-    for (size_t i = 0; i < queries->size(); ++i) {
-      const std::string& label = (*queries)[i].label;
-      cq.push_back({label == kUnknownLabel ? "" : label, std::move((*features)[i]), 0});
-    }
-    absl::StatusOr<size_t> samples = (*model)->Calibrate(cq, settings.recognizer);
-    if (!samples.ok()) return Fail(samples.status());
-    if (absl::Status s = SaveModel(**model, cal_out); !s.ok()) return Fail(s);
-    std::cout << absl::StrFormat("calibrated on %zu samples from %zu photos: %s\n", *samples,
-                                 queries->size(), cal_out);
-    return 0;
-  }
-
-  if (*ev) {
-    if (model_path.empty() && catalog_path.empty()) {
-      if (metric == "ukbench") {
-        return Fail(absl::InvalidArgumentError(
-            "--metric ukbench needs the view ranking, which the service does not return: use "
-            "--model or --catalog"));
-      }
-      return EvalOnline(online, queries_path, json_out, json, eval_options.threads);
-    }
-    absl::StatusOr<std::vector<ManifestEntry>> queries = ReadManifest(queries_path);
-    if (!queries.ok()) return Fail(queries.status());
-    std::unique_ptr<core::Model> model;
-    if (!model_path.empty()) {
-      absl::StatusOr<std::unique_ptr<core::Model>> m = LoadModel(model_path);
-      if (!m.ok()) return Fail(m.status());
-      model = *std::move(m);
+    if (cl.json) {
+      all.push_back(RecognitionJson(images[i], *r));
     } else {
-      absl::StatusOr<std::vector<ManifestEntry>> catalog = ReadManifest(catalog_path);
-      if (!catalog.ok()) return Fail(catalog.status());
-      absl::StatusOr<std::unique_ptr<core::Model>> m =
-          BuildFromManifest(*catalog, settings, on_progress);
-      progress.Done();
-      if (!m.ok()) return Fail(m.status());
-      model = *std::move(m);
+      PrintRecognition(images[i], *r);
     }
-    eval_options.recognizer = settings.recognizer;
-    eval_options.ukbench = metric == "ukbench";
-    absl::StatusOr<EvalReport> report = Evaluate(*model, *queries, eval_options);
-    if (!report.ok()) return Fail(report.status());
-    std::cout << report->ToTable();
-    if (!json_out.empty()) {
-      std::ofstream out(json_out);
-      out << report->ToJson(json).dump(2) << "\n";
-      if (!out) return Fail(absl::PermissionDeniedError("cannot write " + json_out));
-    }
-    return 0;
   }
+  if (cl.json) std::cout << (images.size() == 1 ? all[0] : all).dump(2) << "\n";
+  return 0;
+}
+
+int RunCalibrate(const CommandLine& cl, Progress& progress) {
+  absl::StatusOr<std::unique_ptr<core::Model>> model = LoadModel(cl.cal_model);
+  if (!model.ok()) return Fail(model.status());
+  absl::StatusOr<std::vector<ManifestEntry>> queries = ReadManifest(cl.cal_queries);
+  if (!queries.ok()) return Fail(queries.status());
+  absl::StatusOr<std::vector<core::Features>> features =
+      ExtractAll(*queries, (*model)->options().features, cl.settings.threads,
+                 [&](size_t d, size_t t) { progress("features", d, t); });
+  progress.Done();
+  if (!features.ok()) return Fail(features.status());
+  std::vector<core::Model::CalibrationQuery> cq;
+  for (size_t i = 0; i < queries->size(); ++i) {
+    const std::string& label = (*queries)[i].label;
+    cq.push_back({label == kUnknownLabel ? "" : label, std::move((*features)[i]), 0});
+  }
+  absl::StatusOr<size_t> samples = (*model)->Calibrate(cq, cl.settings.recognizer);
+  if (!samples.ok()) return Fail(samples.status());
+  if (absl::Status s = SaveModel(**model, cl.cal_out); !s.ok()) return Fail(s);
+  std::cout << absl::StrFormat("calibrated on %zu samples from %zu photos: %s\n", *samples,
+                               queries->size(), cl.cal_out);
+  return 0;
+}
+
+// eval: of a model file, of a model built from --catalog, or (with neither) of the server's.
+int RunEval(const CommandLine& cl, Progress& progress) {
+  if (cl.model_path.empty() && cl.catalog_path.empty()) {
+    if (cl.metric == "ukbench") {
+      return Fail(absl::InvalidArgumentError(
+          "--metric ukbench needs the view ranking, which the service does not return: use "
+          "--model or --catalog"));
+    }
+    return EvalOnline(cl.online, cl.queries_path, cl.json_out, cl.json, cl.eval_options.threads);
+  }
+  absl::StatusOr<std::vector<ManifestEntry>> queries = ReadManifest(cl.queries_path);
+  if (!queries.ok()) return Fail(queries.status());
+  absl::StatusOr<std::unique_ptr<core::Model>> model =
+      !cl.model_path.empty() ? LoadModel(cl.model_path)
+                             : BuildFromCatalog(cl.catalog_path, cl.settings, progress);
+  if (!model.ok()) return Fail(model.status());
+  EvalOptions eval_options = cl.eval_options;
+  eval_options.recognizer = cl.settings.recognizer;
+  eval_options.ukbench = cl.metric == "ukbench";
+  absl::StatusOr<EvalReport> report = Evaluate(**model, *queries, eval_options);
+  if (!report.ok()) return Fail(report.status());
+  std::cout << report->ToTable();
+  if (!cl.json_out.empty()) {
+    std::ofstream out(cl.json_out);
+    out << report->ToJson(cl.json).dump(2) << "\n";
+    if (!out) return Fail(absl::PermissionDeniedError("cannot write " + cl.json_out));
+  }
+  return 0;
+}
+
+}  // namespace
+
+int Main(int argc, char** argv) {
+  // glibc otherwise maps and unmaps SIFT's pyramid buffers on every image
+  // (../shared/reference/performance-notes.md: 0.07-0.10 s -> 0.028 s per 348 px photo).
+  mallopt(M_MMAP_THRESHOLD, 32 << 20);
+  mallopt(M_TRIM_THRESHOLD, 256 << 20);
+
+  // The order of these calls is the order of the subcommands in --help.
+  CommandLine cl;
+  cl.app.require_subcommand(1);
+  AddBuildCommand(&cl);
+  AddRecognizeCommand(&cl);
+  AddEvalCommand(&cl);
+  AddCalibrateCommand(&cl);
+  cl.online_commands = AddOnlineCommands(cl.app, cl.online);
+  AddCloudCommands(&cl);
+  try {
+    cl.app.parse(argc, argv);
+  } catch (const CLI::ParseError& e) {
+    return cl.app.exit(e);
+  }
+  ApplyFormula(cl.formula, &cl.settings.recognizer);
+  Progress progress;
+
+  if (*cl.build) return RunBuild(cl, progress);
+  for (CLI::App* c : cl.online_commands) {
+    if (*c) return RunOnline(*c, cl.online);
+  }
+  if (*cl.rois) return RoisCommand(cl.cloud);
+  if (*cl.recognize_cloud) return RecognizeCloudCommand(cl.cloud, cl.online);
+  if (*cl.recognize) return RunRecognize(cl);
+  if (*cl.calibrate) return RunCalibrate(cl, progress);
+  if (*cl.eval) return RunEval(cl, progress);
   return 0;
 }
 

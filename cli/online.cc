@@ -167,6 +167,190 @@ int Import(client::Client& c, const OnlineFlags& f) {
   return failures.empty() ? 0 : static_cast<int>(absl::StatusCode::kInvalidArgument);
 }
 
+int AddViews(client::Client& cl, const OnlineFlags& f) {
+  if (f.images.size() > 1 && (!f.mask.empty() || !f.request_id.empty())) {
+    return Fail(absl::InvalidArgumentError("--mask and --request-id take one image only"));
+  }
+  nlohmann::json all = nlohmann::json::array();
+  for (const std::string& path : f.images) {
+    absl::StatusOr<std::string> bytes = ReadFile(path);
+    if (!bytes.ok()) return Fail(bytes.status());
+    client::AddViewOptions o;
+    o.request_id = f.request_id;
+    o.source = "cli";
+    if (!f.mask.empty()) {
+      absl::StatusOr<std::string> m = ReadFile(f.mask);
+      if (!m.ok()) return Fail(m.status());
+      o.mask_png = *m;
+    }
+    absl::StatusOr<client::AddViewResult> r = cl.AddView(f.label, *bytes, o);
+    if (!r.ok()) {
+      return Fail(absl::Status(r.status().code(), path + ": " + std::string(r.status().message())));
+    }
+    if (f.json) {
+      all.push_back({{"image", path},
+                     {"view_id", r->view_id},
+                     {"object_id", r->object_id},
+                     {"duplicate", r->duplicate},
+                     {"model_version", r->model_version},
+                     {"keypoints", r->num_keypoints},
+                     {"request_id", r->request_id}});
+    } else {
+      std::cout << absl::StrFormat("%s: view %llu of \"%s\"%s, %d keypoints, model %lld\n", path,
+                                   static_cast<unsigned long long>(r->view_id), f.label,
+                                   r->duplicate ? " (already there)" : "", r->num_keypoints,
+                                   static_cast<long long>(r->model_version));
+    }
+  }
+  if (f.json) std::cout << all.dump(2) << "\n";
+  return 0;
+}
+
+int Retrain(client::Client& cl, const OnlineFlags& f) {
+  const client::RetrainOptions o = RetrainOptionsFrom(f.retrain_values, f.retrain_flags);
+  if (!f.wait) {
+    absl::StatusOr<client::RetrainProgress> p = cl.StartRetrain(o);
+    if (!p.ok()) return Fail(p.status());
+    std::cout << (f.json ? nlohmann::json({{"started", true}, {"phase", p->phase}}).dump() + "\n"
+                         : "retrain started; follow it with `odufinder stats`\n");
+    return 0;
+  }
+  absl::StatusOr<client::ModelStats> m =
+      cl.Retrain(o, [&](const client::RetrainProgress& p) { Bar(p.phase, p.done, p.total); });
+  if (!m.ok()) return Fail(m.status());
+  if (f.json) {
+    std::cout << ToJson(*m).dump(2) << "\n";
+  } else {
+    std::cout << absl::StrFormat(
+        "model %lld: %llu views, %llu objects, %llu words (K=%d, L=%d), %.1f s\n",
+        static_cast<long long>(m->version), static_cast<unsigned long long>(m->views),
+        static_cast<unsigned long long>(m->objects), static_cast<unsigned long long>(m->words),
+        m->branching, m->levels, m->build_seconds);
+  }
+  return 0;
+}
+
+int CancelRetrain(client::Client& cl, const OnlineFlags& f) {
+  absl::StatusOr<bool> r = cl.CancelRetrain();
+  if (!r.ok()) return Fail(r.status());
+  std::cout << (f.json ? nlohmann::json({{"cancelled", *r}}).dump() + "\n"
+                       : (*r ? "retrain cancelled\n" : "no retrain was running\n"));
+  return 0;
+}
+
+int ListObjects(client::Client& cl, const OnlineFlags& f) {
+  absl::StatusOr<std::vector<client::ObjectInfo>> r = cl.ListObjects();
+  if (!r.ok()) return Fail(r.status());
+  nlohmann::json all = nlohmann::json::array();
+  for (const client::ObjectInfo& o : *r) {
+    if (f.json) {
+      all.push_back({{"object_id", o.object_id}, {"label", o.label}, {"views", o.num_views}});
+    } else {
+      std::cout << absl::StrFormat("%6llu  %-40s %llu views\n",
+                                   static_cast<unsigned long long>(o.object_id), o.label,
+                                   static_cast<unsigned long long>(o.num_views));
+    }
+  }
+  if (f.json) std::cout << all.dump(2) << "\n";
+  if (!f.json) std::cout << r->size() << " objects\n";
+  return 0;
+}
+
+int ListViews(client::Client& cl, const OnlineFlags& f) {
+  auto r = cl.GetObject(f.target);
+  if (!r.ok()) return Fail(r.status());
+  nlohmann::json all = nlohmann::json::array();
+  for (const client::ViewInfo& v : r->second) {
+    if (f.json) {
+      all.push_back({{"view_id", v.view_id},
+                     {"request_id", v.request_id},
+                     {"source", v.source},
+                     {"robot_id", v.robot_id},
+                     {"width", v.image_width},
+                     {"height", v.image_height},
+                     {"keypoints", v.num_keypoints},
+                     {"created_at_unix_ms", v.created_at_unix_ms}});
+    } else {
+      std::cout << absl::StrFormat("%8llu  %dx%d  %4d keypoints  %s  %s\n",
+                                   static_cast<unsigned long long>(v.view_id), v.image_width,
+                                   v.image_height, v.num_keypoints, v.source, v.request_id);
+    }
+  }
+  if (f.json) std::cout << all.dump(2) << "\n";
+  return 0;
+}
+
+int DeleteView(client::Client& cl, const OnlineFlags& f) {
+  absl::StatusOr<bool> r = cl.DeleteView(f.view_id);
+  if (!r.ok()) return Fail(r.status());
+  std::cout << (f.json
+                    ? nlohmann::json({{"deleted", f.view_id}, {"object_deleted", *r}}).dump() + "\n"
+                    : absl::StrFormat("view %llu deleted%s\n",
+                                      static_cast<unsigned long long>(f.view_id),
+                                      *r ? " (and its object, it had no other view)" : ""));
+  return 0;
+}
+
+int DeleteObject(client::Client& cl, const OnlineFlags& f) {
+  absl::StatusOr<uint64_t> r = cl.DeleteObject(f.target);
+  if (!r.ok()) return Fail(r.status());
+  std::cout << (f.json ? nlohmann::json({{"views_deleted", *r}}).dump() + "\n"
+                       : absl::StrFormat("\"%s\" deleted with %llu views\n", f.target,
+                                         static_cast<unsigned long long>(*r)));
+  return 0;
+}
+
+int Stats(client::Client& cl, const OnlineFlags& f) {
+  absl::StatusOr<client::ServerStats> s = cl.GetStats();
+  if (!s.ok()) return Fail(s.status());
+  if (f.json) {
+    std::cout << nlohmann::json({{"objects", s->objects},
+                                 {"views", s->views},
+                                 {"words", s->words},
+                                 {"model_version", s->model_version},
+                                 {"index_memory_bytes", s->index_memory_bytes},
+                                 {"uptime_seconds", s->uptime_seconds},
+                                 {"retrain_running", s->retrain_running},
+                                 {"retrain_phase", s->retrain_progress.phase},
+                                 {"recognize_calls", s->recognize_calls},
+                                 {"add_view_calls", s->add_view_calls}})
+                     .dump(2)
+              << "\n";
+  } else {
+    std::cout << absl::StrFormat(
+        "%llu objects, %llu views, model %lld (%llu words), index %.1f MB, up %.0f s, "
+        "%llu Recognize, %llu AddView%s\n",
+        static_cast<unsigned long long>(s->objects), static_cast<unsigned long long>(s->views),
+        static_cast<long long>(s->model_version), static_cast<unsigned long long>(s->words),
+        s->index_memory_bytes / 1e6, s->uptime_seconds,
+        static_cast<unsigned long long>(s->recognize_calls),
+        static_cast<unsigned long long>(s->add_view_calls),
+        s->retrain_running
+            ? absl::StrFormat("; retrain running: %s %llu/%llu", s->retrain_progress.phase,
+                              static_cast<unsigned long long>(s->retrain_progress.done),
+                              static_cast<unsigned long long>(s->retrain_progress.total))
+            : "");
+  }
+  return 0;
+}
+
+int Backup(client::Client& cl, const OnlineFlags& f) {
+  absl::StatusOr<uint64_t> r = cl.Backup(f.backup_path);
+  if (!r.ok()) return Fail(r.status());
+  std::cout << (f.json ? nlohmann::json({{"path", f.backup_path}, {"bytes", *r}}).dump() + "\n"
+                       : absl::StrFormat("backup written on the server: %s (%llu bytes)\n",
+                                         f.backup_path, static_cast<unsigned long long>(*r)));
+  return 0;
+}
+
+int Health(client::Client& cl, const OnlineFlags& f) {
+  absl::StatusOr<bool> r = cl.Health();
+  if (!r.ok()) return Fail(r.status());
+  std::cout << (f.json ? nlohmann::json({{"serving", *r}}).dump() + "\n"
+                       : (*r ? "SERVING\n" : "NOT_SERVING\n"));
+  return *r ? 0 : static_cast<int>(absl::StatusCode::kUnavailable);
+}
+
 }  // namespace
 
 std::vector<CLI::App*> AddOnlineCommands(CLI::App& app, OnlineFlags& f) {
@@ -239,180 +423,16 @@ int RunOnline(const CLI::App& cmd, const OnlineFlags& f) {
   client::Client& cl = **c;
   const std::string name = cmd.get_name();
   if (name == "import") return Import(cl, f);
-  if (name == "add-view") {
-    if (f.images.size() > 1 && (!f.mask.empty() || !f.request_id.empty())) {
-      return Fail(absl::InvalidArgumentError("--mask and --request-id take one image only"));
-    }
-    nlohmann::json all = nlohmann::json::array();
-    for (const std::string& path : f.images) {
-      absl::StatusOr<std::string> bytes = ReadFile(path);
-      if (!bytes.ok()) return Fail(bytes.status());
-      client::AddViewOptions o;
-      o.request_id = f.request_id;
-      o.source = "cli";
-      if (!f.mask.empty()) {
-        absl::StatusOr<std::string> m = ReadFile(f.mask);
-        if (!m.ok()) return Fail(m.status());
-        o.mask_png = *m;
-      }
-      absl::StatusOr<client::AddViewResult> r = cl.AddView(f.label, *bytes, o);
-      if (!r.ok())
-        return Fail(
-            absl::Status(r.status().code(), path + ": " + std::string(r.status().message())));
-      if (f.json) {
-        all.push_back({{"image", path},
-                       {"view_id", r->view_id},
-                       {"object_id", r->object_id},
-                       {"duplicate", r->duplicate},
-                       {"model_version", r->model_version},
-                       {"keypoints", r->num_keypoints},
-                       {"request_id", r->request_id}});
-      } else {
-        std::cout << absl::StrFormat("%s: view %llu of \"%s\"%s, %d keypoints, model %lld\n", path,
-                                     static_cast<unsigned long long>(r->view_id), f.label,
-                                     r->duplicate ? " (already there)" : "", r->num_keypoints,
-                                     static_cast<long long>(r->model_version));
-      }
-    }
-    if (f.json) std::cout << all.dump(2) << "\n";
-    return 0;
-  }
-  if (name == "retrain") {
-    const client::RetrainOptions o = RetrainOptionsFrom(f.retrain_values, f.retrain_flags);
-    if (!f.wait) {
-      absl::StatusOr<client::RetrainProgress> p = cl.StartRetrain(o);
-      if (!p.ok()) return Fail(p.status());
-      std::cout << (f.json ? nlohmann::json({{"started", true}, {"phase", p->phase}}).dump() + "\n"
-                           : "retrain started; follow it with `odufinder stats`\n");
-      return 0;
-    }
-    absl::StatusOr<client::ModelStats> m =
-        cl.Retrain(o, [&](const client::RetrainProgress& p) { Bar(p.phase, p.done, p.total); });
-    if (!m.ok()) return Fail(m.status());
-    if (f.json) {
-      std::cout << ToJson(*m).dump(2) << "\n";
-    } else {
-      std::cout << absl::StrFormat(
-          "model %lld: %llu views, %llu objects, %llu words (K=%d, L=%d), %.1f s\n",
-          static_cast<long long>(m->version), static_cast<unsigned long long>(m->views),
-          static_cast<unsigned long long>(m->objects), static_cast<unsigned long long>(m->words),
-          m->branching, m->levels, m->build_seconds);
-    }
-    return 0;
-  }
-  if (name == "cancel-retrain") {
-    absl::StatusOr<bool> r = cl.CancelRetrain();
-    if (!r.ok()) return Fail(r.status());
-    std::cout << (f.json ? nlohmann::json({{"cancelled", *r}}).dump() + "\n"
-                         : (*r ? "retrain cancelled\n" : "no retrain was running\n"));
-    return 0;
-  }
-  if (name == "objects") {
-    absl::StatusOr<std::vector<client::ObjectInfo>> r = cl.ListObjects();
-    if (!r.ok()) return Fail(r.status());
-    nlohmann::json all = nlohmann::json::array();
-    for (const client::ObjectInfo& o : *r) {
-      if (f.json) {
-        all.push_back({{"object_id", o.object_id}, {"label", o.label}, {"views", o.num_views}});
-      } else {
-        std::cout << absl::StrFormat("%6llu  %-40s %llu views\n",
-                                     static_cast<unsigned long long>(o.object_id), o.label,
-                                     static_cast<unsigned long long>(o.num_views));
-      }
-    }
-    if (f.json) std::cout << all.dump(2) << "\n";
-    if (!f.json) std::cout << r->size() << " objects\n";
-    return 0;
-  }
-  if (name == "views") {
-    auto r = cl.GetObject(f.target);
-    if (!r.ok()) return Fail(r.status());
-    nlohmann::json all = nlohmann::json::array();
-    for (const client::ViewInfo& v : r->second) {
-      if (f.json) {
-        all.push_back({{"view_id", v.view_id},
-                       {"request_id", v.request_id},
-                       {"source", v.source},
-                       {"robot_id", v.robot_id},
-                       {"width", v.image_width},
-                       {"height", v.image_height},
-                       {"keypoints", v.num_keypoints},
-                       {"created_at_unix_ms", v.created_at_unix_ms}});
-      } else {
-        std::cout << absl::StrFormat("%8llu  %dx%d  %4d keypoints  %s  %s\n",
-                                     static_cast<unsigned long long>(v.view_id), v.image_width,
-                                     v.image_height, v.num_keypoints, v.source, v.request_id);
-      }
-    }
-    if (f.json) std::cout << all.dump(2) << "\n";
-    return 0;
-  }
-  if (name == "delete-view") {
-    absl::StatusOr<bool> r = cl.DeleteView(f.view_id);
-    if (!r.ok()) return Fail(r.status());
-    std::cout << (f.json ? nlohmann::json({{"deleted", f.view_id}, {"object_deleted", *r}}).dump() +
-                               "\n"
-                         : absl::StrFormat("view %llu deleted%s\n",
-                                           static_cast<unsigned long long>(f.view_id),
-                                           *r ? " (and its object, it had no other view)" : ""));
-    return 0;
-  }
-  if (name == "delete-object") {
-    absl::StatusOr<uint64_t> r = cl.DeleteObject(f.target);
-    if (!r.ok()) return Fail(r.status());
-    std::cout << (f.json ? nlohmann::json({{"views_deleted", *r}}).dump() + "\n"
-                         : absl::StrFormat("\"%s\" deleted with %llu views\n", f.target,
-                                           static_cast<unsigned long long>(*r)));
-    return 0;
-  }
-  if (name == "stats") {
-    absl::StatusOr<client::ServerStats> s = cl.GetStats();
-    if (!s.ok()) return Fail(s.status());
-    if (f.json) {
-      std::cout << nlohmann::json({{"objects", s->objects},
-                                   {"views", s->views},
-                                   {"words", s->words},
-                                   {"model_version", s->model_version},
-                                   {"index_memory_bytes", s->index_memory_bytes},
-                                   {"uptime_seconds", s->uptime_seconds},
-                                   {"retrain_running", s->retrain_running},
-                                   {"retrain_phase", s->retrain_progress.phase},
-                                   {"recognize_calls", s->recognize_calls},
-                                   {"add_view_calls", s->add_view_calls}})
-                       .dump(2)
-                << "\n";
-    } else {
-      std::cout << absl::StrFormat(
-          "%llu objects, %llu views, model %lld (%llu words), index %.1f MB, up %.0f s, "
-          "%llu Recognize, %llu AddView%s\n",
-          static_cast<unsigned long long>(s->objects), static_cast<unsigned long long>(s->views),
-          static_cast<long long>(s->model_version), static_cast<unsigned long long>(s->words),
-          s->index_memory_bytes / 1e6, s->uptime_seconds,
-          static_cast<unsigned long long>(s->recognize_calls),
-          static_cast<unsigned long long>(s->add_view_calls),
-          s->retrain_running
-              ? absl::StrFormat("; retrain running: %s %llu/%llu", s->retrain_progress.phase,
-                                static_cast<unsigned long long>(s->retrain_progress.done),
-                                static_cast<unsigned long long>(s->retrain_progress.total))
-              : "");
-    }
-    return 0;
-  }
-  if (name == "backup") {
-    absl::StatusOr<uint64_t> r = cl.Backup(f.backup_path);
-    if (!r.ok()) return Fail(r.status());
-    std::cout << (f.json ? nlohmann::json({{"path", f.backup_path}, {"bytes", *r}}).dump() + "\n"
-                         : absl::StrFormat("backup written on the server: %s (%llu bytes)\n",
-                                           f.backup_path, static_cast<unsigned long long>(*r)));
-    return 0;
-  }
-  if (name == "health") {
-    absl::StatusOr<bool> r = cl.Health();
-    if (!r.ok()) return Fail(r.status());
-    std::cout << (f.json ? nlohmann::json({{"serving", *r}}).dump() + "\n"
-                         : (*r ? "SERVING\n" : "NOT_SERVING\n"));
-    return *r ? 0 : static_cast<int>(absl::StatusCode::kUnavailable);
-  }
+  if (name == "add-view") return AddViews(cl, f);
+  if (name == "retrain") return Retrain(cl, f);
+  if (name == "cancel-retrain") return CancelRetrain(cl, f);
+  if (name == "objects") return ListObjects(cl, f);
+  if (name == "views") return ListViews(cl, f);
+  if (name == "delete-view") return DeleteView(cl, f);
+  if (name == "delete-object") return DeleteObject(cl, f);
+  if (name == "stats") return Stats(cl, f);
+  if (name == "backup") return Backup(cl, f);
+  if (name == "health") return Health(cl, f);
   return Fail(absl::InternalError("unknown online command " + name));
 }
 

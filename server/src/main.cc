@@ -53,8 +53,9 @@ std::string HugePagesReport() {
          (asked ? ")" : "; GLIBC_TUNABLES=glibc.malloc.hugetlb=1 starts a large library faster)");
 }
 
-int Main(int argc, char** argv) {
-  CLI::App app{"odufinder-server: the ODUfinder model-library service (gRPC)"};
+// Every flag of the server. CLI11 writes into these members while parsing; the values they
+// start with are the defaults --help shows.
+struct ServerFlags {
   std::string listen = "127.0.0.1:50051";
   std::string db;
   std::string port_file;
@@ -64,182 +65,180 @@ int Main(int argc, char** argv) {
   int64_t max_message_bytes = 16 << 20;
   odu::server::ServiceOptions service;
   odu::library::LibraryOptions library;
-  service.workers = std::max(2u, std::thread::hardware_concurrency());
-  app.set_config("--config", "", "TOML or INI file with any of these options (flags win)");
-  app.allow_config_extras(false);  // a misspelt key is an error, not a silent default
-  app.add_option("--listen", listen, "address to serve on, HOST:PORT (port 0 = any free port)")
+  odu::storage::SqliteOptions store_options;
+  int opencv_threads = 1;
+};
+
+// Registers every flag of `f` on `app`, in the order --help lists them.
+void AddServerFlags(CLI::App* app, ServerFlags* f) {
+  f->service.workers = std::max(2u, std::thread::hardware_concurrency());
+  app->set_config("--config", "", "TOML or INI file with any of these options (flags win)");
+  app->allow_config_extras(false);  // a misspelt key is an error, not a silent default
+  app->add_option("--listen", f->listen, "address to serve on, HOST:PORT (port 0 = any free port)")
       ->capture_default_str();
-  app.add_option("--db", db, "SQLite database file (created with an empty library when absent)")
+  app->add_option("--db", f->db, "SQLite database file (created with an empty library when absent)")
       ->required();
-  app.add_option("--port-file", port_file, "write the bound port to this file once serving");
-  app.add_option("--log-format", log_format, "text, or json: one JSON object per call")
+  app->add_option("--port-file", f->port_file, "write the bound port to this file once serving");
+  app->add_option("--log-format", f->log_format, "text, or json: one JSON object per call")
       ->check(CLI::IsMember({"text", "json"}))
       ->capture_default_str();
-  app.add_option("--log-level", log_level, "trace, debug, info, warn, error")
+  app->add_option("--log-level", f->log_level, "trace, debug, info, warn, error")
       ->check(CLI::IsMember({"trace", "debug", "info", "warn", "error"}))
       ->capture_default_str();
-  app.add_option("--workers", service.workers, "threads decoding images and recognizing")
+  app->add_option("--workers", f->service.workers, "threads decoding images and recognizing")
       ->check(CLI::Range(1, 256))
       ->capture_default_str();
-  app.add_option("--max-concurrent-recognize", service.max_concurrent_recognize,
-                 "Recognize calls queued or running; more fail with RESOURCE_EXHAUSTED")
+  app->add_option("--max-concurrent-recognize", f->service.max_concurrent_recognize,
+                  "Recognize calls queued or running; more fail with RESOURCE_EXHAUSTED")
       ->check(CLI::Range(1, 10000))
       ->capture_default_str();
-  app.add_option("--max-concurrent-add-view", service.max_concurrent_add_view,
-                 "AddView calls queued or running; more fail with RESOURCE_EXHAUSTED")
+  app->add_option("--max-concurrent-add-view", f->service.max_concurrent_add_view,
+                  "AddView calls queued or running; more fail with RESOURCE_EXHAUSTED")
       ->check(CLI::Range(1, 10000))
       ->capture_default_str();
-  app.add_option("--max-message-bytes", max_message_bytes,
-                 "largest request accepted; larger ones get RESOURCE_EXHAUSTED")
+  app->add_option("--max-message-bytes", f->max_message_bytes,
+                  "largest request accepted; larger ones get RESOURCE_EXHAUSTED")
       ->check(CLI::Range(int64_t{1} << 16, int64_t{1} << 30))
       ->capture_default_str();
-  app.add_option("--max-image-pixels", service.image_limits.max_pixels,
-                 "largest image (width x height) accepted, read from its header")
+  app->add_option("--max-image-pixels", f->service.image_limits.max_pixels,
+                  "largest image (width x height) accepted, read from its header")
       ->capture_default_str();
-  app.add_option("--max-image-side", service.image_limits.max_side,
-                 "longest image side accepted, pixels")
+  app->add_option("--max-image-side", f->service.image_limits.max_side,
+                  "longest image side accepted, pixels")
       ->capture_default_str();
-  app.add_option("--drain-seconds", drain_seconds,
-                 "on SIGTERM/SIGINT, how long in-flight calls may finish")
+  app->add_option("--drain-seconds", f->drain_seconds,
+                  "on SIGTERM/SIGINT, how long in-flight calls may finish")
       ->check(CLI::Range(0.0, 3600.0))
       ->capture_default_str();
-  app.add_option("--feature-cache-views", library.feature_cache_views,
-                 "views whose keypoints and descriptors stay in memory (~200 KB each)")
+  app->add_option("--feature-cache-views", f->library.feature_cache_views,
+                  "views whose keypoints and descriptors stay in memory (~200 KB each)")
       ->capture_default_str();
-  app.add_option("--calibration-queries", library.calibration_queries,
-                 "warped stored images a retrain fits the confidence model on (0 = none)")
+  app->add_option("--calibration-queries", f->library.calibration_queries,
+                  "warped stored images a retrain fits the confidence model on (0 = none)")
       ->capture_default_str();
-  app.add_option("--retrain-threads", library.retrain_threads, "threads of the tree build")
+  app->add_option("--retrain-threads", f->library.retrain_threads, "threads of the tree build")
       ->check(CLI::Range(1, 256))
       ->capture_default_str();
-  app.add_option("--load-threads", library.load_threads,
-                 "threads indexing the views at start-up and after a retrain's index pass")
+  app->add_option("--load-threads", f->library.load_threads,
+                  "threads indexing the views at start-up and after a retrain's index pass")
       ->check(CLI::Range(1, 256))
       ->capture_default_str();
-  odu::storage::SqliteOptions store_options;
-  app.add_option("--read-ahead-threads", store_options.prefetch_threads,
-                 "connections reading the library ahead of the start-up's scan, so that several "
-                 "disk reads are in flight on a cold start (0 = none)")
+  app->add_option("--read-ahead-threads", f->store_options.prefetch_threads,
+                  "connections reading the library ahead of the start-up's scan, so that several "
+                  "disk reads are in flight on a cold start (0 = none)")
       ->check(CLI::Range(0, 16))
       ->capture_default_str();
-  int opencv_threads = 1;
-  app.add_option("--opencv-threads", opencv_threads,
-                 "threads one call's SIFT may use (1 = each call on one core: the most calls/s "
-                 "when several robots or ROIs are in flight; 0 = one per core: a lone call is "
-                 "answered sooner, but concurrent calls scale poorly)")
+  app->add_option("--opencv-threads", f->opencv_threads,
+                  "threads one call's SIFT may use (1 = each call on one core: the most calls/s "
+                  "when several robots or ROIs are in flight; 0 = one per core: a lone call is "
+                  "answered sooner, but concurrent calls scale poorly)")
       ->check(CLI::Range(0, 256))
       ->capture_default_str();
-  app.add_option("--min-confidence", library.recognizer.min_confidence,
-                 "confidence an object needs to be accepted")
+  app->add_option("--min-confidence", f->library.recognizer.min_confidence,
+                  "confidence an object needs to be accepted")
       ->check(CLI::Range(0.0, 1.0))
       ->capture_default_str();
   // The first model's options (a retrain starts from the current model's and changes those its
   // request sets): every model option, from core/model_options.h.
   odu::core::AddModelOptionFlags(
-      app.add_option_group("first model", "options of the model the first retrain builds"),
-      &library.model);
-  CLI11_PARSE(app, argc, argv);
+      app->add_option_group("first model", "options of the model the first retrain builds"),
+      &f->library.model);
+}
 
-  // Signals are taken synchronously by this thread; every thread started later inherits the
-  // mask, so no handler runs in the middle of gRPC or SQLite.
+// Signals are taken synchronously by the calling thread; every thread started later inherits
+// the mask, so no handler runs in the middle of gRPC or SQLite.
+sigset_t BlockStopSignals() {
   sigset_t signals;
   sigemptyset(&signals);
   sigaddset(&signals, SIGTERM);
   sigaddset(&signals, SIGINT);
   pthread_sigmask(SIG_BLOCK, &signals, nullptr);
+  return signals;
+}
 
-  auto log = spdlog::stderr_logger_mt("odufinder");
-  if (log_format == "json") {
-    log->set_pattern(odu::server::kJsonLogPattern);
-    service.json_logs = true;
-  } else {
-    log->set_pattern(odu::server::kTextLogPattern);
-  }
-  log->set_level(spdlog::level::from_str(log_level));
-  log->flush_on(spdlog::level::info);
-  auto info = [&](const std::string& m) {
-    log->info("{}", odu::server::MessageBody(service.json_logs, m));
-  };
-  if (absl::Status s = service.image_limits.Validate(); !s.ok()) {
-    std::cerr << "odufinder-server: " << s.message() << "\n";
-    return 2;
-  }
+// The process's logger (the service writes its call lines to it too) and the free-text lines
+// of start-up and shutdown, in the format --log-format chose (log_format.h).
+struct ServerLog {
+  std::shared_ptr<spdlog::logger> logger;
+  bool json = false;
 
-  info(HugePagesReport());
-  // OpenCV's thread pool is the process's: the setting holds for every call (docs/BENCHMARKS.md,
-  // throughput).
+  void Info(const std::string& m) const { logger->info("{}", odu::server::MessageBody(json, m)); }
+  void Warn(const std::string& m) const { logger->warn("{}", odu::server::MessageBody(json, m)); }
+  void Error(const std::string& m) const { logger->error("{}", odu::server::MessageBody(json, m)); }
+};
+
+ServerLog StartLogging(const ServerFlags& f) {
+  ServerLog log{spdlog::stderr_logger_mt("odufinder"), f.log_format == "json"};
+  log.logger->set_pattern(log.json ? odu::server::kJsonLogPattern : odu::server::kTextLogPattern);
+  log.logger->set_level(spdlog::level::from_str(f.log_level));
+  log.logger->flush_on(spdlog::level::info);
+  return log;
+}
+
+// OpenCV's thread pool is the process's: the setting holds for every call (docs/BENCHMARKS.md,
+// throughput).
+void SetOpenCvThreads(int opencv_threads, const ServerLog& log) {
   if (opencv_threads > 0) cv::setNumThreads(opencv_threads);
-  info("OpenCV: " + std::to_string(cv::getNumThreads()) + " thread" +
-       (cv::getNumThreads() == 1 ? "" : "s") + " per call (--opencv-threads " +
-       std::to_string(opencv_threads) + (opencv_threads == 0 ? ": one per core)" : ")"));
+  log.Info("OpenCV: " + std::to_string(cv::getNumThreads()) + " thread" +
+           (cv::getNumThreads() == 1 ? "" : "s") + " per call (--opencv-threads " +
+           std::to_string(opencv_threads) + (opencv_threads == 0 ? ": one per core)" : ")"));
+}
+
+// Opens (or creates) the database and loads the active model and every view.
+absl::StatusOr<std::unique_ptr<odu::library::Library>> OpenLibrary(const ServerFlags& f,
+                                                                   const ServerLog& log) {
   const auto t0 = std::chrono::steady_clock::now();
   absl::StatusOr<std::unique_ptr<odu::storage::Store>> store =
-      odu::storage::OpenSqliteStore(db, store_options);
+      odu::storage::OpenSqliteStore(f.db, f.store_options);
   if (!store.ok()) {
-    std::cerr << "odufinder-server: cannot open database " << db << ": " << store.status().message()
-              << "\n";
-    return 1;
+    return absl::Status(store.status().code(), "cannot open database " + f.db + ": " +
+                                                   std::string(store.status().message()));
   }
-  absl::StatusOr<std::unique_ptr<odu::library::Library>> lib =
-      odu::library::Library::Open(*std::move(store), library, info);
+  absl::StatusOr<std::unique_ptr<odu::library::Library>> lib = odu::library::Library::Open(
+      *std::move(store), f.library, [&log](const std::string& m) { log.Info(m); });
   if (!lib.ok()) {
-    std::cerr << "odufinder-server: cannot load the library from " << db << ": "
-              << lib.status().message() << "\n";
-    return 1;
+    return absl::Status(lib.status().code(), "cannot load the library from " + f.db + ": " +
+                                                 std::string(lib.status().message()));
   }
-  info(
+  log.Info(
       "library loaded in " +
       std::to_string(std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count()) +
       " s");
+  return lib;
+}
 
-  absl::StatusOr<std::unique_ptr<odu::server::Service>> svc =
-      odu::server::Service::Create(**lib, service, log);
-  if (!svc.ok()) {
-    std::cerr << "odufinder-server: " << svc.status().message() << "\n";
-    return 1;
-  }
-  odu::server::HealthService health;  // ours, not gRPC's default (health.h says why)
+// The gRPC server with our services, listening; null (or *port 0) when it cannot listen.
+std::unique_ptr<grpc::Server> StartServer(const ServerFlags& f, grpc::Service* service,
+                                          odu::server::HealthService* health, int* port) {
   grpc::reflection::InitProtoReflectionServerBuilderPlugin();
   grpc::ServerBuilder builder;
-  int port = 0;
-  builder.AddListeningPort(listen, grpc::InsecureServerCredentials(), &port);
-  builder.SetMaxReceiveMessageSize(static_cast<int>(max_message_bytes));
-  builder.SetMaxSendMessageSize(static_cast<int>(max_message_bytes));
-  builder.RegisterService(svc->get());
-  builder.RegisterService(&health);
-  std::unique_ptr<grpc::Server> server = builder.BuildAndStart();
-  if (!server || port == 0) {
-    std::cerr << "odufinder-server: cannot listen on " << listen << "\n";
-    return 1;
-  }
-  health.SetServing(true);
-  info("serving on port " + std::to_string(port) + " (" + listen + "), database " + db);
-  if (!port_file.empty()) {
-    // Written through a rename so a reader never sees half a number.
-    std::ofstream(port_file + ".tmp") << port << "\n";
-    std::rename((port_file + ".tmp").c_str(), port_file.c_str());
-  }
+  builder.AddListeningPort(f.listen, grpc::InsecureServerCredentials(), port);
+  builder.SetMaxReceiveMessageSize(static_cast<int>(f.max_message_bytes));
+  builder.SetMaxSendMessageSize(static_cast<int>(f.max_message_bytes));
+  builder.RegisterService(service);
+  builder.RegisterService(health);
+  return builder.BuildAndStart();
+}
 
-  int sig = 0;
-  sigwait(&signals, &sig);
-  info(std::string("signal ") + (sig == SIGTERM ? "SIGTERM" : "SIGINT") + ": draining");
+// Health NOT_SERVING, in-flight calls drained up to drain_seconds, then gRPC stopped.
+void DrainAndStop(double drain_seconds, odu::server::Service& service,
+                  odu::server::HealthService& health, grpc::Server& server, const ServerLog& log) {
   const auto drain = std::chrono::milliseconds(static_cast<int64_t>(drain_seconds * 1000));
   const auto drain_start = std::chrono::steady_clock::now();
   health.SetServing(false);
   // Calls still arriving get UNAVAILABLE from our handlers while gRPC serves on, a running
   // retrain is abandoned; only once the calls are done and a quiet spell passed (or at the
   // deadline) does gRPC stop (service.h, Drain).
-  const int running = (*svc)->Drain(drain_start + drain, std::chrono::milliseconds(500));
+  const int running = service.Drain(drain_start + drain, std::chrono::milliseconds(500));
   const double drained_s =
       std::chrono::duration<double>(std::chrono::steady_clock::now() - drain_start).count();
   if (running > 0) {
-    log->warn("{}", odu::server::MessageBody(
-                        service.json_logs,
-                        absl::StrFormat("%d call%s still running at the drain deadline (%.1f s); "
-                                        "gRPC cancels them",
-                                        running, running == 1 ? "" : "s", drain_seconds)));
+    log.Warn(
+        absl::StrFormat("%d call%s still running at the drain deadline (%.1f s); "
+                        "gRPC cancels them",
+                        running, running == 1 ? "" : "s", drain_seconds));
   } else {
-    info(absl::StrFormat("drained in %.2f s", drained_s));
+    log.Info(absl::StrFormat("drained in %.2f s", drained_s));
   }
   health.Shutdown();  // watch streams end now
   // No call of ours is running now (or the deadline came): what is left are idle connections
@@ -249,14 +248,58 @@ int Main(int argc, char** argv) {
   const auto left = std::clamp<std::chrono::steady_clock::duration>(
       drain_start + drain - std::chrono::steady_clock::now(),
       std::chrono::steady_clock::duration::zero(), std::chrono::milliseconds(500));
-  server->Shutdown(std::chrono::system_clock::now() + left);
-  server->Wait();
+  server.Shutdown(std::chrono::system_clock::now() + left);
+  server.Wait();
+}
+
+// A start-up failure: one line on stderr, and the exit status.
+int Fail(const absl::Status& s, int exit_status) {
+  std::cerr << "odufinder-server: " << s.message() << "\n";
+  return exit_status;
+}
+
+int Main(int argc, char** argv) {
+  CLI::App app{"odufinder-server: the ODUfinder model-library service (gRPC)"};
+  ServerFlags flags;
+  AddServerFlags(&app, &flags);
+  CLI11_PARSE(app, argc, argv);
+
+  const sigset_t signals = BlockStopSignals();
+  const ServerLog log = StartLogging(flags);
+  flags.service.json_logs = log.json;
+  if (absl::Status s = flags.service.image_limits.Validate(); !s.ok()) return Fail(s, 2);
+
+  log.Info(HugePagesReport());
+  SetOpenCvThreads(flags.opencv_threads, log);
+  absl::StatusOr<std::unique_ptr<odu::library::Library>> lib = OpenLibrary(flags, log);
+  if (!lib.ok()) return Fail(lib.status(), 1);
+  absl::StatusOr<std::unique_ptr<odu::server::Service>> svc =
+      odu::server::Service::Create(**lib, flags.service, log.logger);
+  if (!svc.ok()) return Fail(svc.status(), 1);
+  odu::server::HealthService health;  // ours, not gRPC's default (health.h says why)
+  int port = 0;
+  std::unique_ptr<grpc::Server> server = StartServer(flags, svc->get(), &health, &port);
+  if (!server || port == 0) {
+    return Fail(absl::UnavailableError("cannot listen on " + flags.listen), 1);
+  }
+  health.SetServing(true);
+  log.Info("serving on port " + std::to_string(port) + " (" + flags.listen + "), database " +
+           flags.db);
+  if (!flags.port_file.empty()) {
+    // Written through a rename so a reader never sees half a number.
+    std::ofstream(flags.port_file + ".tmp") << port << "\n";
+    std::rename((flags.port_file + ".tmp").c_str(), flags.port_file.c_str());
+  }
+
+  int sig = 0;
+  sigwait(&signals, &sig);
+  log.Info(std::string("signal ") + (sig == SIGTERM ? "SIGTERM" : "SIGINT") + ": draining");
+  DrainAndStop(flags.drain_seconds, **svc, health, *server, log);
   if (absl::Status s = (*lib)->store().Checkpoint(); !s.ok()) {
-    log->error("{}", odu::server::MessageBody(
-                         service.json_logs, "WAL checkpoint failed: " + std::string(s.message())));
+    log.Error("WAL checkpoint failed: " + std::string(s.message()));
     return 1;
   }
-  info("stopped");
+  log.Info("stopped");
   return 0;
 }
 
