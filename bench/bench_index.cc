@@ -343,6 +343,121 @@ std::optional<int> ParseArgs(int argc, char** argv, Options* o) {
   return std::nullopt;
 }
 
+// A point's queries: noisy views of random stored documents.
+struct Queries {
+  std::vector<std::vector<uint32_t>> words;
+  std::vector<uint64_t> sources;  // the document each one is a view of
+};
+
+// kNumQueries queries of the first `point` documents; `rng` goes on to draw the removals.
+Queries MakeQueries(size_t point, const ZipfWords& zipf, DocGenerator& query_gen, SplitMix64& rng) {
+  Queries queries;
+  for (int i = 0; i < kNumQueries; ++i) {
+    const uint64_t src = rng.Below(static_cast<uint32_t>(point));
+    std::vector<uint32_t> q;
+    for (uint32_t w : query_gen.Make(src)) {
+      if (q.size() < kQueryWords && rng.Uniform() < kQueryOverlap) q.push_back(w);
+    }
+    SplitMix64 fresh(rng.Next());
+    while (q.size() < kQueryWords) q.push_back(zipf.Draw(fresh));
+    queries.words.push_back(std::move(q));
+    queries.sources.push_back(src);
+  }
+  return queries;
+}
+
+// Postings a query walks, on average: its distinct words' document frequencies (all idf > 0
+// here unless a word is in every document).
+double TouchedPostings(const Queries& queries, const std::vector<uint32_t>& doc_freq,
+                       size_t point) {
+  double touched = 0.0;
+  for (const auto& q : queries.words) {
+    for (const TermCount& t : CountTerms(q)) {
+      if (doc_freq[t.word] < point) touched += doc_freq[t.word];
+    }
+  }
+  return touched / kNumQueries;
+}
+
+// The index's times, kRepetitions x kNumQueries in that order, and its hits for each query.
+struct IndexTimes {
+  std::vector<double> ms;
+  std::vector<std::vector<InvertedIndex::Hit>> hits;
+};
+
+IndexTimes TimeIndex(const InvertedIndex& idx, const Queries& queries) {
+  IndexTimes out;
+  out.hits.resize(kNumQueries);
+  for (int rep = 0; rep < kRepetitions; ++rep) {
+    for (int i = 0; i < kNumQueries; ++i) {
+      const auto a = Clock::now();
+      out.hits[i] = idx.Query(queries.words[i], kTopN);
+      out.ms.push_back(1e3 * Seconds(a, Clock::now()));
+    }
+  }
+  return out;
+}
+
+// Removes and re-adds documents that no query came from; the count moves by far less than
+// idf_refresh_fraction, so no refresh hides in these times, and the table stays. The Remove
+// times in us; nullopt when a re-add failed.
+std::optional<std::vector<double>> TimeRemoves(InvertedIndex& idx, DocGenerator& gen,
+                                               SplitMix64& rng, size_t point,
+                                               const std::vector<uint64_t>& sources) {
+  std::vector<double> remove_us;
+  for (int i = 0; i < kNumRemoves; ++i) {
+    const uint64_t victim = rng.Below(static_cast<uint32_t>(point));
+    if (std::find(sources.begin(), sources.end(), victim) != sources.end()) continue;
+    const auto a = Clock::now();
+    if (!idx.Remove(victim).ok()) continue;  // drawn twice
+    remove_us.push_back(1e6 * Seconds(a, Clock::now()));
+    if (!idx.Add(victim, gen.Make(victim)).ok()) return std::nullopt;
+  }
+  return remove_us;
+}
+
+// The baseline's columns: its median ms a query, its ratio to the index, its agreement.
+struct LinearColumns {
+  char ms[32] = "skipped";
+  char ratio[32] = "-";
+  char agree[32] = "-";
+};
+
+// The baseline over the first `point` documents, same table: idf_i = ln(N / max(1, n_i)).
+// Timed on the first kNumLinearQueries queries, against the index's times on those same ones.
+LinearColumns TimeLinear(const ZipfWords& zipf, size_t point, const std::vector<uint32_t>& doc_freq,
+                         const Queries& queries, const IndexTimes& index) {
+  std::vector<double> idf(kNumWords);
+  for (uint32_t w = 0; w < kNumWords; ++w) {
+    idf[w] = std::log(static_cast<double>(point) / std::max<uint32_t>(1, doc_freq[w]));
+  }
+  DocGenerator linear_gen(zipf);
+  LinearScan linear(idf, point, linear_gen);
+  std::vector<double> linear_ms;
+  std::vector<double> index_subset_ms;
+  int agree = 0;
+  for (int rep = 0; rep < kRepetitions; ++rep) {
+    for (int i = 0; i < kNumLinearQueries; ++i) {
+      index_subset_ms.push_back(
+          index.ms[static_cast<size_t>(rep) * kNumQueries + static_cast<size_t>(i)]);
+      const auto a = Clock::now();
+      const auto hits = linear.Query(queries.words[i]);
+      linear_ms.push_back(1e3 * Seconds(a, Clock::now()));
+      if (rep == 0 && !hits.empty() && !index.hits[i].empty() &&
+          hits[0].second == index.hits[i][0].doc_id &&
+          std::abs(hits[0].first - index.hits[i][0].distance) < 1e-4f) {
+        ++agree;
+      }
+    }
+  }
+  LinearColumns out;
+  const double lin = Median(linear_ms);
+  std::snprintf(out.ms, sizeof(out.ms), "%.2f", lin);
+  std::snprintf(out.ratio, sizeof(out.ratio), "%.0fx", lin / Median(index_subset_ms));
+  std::snprintf(out.agree, sizeof(out.agree), "%d/%d", agree, kNumLinearQueries);
+  return out;
+}
+
 // One sweep 1k..max_docs for one word distribution; prints its table. False on an error.
 bool RunSweep(const Options& opt, double exponent, size_t max_docs) {
   const ZipfWords zipf(exponent);
@@ -386,102 +501,33 @@ bool RunSweep(const Options& opt, double exponent, size_t max_docs) {
     idx.RefreshIdf();
     const auto t2 = Clock::now();
     const size_t rss = RssBytes();
-    // Queries: noisy views of random stored documents.
     SplitMix64 rng(kSeed + point);
-    std::vector<std::vector<uint32_t>> queries;
-    std::vector<uint64_t> sources;
-    for (int i = 0; i < kNumQueries; ++i) {
-      const uint64_t src = rng.Below(static_cast<uint32_t>(point));
-      std::vector<uint32_t> q;
-      for (uint32_t w : query_gen.Make(src)) {
-        if (q.size() < kQueryWords && rng.Uniform() < kQueryOverlap) q.push_back(w);
-      }
-      SplitMix64 fresh(rng.Next());
-      while (q.size() < kQueryWords) q.push_back(zipf.Draw(fresh));
-      queries.push_back(std::move(q));
-      sources.push_back(src);
-    }
-    // Postings a query walks: its distinct words' document frequencies (all idf > 0 here
-    // unless a word is in every document).
-    double touched = 0.0;
-    for (const auto& q : queries) {
-      for (const TermCount& t : CountTerms(q)) {
-        if (doc_freq[t.word] < point) touched += doc_freq[t.word];
-      }
-    }
-    touched /= kNumQueries;
-
-    std::vector<double> index_ms;
-    std::vector<std::vector<InvertedIndex::Hit>> index_hits(kNumQueries);
-    for (int rep = 0; rep < kRepetitions; ++rep) {
-      for (int i = 0; i < kNumQueries; ++i) {
-        const auto a = Clock::now();
-        index_hits[i] = idx.Query(queries[i], kTopN);
-        index_ms.push_back(1e3 * Seconds(a, Clock::now()));
-      }
-    }
+    const Queries queries = MakeQueries(point, zipf, query_gen, rng);
+    const double touched = TouchedPostings(queries, doc_freq, point);
+    const IndexTimes index_times = TimeIndex(idx, queries);
     int self_at_1 = 0;
     for (int i = 0; i < kNumQueries; ++i) {
-      self_at_1 += !index_hits[i].empty() && index_hits[i][0].doc_id == sources[i];
+      const std::vector<InvertedIndex::Hit>& hits = index_times.hits[i];
+      self_at_1 += !hits.empty() && hits[0].doc_id == queries.sources[i];
     }
-
-    // Remove and re-add documents that no query came from; the count moves by far less than
-    // idf_refresh_fraction, so no refresh hides in these times, and the table stays.
-    std::vector<double> remove_us;
-    for (int i = 0; i < kNumRemoves; ++i) {
-      const uint64_t victim = rng.Below(static_cast<uint32_t>(point));
-      if (std::find(sources.begin(), sources.end(), victim) != sources.end()) continue;
-      const auto a = Clock::now();
-      if (!idx.Remove(victim).ok()) continue;  // drawn twice
-      remove_us.push_back(1e6 * Seconds(a, Clock::now()));
-      if (!idx.Add(victim, gen.Make(victim)).ok()) return false;
-    }
+    const std::optional<std::vector<double>> remove_us =
+        TimeRemoves(idx, gen, rng, point, queries.sources);
+    if (!remove_us) return false;
 
     const double memory_per_doc = static_cast<double>(idx.MemoryBytes()) / point;
     const double rss_mb = static_cast<double>(rss - rss0) / (1 << 20);
     const double rss_per_doc = static_cast<double>(rss - rss0) / point;
-
-    // Baseline, same table: idf_i = ln(N / max(1, n_i)).
-    char linear_ms_text[32] = "skipped";
-    char ratio_text[32] = "-";
-    char agree_text[32] = "-";
-    if (point <= opt.linear_max) {
-      std::vector<double> idf(kNumWords);
-      for (uint32_t w = 0; w < kNumWords; ++w) {
-        idf[w] = std::log(static_cast<double>(point) / std::max<uint32_t>(1, doc_freq[w]));
-      }
-      DocGenerator linear_gen(zipf);
-      LinearScan linear(idf, point, linear_gen);
-      std::vector<double> linear_ms;
-      std::vector<double> index_subset_ms;
-      int agree = 0;
-      for (int rep = 0; rep < kRepetitions; ++rep) {
-        for (int i = 0; i < kNumLinearQueries; ++i) {
-          index_subset_ms.push_back(
-              index_ms[static_cast<size_t>(rep) * kNumQueries + static_cast<size_t>(i)]);
-          const auto a = Clock::now();
-          const auto hits = linear.Query(queries[i]);
-          linear_ms.push_back(1e3 * Seconds(a, Clock::now()));
-          if (rep == 0 && !hits.empty() && !index_hits[i].empty() &&
-              hits[0].second == index_hits[i][0].doc_id &&
-              std::abs(hits[0].first - index_hits[i][0].distance) < 1e-4f) {
-            ++agree;
-          }
-        }
-      }
-      const double lin = Median(linear_ms);
-      std::snprintf(linear_ms_text, sizeof(linear_ms_text), "%.2f", lin);
-      std::snprintf(ratio_text, sizeof(ratio_text), "%.0fx", lin / Median(index_subset_ms));
-      std::snprintf(agree_text, sizeof(agree_text), "%d/%d", agree, kNumLinearQueries);
-    }
+    const LinearColumns linear = point <= opt.linear_max
+                                     ? TimeLinear(zipf, point, doc_freq, queries, index_times)
+                                     : LinearColumns{};
     malloc_trim(0);
 
     std::printf(
         "%9zu %12zu %8.0f %8.1f %9.2f %9.0f %10.0f %10.3f %5d/%-2d %9.0f %9.0f %9.0f %11s "
         "%8s %6s\n",
         point, idx.NumPostings(), static_cast<double>(idx.NumPostings()) / point, build_seconds,
-        Seconds(t1, t2), Median(remove_us), touched, Median(index_ms), self_at_1, kNumQueries,
-        memory_per_doc, rss_mb, rss_per_doc, linear_ms_text, ratio_text, agree_text);
+        Seconds(t1, t2), Median(*remove_us), touched, Median(index_times.ms), self_at_1,
+        kNumQueries, memory_per_doc, rss_mb, rss_per_doc, linear.ms, linear.ratio, linear.agree);
     std::fflush(stdout);
   }
   return true;

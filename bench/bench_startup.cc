@@ -308,10 +308,8 @@ ChildResult Spawn(const std::string& exe, const std::string& mode, const std::st
   return r;
 }
 
-}  // namespace
-
-int main(int argc, char** argv) {
-  CLI::App app{"bench_startup: Library::Open time and memory for a large synthetic library"};
+// The command line, with the internal flags of the child processes.
+struct Flags {
   int views = 10000, keypoints = 1500, views_per_object = 5, opens = 3;
   int train_descriptors = 1'000'000, train_centres = 20'000;
   double zipf = 0.8, min_free_gb = 20;
@@ -319,133 +317,150 @@ int main(int argc, char** argv) {
   bool keep_db = false;
   std::string dir = std::filesystem::temp_directory_path().string();
   std::string open_only, scan_only, bulk_only;
-  const CLI::Validator positive = odu::bench::Positive();
-  app.add_option("--views", views, "views written")->check(positive)->capture_default_str();
-  app.add_option("--keypoints", keypoints, "keypoints (descriptor rows, words) per view")
-      ->check(positive)
-      ->capture_default_str();
-  app.add_option("--views-per-object", views_per_object, "views per label")
-      ->check(positive)
-      ->capture_default_str();
-  app.add_option("--zipf", zipf, "exponent of the word distribution")->capture_default_str();
-  app.add_option("--train-descriptors", train_descriptors, "descriptors the tree is built on")
-      ->capture_default_str();
-  app.add_option("--train-centres", train_centres, "centres they are drawn around")
-      ->capture_default_str();
-  app.add_option("--image-bytes", image_bytes, "stored image size (0: a 64x48 JPEG as is)")
-      ->capture_default_str();
-  app.add_option("--opens", opens, "Library::Open runs (each in a fresh process)")
-      ->check(positive)
-      ->capture_default_str();
-  app.add_option("--dir", dir, "where the database goes")->capture_default_str();
-  app.add_option("--min-free-gb", min_free_gb, "refuse to start unless this much disk stays free")
-      ->capture_default_str();
-  app.add_flag("--keep-db", keep_db, "keep the database (it is deleted by default)");
-  app.add_option("--open-only", open_only, "(internal) time Library::Open of this database");
-  app.add_option("--scan-only", scan_only, "(internal) time Store::ForEachWords of this database");
-  app.add_option("--bulk-only", bulk_only, "(internal) time a bulk load of this database");
   int prefetch_threads = -1;
-  app.add_option("--prefetch-threads", prefetch_threads,
+  bool evict = false;
+};
+
+// nullopt: go on; otherwise main's exit code (0 after --help, 2 after CLI11's message).
+std::optional<int> ParseArgs(int argc, char** argv, Flags* f) {
+  CLI::App app{"bench_startup: Library::Open time and memory for a large synthetic library"};
+  const CLI::Validator positive = odu::bench::Positive();
+  app.add_option("--views", f->views, "views written")->check(positive)->capture_default_str();
+  app.add_option("--keypoints", f->keypoints, "keypoints (descriptor rows, words) per view")
+      ->check(positive)
+      ->capture_default_str();
+  app.add_option("--views-per-object", f->views_per_object, "views per label")
+      ->check(positive)
+      ->capture_default_str();
+  app.add_option("--zipf", f->zipf, "exponent of the word distribution")->capture_default_str();
+  app.add_option("--train-descriptors", f->train_descriptors, "descriptors the tree is built on")
+      ->capture_default_str();
+  app.add_option("--train-centres", f->train_centres, "centres they are drawn around")
+      ->capture_default_str();
+  app.add_option("--image-bytes", f->image_bytes, "stored image size (0: a 64x48 JPEG as is)")
+      ->capture_default_str();
+  app.add_option("--opens", f->opens, "Library::Open runs (each in a fresh process)")
+      ->check(positive)
+      ->capture_default_str();
+  app.add_option("--dir", f->dir, "where the database goes")->capture_default_str();
+  app.add_option("--min-free-gb", f->min_free_gb,
+                 "refuse to start unless this much disk stays free")
+      ->capture_default_str();
+  app.add_flag("--keep-db", f->keep_db, "keep the database (it is deleted by default)");
+  app.add_option("--open-only", f->open_only, "(internal) time Library::Open of this database");
+  app.add_option("--scan-only", f->scan_only,
+                 "(internal) time Store::ForEachWords of this database");
+  app.add_option("--bulk-only", f->bulk_only, "(internal) time a bulk load of this database");
+  app.add_option("--prefetch-threads", f->prefetch_threads,
                  "with --open-only / --scan-only: SqliteOptions.prefetch_threads (-1 = default)")
       ->check(CLI::Range(-1, 16))
       ->capture_default_str();
-  bool evict = false;
-  app.add_flag("--evict", evict,
+  app.add_flag("--evict", f->evict,
                "with --open-only / --scan-only: drop the database from the page cache first");
-  if (const std::optional<int> exit_code = odu::bench::ParseFlags(app, argc, argv)) {
-    return *exit_code;
-  }
-  if (!open_only.empty()) return RunChild(open_only, Mode::kOpen, prefetch_threads, evict);
-  if (!scan_only.empty()) return RunChild(scan_only, Mode::kScan, prefetch_threads, evict);
-  if (!bulk_only.empty()) return RunChild(bulk_only, Mode::kBulk, prefetch_threads, evict);
+  return odu::bench::ParseFlags(app, argc, argv);
+}
 
-  // --- Disk ------------------------------------------------------------------------------------
+// Refuses to start unless the database leaves --min-free-gb free in --dir; returns the new
+// working directory there.
+std::string MakeWorkDir(const Flags& flags) {
   const double per_view =
-      keypoints * (5.0 * 4 + 128 + 4) + std::max<int64_t>(image_bytes, 2000) + 300;
-  const double estimate_gb = views * per_view / 1e9;
-  const double free_gb = FreeGb(dir);
+      flags.keypoints * (5.0 * 4 + 128 + 4) + std::max<int64_t>(flags.image_bytes, 2000) + 300;
+  const double estimate_gb = flags.views * per_view / 1e9;
+  const double free_gb = FreeGb(flags.dir);
   std::printf(
       "disk: %.1f GB free in %s; the database will take about %.2f GB (%.0f bytes a view)"
       "\n",
-      free_gb, dir.c_str(), estimate_gb, per_view);
-  if (free_gb - estimate_gb < min_free_gb) {
-    Die("that would leave less than " + std::to_string(min_free_gb) +
+      free_gb, flags.dir.c_str(), estimate_gb, per_view);
+  if (free_gb - estimate_gb < flags.min_free_gb) {
+    Die("that would leave less than " + std::to_string(flags.min_free_gb) +
         " GB free; lower --views or --keypoints");
   }
-  std::string tmpl = dir + "/bench_startup.XXXXXX";
-  if (mkdtemp(tmpl.data()) == nullptr) Die("cannot create a directory in " + dir);
-  const std::string work = tmpl;
-  const std::string db = work + "/library.db";
+  std::string tmpl = flags.dir + "/bench_startup.XXXXXX";
+  if (mkdtemp(tmpl.data()) == nullptr) Die("cannot create a directory in " + flags.dir);
+  return tmpl;
+}
 
-  // --- The tree, stored as the active model -----------------------------------------------------
-  odu::core::ModelOptions options;  // shipped defaults: K=10, L=6, 1500 keypoints
-  options.tree.num_threads = 2;
-  const uint64_t feature_hash = options.features.Hash();
+// The tree on random descriptors; *build_seconds gets VocabularyTree::Build's time.
+std::unique_ptr<odu::core::VocabularyTree> BuildTree(const Flags& flags,
+                                                     const odu::core::ModelOptions& options,
+                                                     uint64_t feature_hash, double* build_seconds) {
   double t0 = NowS();
-  cv::Mat training = odu::testing::RandomDescriptors(train_descriptors, train_centres, 42);
+  cv::Mat training =
+      odu::testing::RandomDescriptors(flags.train_descriptors, flags.train_centres, 42);
   const double t_gen = NowS() - t0;
   t0 = NowS();
   absl::StatusOr<std::unique_ptr<odu::core::VocabularyTree>> tree =
       odu::core::VocabularyTree::Build(training, options.tree, feature_hash);
   if (!tree.ok()) Die(std::string(tree.status().message()));
-  const double t_tree = NowS() - t0;
+  *build_seconds = NowS() - t0;
   training.release();
-  const uint32_t num_words = (*tree)->NumWords();
   std::printf(
       "tree: K=%d L=%d on %d random descriptors (%d centres; %.1f s to draw): %u words, "
       "%u nodes, built in %.1f s\n",
-      options.tree.branching, options.tree.levels, train_descriptors, train_centres, t_gen,
-      num_words, (*tree)->NumNodes(), t_tree);
+      options.tree.branching, options.tree.levels, flags.train_descriptors, flags.train_centres,
+      t_gen, (*tree)->NumWords(), (*tree)->NumNodes(), *build_seconds);
+  return *std::move(tree);
+}
 
-  absl::StatusOr<std::unique_ptr<odu::storage::Store>> store = odu::storage::OpenSqliteStore(db);
-  if (!store.ok()) Die(std::string(store.status().message()));
+// Stores `tree` as the store's active model; returns its id.
+int64_t StoreActiveModel(odu::storage::Store& store, const odu::core::VocabularyTree& tree,
+                         const odu::core::ModelOptions& options, uint64_t feature_hash,
+                         const Flags& flags, double build_seconds) {
   odu::library::ModelInfo info;
   info.branching = options.tree.branching;
   info.levels = options.tree.levels;
   info.seed = options.tree.seed;
-  info.words = num_words;
-  info.views = static_cast<uint64_t>(views);
-  info.objects = static_cast<uint64_t>((views + views_per_object - 1) / views_per_object);
-  info.training_descriptors = static_cast<uint64_t>(train_descriptors);
-  info.build_seconds = t_tree;
+  info.words = tree.NumWords();
+  info.views = static_cast<uint64_t>(flags.views);
+  info.objects =
+      static_cast<uint64_t>((flags.views + flags.views_per_object - 1) / flags.views_per_object);
+  info.training_descriptors = static_cast<uint64_t>(flags.train_descriptors);
+  info.build_seconds = build_seconds;
   odu::storage::ModelRecord record;
-  record.tree = (*tree)->Serialize();
+  record.tree = tree.Serialize();
   record.sha256 = odu::storage::Sha256Hex(record.tree);
   record.parameters_json = odu::library::ModelParametersJson(options, info);
   record.feature_hash = feature_hash;
   record.created_at_ms = 1;
-  absl::StatusOr<int64_t> model_id = (*store)->CreateModel(record);
+  absl::StatusOr<int64_t> model_id = store.CreateModel(record);
   if (!model_id.ok()) Die(std::string(model_id.status().message()));
-  if (absl::Status s = (*store)->ActivateModel(*model_id, {}); !s.ok()) {
+  if (absl::Status s = store.ActivateModel(*model_id, {}); !s.ok()) {
     Die(std::string(s.message()));
   }
   std::printf("model %lld active: tree blob %.1f MB\n", static_cast<long long>(*model_id),
               record.tree.size() / 1e6);
-  record = {};
+  return *model_id;
+}
 
-  // --- The views ---------------------------------------------------------------------------------
-  const ZipfWords zipf_words(num_words, zipf, 7);
-  std::vector<odu::core::Features> pool;  // keypoints/descriptors reused round-robin
-  for (int i = 0; i < 8; ++i) pool.push_back(RandomFeatures(keypoints, 1000 + i));
-  std::string image;
-  {
-    cv::Mat small = odu::testing::RandomWarp(odu::testing::LoadSample("graf1.png"), 3);
-    cv::resize(small, small, cv::Size(64, 48), 0, 0, cv::INTER_AREA);
-    std::vector<uint8_t> buf;
-    cv::imencode(".jpg", small, buf, {cv::IMWRITE_JPEG_QUALITY, 80});
-    image.assign(buf.begin(), buf.end());
-    if (image_bytes > static_cast<int64_t>(image.size())) {
-      image.resize(static_cast<size_t>(image_bytes), '\0');
-    }
+// The stored image: a 64x48 JPEG, padded after its end marker to `image_bytes` when larger.
+std::string StoredImage(int64_t image_bytes) {
+  cv::Mat small = odu::testing::RandomWarp(odu::testing::LoadSample("graf1.png"), 3);
+  cv::resize(small, small, cv::Size(64, 48), 0, 0, cv::INTER_AREA);
+  std::vector<uint8_t> buf;
+  cv::imencode(".jpg", small, buf, {cv::IMWRITE_JPEG_QUALITY, 80});
+  std::string image(buf.begin(), buf.end());
+  if (image_bytes > static_cast<int64_t>(image.size())) {
+    image.resize(static_cast<size_t>(image_bytes), '\0');
   }
+  return image;
+}
+
+// Writes --views views into `store`, one Store::AddView each, then checkpoints and closes it;
+// prints the times.
+void WriteViews(std::unique_ptr<odu::storage::Store> store, const std::string& db,
+                const Flags& flags, int64_t model_id, uint32_t num_words, uint64_t feature_hash) {
+  const ZipfWords zipf_words(num_words, flags.zipf, 7);
+  std::vector<odu::core::Features> pool;  // keypoints/descriptors reused round-robin
+  for (int i = 0; i < 8; ++i) pool.push_back(RandomFeatures(flags.keypoints, 1000 + i));
+  const std::string image = StoredImage(flags.image_bytes);
   std::printf(
       "writing %d views: %d keypoints each (%.1f KB of keypoints + descriptors + words), "
       "words Zipf(%.2f) over %u words (top word p = %.4f), %d views per object, image %zu"
       " bytes\n",
-      views, keypoints, keypoints * (5.0 * 4 + 128 + 4) / 1e3, zipf, num_words,
-      zipf_words.top_probability(), views_per_object, image.size());
+      flags.views, flags.keypoints, flags.keypoints * (5.0 * 4 + 128 + 4) / 1e3, flags.zipf,
+      num_words, zipf_words.top_probability(), flags.views_per_object, image.size());
   std::vector<double> add_ms;
-  add_ms.reserve(static_cast<size_t>(views));
+  add_ms.reserve(static_cast<size_t>(flags.views));
   SplitMix64 rng{2024};
   double insert_s = 0;
   const double t_all = NowS();
@@ -454,11 +469,11 @@ int main(int argc, char** argv) {
   nv.robot_id = "bench";
   nv.image = image;
   nv.feature_hash = feature_hash;
-  nv.model_id = *model_id;
-  nv.words.resize(static_cast<size_t>(keypoints));
+  nv.model_id = model_id;
+  nv.words.resize(static_cast<size_t>(flags.keypoints));
   char text[64];
-  for (int i = 0; i < views; ++i) {
-    std::snprintf(text, sizeof text, "object-%07d", i / views_per_object);
+  for (int i = 0; i < flags.views; ++i) {
+    std::snprintf(text, sizeof text, "object-%07d", i / flags.views_per_object);
     nv.label = text;
     std::snprintf(text, sizeof text, "synthetic-%08d", i);
     nv.request_id = text;
@@ -466,30 +481,32 @@ int main(int argc, char** argv) {
     for (uint32_t& w : nv.words) w = zipf_words.Draw(rng);
     nv.created_at_ms = 1'700'000'000'000 + i;
     const double a = NowS();
-    absl::StatusOr<odu::storage::AddViewResult> r = (*store)->AddView(nv);
+    absl::StatusOr<odu::storage::AddViewResult> r = store->AddView(nv);
     const double b = NowS();
     if (!r.ok()) Die("AddView " + std::to_string(i) + ": " + std::string(r.status().message()));
     add_ms.push_back((b - a) * 1000);
     insert_s += b - a;
-    if ((i + 1) % std::max(1, views / 10) == 0) {
+    if ((i + 1) % std::max(1, flags.views / 10) == 0) {
       std::printf("  %8d views, %7.1f s in AddView (%.1f s wall), %.1f GB free\n", i + 1, insert_s,
-                  NowS() - t_all, FreeGb(dir));
+                  NowS() - t_all, FreeGb(flags.dir));
       std::fflush(stdout);
     }
   }
-  t0 = NowS();
-  if (absl::Status s = (*store)->Checkpoint(); !s.ok()) Die(std::string(s.message()));
+  const double t0 = NowS();
+  if (absl::Status s = store->Checkpoint(); !s.ok()) Die(std::string(s.message()));
   const double t_checkpoint = NowS() - t0;
-  store->reset();
+  store.reset();
   const uint64_t db_bytes = FileBytes(db) + FileBytes(db + "-wal");
   std::printf(
       "insert: %d views in %.1f s of Store::AddView (%.1f views/s, %.1f MB/s); per view "
       "median %.2f ms, p99 %.2f ms, max %.1f ms; checkpoint %.2f s; database %.2f GB\n",
-      views, insert_s, views / insert_s, db_bytes / 1e6 / insert_s, Median(add_ms),
+      flags.views, insert_s, flags.views / insert_s, db_bytes / 1e6 / insert_s, Median(add_ms),
       Percentile(add_ms, 0.99), Percentile(add_ms, 1.0), t_checkpoint, db_bytes / 1e9);
+}
 
-  // --- Start-up
-  // ------------------------------------------------------------------------------------
+// --opens rounds of Library::Open, the bulk load and the scan of `db`, each in a fresh child
+// process, in that order; prints a row per round and the medians.
+void MeasureStartup(const Flags& flags, const std::string& db) {
   const std::string exe = std::filesystem::read_symlink("/proc/self/exe").string();
   std::vector<double> open_s, bulk_s, ratio, scan_s, store_s, load_s, tree_s, words_s, rss, hwm,
       bulk_hwm;
@@ -497,14 +514,14 @@ int main(int argc, char** argv) {
       "\nrun | Library::Open s | bulk load s | Open / bulk | scan s = open store + model record + "
       "tree + words | index MB: Open, bulk | RSS before MB | Open: RSS growth, VmHWM - RSS "
       "before MB | bulk: VmHWM - RSS before MB\n");
-  for (int i = 0; i < opens; ++i) {
+  for (int i = 0; i < flags.opens; ++i) {
     const ChildResult o = Spawn(exe, "--open-only", db);
     const ChildResult k = Spawn(exe, "--bulk-only", db);
     const ChildResult s = Spawn(exe, "--scan-only", db);
     for (const ChildResult* c : {&o, &k, &s}) {
-      if (c->views != static_cast<uint64_t>(views)) {
+      if (c->views != static_cast<uint64_t>(flags.views)) {
         Die("a child loaded " + std::to_string(c->views) + " views, expected " +
-            std::to_string(views));
+            std::to_string(flags.views));
       }
     }
     open_s.push_back(o.seconds);
@@ -532,14 +549,48 @@ int main(int argc, char** argv) {
       "view (bulk load peak growth %.1f MB)\n",
       Median(open_s), Median(bulk_s), Median(ratio), Median(scan_s), Median(store_s),
       Median(load_s), Median(tree_s), Median(words_s), Median(open_s) - Median(scan_s), Median(rss),
-      Median(hwm), Median(hwm) * 1024 / views, Median(bulk_hwm));
+      Median(hwm), Median(hwm) * 1024 / flags.views, Median(bulk_hwm));
   std::printf("=> %d views x %d keypoints start in %.2f s (target for 100 k views: <= 10 s)\n",
-              views, keypoints, Median(open_s));
+              flags.views, flags.keypoints, Median(open_s));
+}
 
-  if (!keep_db) {
+}  // namespace
+
+int main(int argc, char** argv) {
+  Flags flags;
+  if (const std::optional<int> exit_code = ParseArgs(argc, argv, &flags)) return *exit_code;
+  if (!flags.open_only.empty()) {
+    return RunChild(flags.open_only, Mode::kOpen, flags.prefetch_threads, flags.evict);
+  }
+  if (!flags.scan_only.empty()) {
+    return RunChild(flags.scan_only, Mode::kScan, flags.prefetch_threads, flags.evict);
+  }
+  if (!flags.bulk_only.empty()) {
+    return RunChild(flags.bulk_only, Mode::kBulk, flags.prefetch_threads, flags.evict);
+  }
+
+  const std::string work = MakeWorkDir(flags);
+  const std::string db = work + "/library.db";
+
+  // The tree, stored as the active model.
+  odu::core::ModelOptions options;  // shipped defaults: K=10, L=6, 1500 keypoints
+  options.tree.num_threads = 2;
+  const uint64_t feature_hash = options.features.Hash();
+  double build_seconds = 0;
+  const std::unique_ptr<odu::core::VocabularyTree> tree =
+      BuildTree(flags, options, feature_hash, &build_seconds);
+  absl::StatusOr<std::unique_ptr<odu::storage::Store>> store = odu::storage::OpenSqliteStore(db);
+  if (!store.ok()) Die(std::string(store.status().message()));
+  const int64_t model_id =
+      StoreActiveModel(**store, *tree, options, feature_hash, flags, build_seconds);
+
+  WriteViews(*std::move(store), db, flags, model_id, tree->NumWords(), feature_hash);
+  MeasureStartup(flags, db);
+
+  if (!flags.keep_db) {
     std::error_code ec;
     std::filesystem::remove_all(work, ec);
-    std::printf("database deleted; %.1f GB free\n", FreeGb(dir));
+    std::printf("database deleted; %.1f GB free\n", FreeGb(flags.dir));
   } else {
     std::printf("database kept: %s\n", db.c_str());
   }

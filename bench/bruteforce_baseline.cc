@@ -464,91 +464,135 @@ int Fail(const absl::Status& status) {
   return kExitBadInput;
 }
 
-int Run(const Options& options) {
-  const Clock::time_point run_start = Clock::now();
-  absl::StatusOr<std::vector<Entry>> catalog = ReadManifest(options.catalog, /*is_catalog=*/true);
-  if (!catalog.ok()) return Fail(catalog.status());
+// The queries manifest: every --query-stride'th entry, from the first.
+absl::StatusOr<std::vector<Entry>> ReadQueries(const Options& options) {
   absl::StatusOr<std::vector<Entry>> queries = ReadManifest(options.queries, /*is_catalog=*/false);
-  if (!queries.ok()) return Fail(queries.status());
-  if (options.query_stride > 1) {
-    std::vector<Entry> subset;
-    for (size_t i = 0; i < queries->size(); i += options.query_stride) {
-      subset.push_back((*queries)[i]);
-    }
-    *queries = std::move(subset);
+  if (!queries.ok() || options.query_stride <= 1) return queries;
+  std::vector<Entry> subset;
+  for (size_t i = 0; i < queries->size(); i += options.query_stride) {
+    subset.push_back((*queries)[i]);
   }
+  return subset;
+}
 
+// The catalog's labels; warns on stderr about known queries whose label no view has.
+std::set<std::string> CatalogLabels(const std::vector<Entry>& catalog,
+                                    const std::vector<Entry>& queries) {
   std::set<std::string> catalog_labels;
-  for (const Entry& e : *catalog) catalog_labels.insert(e.label);
+  for (const Entry& e : catalog) catalog_labels.insert(e.label);
   int absent = 0;
-  for (const Entry& e : *queries) {
+  for (const Entry& e : queries) {
     if (e.label != kUnknownLabel && !catalog_labels.count(e.label)) ++absent;
   }
   if (absent > 0) {
     std::cerr << "warning: " << absent << " known queries have a label that no catalog view has; "
               << "they count as wrong\n";
   }
+  return catalog_labels;
+}
 
-  const int n_views = static_cast<int>(catalog->size());
-  const int n_queries = static_cast<int>(queries->size());
-  std::vector<ImageFeatures> views(n_views);
-  Clock::time_point start = Clock::now();
+// Every catalog view's features, with the totals the report gives.
+struct CatalogFeatures {
+  std::vector<ImageFeatures> views;  // one per catalog entry
+  double extraction_s = 0;           // wall time of the whole extraction
+  size_t features = 0;
+  double sift_cpu_ms = 0;
+  std::vector<double> sift_ms;  // per view
+};
+
+absl::StatusOr<CatalogFeatures> ExtractCatalog(const std::vector<Entry>& catalog,
+                                               const Options& options) {
+  const int n_views = static_cast<int>(catalog.size());
+  CatalogFeatures out;
+  out.views.resize(n_views);
+  const Clock::time_point start = Clock::now();
   absl::Status status = ParallelForFirstError(n_views, options.threads, [&](int i) -> absl::Status {
-    absl::StatusOr<ImageFeatures> f = Extract((*catalog)[i], options);
+    absl::StatusOr<ImageFeatures> f = Extract(catalog[i], options);
     if (!f.ok()) return f.status();
-    views[i] = *std::move(f);
+    out.views[i] = *std::move(f);
     return absl::OkStatus();
   });
-  if (!status.ok()) return Fail(status);
-  const double catalog_extraction_s = MsSince(start) / 1000.0;
-  size_t catalog_features = 0;
-  double catalog_sift_cpu_ms = 0;
-  std::vector<double> catalog_sift_ms;
-  for (const ImageFeatures& f : views) {
-    catalog_features += f.points.size();
-    catalog_sift_ms.push_back(f.sift_ms);
-    catalog_sift_cpu_ms += f.sift_cpu_ms;
+  if (!status.ok()) return status;
+  out.extraction_s = MsSince(start) / 1000.0;
+  for (const ImageFeatures& f : out.views) {
+    out.features += f.points.size();
+    out.sift_ms.push_back(f.sift_ms);
+    out.sift_cpu_ms += f.sift_cpu_ms;
   }
+  return out;
+}
 
+// Extracts every query's features and matches them against every view, with progress on
+// stderr; *wall_s gets the wall time of it all.
+absl::StatusOr<std::vector<QueryResult>> MatchQueries(const std::vector<Entry>& queries,
+                                                      const std::vector<ImageFeatures>& views,
+                                                      const Options& options, double* wall_s) {
+  const int n_queries = static_cast<int>(queries.size());
   std::vector<QueryResult> results(n_queries);
   struct Progress {
     odu::core::Mutex mu;
     int done ABSL_GUARDED_BY(mu) = 0;
   } progress;
-  start = Clock::now();
-  status = ParallelForFirstError(n_queries, options.threads, [&](int i) -> absl::Status {
-    absl::StatusOr<ImageFeatures> f = Extract((*queries)[i], options);
-    if (!f.ok()) return f.status();
-    absl::StatusOr<QueryResult> r;
-    try {
-      r = MatchQuery(*f, views, options);
-    } catch (const cv::Exception& e) {
-      return absl::InternalError(
-          absl::StrCat((*queries)[i].where, ": matching failed: ", e.what()));
-    }
-    if (!r.ok()) return r.status();
-    r->decode_ms = f->decode_ms;
-    r->sift_ms = f->sift_ms;
-    r->sift_cpu_ms = f->sift_cpu_ms;
-    results[i] = *std::move(r);
-    odu::core::MutexLock lock(&progress.mu);
-    const int done = ++progress.done;
-    if (done % 50 == 0 || done == n_queries) {
-      std::cerr << "  " << done << "/" << n_queries << " queries, "
-                << static_cast<int>(MsSince(start) / 1000) << " s\n";
-    }
-    return absl::OkStatus();
-  });
-  if (!status.ok()) return Fail(status);
-  const double query_wall_s = MsSince(start) / 1000.0;
+  const Clock::time_point start = Clock::now();
+  absl::Status status =
+      ParallelForFirstError(n_queries, options.threads, [&](int i) -> absl::Status {
+        absl::StatusOr<ImageFeatures> f = Extract(queries[i], options);
+        if (!f.ok()) return f.status();
+        absl::StatusOr<QueryResult> r;
+        try {
+          r = MatchQuery(*f, views, options);
+        } catch (const cv::Exception& e) {
+          return absl::InternalError(
+              absl::StrCat(queries[i].where, ": matching failed: ", e.what()));
+        }
+        if (!r.ok()) return r.status();
+        r->decode_ms = f->decode_ms;
+        r->sift_ms = f->sift_ms;
+        r->sift_cpu_ms = f->sift_cpu_ms;
+        results[i] = *std::move(r);
+        odu::core::MutexLock lock(&progress.mu);
+        const int done = ++progress.done;
+        if (done % 50 == 0 || done == n_queries) {
+          std::cerr << "  " << done << "/" << n_queries << " queries, "
+                    << static_cast<int>(MsSince(start) / 1000) << " s\n";
+        }
+        return absl::OkStatus();
+      });
+  if (!status.ok()) return status;
+  *wall_s = MsSince(start) / 1000.0;
+  return results;
+}
 
+nlohmann::json ConfigJson(const Options& options) {
+  return {{"catalog", options.catalog},
+          {"queries", options.queries},
+          {"max_side", options.max_side},
+          {"min_side", options.min_side},
+          {"ratio", options.ratio},
+          {"ransac_px", options.ransac_px},
+          {"min_inliers", options.min_inliers},
+          {"threads", options.threads},
+          {"query_stride", options.query_stride},
+          {"metric", options.metric},
+          {"sift", "cv::SIFT::create() defaults"},
+          {"opencv", CV_VERSION}};
+}
+
+// Prints the catalog and query lines and a row per variant; returns the JSON report but for its
+// "wall_s".
+nlohmann::json Report(const Options& options, const std::vector<Entry>& catalog,
+                      const std::vector<Entry>& queries, size_t num_labels,
+                      const CatalogFeatures& views, const std::vector<QueryResult>& results,
+                      double query_wall_s) {
+  const int n_views = static_cast<int>(catalog.size());
+  const int n_queries = static_cast<int>(queries.size());
   size_t query_features = 0;
   for (const QueryResult& r : results) query_features += r.features;
   std::printf(
       "catalog %s: %d views, %zu labels, %.0f SIFT features/view, extraction %.2f s "
       "(%d threads)\n",
-      options.catalog.c_str(), n_views, catalog_labels.size(),
-      static_cast<double>(catalog_features) / n_views, catalog_extraction_s, options.threads);
+      options.catalog.c_str(), n_views, num_labels, static_cast<double>(views.features) / n_views,
+      views.extraction_s, options.threads);
   std::printf("queries %s: %d, %.0f SIFT features/query, wall %.2f s\n", options.queries.c_str(),
               n_queries, static_cast<double>(query_features) / n_queries, query_wall_s);
   const bool ukbench = options.metric == "ukbench";
@@ -557,24 +601,13 @@ int Run(const Options& options) {
               "match_cpu", "sift_med", "sift_p95", "sift_cpu");
 
   nlohmann::json out;
-  out["config"] = {{"catalog", options.catalog},
-                   {"queries", options.queries},
-                   {"max_side", options.max_side},
-                   {"min_side", options.min_side},
-                   {"ratio", options.ratio},
-                   {"ransac_px", options.ransac_px},
-                   {"min_inliers", options.min_inliers},
-                   {"threads", options.threads},
-                   {"query_stride", options.query_stride},
-                   {"metric", options.metric},
-                   {"sift", "cv::SIFT::create() defaults"},
-                   {"opencv", CV_VERSION}};
+  out["config"] = ConfigJson(options);
   out["catalog"] = {{"views", n_views},
-                    {"labels", catalog_labels.size()},
-                    {"features_per_view", static_cast<double>(catalog_features) / n_views},
-                    {"extraction_s", Round(catalog_extraction_s, 3)},
-                    {"sift_cpu_s", Round(catalog_sift_cpu_ms / 1000, 3)},
-                    {"sift_median_ms", Round(Percentile(catalog_sift_ms, 50), 2)}};
+                    {"labels", num_labels},
+                    {"features_per_view", static_cast<double>(views.features) / n_views},
+                    {"extraction_s", Round(views.extraction_s, 3)},
+                    {"sift_cpu_s", Round(views.sift_cpu_ms / 1000, 3)},
+                    {"sift_median_ms", Round(Percentile(views.sift_ms, 50), 2)}};
   out["timing_notes"] =
       "per-query single-core times with --threads queries in flight (OpenCV threads off); "
       "median_ms/p95_ms wall, cpu_* thread CPU time: knnMatch+ratio test (match_count) or "
@@ -583,12 +616,12 @@ int Run(const Options& options) {
       "recall_at_5 is over the ranking and ignores the unknown decision";
   std::vector<nlohmann::json> per_query(n_queries);
   for (int q = 0; q < n_queries; ++q) {
-    per_query[q] = {{"path", (*queries)[q].relative_path},
-                    {"label", (*queries)[q].label},
+    per_query[q] = {{"path", queries[q].relative_path},
+                    {"label", queries[q].label},
                     {"features", results[q].features}};
   }
   for (Variant variant : {Variant::kMatchCount, Variant::kRansac}) {
-    Evaluation eval = Evaluate(variant, *catalog, *queries, results, options, catalog_extraction_s);
+    Evaluation eval = Evaluate(variant, catalog, queries, results, options, views.extraction_s);
     const nlohmann::json& s = eval.summary;
     std::printf("%-12s %7d %6s %6s %6s %6s", VariantName(variant), n_queries,
                 Cell(s["recall_at_1"], 3).c_str(), Cell(s["recall_at_5"], 3).c_str(),
@@ -602,6 +635,26 @@ int Run(const Options& options) {
     for (int q = 0; q < n_queries; ++q) per_query[q][VariantName(variant)] = eval.per_query[q];
   }
   out["per_query"] = per_query;
+  return out;
+}
+
+int Run(const Options& options) {
+  const Clock::time_point run_start = Clock::now();
+  absl::StatusOr<std::vector<Entry>> catalog = ReadManifest(options.catalog, /*is_catalog=*/true);
+  if (!catalog.ok()) return Fail(catalog.status());
+  absl::StatusOr<std::vector<Entry>> queries = ReadQueries(options);
+  if (!queries.ok()) return Fail(queries.status());
+  const std::set<std::string> catalog_labels = CatalogLabels(*catalog, *queries);
+
+  absl::StatusOr<CatalogFeatures> views = ExtractCatalog(*catalog, options);
+  if (!views.ok()) return Fail(views.status());
+  double query_wall_s = 0;
+  absl::StatusOr<std::vector<QueryResult>> results =
+      MatchQueries(*queries, views->views, options, &query_wall_s);
+  if (!results.ok()) return Fail(results.status());
+
+  nlohmann::json out =
+      Report(options, *catalog, *queries, catalog_labels.size(), *views, *results, query_wall_s);
   const double wall_s = MsSince(run_start) / 1000.0;
   out["wall_s"] = Round(wall_s, 3);
   std::printf("wall %.2f s\n", wall_s);
