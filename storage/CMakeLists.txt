@@ -8,7 +8,9 @@ add_library(odu_storage
   src/read_pool.cc
   src/sha256.cc
   src/sqlite_connection.cc
+  src/sqlite_maintenance.cc
   src/sqlite_schema.cc
+  src/sqlite_sql.cc
   src/sqlite_store.cc
   src/words_prefetch.cc
 )

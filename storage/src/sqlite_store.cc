@@ -1,46 +1,29 @@
 #include "odu/storage/sqlite_store.h"
 
-#include <fcntl.h>
-#include <sqlite3.h>
-#include <unistd.h>
-
-#include <cerrno>
 #include <chrono>
-#include <cstring>
-#include <filesystem>
 #include <memory>
 #include <optional>
-#include <system_error>
+#include <string>
 #include <utility>
 #include <vector>
 
-#include "absl/base/thread_annotations.h"
 #include "absl/functional/function_ref.h"
 #include "absl/strings/ascii.h"
 #include "absl/strings/str_cat.h"
-#include "absl/strings/str_join.h"
 #include "blob_codec.h"
 #include "odu/core/mutex.h"
 #include "odu/storage/sha256.h"
 #include "read_pool.h"
 #include "sqlite_connection.h"
 #include "sqlite_schema.h"
+#include "sqlite_sql.h"
+#include "sqlite_store_impl.h"
 #include "sqlite_store_testing.h"
 #include "words_prefetch.h"
 
 namespace odu::storage {
+namespace internal {
 namespace {
-
-using internal::Connection;
-using internal::DecodeFeatures;
-using internal::DecodeWords;
-using internal::DescriptorBlob;
-using internal::Le32Blob;
-using internal::ReadAheadGeometry;
-using internal::ReadPool;
-using internal::Statement;
-using internal::ValidateFeatures;
-using internal::WordsPrefetch;
 
 int64_t NowMs() {
   return std::chrono::duration_cast<std::chrono::milliseconds>(
@@ -48,273 +31,7 @@ int64_t NowMs() {
       .count();
 }
 
-// SQLite integers are signed 64-bit; ids and hashes are stored bit for bit.
-int64_t ToSql(uint64_t v) { return static_cast<int64_t>(v); }
-uint64_t FromSql(int64_t v) { return static_cast<uint64_t>(v); }
-
-// ---------------------------------------------------------------------------------------------
-// Statements. Every one is a literal, prepared once per connection (Connection::Prepare).
-
-// The columns of a ViewRecord, read by ReadView at column 0 onwards.
-#define ODU_VIEW_COLUMNS                                                                \
-  "v.id, v.object_id, o.label, v.request_id, v.source, v.robot_id, v.width, v.height, " \
-  "v.num_keypoints, v.created_at"
-constexpr int kViewColumnCount = 10;
-
-constexpr absl::string_view kSelectViewByRequest =
-    "SELECT " ODU_VIEW_COLUMNS
-    " FROM views v JOIN objects o ON o.id = v.object_id WHERE v.request_id = ?1";
-constexpr absl::string_view kSelectViewById =
-    "SELECT " ODU_VIEW_COLUMNS " FROM views v JOIN objects o ON o.id = v.object_id WHERE v.id = ?1";
-constexpr absl::string_view kSelectViewsByObject =
-    "SELECT " ODU_VIEW_COLUMNS
-    " FROM views v JOIN objects o ON o.id = v.object_id WHERE v.object_id = ?1 ORDER BY v.id";
-constexpr absl::string_view kForEachFeatures =
-    "SELECT " ODU_VIEW_COLUMNS
-    ", f.width, f.height, f.keypoints, f.descriptors FROM features f"
-    " JOIN views v ON v.id = f.view_id JOIN objects o ON o.id = v.object_id"
-    " WHERE f.feature_hash = ?1 ORDER BY f.view_id";
-constexpr absl::string_view kForEachWords =
-    "SELECT " ODU_VIEW_COLUMNS
-    ", w.words FROM words w JOIN views v ON v.id = w.view_id JOIN objects o ON o.id = v.object_id"
-    " WHERE w.model_id = ?1 ORDER BY w.view_id";
-// ForEachWords's read-ahead (words_prefetch.h): the same rows, a range of view ids at a time;
-// beside kForEachWords so that the two stay alike and read the same pages.
-constexpr absl::string_view kPrefetchWords =
-    "SELECT " ODU_VIEW_COLUMNS
-    ", w.words FROM words w JOIN views v ON v.id = w.view_id JOIN objects o ON o.id = v.object_id"
-    " WHERE w.model_id = ?1 AND w.view_id BETWEEN ?2 AND ?3";
-#undef ODU_VIEW_COLUMNS
-
-constexpr absl::string_view kSelectObjectByLabel =
-    "SELECT o.id, o.label, o.created_at,"
-    " (SELECT COUNT(*) FROM views v WHERE v.object_id = o.id) FROM objects o WHERE o.label = ?1";
-constexpr absl::string_view kListObjects =
-    "SELECT o.id, o.label, o.created_at,"
-    " (SELECT COUNT(*) FROM views v WHERE v.object_id = o.id) FROM objects o ORDER BY o.label";
-
-constexpr absl::string_view kModelExists = "SELECT 1 FROM models WHERE id = ?1";
-constexpr absl::string_view kViewExists = "SELECT 1 FROM views WHERE id = ?1";
-constexpr absl::string_view kObjectIdByLabel = "SELECT id FROM objects WHERE label = ?1";
-constexpr absl::string_view kInsertObject =
-    "INSERT INTO objects(label, created_at) VALUES (?1, ?2)";
-constexpr absl::string_view kInsertView =
-    "INSERT INTO views(object_id, request_id, source, robot_id, created_at, width, height,"
-    " num_keypoints, image) VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9)";
-constexpr absl::string_view kPutFeatures =
-    "INSERT OR REPLACE INTO features(view_id, feature_hash, width, height, keypoints,"
-    " descriptors) VALUES (?1, ?2, ?3, ?4, ?5, ?6)";
-constexpr absl::string_view kPutWords =
-    "INSERT OR REPLACE INTO words(model_id, view_id, words) VALUES (?1, ?2, ?3)";
-constexpr absl::string_view kObjectOfView = "SELECT object_id FROM views WHERE id = ?1";
-constexpr absl::string_view kDeleteView = "DELETE FROM views WHERE id = ?1";
-constexpr absl::string_view kObjectHasViews =
-    "SELECT EXISTS(SELECT 1 FROM views WHERE object_id = ?1)";
-constexpr absl::string_view kDeleteObject = "DELETE FROM objects WHERE id = ?1";
-constexpr absl::string_view kViewIdsOfObject =
-    "SELECT id FROM views WHERE object_id = ?1 ORDER BY id";
-constexpr absl::string_view kCountViews = "SELECT COUNT(*) FROM views";
-constexpr absl::string_view kCountObjects = "SELECT COUNT(*) FROM objects";
-constexpr absl::string_view kLoadImage = "SELECT image FROM views WHERE id = ?1";
-constexpr absl::string_view kLoadWords =
-    "SELECT words FROM words WHERE model_id = ?1 AND view_id = ?2";
-constexpr absl::string_view kLoadFeatures =
-    "SELECT width, height, keypoints, descriptors FROM features"
-    " WHERE view_id = ?1 AND feature_hash = ?2";
-// The view ids come from the small views_by_object index, not from the views table, whose
-// leaf pages also hold the start of each image: at start-up that is 8 ms instead of 200 ms for
-// 10 k views with 100 kB images (page cache dropped). The sort of the ids costs nothing.
-constexpr absl::string_view kViewsWithoutFeatures =
-    "SELECT v.id FROM views v INDEXED BY views_by_object"
-    " WHERE v.id NOT IN (SELECT view_id FROM features WHERE feature_hash = ?1) ORDER BY v.id";
-constexpr absl::string_view kViewsWithoutWords =
-    "SELECT v.id FROM views v INDEXED BY views_by_object"
-    " WHERE v.id NOT IN (SELECT view_id FROM words WHERE model_id = ?1) ORDER BY v.id";
-constexpr absl::string_view kInsertModel =
-    "INSERT INTO models(parameters_json, feature_hash, sha256, created_at, active, calibration,"
-    " tree) VALUES (?1, ?2, ?3, ?4, 0, ?5, ?6)";
-constexpr absl::string_view kSetActiveModel =
-    "UPDATE models SET active = (id = ?1) WHERE active != (id = ?1)";
-constexpr absl::string_view kDeleteOlderWords = "DELETE FROM words WHERE model_id < ?1";
-constexpr absl::string_view kDeleteModelWords = "DELETE FROM words WHERE model_id = ?1";
-constexpr absl::string_view kModelIsActive = "SELECT 1 FROM models WHERE id = ?1 AND active = 1";
-constexpr absl::string_view kSetCalibration = "UPDATE models SET calibration = ?2 WHERE id = ?1";
-constexpr absl::string_view kLoadActiveModel =
-    "SELECT id, parameters_json, feature_hash, sha256, created_at, calibration, tree"
-    " FROM models WHERE active = 1";
-constexpr absl::string_view kCheckpoint = "PRAGMA wal_checkpoint(TRUNCATE)";
-constexpr absl::string_view kIntegrityCheck = "PRAGMA integrity_check";
-constexpr absl::string_view kForeignKeyCheck = "PRAGMA foreign_key_check";
-
-ViewRecord ReadView(const Statement& s) {
-  ViewRecord v;
-  v.id = FromSql(s.ColumnInt(0));
-  v.object_id = FromSql(s.ColumnInt(1));
-  v.label = s.ColumnText(2);
-  v.request_id = s.ColumnText(3);
-  v.source = s.ColumnText(4);
-  v.robot_id = s.ColumnText(5);
-  v.image_width = static_cast<int>(s.ColumnInt(6));
-  v.image_height = static_cast<int>(s.ColumnInt(7));
-  v.num_keypoints = static_cast<int>(s.ColumnInt(8));
-  v.created_at_ms = s.ColumnInt(9);
-  return v;
-}
-
-ObjectRecord ReadObject(const Statement& s) {
-  ObjectRecord o;
-  o.id = FromSql(s.ColumnInt(0));
-  o.label = s.ColumnText(1);
-  o.created_at_ms = s.ColumnInt(2);
-  o.num_views = FromSql(s.ColumnInt(3));
-  return o;
-}
-
-// Runs a one-row, one-column integer query; `fallback` when it returns no row.
-absl::StatusOr<int64_t> QueryInt(Connection& c, absl::string_view sql, absl::string_view op,
-                                 std::optional<int64_t> bind1, int64_t fallback) {
-  absl::StatusOr<Statement> s = c.Prepare(sql, op);
-  if (!s.ok()) return s.status();
-  if (bind1.has_value()) s->BindInt(1, *bind1);
-  absl::StatusOr<bool> row = s->Step();
-  if (!row.ok()) return row.status();
-  return *row ? s->ColumnInt(0) : fallback;
-}
-
-// Runs a statement without result rows whose only parameter is `id`.
-absl::Status RunWithId(Connection& c, absl::string_view sql, absl::string_view op, int64_t id) {
-  absl::StatusOr<Statement> s = c.Prepare(sql, op);
-  if (!s.ok()) return s.status();
-  s->BindInt(1, id);
-  return s->Run();
-}
-
-absl::StatusOr<bool> Exists(Connection& c, absl::string_view sql, absl::string_view op,
-                            int64_t id) {
-  absl::StatusOr<int64_t> found = QueryInt(c, sql, op, id, 0);
-  if (!found.ok()) return found.status();
-  return *found != 0;
-}
-
-absl::Status RequireModel(Connection& c, int64_t model_id, absl::string_view op) {
-  absl::StatusOr<bool> found = Exists(c, kModelExists, op, model_id);
-  if (!found.ok()) return found.status();
-  if (!*found) return absl::NotFoundError(absl::StrCat(op, ": no model ", model_id));
-  return absl::OkStatus();
-}
-
-absl::StatusOr<std::vector<uint64_t>> QueryIds(Connection& c, absl::string_view sql,
-                                               absl::string_view op, int64_t bind1) {
-  absl::StatusOr<Statement> s = c.Prepare(sql, op);
-  if (!s.ok()) return s.status();
-  s->BindInt(1, bind1);
-  std::vector<uint64_t> ids;
-  while (true) {
-    absl::StatusOr<bool> row = s->Step();
-    if (!row.ok()) return row.status();
-    if (!*row) return ids;
-    ids.push_back(FromSql(s->ColumnInt(0)));
-  }
-}
-
-absl::Status InsertFeatures(Connection& c, uint64_t view_id, uint64_t feature_hash,
-                            const core::Features& features, absl::string_view op) {
-  absl::StatusOr<Statement> s = c.Prepare(kPutFeatures, op);
-  if (!s.ok()) return s.status();
-  const Le32Blob keypoints(features.keypoints.data(), 5 * features.keypoints.size());
-  const DescriptorBlob descriptors(features.descriptors);
-  s->BindInt(1, ToSql(view_id));
-  s->BindInt(2, ToSql(feature_hash));
-  s->BindInt(3, features.image_width);
-  s->BindInt(4, features.image_height);
-  s->BindBlob(5, keypoints.data(), keypoints.size());
-  s->BindBlob(6, descriptors.data(), descriptors.size());
-  return s->Run();
-}
-
-// Writes (replaces) words rows; NOT_FOUND naming the view when one is unknown (the foreign key
-// refuses the row, which costs no extra lookup).
-absl::Status InsertWords(Connection& c, int64_t model_id, const std::vector<Store::ViewWords>& rows,
-                         absl::string_view op) {
-  for (const Store::ViewWords& row : rows) {
-    absl::StatusOr<Statement> s = c.Prepare(kPutWords, op);
-    if (!s.ok()) return s.status();
-    const Le32Blob words(row.words.data(), row.words.size());
-    s->BindInt(1, model_id);
-    s->BindInt(2, ToSql(row.view_id));
-    s->BindBlob(3, words.data(), words.size());
-    if (absl::Status status = s->Run(); !status.ok()) {
-      if (c.LastErrorCode() == SQLITE_CONSTRAINT_FOREIGNKEY) {
-        return absl::NotFoundError(absl::StrCat(op, ": no view ", row.view_id));
-      }
-      return status;
-    }
-  }
-  return absl::OkStatus();
-}
-
-class SqliteStore final : public Store {
- public:
-  static absl::StatusOr<std::unique_ptr<SqliteStore>> Open(const std::string& path,
-                                                           const SqliteOptions& options);
-
-  absl::StatusOr<AddViewResult> AddView(const NewView& view) override;
-  absl::StatusOr<bool> DeleteView(uint64_t view_id) override;
-  absl::StatusOr<std::vector<uint64_t>> DeleteObject(const std::string& label) override;
-  absl::StatusOr<std::vector<ObjectRecord>> ListObjects() override;
-  absl::StatusOr<ObjectRecord> GetObject(const std::string& label) override;
-  absl::StatusOr<std::vector<ViewRecord>> ListViews(uint64_t object_id) override;
-  absl::StatusOr<ViewRecord> GetView(uint64_t view_id) override;
-  absl::StatusOr<std::optional<ViewRecord>> FindRequest(const std::string& request_id) override;
-  absl::StatusOr<uint64_t> CountViews() override;
-  absl::StatusOr<uint64_t> CountObjects() override;
-  absl::StatusOr<std::string> LoadImage(uint64_t view_id) override;
-  absl::StatusOr<core::Features> LoadFeatures(uint64_t view_id, uint64_t feature_hash) override;
-  absl::StatusOr<std::vector<uint32_t>> LoadWords(int64_t model_id, uint64_t view_id) override;
-  absl::Status PutFeatures(uint64_t view_id, uint64_t feature_hash,
-                           const core::Features& features) override;
-  absl::Status ForEachFeatures(
-      uint64_t feature_hash,
-      const std::function<absl::Status(const ViewRecord&, core::Features&&)>& fn) override;
-  absl::StatusOr<std::vector<uint64_t>> ViewsWithoutFeatures(uint64_t feature_hash) override;
-  absl::StatusOr<int64_t> CreateModel(const ModelRecord& model) override;
-  absl::Status PutWords(int64_t model_id, const std::vector<ViewWords>& words) override;
-  absl::Status ActivateModel(int64_t model_id, const std::vector<ViewWords>& catch_up) override;
-  absl::Status DeleteWordsBefore(int64_t model_id) override;
-  absl::Status DeleteModelWords(int64_t model_id) override;
-  absl::Status SetCalibration(int64_t model_id, const std::string& calibration) override;
-  absl::StatusOr<std::optional<ModelRecord>> LoadActiveModel() override;
-  absl::Status ForEachWords(
-      int64_t model_id,
-      const std::function<absl::Status(const ViewRecord&, std::vector<uint32_t>&&)>& fn) override;
-  absl::StatusOr<std::vector<uint64_t>> ViewsWithoutWords(int64_t model_id) override;
-  absl::Status Backup(const std::string& path) override;
-  absl::Status Checkpoint() override;
-  absl::StatusOr<std::string> IntegrityCheck() override;
-
-  absl::StatusOr<std::string> WriterPragma(absl::string_view name);
-  void SetReadAhead(const ReadAheadGeometry& geometry) { read_ahead_ = geometry; }
-
- private:
-  SqliteStore(std::string path, const SqliteOptions& options, std::unique_ptr<Connection> writer)
-      : path_(std::move(path)),
-        options_(options),
-        writer_(std::move(writer)),
-        readers_(path_, static_cast<size_t>(options.read_connections), options.busy_timeout_ms) {}
-
-  // Runs `body` on the write connection in one BEGIN IMMEDIATE transaction, committed when it
-  // returns OK and rolled back otherwise.
-  absl::Status Write(absl::string_view op, absl::FunctionRef<absl::Status(Connection&)> body);
-
-  const std::string path_;
-  const SqliteOptions options_;
-  core::Mutex write_mu_;
-  // Declared before readers_ so that it closes last: the last connection to close checkpoints
-  // and removes the WAL, which read-only connections cannot.
-  std::unique_ptr<Connection> writer_ ABSL_GUARDED_BY(write_mu_);
-  ReadPool readers_;
-  ReadAheadGeometry read_ahead_;  // fixed but for tests
-};
+}  // namespace
 
 absl::StatusOr<std::unique_ptr<SqliteStore>> SqliteStore::Open(const std::string& path,
                                                                const SqliteOptions& options) {
@@ -858,140 +575,6 @@ absl::StatusOr<std::vector<uint64_t>> SqliteStore::ViewsWithoutWords(int64_t mod
   return QueryIds(**c, kViewsWithoutWords, kOp, model_id);
 }
 
-// Makes a rename in `dir` durable.
-absl::Status SyncDirectory(const std::filesystem::path& dir) {
-  const int fd = ::open(dir.empty() ? "." : dir.c_str(), O_RDONLY | O_DIRECTORY | O_CLOEXEC);
-  if (fd < 0) {
-    return absl::UnavailableError(
-        absl::StrCat("Backup: open directory ", dir.string(), ": ", std::strerror(errno)));
-  }
-  const int rc = ::fsync(fd);
-  const int fsync_errno = errno;
-  ::close(fd);
-  if (rc != 0) {
-    return absl::UnavailableError(
-        absl::StrCat("Backup: fsync directory ", dir.string(), ": ", std::strerror(fsync_errno)));
-  }
-  return absl::OkStatus();
-}
-
-absl::Status SqliteStore::Backup(const std::string& path) {
-  if (path.empty()) return absl::InvalidArgumentError("Backup: empty path");
-  std::error_code ec;
-  if (std::filesystem::equivalent(path, path_, ec)) {
-    return absl::InvalidArgumentError(absl::StrCat("Backup: ", path, " is the database itself"));
-  }
-  // Written beside the target and renamed over it at the end: `path` is either the previous
-  // backup or a complete new one, never half of one.
-  const std::string partial = path + ".partial";
-  for (const char* suffix : {"", "-journal", "-wal", "-shm"}) {
-    std::filesystem::remove(partial + suffix, ec);  // leftovers of a crashed backup
-  }
-  absl::Status status = [&]() -> absl::Status {
-    // A connection of its own: the copy holds one read transaction from start to end, which in
-    // WAL mode pins a snapshot while writers carry on.
-    absl::StatusOr<std::unique_ptr<Connection>> source =
-        Connection::Open(path_, /*read_only=*/true, options_.busy_timeout_ms);
-    if (!source.ok()) return source.status();
-    absl::StatusOr<std::unique_ptr<Connection>> dest =
-        Connection::Open(partial, /*read_only=*/false, options_.busy_timeout_ms);
-    if (!dest.ok()) return dest.status();
-    if (absl::Status set = (*dest)->Exec("PRAGMA synchronous = FULL", "Backup: set synchronous");
-        !set.ok()) {
-      return set;
-    }
-    sqlite3_backup* backup = sqlite3_backup_init((*dest)->db(), "main", (*source)->db(), "main");
-    if (backup == nullptr) {
-      return (*dest)->Error(sqlite3_extended_errcode((*dest)->db()), "Backup: start");
-    }
-    // -1: every page in one step, hence one snapshot; stepping in chunks would restart
-    // whenever another connection writes in between.
-    const int step_rc = sqlite3_backup_step(backup, -1);
-    const int finish_rc = sqlite3_backup_finish(backup);
-    if (step_rc != SQLITE_DONE) return (*dest)->Error(step_rc, "Backup: copy");
-    if (finish_rc != SQLITE_OK) return (*dest)->Error(finish_rc, "Backup: finish");
-    return absl::OkStatus();
-  }();
-  if (!status.ok()) {
-    std::filesystem::remove(partial, ec);
-    return status;
-  }
-  std::filesystem::rename(partial, path, ec);
-  if (ec) {
-    std::filesystem::remove(partial, ec);
-    return absl::UnavailableError(
-        absl::StrCat("Backup: rename ", partial, " to ", path, ": ", ec.message()));
-  }
-  return SyncDirectory(std::filesystem::path(path).parent_path());
-}
-
-absl::Status SqliteStore::Checkpoint() {
-  core::MutexLock lock(&write_mu_);
-  absl::StatusOr<Statement> s = writer_->Prepare(kCheckpoint, "Checkpoint");
-  if (!s.ok()) return s.status();
-  absl::StatusOr<bool> row = s->Step();
-  if (!row.ok()) return row.status();
-  // Columns: busy, WAL frames, frames checkpointed. Busy means a reader still needed older
-  // frames when busy_timeout ran out.
-  if (*row && s->ColumnInt(0) != 0) {
-    return absl::UnavailableError(absl::StrCat("Checkpoint: readers of ", path_,
-                                               " kept the WAL busy; ", s->ColumnInt(2), " of ",
-                                               s->ColumnInt(1), " frames moved"));
-  }
-  return absl::OkStatus();
-}
-
-absl::StatusOr<std::string> SqliteStore::IntegrityCheck() {
-  static constexpr absl::string_view kOp = "IntegrityCheck";
-  absl::StatusOr<ReadPool::Lease> c = readers_.Acquire();
-  if (!c.ok()) return c.status();
-  std::vector<std::string> problems;
-  {
-    absl::StatusOr<Statement> s = (*c)->Prepare(kIntegrityCheck, kOp);
-    if (!s.ok()) return s.status();
-    while (true) {
-      absl::StatusOr<bool> row = s->Step();
-      if (!row.ok()) return row.status();
-      if (!*row) break;
-      std::string line = s->ColumnText(0);
-      if (line != "ok") problems.push_back(std::move(line));
-    }
-  }
-  // integrity_check leaves foreign keys out; the cascades rely on them.
-  {
-    absl::StatusOr<Statement> s = (*c)->Prepare(kForeignKeyCheck, kOp);
-    if (!s.ok()) return s.status();
-    while (true) {
-      absl::StatusOr<bool> row = s->Step();
-      if (!row.ok()) return row.status();
-      if (!*row) break;
-      problems.push_back(absl::StrCat("foreign key: row ", s->ColumnInt(1), " of ",
-                                      s->ColumnText(0), " refers to a missing row of ",
-                                      s->ColumnText(2)));
-    }
-  }
-  if (problems.empty()) return std::string("ok");
-  return absl::StrJoin(problems, "\n");
-}
-
-absl::StatusOr<std::string> SqliteStore::WriterPragma(absl::string_view name) {
-  core::MutexLock lock(&write_mu_);
-  return writer_->QueryText(absl::StrCat("PRAGMA ", name), "WriterPragma");
-}
-
-}  // namespace
-
-absl::StatusOr<std::unique_ptr<Store>> OpenSqliteStore(const std::string& path,
-                                                       const SqliteOptions& options) {
-  absl::StatusOr<std::unique_ptr<SqliteStore>> store = SqliteStore::Open(path, options);
-  if (!store.ok()) return store.status();
-  return std::unique_ptr<Store>(*std::move(store));
-}
-
-int SqliteSchemaVersion() { return internal::SqliteMigrations().back().version; }
-
-namespace internal {
-
 absl::StatusOr<std::string> WriterPragmaForTesting(Store& store, absl::string_view name) {
   auto* sqlite = dynamic_cast<SqliteStore*>(&store);
   if (sqlite == nullptr) return absl::InvalidArgumentError("not a SQLite store");
@@ -1016,4 +599,15 @@ absl::Status SetReadAheadForTesting(Store& store, int64_t chunk_views, int64_t w
 }
 
 }  // namespace internal
+
+absl::StatusOr<std::unique_ptr<Store>> OpenSqliteStore(const std::string& path,
+                                                       const SqliteOptions& options) {
+  absl::StatusOr<std::unique_ptr<internal::SqliteStore>> store =
+      internal::SqliteStore::Open(path, options);
+  if (!store.ok()) return store.status();
+  return std::unique_ptr<Store>(*std::move(store));
+}
+
+int SqliteSchemaVersion() { return internal::SqliteMigrations().back().version; }
+
 }  // namespace odu::storage
