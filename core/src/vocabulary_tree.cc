@@ -154,44 +154,100 @@ class NodeSplitter {
     out->num_children = 0;
     const int k_max = options_.branching;
     if (n < static_cast<uint32_t>(k_max)) return true;
-    const uint32_t num_chunks = (n + kChunk - 1) / kChunk;
-    auto for_chunks = [&](const std::function<void(uint32_t begin, uint32_t end, int worker)>& f) {
-      auto task = [&](uint32_t c, int worker) {
-        f(c * kChunk, std::min(n, (c + 1) * kChunk), worker);
-      };
-      if (pool == nullptr) {
-        for (uint32_t c = 0; c < num_chunks; ++c) task(c, 0);
-      } else {
-        pool->ParallelFor(num_chunks,
-                          [&](size_t c, int worker) { task(static_cast<uint32_t>(c), worker); });
-      }
-    };
-
-    // Below the root a node's rows are scattered over the whole input, and reading them
-    // through the index in every Lloyd iteration cost 4-5x more per point than a sequential
-    // pass (TLB and cache misses; measured at 1M descriptors). One copy per node, i.e. one pass
-    // over the data per level, makes all later passes sequential.
-    DescriptorView pts = x_;
-    if (node_id != 0) {
-      s.rows.resize(static_cast<size_t>(n) * kDim);
-      for_chunks([&](uint32_t begin, uint32_t end, int) {
-        for (uint32_t i = begin; i < end; ++i) {
-          std::memcpy(s.rows.data() + static_cast<size_t>(i) * kDim, x_.Row(index[i]), kDim);
-        }
-      });
-      pts = DescriptorView{s.rows.data(), static_cast<size_t>(kDim)};
-    }
-
+    NodeRun run(n, k_max, pool, accs, s, x_);
+    if (node_id != 0) GatherRows(index, run);
     s.labels.resize(n);
     s.dist.resize(n);
-    s.chunk_sums.assign(num_chunks, 0);
-    std::vector<uint8_t> centres(static_cast<size_t>(k_max) * kDim);
+    s.chunk_sums.assign(run.num_chunks, 0);
+    if (!Seed(node_id, run)) return false;
+    if (run.num_centres < 2) return true;  // all descriptors identical
 
-    // k-means++ seeding.
+    Assign(/*full=*/true, run);
+    for (int iteration = 0; iteration < options_.max_iterations; ++iteration) {
+      if (Cancelled()) return false;
+      const bool reseeded = UpdateCentres(run);
+      if (run.num_centres < 2) return true;
+      // After a reseed or drop the labels no longer index the centres: count from scratch.
+      const bool changed = Assign(/*full=*/reseeded, run);
+      if (!changed && !reseeded) break;
+    }
+    Partition(index, run, out);
+    return true;
+  }
+
+ private:
+  // The state of one node's k-means, on SplitNode's stack and handed to each step below. Its
+  // buffers are allocated once per node; the Lloyd iterations reuse them.
+  struct NodeRun {
+    NodeRun(uint32_t n, int k_max, ThreadPool* pool, std::span<Accumulator> accs, Scratch& s,
+            const DescriptorView& pts)
+        : n(n),
+          num_chunks((n + kChunk - 1) / kChunk),
+          pool(pool),
+          accs(accs),
+          s(s),
+          pts(pts),
+          centres(static_cast<size_t>(k_max) * kDim) {}
+
+    const uint32_t n;
+    const uint32_t num_chunks;
+    ThreadPool* const pool;  // nullptr: on the calling thread
+    const std::span<Accumulator> accs;
+    Scratch& s;
+    DescriptorView pts;            // the node's rows: the input's at the root, else s.rows
+    std::vector<uint8_t> centres;  // [k_max][128]; the first num_centres are in use
+    int num_centres = 0;
+    // Per-centre sums and counts of the current labels. A full pass rebuilds them; later passes
+    // only move the points whose label changed, which after the first few iterations are few
+    // (adding 128 bytes per point was as costly as the distances themselves).
+    std::vector<uint64_t> sums;
+    std::vector<uint32_t> counts;
+    uint32_t norms[kMaxBranching];  // |centre|^2, set by each assignment pass
+  };
+
+  // Runs f(begin, end, worker) on the kChunk-point chunks of the node, on the pool when it has
+  // one.
+  void ForChunks(const NodeRun& run,
+                 const std::function<void(uint32_t begin, uint32_t end, int worker)>& f) const {
+    auto task = [&](uint32_t c, int worker) {
+      f(c * kChunk, std::min(run.n, (c + 1) * kChunk), worker);
+    };
+    if (run.pool == nullptr) {
+      for (uint32_t c = 0; c < run.num_chunks; ++c) task(c, 0);
+    } else {
+      run.pool->ParallelFor(run.num_chunks,
+                            [&](size_t c, int worker) { task(static_cast<uint32_t>(c), worker); });
+    }
+  }
+
+  // Below the root a node's rows are scattered over the whole input, and reading them
+  // through the index in every Lloyd iteration cost 4-5x more per point than a sequential
+  // pass (TLB and cache misses; measured at 1M descriptors). One copy per node, i.e. one pass
+  // over the data per level, makes all later passes sequential.
+  void GatherRows(const uint32_t* index, NodeRun& run) const {
+    Scratch& s = run.s;
+    s.rows.resize(static_cast<size_t>(run.n) * kDim);
+    ForChunks(run, [&](uint32_t begin, uint32_t end, int) {
+      for (uint32_t i = begin; i < end; ++i) {
+        std::memcpy(s.rows.data() + static_cast<size_t>(i) * kDim, x_.Row(index[i]), kDim);
+      }
+    });
+    run.pts = DescriptorView{s.rows.data(), static_cast<size_t>(kDim)};
+  }
+
+  // k-means++ seeding: sets run.num_centres centres, up to the branching factor (fewer when
+  // every point already equals a centre), and s.dist to each point's squared distance to its
+  // nearest one. Returns false when cancelled.
+  bool Seed(uint32_t node_id, NodeRun& run) const {
+    Scratch& s = run.s;
+    const DescriptorView& pts = run.pts;
+    std::vector<uint8_t>& centres = run.centres;
+    const uint32_t n = run.n;
+    const int k_max = options_.branching;
     SplitMix64 rng(NodeSeed(options_.seed, node_id));
     const uint32_t first = static_cast<uint32_t>(rng.Next() % n);
     std::memcpy(centres.data(), pts.Row(first), kDim);
-    for_chunks([&](uint32_t begin, uint32_t end, int) {
+    ForChunks(run, [&](uint32_t begin, uint32_t end, int) {
       uint64_t sum = 0;
       for (uint32_t i = begin; i < end; ++i) {
         s.dist[i] = kernels_.l2sq(pts.Row(i), centres.data());
@@ -214,7 +270,7 @@ class NodeSplitter {
       while (acc + s.dist[pick] <= r) acc += s.dist[pick++];
       uint8_t* centre = centres.data() + static_cast<size_t>(num_centres) * kDim;
       std::memcpy(centre, pts.Row(pick), kDim);
-      for_chunks([&](uint32_t begin, uint32_t end, int) {
+      ForChunks(run, [&](uint32_t begin, uint32_t end, int) {
         uint64_t sum = 0;
         for (uint32_t i = begin; i < end; ++i) {
           s.dist[i] = std::min(s.dist[i], kernels_.l2sq(pts.Row(i), centre));
@@ -223,116 +279,125 @@ class NodeSplitter {
         s.chunk_sums[begin / kChunk] = sum;
       });
     }
-    if (num_centres < 2) return true;  // all descriptors identical
+    run.num_centres = num_centres;
+    return true;
+  }
 
-    // Per-centre sums and counts of the current labels. A full pass rebuilds them; later passes
-    // only move the points whose label changed, which after the first few iterations are few
-    // (adding 128 bytes per point was as costly as the distances themselves).
-    std::vector<uint64_t> sums;
-    std::vector<uint32_t> counts;
-    uint32_t norms[kMaxBranching];
-    // Assigns every point to its nearest centre (lowest index on ties) and updates sums and
-    // counts. Returns whether any label changed.
-    auto assign = [&](bool full) {
-      const size_t sums_size = static_cast<size_t>(num_centres) * kDim;
-      for (int k = 0; k < num_centres; ++k) {
-        norms[k] = internal::SquaredNorm(centres.data() + static_cast<size_t>(k) * kDim);
-      }
-      for (Accumulator& a : accs) {
-        a.sums.assign(sums_size, 0);
-        a.counts.assign(num_centres, 0);
-        a.changed = full;
-      }
-      for_chunks([&](uint32_t begin, uint32_t end, int worker) {
-        Accumulator& a = accs[worker];
-        for (uint32_t i = begin; i < end; ++i) {
-          const uint8_t* p = pts.Row(i);
-          uint32_t d;
-          const int k = kernels_.nearest(p, centres.data(), norms, num_centres, &d);
-          s.dist[i] = d;
-          const int old = s.labels[i];
-          if (!full) {
-            if (old == k) continue;
-            a.changed = true;
-            --a.counts[old];
-            int64_t* sum = a.sums.data() + static_cast<size_t>(old) * kDim;
-            for (int j = 0; j < kDim; ++j) sum[j] -= p[j];
-          }
-          s.labels[i] = static_cast<uint8_t>(k);
-          ++a.counts[k];
-          int64_t* sum = a.sums.data() + static_cast<size_t>(k) * kDim;
-          for (int j = 0; j < kDim; ++j) sum[j] += p[j];
-        }
-      });
-      if (full) {
-        sums.assign(sums_size, 0);
-        counts.assign(num_centres, 0);
-      }
-      // Exact integers (the wrap-around of the unsigned adds cancels out), so neither the
-      // merge order nor the split into chunks can change the result.
-      bool changed = false;
-      for (const Accumulator& a : accs) {
-        for (size_t j = 0; j < sums_size; ++j) sums[j] += static_cast<uint64_t>(a.sums[j]);
-        for (int k = 0; k < num_centres; ++k) {
-          counts[k] = static_cast<uint32_t>(counts[k] + a.counts[k]);
-        }
-        changed = changed || a.changed;
-      }
-      return changed;
-    };
-
-    assign(true);
-    for (int iteration = 0; iteration < options_.max_iterations; ++iteration) {
-      if (Cancelled()) return false;
-      bool reseeded = false;
-      int kept = 0;
-      for (int k = 0; k < num_centres; ++k) {
-        uint8_t* centre = centres.data() + static_cast<size_t>(kept) * kDim;
-        if (counts[k] > 0) {
-          const uint64_t count = counts[k];
-          for (int j = 0; j < kDim; ++j) {
-            centre[j] =
-                static_cast<uint8_t>((sums[static_cast<size_t>(k) * kDim + j] + count / 2) / count);
-          }
-          ++kept;
-          continue;
-        }
-        // An empty cluster takes the point farthest from its centre (lowest index on ties);
-        // when every point sits on a centre there is nothing to split off and it is dropped.
-        reseeded = true;
-        uint32_t far = 0;
-        for (uint32_t i = 1; i < n; ++i) {
-          if (s.dist[i] > s.dist[far]) far = i;
-        }
-        if (s.dist[far] == 0) continue;
-        std::memcpy(centre, pts.Row(far), kDim);
-        s.dist[far] = 0;
-        ++kept;
-      }
-      num_centres = kept;
-      if (num_centres < 2) return true;
-      // After a reseed or drop the labels no longer index the centres: count from scratch.
-      const bool changed = assign(/*full=*/reseeded);
-      if (!changed && !reseeded) break;
+  // One assignment pass: every point to its nearest centre (lowest index on ties), with
+  // run.sums and run.counts updated to the new labels (rebuilt when `full`). Returns whether any
+  // label changed.
+  bool Assign(bool full, NodeRun& run) const {
+    Scratch& s = run.s;
+    const DescriptorView& pts = run.pts;
+    const std::vector<uint8_t>& centres = run.centres;
+    const int num_centres = run.num_centres;
+    uint32_t(&norms)[kMaxBranching] = run.norms;
+    std::vector<uint64_t>& sums = run.sums;
+    std::vector<uint32_t>& counts = run.counts;
+    const size_t sums_size = static_cast<size_t>(num_centres) * kDim;
+    for (int k = 0; k < num_centres; ++k) {
+      norms[k] = internal::SquaredNorm(centres.data() + static_cast<size_t>(k) * kDim);
     }
+    for (Accumulator& a : run.accs) {
+      a.sums.assign(sums_size, 0);
+      a.counts.assign(num_centres, 0);
+      a.changed = full;
+    }
+    ForChunks(run, [&](uint32_t begin, uint32_t end, int worker) {
+      Accumulator& a = run.accs[worker];
+      for (uint32_t i = begin; i < end; ++i) {
+        const uint8_t* p = pts.Row(i);
+        uint32_t d;
+        const int k = kernels_.nearest(p, centres.data(), norms, num_centres, &d);
+        s.dist[i] = d;
+        const int old = s.labels[i];
+        if (!full) {
+          if (old == k) continue;
+          a.changed = true;
+          --a.counts[old];
+          int64_t* sum = a.sums.data() + static_cast<size_t>(old) * kDim;
+          for (int j = 0; j < kDim; ++j) sum[j] -= p[j];
+        }
+        s.labels[i] = static_cast<uint8_t>(k);
+        ++a.counts[k];
+        int64_t* sum = a.sums.data() + static_cast<size_t>(k) * kDim;
+        for (int j = 0; j < kDim; ++j) sum[j] += p[j];
+      }
+    });
+    if (full) {
+      sums.assign(sums_size, 0);
+      counts.assign(num_centres, 0);
+    }
+    // Exact integers (the wrap-around of the unsigned adds cancels out), so neither the
+    // merge order nor the split into chunks can change the result.
+    bool changed = false;
+    for (const Accumulator& a : run.accs) {
+      for (size_t j = 0; j < sums_size; ++j) sums[j] += static_cast<uint64_t>(a.sums[j]);
+      for (int k = 0; k < num_centres; ++k) {
+        counts[k] = static_cast<uint32_t>(counts[k] + a.counts[k]);
+      }
+      changed = changed || a.changed;
+    }
+    return changed;
+  }
 
-    // Children: the non-empty clusters of the last assignment, so that every training
-    // descriptor descends into the child it was trained in.
+  // The centre update of one Lloyd iteration: each centre moves to the rounded mean of its
+  // points. Updates run.num_centres; returns whether a cluster was reseeded or dropped.
+  bool UpdateCentres(NodeRun& run) const {
+    Scratch& s = run.s;
+    const std::vector<uint64_t>& sums = run.sums;
+    const std::vector<uint32_t>& counts = run.counts;
+    bool reseeded = false;
+    int kept = 0;
+    for (int k = 0; k < run.num_centres; ++k) {
+      uint8_t* centre = run.centres.data() + static_cast<size_t>(kept) * kDim;
+      if (counts[k] > 0) {
+        const uint64_t count = counts[k];
+        for (int j = 0; j < kDim; ++j) {
+          centre[j] =
+              static_cast<uint8_t>((sums[static_cast<size_t>(k) * kDim + j] + count / 2) / count);
+        }
+        ++kept;
+        continue;
+      }
+      // An empty cluster takes the point farthest from its centre (lowest index on ties);
+      // when every point sits on a centre there is nothing to split off and it is dropped.
+      reseeded = true;
+      uint32_t far = 0;
+      for (uint32_t i = 1; i < run.n; ++i) {
+        if (s.dist[i] > s.dist[far]) far = i;
+      }
+      if (s.dist[far] == 0) continue;
+      std::memcpy(centre, run.pts.Row(far), kDim);
+      s.dist[far] = 0;
+      ++kept;
+    }
+    run.num_centres = kept;
+    return reseeded;
+  }
+
+  // Children: the non-empty clusters of the last assignment, so that every training
+  // descriptor descends into the child it was trained in. Fills *out (a leaf for fewer than
+  // two) and, when it splits, partitions index[0..n) by child.
+  void Partition(uint32_t* index, const NodeRun& run, Split* out) const {
+    Scratch& s = run.s;
+    const std::vector<uint32_t>& counts = run.counts;
+    const uint32_t n = run.n;
     uint8_t child_of[kMaxBranching];
     int num_children = 0;
-    for (int k = 0; k < num_centres; ++k) {
+    for (int k = 0; k < run.num_centres; ++k) {
       if (counts[k] > 0) child_of[k] = static_cast<uint8_t>(num_children++);
     }
-    if (num_children < 2) return true;
+    if (num_children < 2) return;
     out->num_children = num_children;
     out->centroids.resize(static_cast<size_t>(num_children) * kDim);
     out->sizes.resize(num_children);
     std::vector<uint32_t> offset(num_children + 1, 0);
-    for (int k = 0; k < num_centres; ++k) {
+    for (int k = 0; k < run.num_centres; ++k) {
       if (counts[k] == 0) continue;
       const int c = child_of[k];
       std::memcpy(out->centroids.data() + static_cast<size_t>(c) * kDim,
-                  centres.data() + static_cast<size_t>(k) * kDim, kDim);
+                  run.centres.data() + static_cast<size_t>(k) * kDim, kDim);
       out->sizes[c] = counts[k];
       offset[c + 1] = counts[k];
     }
@@ -343,10 +408,8 @@ class NodeSplitter {
     s.tmp_index.resize(n);
     for (uint32_t i = 0; i < n; ++i) s.tmp_index[offset[child_of[s.labels[i]]]++] = index[i];
     std::copy(s.tmp_index.begin(), s.tmp_index.begin() + n, index);
-    return true;
   }
 
- private:
   const DescriptorView x_;
   const VocabularyTree::Options& options_;
   const L2Kernels& kernels_;
