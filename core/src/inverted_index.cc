@@ -176,6 +176,14 @@ class ScratchLease {
   bool clean_ = false;
 };
 
+// What Rebuild needs of one slot: the document's norms under the old and the new table, and
+// where compaction moves it.
+struct SlotInfo {
+  double old_norm;
+  double new_norm;
+  uint32_t new_slot;  // after compaction; order-preserving, so lists stay sorted
+};
+
 // Ascending distance, ties by doc id.
 bool Better(const InvertedIndex::Hit& a, const InvertedIndex::Hit& b) {
   return a.distance < b.distance || (a.distance == b.distance && a.doc_id < b.doc_id);
@@ -214,6 +222,25 @@ class InvertedIndexImpl final : public InvertedIndex {
   // table and rewrites every posting weight and document norm under it. Without it, every
   // score stays as it was.
   void Rebuild(bool refresh_table);
+  // Rebuild's steps. The norms of every live slot under `before` (the old table) and the current
+  // one, and its slot after compaction, into `info` (one entry per slot); returns the number of
+  // live slots.
+  uint32_t ComputeSlotInfo(const std::vector<float>& before, bool refresh_table,
+                           std::vector<SlotInfo>* info) const;
+  // Renumbers (and, when `refresh_table`, reweights) in place the lists of the words scored
+  // under both tables and empties the others; the words scored only under the new one are
+  // marked in `from_forward`, their lists reserved for FillFromForward. Adds the postings kept
+  // to `task_postings` (one entry per words_per_task words). Returns whether any word is marked.
+  bool RewriteLists(const std::vector<float>& before, bool refresh_table,
+                    const std::vector<SlotInfo>& info, size_t words_per_task,
+                    std::vector<uint8_t>* from_forward, std::vector<size_t>* task_postings);
+  // Appends the postings of the words marked in `from_forward`, made from the forward index,
+  // adding their count to `task_postings`.
+  void FillFromForward(const std::vector<SlotInfo>& info, size_t words_per_task,
+                       const std::vector<uint8_t>& from_forward,
+                       std::vector<size_t>* task_postings);
+  // Moves every live slot to info[slot].new_slot and drops the free ones (`live` remain).
+  void CompactSlots(const std::vector<SlotInfo>& info, uint32_t live);
   void ComputeTable();
   // Refreshes when the document count has moved too far from the table's; true if it did.
   bool MaybeRefresh();
@@ -381,46 +408,58 @@ void InvertedIndexImpl::Rebuild(bool refresh_table) {
   // was made from is recovered exactly from the weight itself, tf = w * |d|_old / idf_old
   // rounded, because w carries a relative error of at most 2^-24 and tf <= 2^22
   // (kMaxDocumentWords), so the rewritten weight is the one a fresh build would store.
-  struct SlotInfo {
-    double old_norm;
-    double new_norm;
-    uint32_t new_slot;  // after compaction; order-preserving, so lists stay sorted
-  };
   std::vector<float> old_idf;
   if (refresh_table) {
     old_idf = idf_;
     ComputeTable();
   }
   const std::vector<float>& before = refresh_table ? old_idf : idf_;
-  const size_t num_slots = forward_.size();
   const size_t num_words = postings_.size();
   // Work is split into tasks of slots or of words, run on threads_ threads; every task writes
   // only its own slots or words, so the result does not depend on the thread count.
-  constexpr size_t kSlotsPerTask = 1024;
   // 8192 words a task keeps the lists a task fills in L2; at most 256 tasks, because the fill
-  // below sweeps every slot once per task (huge vocabularies get wider tasks).
+  // sweeps every slot once per task (huge vocabularies get wider tasks).
   const size_t words_per_task = std::max<size_t>(8192, (num_words + 255) / 256);
-  std::vector<SlotInfo> info(num_slots);
+  std::vector<SlotInfo> info(forward_.size());
+  const uint32_t live = ComputeSlotInfo(before, refresh_table, &info);
+  // Words whose postings are made from the forward index, and postings kept per task.
+  std::vector<uint8_t> from_forward(num_words, 0);
+  std::vector<size_t> task_postings((num_words + words_per_task - 1) / words_per_task, 0);
+  if (RewriteLists(before, refresh_table, info, words_per_task, &from_forward, &task_postings)) {
+    FillFromForward(info, words_per_task, from_forward, &task_postings);
+  }
+  num_postings_ = 0;
+  for (size_t n : task_postings) num_postings_ += n;
+  CompactSlots(info, live);
+}
+
+uint32_t InvertedIndexImpl::ComputeSlotInfo(const std::vector<float>& before, bool refresh_table,
+                                            std::vector<SlotInfo>* info) const {
+  constexpr size_t kSlotsPerTask = 1024;
+  const size_t num_slots = forward_.size();
   ParallelFor((num_slots + kSlotsPerTask - 1) / kSlotsPerTask, threads_, [&](size_t task, int) {
     const size_t end = std::min(num_slots, (task + 1) * kSlotsPerTask);
     for (size_t s = task * kSlotsPerTask; s < end; ++s) {
       if (forward_[s].empty()) continue;
       const double old_norm = Norm(forward_[s], before);
-      info[s] = {old_norm, refresh_table ? Norm(forward_[s], idf_) : old_norm, 0};
+      (*info)[s] = {old_norm, refresh_table ? Norm(forward_[s], idf_) : old_norm, 0};
     }
   });
   uint32_t live = 0;
   for (size_t s = 0; s < num_slots; ++s) {
-    if (!forward_[s].empty()) info[s].new_slot = live++;
+    if (!forward_[s].empty()) (*info)[s].new_slot = live++;
   }
+  return live;
+}
 
+bool InvertedIndexImpl::RewriteLists(const std::vector<float>& before, bool refresh_table,
+                                     const std::vector<SlotInfo>& info, size_t words_per_task,
+                                     std::vector<uint8_t>* from_forward,
+                                     std::vector<size_t>* task_postings) {
+  const size_t num_words = postings_.size();
   const double growth = std::min(kMaxListGrowth, options_.idf_refresh_fraction);
-  const size_t num_word_tasks = (num_words + words_per_task - 1) / words_per_task;
-  // Words whose postings are made from the forward index, and postings kept per task.
-  std::vector<uint8_t> from_forward(num_words, 0);
-  std::vector<size_t> task_postings(num_word_tasks, 0);
   std::atomic<bool> any_from_forward{false};
-  ParallelFor(num_word_tasks, threads_, [&](size_t task, int) {
+  ParallelFor(task_postings->size(), threads_, [&](size_t task, int) {
     const size_t end = std::min(num_words, (task + 1) * words_per_task);
     for (size_t w = task * words_per_task; w < end; ++w) {
       std::vector<Posting>& list = postings_[w];
@@ -428,10 +467,10 @@ void InvertedIndexImpl::Rebuild(bool refresh_table) {
       const float now = idf_[w];
       if (now <= 0.0f || was <= 0.0f) {
         // Not scored any more: no postings. Scored from now on (no longer a stop word, or the
-        // first refresh): the list had none; its documents come from the forward index below.
+        // first refresh): the list had none; its documents come from the forward index.
         std::vector<Posting>().swap(list);
         if (now > 0.0f) {
-          from_forward[w] = 1;
+          (*from_forward)[w] = 1;
           any_from_forward = true;
           list.reserve(doc_freq_[w] + static_cast<size_t>(growth * doc_freq_[w]));
         }
@@ -447,7 +486,7 @@ void InvertedIndexImpl::Rebuild(bool refresh_table) {
       } else {
         for (Posting& p : list) p.slot = info[p.slot].new_slot;
       }
-      task_postings[task] += list.size();
+      (*task_postings)[task] += list.size();
       // Far more room than the adds until the next refresh need (after removals): shrink.
       const size_t target = list.size() + static_cast<size_t>(growth * list.size());
       if (list.capacity() > 2 * target + 8) {
@@ -458,66 +497,71 @@ void InvertedIndexImpl::Rebuild(bool refresh_table) {
       }
     }
   });
+  return any_from_forward;
+}
 
-  if (any_from_forward) {
-    // The lists are filled word range by word range (words_per_task words), each range in one
-    // sweep of the slots in ascending order (sorted lists): the range's list tails stay in
-    // cache. (One sweep filling all lists at once scatters every posting over the tails of all
-    // lists, a cache miss each.) Each thread takes a contiguous run of ranges holding about
-    // its share of the postings and keeps a cursor per slot into the slot's terms (sorted by
-    // word), so a slot's terms are read once, in order, over the whole run.
-    std::vector<size_t> range_postings(num_word_tasks, 0);
-    for (size_t w = 0; w < num_words; ++w) {
-      if (from_forward[w]) range_postings[w / words_per_task] += doc_freq_[w];
+void InvertedIndexImpl::FillFromForward(const std::vector<SlotInfo>& info, size_t words_per_task,
+                                        const std::vector<uint8_t>& from_forward,
+                                        std::vector<size_t>* task_postings) {
+  // The lists are filled word range by word range (words_per_task words), each range in one
+  // sweep of the slots in ascending order (sorted lists): the range's list tails stay in
+  // cache. (One sweep filling all lists at once scatters every posting over the tails of all
+  // lists, a cache miss each.) Each thread takes a contiguous run of ranges holding about
+  // its share of the postings and keeps a cursor per slot into the slot's terms (sorted by
+  // word), so a slot's terms are read once, in order, over the whole run.
+  const size_t num_slots = forward_.size();
+  const size_t num_words = postings_.size();
+  const size_t num_word_tasks = task_postings->size();
+  std::vector<size_t> range_postings(num_word_tasks, 0);
+  for (size_t w = 0; w < num_words; ++w) {
+    if (from_forward[w]) range_postings[w / words_per_task] += doc_freq_[w];
+  }
+  size_t total = 0;
+  for (size_t n : range_postings) total += n;
+  const size_t runs = static_cast<size_t>(std::max(1, threads_));
+  std::vector<size_t> run_begin = {0};  // first range of each run, then num_word_tasks
+  size_t sum = 0;
+  for (size_t r = 0; r < num_word_tasks; ++r) {
+    sum += range_postings[r];
+    if (run_begin.size() < runs && sum * runs >= total * run_begin.size()) {
+      run_begin.push_back(r + 1);
     }
-    size_t total = 0;
-    for (size_t n : range_postings) total += n;
-    const size_t runs = static_cast<size_t>(std::max(1, threads_));
-    std::vector<size_t> run_begin = {0};  // first range of each run, then num_word_tasks
-    size_t sum = 0;
-    for (size_t r = 0; r < num_word_tasks; ++r) {
-      sum += range_postings[r];
-      if (run_begin.size() < runs && sum * runs >= total * run_begin.size()) {
-        run_begin.push_back(r + 1);
-      }
+  }
+  run_begin.push_back(num_word_tasks);
+  ParallelFor(run_begin.size() - 1, threads_, [&](size_t run, int) {
+    const size_t first = run_begin[run], last = run_begin[run + 1];
+    if (first >= last) return;
+    std::vector<uint32_t> cursor(num_slots);
+    const auto lo = static_cast<uint32_t>(first * words_per_task);
+    for (size_t s = 0; s < num_slots; ++s) {
+      const std::vector<TermCount>& terms = forward_[s];
+      cursor[s] = static_cast<uint32_t>(
+          std::lower_bound(terms.begin(), terms.end(), lo,
+                           [](const TermCount& a, uint32_t w) { return a.word < w; }) -
+          terms.begin());
     }
-    run_begin.push_back(num_word_tasks);
-    ParallelFor(run_begin.size() - 1, threads_, [&](size_t run, int) {
-      const size_t first = run_begin[run], last = run_begin[run + 1];
-      if (first >= last) return;
-      std::vector<uint32_t> cursor(num_slots);
-      const auto lo = static_cast<uint32_t>(first * words_per_task);
+    for (size_t range = first; range < last; ++range) {
+      const auto hi = static_cast<uint32_t>(std::min(num_words, (range + 1) * words_per_task));
+      size_t added = 0;
       for (size_t s = 0; s < num_slots; ++s) {
         const std::vector<TermCount>& terms = forward_[s];
-        cursor[s] = static_cast<uint32_t>(
-            std::lower_bound(terms.begin(), terms.end(), lo,
-                             [](const TermCount& a, uint32_t w) { return a.word < w; }) -
-            terms.begin());
-      }
-      for (size_t range = first; range < last; ++range) {
-        const auto hi = static_cast<uint32_t>(std::min(num_words, (range + 1) * words_per_task));
-        size_t added = 0;
-        for (size_t s = 0; s < num_slots; ++s) {
-          const std::vector<TermCount>& terms = forward_[s];
-          const TermCount* t = terms.data() + cursor[s];
-          const TermCount* const end = terms.data() + terms.size();
-          if (t == end || t->word >= hi) continue;
-          const SlotInfo& si = info[s];
-          for (; t != end && t->word < hi; ++t) {
-            if (!from_forward[t->word]) continue;
-            postings_[t->word].push_back({si.new_slot, Weight(t->tf, idf_[t->word], si.new_norm)});
-            ++added;
-          }
-          cursor[s] = static_cast<uint32_t>(t - terms.data());
+        const TermCount* t = terms.data() + cursor[s];
+        const TermCount* const end = terms.data() + terms.size();
+        if (t == end || t->word >= hi) continue;
+        const SlotInfo& si = info[s];
+        for (; t != end && t->word < hi; ++t) {
+          if (!from_forward[t->word]) continue;
+          postings_[t->word].push_back({si.new_slot, Weight(t->tf, idf_[t->word], si.new_norm)});
+          ++added;
         }
-        task_postings[range] += added;
+        cursor[s] = static_cast<uint32_t>(t - terms.data());
       }
-    });
-  }
-  num_postings_ = 0;
-  for (size_t n : task_postings) num_postings_ += n;
+      (*task_postings)[range] += added;
+    }
+  });
+}
 
-  // Compact the slots to match.
+void InvertedIndexImpl::CompactSlots(const std::vector<SlotInfo>& info, uint32_t live) {
   for (size_t s = 0; s < forward_.size(); ++s) {
     if (forward_[s].empty()) continue;
     const uint32_t to = info[s].new_slot;

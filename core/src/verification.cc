@@ -71,12 +71,16 @@ bool PlausibleOutline(const std::array<cv::Point2f, 4>& c, double query_diag) {
   return true;
 }
 
-}  // namespace
-
-VerificationResult VerifyView(const FeatureSet& query, std::span<const int> query_subset,
-                              const FeatureSet& view, const VocabularyTree& tree,
-                              const VerificationOptions& options) {
-  VerificationResult out;
+// For each view feature, the query feature that matches it best (squared distance, query
+// index; index -1 for none). A query feature is compared only with the view features under its
+// ancestor node at match_depth, and matches when it passes the ratio test (or, alone under that
+// node, is within max_lone_distance); a view feature keeps the closest query feature that
+// matched it, so matches are one-to-one.
+std::vector<std::pair<int, int>> MatchUnderAncestors(const FeatureSet& query,
+                                                     std::span<const int> query_subset,
+                                                     const FeatureSet& view,
+                                                     const VocabularyTree& tree,
+                                                     const VerificationOptions& options) {
   const int depth = std::min(options.match_depth, tree.levels());
   // View features grouped by their ancestor node: sorted (node, index) pairs.
   std::vector<std::pair<uint32_t, int>> groups(view.keypoints.size());
@@ -93,7 +97,6 @@ VerificationResult VerifyView(const FeatureSet& query, std::span<const int> quer
   }
   const double ratio2 = options.ratio * options.ratio;
   const double lone2 = options.max_lone_distance * options.max_lone_distance;
-  // best query match per view feature, to keep matches one-to-one
   std::vector<std::pair<int, int>> best_for_view(view.keypoints.size(),
                                                  {std::numeric_limits<int>::max(), -1});
   for (int qi : query_subset) {
@@ -119,9 +122,24 @@ VerificationResult VerifyView(const FeatureSet& query, std::span<const int> quer
     if (!ok) continue;
     if (best < best_for_view[best_idx].first) best_for_view[best_idx] = {best, qi};
   }
-  // Matches of one rigid object agree on the rotation between view and query; a histogram of
-  // orientation differences (Pastec; ../shared/reference/anchors.md b.8) drops most false matches
-  // before RANSAC, which otherwise runs all its iterations on every wrong candidate.
+  return best_for_view;
+}
+
+// The matches that RANSAC gets: point pairs in view order, with the query feature of each.
+struct Correspondences {
+  std::vector<cv::Point2f> view_points;
+  std::vector<cv::Point2f> query_points;
+  std::vector<int> query_indices;
+};
+
+// The matches of `best_for_view` (MatchUnderAncestors), without those whose orientation change
+// disagrees with the dominant one when options.orientation_filter is set. Matches of one rigid
+// object agree on the rotation between view and query; a histogram of orientation differences
+// (Pastec; ../shared/reference/anchors.md b.8) drops most false matches before RANSAC, which
+// otherwise runs all its iterations on every wrong candidate.
+Correspondences ConsistentMatches(const std::vector<std::pair<int, int>>& best_for_view,
+                                  const FeatureSet& query, const FeatureSet& view,
+                                  const VerificationOptions& options) {
   struct Match {
     int view;
     int query;
@@ -148,37 +166,53 @@ VerificationResult VerifyView(const FeatureSet& query, std::span<const int> quer
       peak = b;
     }
   }
-  std::vector<cv::Point2f> vp, qp;
-  std::vector<int> qidx;
+  Correspondences out;
   for (const Match& m : raw) {
     const int off = (m.bin - peak + kAngleBins) % kAngleBins;
     if (options.orientation_filter && off > 1 && off < kAngleBins - 1) continue;
     const Keypoint& a = view.keypoints[m.view];
     const Keypoint& b = query.keypoints[m.query];
-    vp.emplace_back(a.x, a.y);
-    qp.emplace_back(b.x, b.y);
-    qidx.push_back(m.query);
+    out.view_points.emplace_back(a.x, a.y);
+    out.query_points.emplace_back(b.x, b.y);
+    out.query_indices.push_back(m.query);
   }
-  out.matches = static_cast<int>(vp.size());
-  // Fewer consistent matches than min_inliers cannot verify: skip RANSAC.
-  if (out.matches < std::max(4, options.min_inliers)) return out;
-  const double diag = std::hypot(query.image_width, query.image_height);
-  std::vector<uchar> mask;
-  cv::Mat h;
+  return out;
+}
+
+// RANSAC homography from view to query points (empty when OpenCV finds none or throws), with
+// the inlier mask in *mask. `diag` is the query's diagonal in pixels.
+cv::Mat FitHomography(const Correspondences& c, double diag, const VerificationOptions& options,
+                      std::vector<uchar>* mask) {
   try {
     // A fixed RNG state keeps RANSAC, and so every result, reproducible.
     cv::theRNG().state = 0x5eed;
     // A view verifies only with an inlier ratio of at least min_inliers / matches; RANSAC
     // needs no more iterations than it takes to find such a set with 99.5 % confidence.
-    const double w = static_cast<double>(options.min_inliers) / out.matches;
+    const double w = static_cast<double>(options.min_inliers) / c.view_points.size();
     const double needed = std::log(0.005) / std::log(std::max(1e-12, 1.0 - w * w * w * w));
     const int iterations = static_cast<int>(
         std::clamp(std::ceil(needed), 10.0, static_cast<double>(options.ransac_iterations)));
-    h = cv::findHomography(vp, qp, cv::RANSAC, options.ransac_threshold * diag, mask, iterations,
-                           0.995);
+    return cv::findHomography(c.view_points, c.query_points, cv::RANSAC,
+                              options.ransac_threshold * diag, *mask, iterations, 0.995);
   } catch (const cv::Exception&) {
-    return out;
+    return cv::Mat();
   }
+}
+
+}  // namespace
+
+VerificationResult VerifyView(const FeatureSet& query, std::span<const int> query_subset,
+                              const FeatureSet& view, const VocabularyTree& tree,
+                              const VerificationOptions& options) {
+  VerificationResult out;
+  const Correspondences c = ConsistentMatches(
+      MatchUnderAncestors(query, query_subset, view, tree, options), query, view, options);
+  out.matches = static_cast<int>(c.view_points.size());
+  // Fewer consistent matches than min_inliers cannot verify: skip RANSAC.
+  if (out.matches < std::max(4, options.min_inliers)) return out;
+  const double diag = std::hypot(query.image_width, query.image_height);
+  std::vector<uchar> mask;
+  cv::Mat h = FitHomography(c, diag, options, &mask);
   if (h.empty()) return out;
   h.convertTo(h, CV_64F);
   const cv::Matx33d hm(h.ptr<double>());
@@ -196,8 +230,8 @@ VerificationResult VerifyView(const FeatureSet& query, std::span<const int> quer
   std::vector<cv::Point2f> inlier_pts;
   for (size_t i = 0; i < mask.size(); ++i) {
     if (mask[i] == 0) continue;
-    out.inlier_query_indices.push_back(qidx[i]);
-    inlier_pts.push_back(qp[i]);
+    out.inlier_query_indices.push_back(c.query_indices[i]);
+    inlier_pts.push_back(c.query_points[i]);
   }
   out.inliers = static_cast<int>(inlier_pts.size());
   out.verified = out.inliers >= options.min_inliers;
