@@ -4,11 +4,31 @@
 
 #include <CLI/CLI.hpp>
 #include <cerrno>
+#include <cstdio>
 #include <cstdlib>
+#include <exception>
 #include <optional>
 #include <string>
 
 namespace odu::bench {
+
+// Runs a benchmark's whole body: an exception (OpenCV and CLI11 throw; nothing of ours does)
+// ends it with a message naming it and exit status 1 rather than std::terminate.
+//
+//   int main(int argc, char** argv) {
+//     return odu::bench::GuardedMain("bench_x", [&] { return Main(argc, argv); });
+//   }
+template <typename Body>
+int GuardedMain(const char* name, Body&& body) noexcept {
+  try {
+    return body();
+  } catch (const std::exception& e) {
+    std::fprintf(stderr, "%s: %s\n", name, e.what());
+  } catch (...) {
+    std::fprintf(stderr, "%s: an unknown exception\n", name);
+  }
+  return 1;
+}
 
 // A benchmark's exit code when CLI11 rejects its command line (CLI11's own codes are 100-127).
 inline constexpr int kExitBadFlags = 2;

@@ -535,7 +535,7 @@ bool RunSweep(const Options& opt, double exponent, size_t max_docs) {
 
 }  // namespace
 
-int main(int argc, char** argv) {
+int Main(int argc, char** argv) {
   Options opt;
   if (const std::optional<int> exit_code = ParseArgs(argc, argv, &opt)) return *exit_code;
   const auto t_start = Clock::now();
@@ -559,4 +559,8 @@ int main(int argc, char** argv) {
       "same top-1 document and distance (1e-4) as the index.\nTotal %.0f s.\n",
       opt.linear_max, Seconds(t_start, Clock::now()));
   return 0;
+}
+
+int main(int argc, char** argv) {
+  return odu::bench::GuardedMain("bench_index", [&] { return Main(argc, argv); });
 }

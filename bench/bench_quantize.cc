@@ -274,7 +274,7 @@ void Report(const Args& a, int hw, const Ours& ours, const Baselines& base) {
 
 }  // namespace
 
-int main(int argc, char** argv) {
+int Main(int argc, char** argv) {
   Args a;
   if (const std::optional<int> exit_code = ParseArgs(argc, argv, &a)) return *exit_code;
   const int hw = static_cast<int>(std::thread::hardware_concurrency());
@@ -299,4 +299,8 @@ int main(int argc, char** argv) {
   const Baselines baselines = TimeBaselines(*tree, queries, a);
   Report(a, hw, *ours, baselines);
   return 0;
+}
+
+int main(int argc, char** argv) {
+  return odu::bench::GuardedMain("bench_quantize", [&] { return Main(argc, argv); });
 }

@@ -32,7 +32,7 @@ double Median(std::vector<double> v) {
 
 }  // namespace
 
-int main(int argc, char** argv) {
+int Main(int argc, char** argv) {
   CLI::App app{"bench_recognition: whole recognition / SIFT alone on one photo"};
   std::string image_path;
   int reps = 9;
@@ -44,8 +44,9 @@ int main(int argc, char** argv) {
     return *exit_code;
   }
   reps = std::max(3, reps);
-  mallopt(M_MMAP_THRESHOLD, 32 << 20);
-  mallopt(M_TRIM_THRESHOLD, 256 << 20);
+  // Before any thread starts: mallopt's MT-unsafety does not apply.
+  mallopt(M_MMAP_THRESHOLD, 32 << 20);   // NOLINT(concurrency-mt-unsafe)
+  mallopt(M_TRIM_THRESHOLD, 256 << 20);  // NOLINT(concurrency-mt-unsafe)
   cv::Mat image;
   if (!image_path.empty()) {
     image = cv::imread(image_path, cv::IMREAD_COLOR);
@@ -81,4 +82,8 @@ int main(int argc, char** argv) {
   std::printf("whole recognition     median %8.2f ms\n", Median(whole));
   std::printf("ratio whole / SIFT    median %8.3f  (target <= 1.15)\n", Median(ratio));
   return 0;
+}
+
+int main(int argc, char** argv) {
+  return odu::bench::GuardedMain("bench_recognition", [&] { return Main(argc, argv); });
 }

@@ -56,6 +56,7 @@
 #include <optional>
 #include <string>
 #include <string_view>
+#include <system_error>
 #include <thread>
 #include <vector>
 
@@ -85,9 +86,11 @@ double NowMs() {
       .count();
 }
 
+// Fatal, from any thread: flushed, then _Exit (std::exit is not safe while other threads run).
 [[noreturn]] void Die(const std::string& what) {
   std::fprintf(stderr, "bench_server: %s\n", what.c_str());
-  std::exit(1);
+  std::fflush(nullptr);
+  std::_Exit(1);
 }
 
 std::string ReadFile(const std::string& path) {
@@ -477,7 +480,7 @@ double Throughput(Bench& bench, int calls, int threads, bool grpc_path, double* 
 
 // The "Parallel framework:" of OpenCV's build information, "?" when it does not say.
 std::string OpenCvParallelFramework() {
-  const std::string info = cv::getBuildInformation();
+  const std::string& info = cv::getBuildInformation();
   const size_t at = info.find("Parallel framework:");
   if (at == std::string::npos) return "?";
   const size_t from = info.find_first_not_of(' ', at + 19);
@@ -778,7 +781,7 @@ void RunStall(Bench& bench, const Flags& flags) {
 
 }  // namespace
 
-int main(int argc, char** argv) {
+int Main(int argc, char** argv) {
   std::setvbuf(stdout, nullptr, _IOLBF, 0);  // progress shows when the output is a file
   Flags flags;
   if (const std::optional<int> exit_code = ParseArgs(argc, argv, &flags)) return *exit_code;
@@ -808,4 +811,8 @@ int main(int argc, char** argv) {
   std::error_code ec;
   std::filesystem::remove_all(work, ec);
   return 0;
+}
+
+int main(int argc, char** argv) {
+  return odu::bench::GuardedMain("bench_server", [&] { return Main(argc, argv); });
 }

@@ -43,6 +43,7 @@
 #include <random>
 #include <sstream>
 #include <string>
+#include <system_error>
 #include <vector>
 
 #include "bench_flags.h"
@@ -62,9 +63,11 @@ double NowS() {
   return std::chrono::duration<double>(std::chrono::steady_clock::now().time_since_epoch()).count();
 }
 
+// Fatal, from any thread: flushed, then _Exit (std::exit is not safe while other threads run).
 [[noreturn]] void Die(const std::string& what) {
   std::fprintf(stderr, "bench_startup: %s\n", what.c_str());
-  std::exit(1);
+  std::fflush(nullptr);
+  std::_Exit(1);
 }
 
 // kB values of /proc/self/status.
@@ -188,7 +191,7 @@ int RunChild(const std::string& db, Mode mode, int prefetch_threads, bool evict)
       const int fd = open(f.c_str(), O_RDONLY);
       if (fd < 0) continue;
       if (const int rc = posix_fadvise(fd, 0, 0, POSIX_FADV_DONTNEED); rc != 0) {
-        Die("posix_fadvise(DONTNEED) " + f + ": " + std::strerror(rc));
+        Die("posix_fadvise(DONTNEED) " + f + ": " + std::generic_category().message(rc));
       }
       close(fd);
     }
@@ -451,6 +454,7 @@ void WriteViews(std::unique_ptr<odu::storage::Store> store, const std::string& d
                 const Flags& flags, int64_t model_id, uint32_t num_words, uint64_t feature_hash) {
   const ZipfWords zipf_words(num_words, flags.zipf, 7);
   std::vector<odu::core::Features> pool;  // keypoints/descriptors reused round-robin
+  pool.reserve(8);
   for (int i = 0; i < 8; ++i) pool.push_back(RandomFeatures(flags.keypoints, 1000 + i));
   const std::string image = StoredImage(flags.image_bytes);
   std::printf(
@@ -556,7 +560,7 @@ void MeasureStartup(const Flags& flags, const std::string& db) {
 
 }  // namespace
 
-int main(int argc, char** argv) {
+int Main(int argc, char** argv) {
   Flags flags;
   if (const std::optional<int> exit_code = ParseArgs(argc, argv, &flags)) return *exit_code;
   if (!flags.open_only.empty()) {
@@ -595,4 +599,8 @@ int main(int argc, char** argv) {
     std::printf("database kept: %s\n", db.c_str());
   }
   return 0;
+}
+
+int main(int argc, char** argv) {
+  return odu::bench::GuardedMain("bench_startup", [&] { return Main(argc, argv); });
 }

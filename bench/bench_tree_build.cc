@@ -159,7 +159,7 @@ OursResult BuildCvKmeans(const cv::Mat& data_f32, const Args& a) {
 
 }  // namespace
 
-int main(int argc, char** argv) {
+int Main(int argc, char** argv) {
   Args a;
   if (const std::optional<int> exit_code = ParseArgs(argc, argv, &a)) return *exit_code;
   cv::setNumThreads(a.threads);
@@ -209,4 +209,8 @@ int main(int argc, char** argv) {
   std::printf("ours on %d rows: %.2f s wall (target <= 60 s on 2 cores)\n", a.n,
               Median(t_ours_full.wall));
   return 0;
+}
+
+int main(int argc, char** argv) {
+  return odu::bench::GuardedMain("bench_tree_build", [&] { return Main(argc, argv); });
 }

@@ -378,6 +378,9 @@ std::string Cell(const nlohmann::json& value, int precision) {
   return buf;
 }
 
+// Its implicit moves are nlohmann::json's, which are noexcept; the check reads the assertions
+// inside them as throwing.
+// NOLINTNEXTLINE(bugprone-exception-escape)
 struct Evaluation {
   nlohmann::json summary;
   std::vector<nlohmann::json> per_query;
@@ -672,7 +675,7 @@ int Run(const Options& options) {
 }  // namespace
 }  // namespace odu::bench
 
-int main(int argc, char** argv) {
+int Main(int argc, char** argv) {
   odu::bench::Options options;
   CLI::App app{"Brute-force OpenCV SIFT + ratio test + RANSAC baseline over TSV manifests"};
   app.add_option("--catalog", options.catalog, "catalog manifest (path<TAB>label)")->required();
@@ -701,8 +704,9 @@ int main(int argc, char** argv) {
   // page faults each time (0.07-0.10 s vs 0.028 s per 348 px image, identical keypoints;
   // ../shared/reference/performance-notes.md): keep them on the heap so that SIFT times measure
   // SIFT.
-  mallopt(M_MMAP_THRESHOLD, 32 << 20);
-  mallopt(M_TRIM_THRESHOLD, 256 << 20);
+  // Before any thread starts: mallopt's MT-unsafety does not apply.
+  mallopt(M_MMAP_THRESHOLD, 32 << 20);   // NOLINT(concurrency-mt-unsafe)
+  mallopt(M_TRIM_THRESHOLD, 256 << 20);  // NOLINT(concurrency-mt-unsafe)
   // Parallelism is over images; OpenCV's own threads would oversubscribe the cores.
   cv::setNumThreads(1);
   try {
@@ -711,4 +715,8 @@ int main(int argc, char** argv) {
     std::cerr << "bruteforce_baseline: " << e.what() << "\n";
     return 1;
   }
+}
+
+int main(int argc, char** argv) {
+  return odu::bench::GuardedMain("bruteforce_baseline", [&] { return Main(argc, argv); });
 }

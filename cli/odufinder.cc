@@ -443,8 +443,9 @@ int RunEval(const CommandLine& cl, Progress& progress) {
 int Main(int argc, char** argv) {
   // glibc otherwise maps and unmaps SIFT's pyramid buffers on every image
   // (../shared/reference/performance-notes.md: 0.07-0.10 s -> 0.028 s per 348 px photo).
-  mallopt(M_MMAP_THRESHOLD, 32 << 20);
-  mallopt(M_TRIM_THRESHOLD, 256 << 20);
+  // At start-up, before any thread: mallopt's MT-unsafety does not apply.
+  mallopt(M_MMAP_THRESHOLD, 32 << 20);   // NOLINT(concurrency-mt-unsafe)
+  mallopt(M_TRIM_THRESHOLD, 256 << 20);  // NOLINT(concurrency-mt-unsafe)
 
   // The order of these calls is the order of the subcommands in --help.
   CommandLine cl;
@@ -477,4 +478,14 @@ int Main(int argc, char** argv) {
 
 }  // namespace odu::cli
 
-int main(int argc, char** argv) { return odu::cli::Main(argc, argv); }
+int main(int argc, char** argv) {
+  // Nothing of ours throws; OpenCV and CLI11 can. A message and exit 1 instead of terminate.
+  try {
+    return odu::cli::Main(argc, argv);
+  } catch (const std::exception& e) {
+    std::cerr << "odufinder: error: " << e.what() << "\n";
+  } catch (...) {
+    std::cerr << "odufinder: error: an unknown exception\n";
+  }
+  return 1;
+}

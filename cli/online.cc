@@ -421,7 +421,7 @@ int RunOnline(const CLI::App& cmd, const OnlineFlags& f) {
   absl::StatusOr<std::unique_ptr<client::Client>> c = Connect(f);
   if (!c.ok()) return Fail(c.status());
   client::Client& cl = **c;
-  const std::string name = cmd.get_name();
+  const std::string& name = cmd.get_name();
   if (name == "import") return Import(cl, f);
   if (name == "add-view") return AddViews(cl, f);
   if (name == "retrain") return Retrain(cl, f);

@@ -306,4 +306,14 @@ int Main(int argc, char** argv) {
 
 }  // namespace
 
-int main(int argc, char** argv) { return Main(argc, argv); }
+int main(int argc, char** argv) {
+  // Nothing of ours throws; gRPC, OpenCV and CLI11 can. A message and exit 1, not terminate.
+  try {
+    return Main(argc, argv);
+  } catch (const std::exception& e) {
+    std::cerr << "odufinder-server: " << e.what() << "\n";
+  } catch (...) {
+    std::cerr << "odufinder-server: an unknown exception\n";
+  }
+  return 1;
+}

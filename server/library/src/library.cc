@@ -36,7 +36,7 @@ RetrainStatus RetrainJob::status() const {
   return status_;
 }
 
-uint64_t RetrainJob::Subscribe(Listener listener) {
+uint64_t RetrainJob::Subscribe(const Listener& listener) {
   RetrainStatus now;
   uint64_t handle;
   {

@@ -335,7 +335,8 @@ absl::StatusOr<std::shared_ptr<RetrainJob>> Library::StartRetrain(const RetrainP
   return job;
 }
 
-void Library::RunRetrain(std::shared_ptr<RetrainJob> job, core::ModelOptions options) {
+void Library::RunRetrain(const std::shared_ptr<RetrainJob>& job,
+                         const core::ModelOptions& options) {
   std::shared_ptr<Snapshot> replaced;
   Retrain retrain(*this, *job, options);
   absl::StatusOr<ModelInfo> info = retrain.Run(&replaced);

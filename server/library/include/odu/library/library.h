@@ -147,7 +147,7 @@ class RetrainJob {
   // Registers a listener and calls it at once with the current status; returns a handle for
   // Unsubscribe. Listeners are called on the retrain's thread, without the job's lock held; a
   // listener that blocks holds the retrain at that point (tests pause a phase this way).
-  uint64_t Subscribe(Listener listener);
+  uint64_t Subscribe(const Listener& listener);
   void Unsubscribe(uint64_t handle);
   // Asks the retrain to stop: it ends CANCELLED at its next check (between views, between
   // k-means iterations of the tree build); the swap, once begun, completes.
@@ -218,7 +218,7 @@ class Library {
   // Queues the deletion of a model's words (housekeeping: an error leaves them to the next
   // start-up, which deletes every model's older than the active one).
   void DeleteWordsLater(int64_t model_id);
-  void RunRetrain(std::shared_ptr<RetrainJob> job, core::ModelOptions options);
+  void RunRetrain(const std::shared_ptr<RetrainJob>& job, const core::ModelOptions& options);
   // Quantizes and indexes into `model` each of `ids` (views without words under it): features
   // from the store, or extracted from the stored image under `options` (and stored) when the
   // store has none. Untextured views and views deleted meanwhile are skipped. Returns the words
