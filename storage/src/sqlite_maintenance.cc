@@ -26,15 +26,15 @@ namespace {
 absl::Status SyncDirectory(const std::filesystem::path& dir) {
   const int fd = ::open(dir.empty() ? "." : dir.c_str(), O_RDONLY | O_DIRECTORY | O_CLOEXEC);
   if (fd < 0) {
-    return absl::UnavailableError(
-        absl::StrCat("Backup: open directory ", dir.string(), ": ", std::strerror(errno)));
+    return absl::UnavailableError(absl::StrCat("Backup: open directory ", dir.string(), ": ",
+                                               std::generic_category().message(errno)));
   }
   const int rc = ::fsync(fd);
   const int fsync_errno = errno;
   ::close(fd);
   if (rc != 0) {
-    return absl::UnavailableError(
-        absl::StrCat("Backup: fsync directory ", dir.string(), ": ", std::strerror(fsync_errno)));
+    return absl::UnavailableError(absl::StrCat("Backup: fsync directory ", dir.string(), ": ",
+                                               std::generic_category().message(fsync_errno)));
   }
   return absl::OkStatus();
 }
