@@ -3,7 +3,7 @@
 //   (a) Library::Recognize of one ~100 KB JPEG in-process (DecodeChecked + Recognize, what the
 //       service's handler runs) vs (b) the same bytes through a real gRPC server on
 //       127.0.0.1:0 (odu::server::Service + grpc::ServerBuilder in this process, a synchronous
-//       stub), with (a') the in-process call handed to a WorkerPool(2) like the service's, so
+//       stub), with (a') the in-process call handed to a core::ThreadPool(2) like the service's, so
 //       that the thread hop and the worker thread are told apart from gRPC itself. Rotating
 //       triples, differences within a triple, per-round medians, the median of the rounds. The
 //       service reports its own time (times.total_ms), so "wall - stages" is each call's cost
@@ -21,8 +21,8 @@
 //       thread that loops Library::AddView with new request ids (CPU sharing + the store write +
 //       the writer lock): the "reader stall" is the AddView row beyond the control row. With 1
 //       and with 2 Recognize threads: with 2, a writer queued behind one reader's locked stage
-//       (query + verification) also holds up the other reader (absl::Mutex lets a waiting
-//       writer go before new readers). Interleaved blocks.
+//       (query + verification) also holds up the other reader (core::FairSharedMutex lets a
+//       waiting writer go before new readers). Interleaved blocks.
 //
 // The library: the 10 opencv-doc SampleCatalog images plus `--warps` warped copies of each as
 // extra views, added through odu::library::Library in a temporary SQLite database, then one
@@ -32,6 +32,9 @@
 //                     [--throughput-calls=40] [--latency-calls=120] [--warps=2]
 //                     [--query=graf1.png] [--jpeg-target-kb=100] [--dir=/tmp]
 //                     [--frames=10] [--sections=acde]
+//
+// Length (~820 lines, over the ~700 guide): five measurements share one in-process server and
+// library (Bench); one file keeps each next to the harness it shares.
 #include <grpcpp/grpcpp.h>
 #include <spdlog/sinks/basic_file_sink.h>
 #include <spdlog/spdlog.h>

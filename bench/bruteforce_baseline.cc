@@ -17,6 +17,9 @@
 // own threading off, so every per-image time is a single-core latency; results do not depend on
 // --threads.
 // Exit codes: 0 ok, 2 bad arguments, manifest or image (the message names the file and line).
+//
+// Length (~720 lines, over the ~700 guide): a yardstick kept self-contained on purpose; it
+// shares no code with the engine it measures beyond the image-size handling above.
 
 #include <malloc.h>
 #include <time.h>

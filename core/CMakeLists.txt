@@ -11,6 +11,7 @@ target_link_libraries(odu_concurrency
 set(ODU_CORE_SOURCES
   src/features.cc
   src/vocabulary_tree.cc
+  src/tree_kmeans.cc
   src/inverted_index.cc
   src/segmentation.cc
   src/verification.cc

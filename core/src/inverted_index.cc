@@ -8,6 +8,10 @@
 // compacted on every rebuild, so each posting list stays sorted by slot: a query then sweeps the
 // accumulator forward (friendly to the prefetcher on long lists) and Remove finds a posting by
 // binary search.
+//
+// Length (~750 lines, over the ~700 guide): one class whose state is private to this file; the
+// rebuild is split into named steps (ComputeSlotInfo, RewriteLists, FillFromForward,
+// CompactSlots) rather than into another file, which would publish that state in a header.
 #include "odu/core/inverted_index.h"
 
 #include <algorithm>
