@@ -9,6 +9,7 @@
 #include <opencv2/imgproc.hpp>
 
 #include "absl/strings/str_cat.h"
+#include "l2_distance.h"
 
 namespace odu::core {
 
@@ -38,15 +39,6 @@ absl::Status VerificationOptions::Validate() const {
 }
 
 namespace {
-
-int SquaredL2(const uint8_t* a, const uint8_t* b) {
-  int s = 0;
-  for (int j = 0; j < kDescriptorSize; ++j) {
-    const int d = static_cast<int>(a[j]) - static_cast<int>(b[j]);
-    s += d * d;
-  }
-  return s;
-}
 
 // A homography that keeps the view's outline a convex, non-flipped quadrilateral of
 // reasonable size; RANSAC on few points often returns folded or collapsed ones.
@@ -97,6 +89,7 @@ std::vector<std::pair<int, int>> MatchUnderAncestors(const FeatureSet& query,
   }
   const double ratio2 = options.ratio * options.ratio;
   const double lone2 = options.max_lone_distance * options.max_lone_distance;
+  const auto l2sq = internal::BestL2Kernels().l2sq;
   std::vector<std::pair<int, int>> best_for_view(view.keypoints.size(),
                                                  {std::numeric_limits<int>::max(), -1});
   for (int qi : query_subset) {
@@ -106,7 +99,9 @@ std::vector<std::pair<int, int>> MatchUnderAncestors(const FeatureSet& query,
     int best_idx = -1;
     const uint8_t* qd = query.descriptors->ptr<uint8_t>(qi);
     for (auto it = lo; it != groups.end() && it->first == node; ++it) {
-      const int d = SquaredL2(qd, view.descriptors->ptr<uint8_t>(it->second));
+      // Exact integers (at most 128 * 255^2), so the run-time-chosen SIMD kernel gives the
+      // same distances, and matches, as the scalar loop on every CPU.
+      const int d = static_cast<int>(l2sq(qd, view.descriptors->ptr<uint8_t>(it->second)));
       if (d < best) {
         second = best;
         best = d;
