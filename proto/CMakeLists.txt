@@ -17,7 +17,7 @@ foreach(p ${odu_protos})
     COMMENT "protoc ${p}")
 endforeach()
 
-# The generated files alone (scripts/thread-safety.sh needs the headers, not the objects).
+# The generated files alone (scripts/clang-checks.sh needs the headers, not the objects).
 add_custom_target(odu_proto_generated DEPENDS ${odu_proto_srcs})
 add_library(odu_proto STATIC ${odu_proto_srcs})
 add_library(odu::proto ALIAS odu_proto)

@@ -4,16 +4,17 @@
 #   dev     the dev preset (gcc, RelWithDebInfo, warnings as errors): built, every test (ctest)
 #   asan    the asan preset (AddressSanitizer + UndefinedBehaviorSanitizer): the unit tests
 #           (ctest label "unit": core, storage, library, server input checks, ROI) built and run
-#   clang   the clang preset: clang-14 with -Wthread-safety -Werror over every target, so the
-#           lock annotations (ABSL_GUARDED_BY, ...) are checked (scripts/thread-safety.sh)
-#   tidy    clang-tidy with the checks of .clang-tidy, warnings as errors (scripts/tidy.sh)
+#   clang   the clang preset, each translation unit parsed once (scripts/clang-checks.sh):
+#           clang-14 with -Wthread-safety -Werror over every one, so the lock annotations
+#           (ABSL_GUARDED_BY, ...) are checked, and clang-tidy with the checks of .clang-tidy,
+#           warnings as errors, over the non-test sources
 # Tests that read the real datasets use ../shared/data (or $ODU_DATA) and skip with a message
 # when it is absent. ODU_CHECKS="dev asan" runs some of them; ODU_PRESET (default dev) names
 # the preset of the "dev" step.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/install-deps.sh
-checks="${ODU_CHECKS:-format dev asan clang tidy}"
+checks="${ODU_CHECKS:-format dev asan clang}"
 preset="${ODU_PRESET:-dev}"
 timings=()
 report() {
@@ -45,8 +46,7 @@ for check in $checks; do
       step asan-test env ASAN_OPTIONS=detect_leaks=1:abort_on_error=1 \
         UBSAN_OPTIONS=print_stacktrace=1:halt_on_error=1 \
         ctest --preset asan -L unit -j 2 --timeout 1200 ;;
-    clang) step clang bash scripts/thread-safety.sh ;;
-    tidy) step tidy bash scripts/tidy.sh build/clang ;;
-    *) echo "unknown check $check (format dev asan clang tidy)"; exit 2 ;;
+    clang) step clang bash scripts/clang-checks.sh ;;
+    *) echo "unknown check $check (format dev asan clang)"; exit 2 ;;
   esac
 done

@@ -9,11 +9,15 @@ target_compile_definitions(odu_test_support PRIVATE
 add_executable(eval_test eval_test.cc)
 target_link_libraries(eval_test PRIVATE odu_core odu_cli_lib odu_test_support GTest::gtest_main
                                         odu_warnings)
-gtest_discover_tests(eval_test DISCOVERY_TIMEOUT 60 PROPERTIES TIMEOUT 1500)
+# COST: without a previous run's times (a fresh clone, as in CI) ctest starts tests in this
+# order, so the longest (about a minute each) are named to go first and none is left alone at
+# the end of a parallel run.
+gtest_discover_tests(eval_test DISCOVERY_TIMEOUT 60 PROPERTIES TIMEOUT 1500 COST 60)
 
 add_test(NAME cli_end_to_end
          COMMAND ${CMAKE_CURRENT_SOURCE_DIR}/cli_end_to_end.sh $<TARGET_FILE:odufinder>
                  ${ODU_OPENCV_SAMPLES})
+set_tests_properties(cli_end_to_end PROPERTIES COST 25)
 
 # ---------------------------------------------------------------------------------------------
 # gRPC server integration tests: server_test starts the real odufinder-server binary as a child
@@ -45,7 +49,7 @@ target_link_libraries(server_test PRIVATE odu_proto odu_test_reflection_proto od
 target_compile_definitions(server_test PRIVATE
   ODU_SERVER_BIN="$<TARGET_FILE:odufinder-server>")
 add_dependencies(server_test odufinder-server)
-gtest_discover_tests(server_test DISCOVERY_TIMEOUT 60 PROPERTIES TIMEOUT 900)
+gtest_discover_tests(server_test DISCOVERY_TIMEOUT 60 PROPERTIES TIMEOUT 900 COST 10)
 
 # Deployment files: YAML structure, probes, and that the server accepts the shipped configs.
 find_package(Python3 REQUIRED COMPONENTS Interpreter)
@@ -57,7 +61,7 @@ add_test(NAME deploy_check
 add_test(NAME cli_online_end_to_end
          COMMAND ${CMAKE_CURRENT_SOURCE_DIR}/cli_online_end_to_end.sh $<TARGET_FILE:odufinder>
                  $<TARGET_FILE:odufinder-server> ${ODU_OPENCV_SAMPLES} ${ODU_DATA_DIR})
-set_tests_properties(cli_online_end_to_end PROPERTIES TIMEOUT 900)
+set_tests_properties(cli_online_end_to_end PROPERTIES TIMEOUT 900 COST 25)
 
 # The robot client library against a real server (and several robot processes at once).
 add_executable(client_test server_harness.cc client_test.cc)

@@ -14,4 +14,4 @@ target_link_libraries(odu_library
 add_executable(library_test src/library_test.cc)
 target_link_libraries(library_test PRIVATE odu_library odu_storage_fake odu_test_support
                                            GTest::gtest_main odu_warnings)
-gtest_discover_tests(library_test DISCOVERY_TIMEOUT 60 PROPERTIES TIMEOUT 900 LABELS unit)
+gtest_discover_tests(library_test DISCOVERY_TIMEOUT 60 PROPERTIES TIMEOUT 900 LABELS unit COST 10)

@@ -64,8 +64,12 @@ void HoldAt(RetrainJob& job, const std::string& phase, Gate& gate) {
 
 LibraryOptions TestOptions() {
   LibraryOptions o;
+  // Smaller than SmallModelOptions: these tests run several retrains each, and under the asan
+  // preset every large image buffer is a fresh mmap (SIFT's doubled base image dominated).
   o.model = testing::SmallModelOptions();
-  o.calibration_queries = 24;
+  o.model.features.max_image_side = 400;
+  o.model.features.max_keypoints = 400;
+  o.calibration_queries = 12;
   o.load_threads = 2;
   o.retrain_threads = 2;
   return o;
@@ -371,14 +375,13 @@ TEST_F(LibraryTest, StartUpIndexesViewsThatLackWords) {
   ASSERT_TRUE(RetrainAndWait().status.ok());
   const int64_t model = library_->model_version();
   const cv::Mat fruits = testing::LoadSample("fruits.jpg");
-  absl::StatusOr<core::Features> f =
-      core::ExtractFeatures(fruits, testing::SmallModelOptions().features);
+  absl::StatusOr<core::Features> f = core::ExtractFeatures(fruits, TestOptions().model.features);
   ASSERT_TRUE(f.ok()) << f.status();
   storage::NewView nv;
   nv.label = "fruits";
   nv.request_id = "restored-fruits";
   nv.image = Png(fruits);
-  nv.feature_hash = testing::SmallModelOptions().features.Hash();
+  nv.feature_hash = TestOptions().model.features.Hash();
   nv.features = *f;
   absl::StatusOr<storage::AddViewResult> stored = fake_->AddView(nv);  // behind the library
   ASSERT_TRUE(stored.ok()) << stored.status();
