@@ -42,7 +42,8 @@ for check in $checks; do
     asan)
       step asan-build bash -c "cmake --preset asan >/dev/null &&
                                cmake --build --preset asan --target ${unit_tests[*]}"
-      # Debian's libgrpc/libprotobuf are not built with ASan; nothing here links them.
+      # Debian's libgrpc/libprotobuf are not built with ASan; none of these tests links them
+      # (input_check_test links odu_input_check, not the service).
       step asan-test env ASAN_OPTIONS=detect_leaks=1:abort_on_error=1 \
         UBSAN_OPTIONS=print_stacktrace=1:halt_on_error=1 \
         ctest --preset asan -L unit -j 2 --timeout 1200 ;;

@@ -2,12 +2,20 @@
 add_subdirectory(library)
 
 find_package(spdlog REQUIRED)
-add_library(odu_server STATIC src/health.cc src/input_check.cc src/model_options_proto.cc
-                              src/service.cc)
+# The checks on untrusted image bytes, apart from the service so that their unit test (run
+# under the asan preset too) links neither gRPC nor protobuf.
+add_library(odu_input_check STATIC src/input_check.cc)
+target_include_directories(odu_input_check PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/src)
+target_include_directories(odu_input_check SYSTEM PUBLIC ${OpenCV_INCLUDE_DIRS})
+target_link_libraries(odu_input_check
+  PUBLIC ${OpenCV_LIBS} absl::status absl::statusor
+  PRIVATE absl::strings absl::str_format odu_warnings)
+
+add_library(odu_server STATIC src/health.cc src/model_options_proto.cc src/service.cc)
 add_library(odu::server ALIAS odu_server)
 target_include_directories(odu_server PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/src)
 target_link_libraries(odu_server
-  PUBLIC odu_library odu_core odu_storage odu_proto absl::flat_hash_map
+  PUBLIC odu_library odu_input_check odu_core odu_storage odu_proto absl::flat_hash_map
          spdlog::spdlog nlohmann_json::nlohmann_json
   PRIVATE absl::str_format
   PRIVATE odu_warnings)
@@ -17,5 +25,6 @@ target_link_libraries(odufinder-server PRIVATE odu_server CLI11::CLI11 gRPC::grp
                                                odu_warnings)
 
 add_executable(input_check_test src/input_check_test.cc)
-target_link_libraries(input_check_test PRIVATE odu_server GTest::gtest_main odu_warnings)
+target_link_libraries(input_check_test PRIVATE odu_input_check GTest::gtest_main GTest::gmock
+                                               odu_warnings)
 gtest_discover_tests(input_check_test DISCOVERY_TIMEOUT 60 PROPERTIES LABELS unit)
