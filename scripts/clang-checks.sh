@@ -16,14 +16,16 @@ cd "$(dirname "$0")/.."
 cmake --preset clang >/dev/null
 # The generated protobuf headers the service and client include.
 cmake --build --preset clang --target odu_proto_generated odu_test_reflection_proto_generated >/dev/null
-git ls-files '*.cc' | grep -v -e '_test\.cc$' -e '^tests/' > build/clang/tidy-files.txt
 /usr/bin/python3 - "${ODU_JOBS:-2}" "${1:-}" <<'PY'
 import json, os, re, shlex, subprocess, sys
 from concurrent.futures import ThreadPoolExecutor
 jobs, only = int(sys.argv[1]), re.compile(sys.argv[2])
 root = os.getcwd()
 build = os.path.join(root, "build") + os.sep
-tidy = {os.path.join(root, f) for f in open("build/clang/tidy-files.txt").read().split()}
+tracked = subprocess.run(["git", "ls-files", "*.cc"], capture_output=True, text=True,
+                         check=True).stdout.split()
+tidy = {os.path.join(root, f) for f in tracked
+        if not f.endswith("_test.cc") and not f.startswith("tests/")}
 entries = [e for e in json.load(open("build/clang/compile_commands.json"))
            if not os.path.abspath(e["file"]).startswith(build)  # generated code is not ours
            and only.search(os.path.relpath(e["file"], root))]

@@ -4,6 +4,33 @@
 #include <cstring>
 
 namespace odu::core::internal {
+namespace {
+
+// SplitMix64 (Steele, Lea & Flood 2014): tiny, fully specified, so identical on every platform,
+// unlike the std:: distributions.
+uint64_t Mix64(uint64_t z) {
+  z = (z ^ (z >> 30)) * 0xbf58476d1ce4e5b9ULL;
+  z = (z ^ (z >> 27)) * 0x94d049bb133111ebULL;
+  return z ^ (z >> 31);
+}
+
+class SplitMix64 {
+ public:
+  explicit SplitMix64(uint64_t state) : state_(state) {}
+  uint64_t Next() { return Mix64(state_ += 0x9e3779b97f4a7c15ULL); }
+
+ private:
+  uint64_t state_;
+};
+
+// Each node draws from its own stream, keyed by its breadth-first id, so the order in which
+// threads split nodes cannot change the draws. Mixing twice keeps streams of neighbouring ids
+// from being shifted copies of each other.
+uint64_t NodeSeed(uint64_t seed, uint32_t node_id) {
+  return Mix64(Mix64(seed + 0x9e3779b97f4a7c15ULL) ^ node_id);
+}
+
+}  // namespace
 
 bool NodeSplitter::SplitNode(uint32_t* index, uint32_t n, uint32_t node_id, ThreadPool* pool,
                              std::span<Accumulator> accs, Scratch& s, Split* out) const {

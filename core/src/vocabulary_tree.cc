@@ -1,7 +1,6 @@
 #include "odu/core/vocabulary_tree.h"
 
 #include <algorithm>
-#include <cstring>
 #include <exception>
 #include <new>
 #include <opencv2/core/check.hpp>
