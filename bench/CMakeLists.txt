@@ -12,6 +12,7 @@ odu_bench(bench_tree_build odu_test_support)
 odu_bench(bench_index)
 odu_bench(bench_recognition odu_test_support)
 odu_bench(bruteforce_baseline nlohmann_json::nlohmann_json)
+odu_bench(make_small_crops)
 
 # Service benchmarks (docs/BENCHMARKS.md, "Service"): the gRPC server against the library it
 # serves, in one process; start-up time and memory of a large library.

@@ -77,6 +77,14 @@ void AddRecognizerFlags(CLI::App* app, core::RecognizerOptions* r, std::string* 
   app->add_option("--match-depth", r->verification.match_depth,
                   "tree depth that groups verification match candidates")
       ->capture_default_str();
+  app->add_option("--exhaustive-query-features", r->verification.exhaustive_query_features,
+                  "verification matches exhaustively for queries with at most this many features "
+                  "(0 = never)")
+      ->capture_default_str();
+  app->add_option("--similarity-min-matches", r->verification.similarity_min_matches,
+                  "a similarity is fitted when the homography has too few inliers and there are "
+                  "at least this many matches (0 = off)")
+      ->capture_default_str();
   app->add_option("--ratio", r->verification.ratio, "Lowe's ratio for verification matches")
       ->capture_default_str();
   app->add_option("--refine-top", r->refine_top,

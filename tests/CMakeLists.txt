@@ -19,6 +19,13 @@ add_test(NAME cli_end_to_end
                  ${ODU_OPENCV_SAMPLES})
 set_tests_properties(cli_end_to_end PROPERTIES COST 25)
 
+# The small-crop development set's maker (bench/make_small_crops.cc, docs/EVALUATION.md).
+if(ODU_BUILD_BENCH)
+  add_test(NAME make_small_crops
+           COMMAND ${CMAKE_CURRENT_SOURCE_DIR}/make_small_crops_test.sh
+                   $<TARGET_FILE:make_small_crops> ${ODU_OPENCV_SAMPLES})
+endif()
+
 # ---------------------------------------------------------------------------------------------
 # gRPC server integration tests: server_test starts the real odufinder-server binary as a child
 # process (server_harness.h) and drives it through the generated stubs; it reads the database

@@ -32,6 +32,14 @@ absl::Status VerificationOptions::Validate() const {
     return absl::InvalidArgumentError(
         absl::StrCat("ransac_iterations must be >= 10, got ", ransac_iterations));
   }
+  if (exhaustive_query_features < 0) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("exhaustive_query_features must be >= 0, got ", exhaustive_query_features));
+  }
+  if (similarity_min_matches != 0 && similarity_min_matches < 3) {
+    return absl::InvalidArgumentError(absl::StrCat(
+        "similarity_min_matches must be 0 (off) or >= 3, got ", similarity_min_matches));
+  }
   if (min_inliers < 4) {
     return absl::InvalidArgumentError(absl::StrCat("min_inliers must be >= 4, got ", min_inliers));
   }
@@ -73,7 +81,10 @@ std::vector<std::pair<int, int>> MatchUnderAncestors(const FeatureSet& query,
                                                      const FeatureSet& view,
                                                      const VocabularyTree& tree,
                                                      const VerificationOptions& options) {
-  const int depth = std::min(options.match_depth, tree.levels());
+  const size_t query_features = query_subset.empty() ? query.keypoints.size() : query_subset.size();
+  const int depth = MatchesExhaustively(query_features, options)
+                        ? 0
+                        : std::min(options.match_depth, tree.levels());
   // View features grouped by their ancestor node: sorted (node, index) pairs.
   std::vector<std::pair<uint32_t, int>> groups(view.keypoints.size());
   for (size_t i = 0; i < view.keypoints.size(); ++i) {
@@ -194,23 +205,25 @@ cv::Mat FitHomography(const Correspondences& c, double diag, const VerificationO
   }
 }
 
-}  // namespace
+// Similarity (rotation, uniform scale, translation) from view to query points by 2-point
+// RANSAC; empty when OpenCV finds none or throws.
+cv::Mat FitSimilarity(const Correspondences& c, double diag, const VerificationOptions& options,
+                      std::vector<uchar>* mask) {
+  try {
+    cv::theRNG().state = 0x5eed;
+    return cv::estimateAffinePartial2D(c.view_points, c.query_points, *mask, cv::RANSAC,
+                                       options.ransac_threshold * diag,
+                                       static_cast<size_t>(options.ransac_iterations), 0.995, 0);
+  } catch (const cv::Exception&) {
+    return cv::Mat();
+  }
+}
 
-VerificationResult VerifyView(const FeatureSet& query, std::span<const int> query_subset,
-                              const FeatureSet& view, const VocabularyTree& tree,
-                              const VerificationOptions& options) {
-  VerificationResult out;
-  const Correspondences c = ConsistentMatches(
-      MatchUnderAncestors(query, query_subset, view, tree, options), query, view, options);
-  out.matches = static_cast<int>(c.view_points.size());
-  // Fewer consistent matches than min_inliers cannot verify: skip RANSAC.
-  if (out.matches < std::max(4, options.min_inliers)) return out;
-  const double diag = std::hypot(query.image_width, query.image_height);
-  std::vector<uchar> mask;
-  cv::Mat h = FitHomography(c, diag, options, &mask);
-  if (h.empty()) return out;
-  h.convertTo(h, CV_64F);
-  const cv::Matx33d hm(h.ptr<double>());
+// Takes the transform `hm` (view -> query) with its inlier mask when its outline is plausible
+// and it has more inliers than `out` holds.
+void Accept(const Correspondences& c, const cv::Matx33d& hm, const std::vector<uchar>& mask,
+            const FeatureSet& view, const FeatureSet& query, double diag, bool similarity,
+            VerificationResult* out) {
   std::vector<cv::Point2f> outline = {
       {0, 0},
       {static_cast<float>(view.image_width), 0},
@@ -219,20 +232,60 @@ VerificationResult VerifyView(const FeatureSet& query, std::span<const int> quer
   std::vector<cv::Point2f> projected;
   cv::perspectiveTransform(outline, projected, cv::Mat(hm));
   std::array<cv::Point2f, 4> corners{projected[0], projected[1], projected[2], projected[3]};
-  if (!PlausibleOutline(corners, diag)) return out;
-  out.homography = hm;
-  out.corners = corners;
+  if (!PlausibleOutline(corners, diag)) return;
+  std::vector<int> indices;
   std::vector<cv::Point2f> inlier_pts;
   for (size_t i = 0; i < mask.size(); ++i) {
     if (mask[i] == 0) continue;
-    out.inlier_query_indices.push_back(c.query_indices[i]);
+    indices.push_back(c.query_indices[i]);
     inlier_pts.push_back(c.query_points[i]);
   }
-  out.inliers = static_cast<int>(inlier_pts.size());
-  out.verified = out.inliers >= options.min_inliers;
-  if (!inlier_pts.empty()) {
-    out.box = cv::boundingRect(inlier_pts) & cv::Rect(0, 0, query.image_width, query.image_height);
+  if (static_cast<int>(inlier_pts.size()) <= out->inliers) return;
+  out->homography = hm;
+  out->corners = corners;
+  out->inliers = static_cast<int>(inlier_pts.size());
+  out->similarity = similarity;
+  out->inlier_query_indices = std::move(indices);
+  out->box = cv::boundingRect(inlier_pts) & cv::Rect(0, 0, query.image_width, query.image_height);
+}
+
+}  // namespace
+
+bool MatchesExhaustively(size_t query_features, const VerificationOptions& options) {
+  return options.match_depth == 0 ||
+         query_features <= static_cast<size_t>(options.exhaustive_query_features);
+}
+
+VerificationResult VerifyView(const FeatureSet& query, std::span<const int> query_subset,
+                              const FeatureSet& view, const VocabularyTree& tree,
+                              const VerificationOptions& options) {
+  VerificationResult out;
+  const Correspondences c = ConsistentMatches(
+      MatchUnderAncestors(query, query_subset, view, tree, options), query, view, options);
+  out.matches = static_cast<int>(c.view_points.size());
+  const double diag = std::hypot(query.image_width, query.image_height);
+  // Fewer consistent matches than min_inliers cannot verify a homography: skip its RANSAC.
+  if (out.matches >= std::max(4, options.min_inliers)) {
+    std::vector<uchar> mask;
+    cv::Mat h = FitHomography(c, diag, options, &mask);
+    if (!h.empty()) {
+      h.convertTo(h, CV_64F);
+      Accept(c, cv::Matx33d(h.ptr<double>()), mask, view, query, diag, false, &out);
+    }
   }
+  if (options.similarity_min_matches > 0 && out.inliers < options.min_inliers &&
+      out.matches >= options.similarity_min_matches) {
+    std::vector<uchar> mask;
+    cv::Mat a = FitSimilarity(c, diag, options, &mask);
+    if (!a.empty()) {
+      a.convertTo(a, CV_64F);
+      const cv::Matx33d hm(a.at<double>(0, 0), a.at<double>(0, 1), a.at<double>(0, 2),
+                           a.at<double>(1, 0), a.at<double>(1, 1), a.at<double>(1, 2), 0, 0, 1);
+      Accept(c, hm, mask, view, query, diag, true, &out);
+    }
+  }
+  out.verified =
+      out.inliers >= (out.similarity ? options.similarity_min_matches : options.min_inliers);
   return out;
 }
 

@@ -91,6 +91,87 @@ TEST_F(VerificationTest, QuerySubsetRestrictsMatches) {
   EXPECT_FALSE(r.verified);
 }
 
+// A small crop (few features) is matched exhaustively: the same result as match_depth 0, and
+// a query one feature above the limit keeps the grouped matching.
+TEST_F(VerificationTest, SmallQueriesMatchExhaustively) {
+  VerificationOptions o;
+  EXPECT_TRUE(MatchesExhaustively(o.exhaustive_query_features, o));
+  EXPECT_FALSE(MatchesExhaustively(o.exhaustive_query_features + 1, o));
+  o.match_depth = 0;
+  EXPECT_TRUE(MatchesExhaustively(100'000, o));
+  o = VerificationOptions{};
+  o.exhaustive_query_features = 0;
+  EXPECT_FALSE(MatchesExhaustively(1, o));
+
+  cv::Mat scene = testing::LoadSample("box_in_scene.png"), small;
+  cv::resize(scene, small, cv::Size(), 0.45, 0.45, cv::INTER_AREA);
+  Side view = Make(testing::LoadSample("box.png"));
+  Side query = Make(small);
+  ASSERT_LE(query.f.size(), static_cast<size_t>(VerificationOptions{}.exhaustive_query_features));
+  VerificationOptions exhaustive;
+  exhaustive.match_depth = 0;
+  VerificationOptions grouped;
+  grouped.exhaustive_query_features = 0;
+  const VerificationResult d = VerifyView(query.set(), {}, view.set(), model_->tree(), {});
+  const VerificationResult e = VerifyView(query.set(), {}, view.set(), model_->tree(), exhaustive);
+  const VerificationResult g = VerifyView(query.set(), {}, view.set(), model_->tree(), grouped);
+  EXPECT_EQ(d.matches, e.matches);
+  EXPECT_EQ(d.inliers, e.inliers);
+  EXPECT_GT(e.matches, g.matches);  // the grouping loses matches of the small, blurred copy
+}
+
+// Eight exact matches related by a similarity (scale 0.3, rotation 30 degrees), too few for a
+// homography (min_inliers 12), among unrelated features: the similarity fallback verifies
+// them and maps the view's outline where the similarity puts it; with the fallback off they
+// stay unverified.
+TEST_F(VerificationTest, SimilarityVerifiesTooFewMatchesForAHomography) {
+  cv::RNG rng(3);
+  const double s = 0.3, a = 30 * CV_PI / 180, tx = 40, ty = 25;
+  auto map = [&](double x, double y) {
+    return cv::Point2f(static_cast<float>(s * (std::cos(a) * x - std::sin(a) * y) + tx),
+                       static_cast<float>(s * (std::sin(a) * x + std::cos(a) * y) + ty));
+  };
+  Side view, query;
+  view.f.image_width = 400;
+  view.f.image_height = 300;
+  query.f.image_width = 160;
+  query.f.image_height = 120;
+  const int n_match = 8, n_other = 30;
+  view.f.descriptors.create(n_match + n_other, 128, CV_8UC1);
+  query.f.descriptors.create(n_match + n_other, 128, CV_8UC1);
+  rng.fill(view.f.descriptors, cv::RNG::UNIFORM, 0, 256);
+  rng.fill(query.f.descriptors, cv::RNG::UNIFORM, 0, 256);
+  for (int i = 0; i < n_match + n_other; ++i) {
+    const float x = static_cast<float>(rng.uniform(20.0, 380.0));
+    const float y = static_cast<float>(rng.uniform(20.0, 280.0));
+    view.f.keypoints.push_back({x, y, 4, 10, 1});
+    if (i < n_match) {
+      view.f.descriptors.row(i).copyTo(query.f.descriptors.row(i));
+      const cv::Point2f q = map(x, y);
+      query.f.keypoints.push_back({q.x, q.y, 1.2f, 40, 1});
+    } else {
+      query.f.keypoints.push_back({static_cast<float>(rng.uniform(0.0, 160.0)),
+                                   static_cast<float>(rng.uniform(0.0, 120.0)), 1.2f,
+                                   static_cast<float>(rng.uniform(0.0, 360.0)), 1});
+    }
+  }
+  view.words.assign(view.f.size(), 0);
+  query.words.assign(query.f.size(), 0);
+  VerificationOptions o;
+  o.match_depth = 0;
+  const VerificationResult r = VerifyView(query.set(), {}, view.set(), model_->tree(), o);
+  EXPECT_TRUE(r.verified);
+  EXPECT_TRUE(r.similarity);
+  EXPECT_EQ(r.inliers, n_match);
+  const cv::Point2f corner = map(400, 300);
+  EXPECT_LT(std::hypot(r.corners[2].x - corner.x, r.corners[2].y - corner.y), 1.0);
+  o.similarity_min_matches = 0;
+  const VerificationResult off = VerifyView(query.set(), {}, view.set(), model_->tree(), o);
+  EXPECT_FALSE(off.verified);
+  EXPECT_EQ(off.inliers, 0);
+  EXPECT_EQ(off.matches, r.matches);
+}
+
 TEST(VerificationOptionsTest, ValidateNamesTheValue) {
   VerificationOptions o;
   o.ratio = 1.5;
@@ -100,6 +181,12 @@ TEST(VerificationOptionsTest, ValidateNamesTheValue) {
   o = VerificationOptions{};
   o.min_inliers = 2;
   EXPECT_FALSE(o.Validate().ok());
+  o = VerificationOptions{};
+  o.similarity_min_matches = 2;
+  EXPECT_NE(o.Validate().message().find("similarity_min_matches"), std::string::npos);
+  o = VerificationOptions{};
+  o.exhaustive_query_features = -1;
+  EXPECT_NE(o.Validate().message().find("exhaustive_query_features"), std::string::npos);
 }
 
 }  // namespace

@@ -25,6 +25,13 @@ struct VerificationOptions {
   // this, in descriptor units (RootSIFT and SIFT bytes both have norm ~255..512).
   double max_lone_distance = 110;
   int match_depth = 2;  // tree depth of the candidate groups (clamped to the tree)
+  // Matching is exhaustive (depth 0) when the query has at most this many features (a small
+  // crop): there a degraded descriptor often falls under another tree node than its match, and
+  // the matching costs little (at most this many times the view's features distances, ~1 ms for
+  // 600 x 1500). Larger queries keep the grouped matching: measured on smvs and UKBench, making
+  // them exhaustive let wrong views gain inliers. 0 = never. Chosen on a development set of small
+  // crops (docs/EVALUATION.md, "Small crops").
+  int exhaustive_query_features = 600;
   // RANSAC reprojection threshold as a fraction of the query image's diagonal.
   double ransac_threshold = 0.006;
   int ransac_iterations = 1000;
@@ -32,6 +39,14 @@ struct VerificationOptions {
   // (in-plane rotation is common to one rigid object).
   bool orientation_filter = true;
   int min_inliers = 12;  // fewer inliers: the view is not verified
+  // When the homography finds fewer than min_inliers inliers (or none) but there are at least
+  // this many consistent matches, a similarity (4 degrees of freedom: rotation, scale,
+  // translation; cv::estimateAffinePartial2D, 2-point RANSAC) is fitted too, and its inliers
+  // count when they are more. A small, distant crop of a planar package is close to a
+  // similarity of its catalog view, and a 2-point model finds a consistent set among few
+  // matches where a 4-point homography fits noise. Its inliers feed the confidence like a
+  // homography's. 0 = off.
+  int similarity_min_matches = 6;
   absl::Status Validate() const;
 };
 
@@ -45,14 +60,19 @@ struct FeatureSet {
 };
 
 struct VerificationResult {
-  int matches = 0;        // ratio-test matches that agree with the dominant rotation
-  int inliers = 0;        // RANSAC inliers of a non-degenerate homography; 0 otherwise
-  bool verified = false;  // inliers >= min_inliers
+  int matches = 0;          // ratio-test matches that agree with the dominant rotation
+  int inliers = 0;          // RANSAC inliers of a non-degenerate homography; 0 otherwise
+  bool similarity = false;  // the inliers are a similarity's (similarity_min_matches)
+  bool verified = false;    // inliers >= min_inliers
   cv::Matx33d homography = cv::Matx33d::eye();  // view pixels -> query pixels
   std::array<cv::Point2f, 4> corners{};         // view outline in query pixels
   cv::Rect box;                                 // bounding box of the inliers' query points
   std::vector<int> inlier_query_indices;        // indices into the query's keypoints
 };
+
+// Whether VerifyView matches `query_features` query features exhaustively
+// (options.exhaustive_query_features, or match_depth 0).
+bool MatchesExhaustively(size_t query_features, const VerificationOptions& options);
 
 // Verifies one catalog view against the query. `query_subset`, when not empty, restricts the
 // query features used (indices into query.keypoints). Thread-safe.
