@@ -16,7 +16,14 @@
 //   box-merged   the box version: a ROI whose crop box has IoU >= 0.5 with >= 2 objects' boxes;
 //   time         ExtractRois's total_ms (median over the clouds).
 // A scene "does not touch" when the smallest 3D distance between points of two different objects
-// (k-d tree) exceeds the cluster tolerance: only then can Euclidean clustering separate everything.
+// (k-d tree) exceeds kApartGap, 1 cm (the default cluster tolerance when the split was made; fixed,
+// so that the column means the same whatever the options).
+//
+// The split (issue 11): the 18 clouds in labels_summary.tsv's order, alternately into a *choosing*
+// half (1st, 3rd, ...: learn0, learn30, test0, test16, test24, test31, test44, test50, test60) on
+// which every option is chosen, and a *reporting* half (learn20, learn40, test8, test20, test28,
+// test35, test45, test55, test64) that is only reported. Each half has simple and cluttered scenes
+// (4 and 3 scenes apart).
 #include <gtest/gtest.h>
 #include <pcl/kdtree/kdtree_flann.h>
 #include <pcl/point_cloud.h>
@@ -45,6 +52,7 @@ namespace {
 
 constexpr double kFoundIou = 0.5;
 constexpr double kShareOfObject = 0.2;
+constexpr double kApartGap = 0.01;  // metres
 
 const char* const kClouds[] = {
     "learn/learn0", "learn/learn20", "learn/learn30", "learn/learn40", "test/test0",  "test/test8",
@@ -163,7 +171,7 @@ struct SceneScore {
   std::string error;
 };
 
-SceneScore Score(const Scene& scene, const RoiResult& result, double tolerance) {
+SceneScore Score(const Scene& scene, const RoiResult& result) {
   SceneScore s;
   s.objects = static_cast<int>(scene.objects.size());
   s.rois = static_cast<int>(result.rois.size());
@@ -195,7 +203,7 @@ SceneScore Score(const Scene& scene, const RoiResult& result, double tolerance) 
     s.found += found ? 1 : 0;
     s.found_tight += found_tight ? 1 : 0;
     s.split += holders >= 2 ? 1 : 0;
-    if (object.gap > tolerance) {
+    if (object.gap > kApartGap) {
       ++s.isolated;
       s.isolated_found += found ? 1 : 0;
     }
@@ -218,6 +226,17 @@ double Median(std::vector<double> v) {
   std::sort(v.begin(), v.end());
   const size_t n = v.size();
   return n % 2 == 1 ? v[n / 2] : 0.5 * (v[n / 2 - 1] + v[n / 2]);
+}
+
+// Which clouds a summary counts: kClouds[k] is in the choosing half for even k.
+enum class Half { kChoosing, kReporting, kAll };
+
+bool InHalf(int k, Half half) {
+  return half == Half::kAll || (k % 2 == 0) == (half == Half::kChoosing);
+}
+
+const char* HalfName(Half half) {
+  return half == Half::kChoosing ? "choosing" : half == Half::kReporting ? "reporting" : "all 18";
 }
 
 struct Summary {
@@ -258,26 +277,48 @@ class RoiEval : public ::testing::Test {
     }
   }
 
-  // Runs `options` on every cloud; prints the per-cloud table when `table` is set.
-  static Summary Run(const RoiOptions& options, bool table) {
-    Summary sum;
-    std::vector<double> total, filter, plane, prism, clusters, crop;
+  // Runs `options` on every cloud (in kClouds' order); prints the per-cloud table when `table` is
+  // set.
+  static std::vector<SceneScore> Run(const RoiOptions& options, bool table) {
+    std::vector<SceneScore> scores;
     if (table) {
       std::printf(
-          "| cloud | objects | min gap (cm) | ROIs | found | found (tight box) | false ROIs | "
-          "split | merged | box-merged | ms |\n|---|---|---|---|---|---|---|---|---|---|---|\n");
+          "| cloud | half | objects | min gap (cm) | ROIs | found | found (tight box) | false ROIs "
+          "| "
+          "split | merged | box-merged | ms |\n"
+          "|---|---|---|---|---|---|---|---|---|---|---|---|\n");
     }
-    for (const Scene& scene : *scenes_) {
+    for (int k = 0; k < static_cast<int>(scenes_->size()); ++k) {
+      const Scene& scene = (*scenes_)[k];
       absl::StatusOr<RoiResult> result = ExtractRois(scene.cloud.View(), MosdIntrinsics(), options);
       SceneScore s;
       if (result.ok()) {
-        s = Score(scene, *result, options.cluster_tolerance);
+        s = Score(scene, *result);
       } else {
         s.objects = static_cast<int>(scene.objects.size());
         s.error = result.status().ToString();
-        ++sum.errors;
       }
-      const bool apart = scene.min_gap > options.cluster_tolerance;
+      if (table) {
+        std::printf("| %s | %s | %d | %.1f%s | %d | %d | %d | %d | %d | %d | %d | %.0f |%s\n",
+                    scene.name.c_str(), InHalf(k, Half::kChoosing) ? "choosing" : "reporting",
+                    s.objects, 100 * scene.min_gap, scene.min_gap > kApartGap ? "" : " (touch)",
+                    s.rois, s.found, s.found_tight, s.rois - s.matched_rois, s.split, s.merged,
+                    s.box_merged, s.timings.total_ms, s.error.c_str());
+      }
+      scores.push_back(std::move(s));
+    }
+    return scores;
+  }
+
+  // The scores of the clouds in `half`, summed.
+  static Summary Summarize(const std::vector<SceneScore>& scores, Half half) {
+    Summary sum;
+    std::vector<double> total, filter, plane, prism, clusters, crop;
+    for (int k = 0; k < static_cast<int>(scores.size()); ++k) {
+      if (!InHalf(k, half)) continue;
+      const SceneScore& s = scores[k];
+      const bool apart = (*scenes_)[k].min_gap > kApartGap;
+      sum.errors += s.error.empty() ? 0 : 1;
       sum.objects += s.objects;
       sum.found += s.found;
       sum.found_tight += s.found_tight;
@@ -299,12 +340,6 @@ class RoiEval : public ::testing::Test {
       prism.push_back(s.timings.prism_ms);
       clusters.push_back(s.timings.clusters_ms);
       crop.push_back(s.timings.crop_ms);
-      if (table) {
-        std::printf("| %s | %d | %.1f%s | %d | %d | %d | %d | %d | %d | %d | %.0f |%s\n",
-                    scene.name.c_str(), s.objects, 100 * scene.min_gap, apart ? "" : " (touch)",
-                    s.rois, s.found, s.found_tight, s.rois - s.matched_rois, s.split, s.merged,
-                    s.box_merged, s.timings.total_ms, s.error.c_str());
-      }
     }
     sum.median_ms = Median(total);
     sum.median_filter_ms = Median(filter);
@@ -313,6 +348,18 @@ class RoiEval : public ::testing::Test {
     sum.median_clusters_ms = Median(clusters);
     sum.median_crop_ms = Median(crop);
     return sum;
+  }
+
+  // All 18 clouds.
+  static Summary Summarize(const std::vector<SceneScore>& scores) {
+    return Summarize(scores, Half::kAll);
+  }
+
+  // Three rows for `setting`: the choosing half, the reporting half, all 18.
+  static void PrintHalves(const std::string& setting, const std::vector<SceneScore>& scores) {
+    for (Half half : {Half::kChoosing, Half::kReporting, Half::kAll}) {
+      PrintSummary(absl::StrCat(setting, " [", HalfName(half), "]"), Summarize(scores, half));
+    }
   }
 
   static void PrintSummaryHeader() {
@@ -338,13 +385,15 @@ class RoiEval : public ::testing::Test {
 
 std::vector<Scene>* RoiEval::scenes_ = nullptr;
 
-// The shipped defaults: the table of docs/EVALUATION.md, and the guard at the measured level.
+// The shipped defaults: the per-cloud table of docs/EVALUATION.md, the summary per half, and the
+// guard at the measured level.
 TEST_F(RoiEval, DefaultsOnMosd) {
   const RoiOptions options;
-  const Summary s = Run(options, /*table=*/true);
+  const std::vector<SceneScore> scores = Run(options, /*table=*/true);
+  const Summary s = Summarize(scores);
   std::printf("\n");
   PrintSummaryHeader();
-  PrintSummary("defaults", s);
+  PrintHalves("defaults", scores);
   std::printf("median stage ms: filter %.1f, plane %.1f, prism %.1f, clusters %.1f, crop %.1f\n",
               s.median_filter_ms, s.median_plane_ms, s.median_prism_ms, s.median_clusters_ms,
               s.median_crop_ms);
@@ -370,7 +419,7 @@ TEST_F(RoiEval, ClusterMethodsAndPadding) {
   for (const auto& [name, method] : methods) {
     RoiOptions options;
     options.cluster_method = method;
-    by_method.push_back(Run(options, false));
+    by_method.push_back(Summarize(Run(options, false)));
     PrintSummary(name, by_method.back());
   }
   // The organized fast paths find what the k-d tree finds (within an object).
@@ -378,10 +427,10 @@ TEST_F(RoiEval, ClusterMethodsAndPadding) {
   EXPECT_GE(by_method[1].found, by_method[2].found - 1);
   RoiOptions no_padding;
   no_padding.padding_px = 0;
-  PrintSummary("padding_px 0", Run(no_padding, false));
+  PrintSummary("padding_px 0", Summarize(Run(no_padding, false)));
   RoiOptions projection;
   projection.box_source = BoxSource::kProjection;
-  PrintSummary("kProjection", Run(projection, false));
+  PrintSummary("kProjection", Summarize(Run(projection, false)));
   // The occlusion merge's three modes: offering the unions beside their parts finds every object
   // that either finds (a superset of ROIs).
   const std::pair<const char*, OcclusionMerge> merges[] = {
@@ -393,7 +442,7 @@ TEST_F(RoiEval, ClusterMethodsAndPadding) {
   for (const auto& [name, merge] : merges) {
     RoiOptions options;
     options.occlusion_merge = merge;
-    by_merge.push_back(Run(options, false));
+    by_merge.push_back(Summarize(Run(options, false)));
     PrintSummary(name, by_merge.back());
   }
   EXPECT_GE(by_merge[1].found, std::max(by_merge[0].found, by_merge[2].found));
@@ -461,7 +510,7 @@ TEST_F(RoiEval, DISABLED_Sweep) {
     RoiOptions options;
     options.occlusion_merge = OcclusionMerge::kOff;  // as when the defaults were chosen
     set(options);
-    PrintSummary(name, Run(options, false));
+    PrintHalves(name, Run(options, false));
   };
   for (double v : {0.005, 0.0075, 0.01, 0.015, 0.02, 0.03}) {
     run(absl::StrCat("cluster_tolerance ", v), [&](RoiOptions& o) { o.cluster_tolerance = v; });
