@@ -38,7 +38,9 @@ namespace odu::client {
 namespace {
 
 using internal::AngleDeg;
+using internal::AttachPending;
 using internal::Cloud;
+using internal::ConcaveCreases;
 using internal::ConvexPolygon;
 using internal::FitPlane;
 using internal::GridClusters;
@@ -349,21 +351,47 @@ Prism PointsAboveTable(const FilteredCloud& filtered, const Table& table,
   return prism;
 }
 
-// Euclidean clusters of the candidates, by options.cluster_method.
+// Euclidean clusters of the candidates, by options.cluster_method; with the concave-crease cut,
+// of the candidates off the creases, which then join the clusters that reach them.
 std::vector<std::vector<int>> Clusters(const FilteredCloud& filtered, const Prism& prism,
+                                       const Intrinsics& intrinsics, const Rigid& camera_from_cloud,
                                        const RoiOptions& options) {
+  const Cloud& cloud = *filtered.cloud;
+  const std::vector<uint8_t>* candidate = &prism.candidate;
+  const std::vector<int>* candidates = &prism.candidates;
+  std::vector<uint8_t> crease, off_crease;
+  std::vector<int> off_crease_list;
+  if (options.crease_angle_deg > 0) {
+    const Eigen::Vector3d camera_centre = -camera_from_cloud.r.transpose() * camera_from_cloud.t;
+    crease =
+        ConcaveCreases(cloud, prism.candidate, prism.candidates, intrinsics.fx, camera_centre,
+                       options.normal_radius, options.crease_angle_deg, options.cluster_tolerance);
+    off_crease = prism.candidate;
+    for (int i : prism.candidates) {
+      if (crease[i]) {
+        off_crease[i] = 0;
+      } else {
+        off_crease_list.push_back(i);
+      }
+    }
+    candidate = &off_crease;
+    candidates = &off_crease_list;
+  }
   std::vector<std::vector<int>> clusters;
   switch (options.cluster_method) {
     case ClusterMethod::kOrganizedGrid:
-      clusters = GridClusters(*filtered.cloud, prism.candidate, options.cluster_tolerance,
-                              options.organized_window);
+      clusters =
+          GridClusters(cloud, *candidate, options.cluster_tolerance, options.organized_window);
       break;
     case ClusterMethod::kOrganizedPcl:
-      clusters = PclOrganizedClusters(*filtered.cloud, prism.candidates, options.cluster_tolerance);
+      clusters = PclOrganizedClusters(cloud, *candidates, options.cluster_tolerance);
       break;
     case ClusterMethod::kKdTree:
-      clusters = KdTreeClusters(filtered.cloud, prism.candidates, options);
+      clusters = KdTreeClusters(filtered.cloud, *candidates, options);
       break;
+  }
+  if (!crease.empty()) {
+    AttachPending(cloud, crease, options.cluster_tolerance, options.organized_window, clusters);
   }
   return clusters;
 }
@@ -524,7 +552,8 @@ absl::StatusOr<RoiResult> ExtractRoisUnchecked(const CloudView& view, const Intr
   result.timings.prism_ms = MsSince(stage);
 
   stage = Clock::now();
-  std::vector<std::vector<int>> clusters = Clusters(filtered, prism, options);
+  std::vector<std::vector<int>> clusters =
+      Clusters(filtered, prism, intrinsics, camera_from_cloud, options);
   const int num_clusters = static_cast<int>(clusters.size());
   std::vector<Candidate> chosen = ChooseCandidates(std::move(clusters), filtered, options);
   result.timings.clusters_ms = MsSince(stage);
@@ -606,6 +635,12 @@ absl::Status RoiOptions::Validate() const {
       break;
     default:
       return BadOption("occlusion_merge", static_cast<int>(occlusion_merge), "an OcclusionMerge");
+  }
+  if (!(Finite(crease_angle_deg) && crease_angle_deg >= 0 && crease_angle_deg < 180)) {
+    return BadOption("crease_angle_deg", crease_angle_deg, "in [0, 180)");
+  }
+  if (!(Finite(normal_radius) && normal_radius > 0)) {
+    return BadOption("normal_radius", normal_radius, "> 0");
   }
   if (occlusion_min_lines < 1) {
     return BadOption("occlusion_min_lines", occlusion_min_lines, ">= 1");

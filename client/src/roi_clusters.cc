@@ -7,10 +7,14 @@
 #include <pcl/segmentation/extract_clusters.h>
 #include <pcl/segmentation/organized_connected_component_segmentation.h>
 
+#include <Eigen/Eigenvalues>
 #include <algorithm>
+#include <array>
 #include <cmath>
 #include <cstddef>
+#include <deque>
 #include <memory>
+#include <numbers>
 #include <utility>
 
 #include "absl/container/flat_hash_map.h"
@@ -42,7 +46,180 @@ struct Run {
   int end = 0;
 };
 
+// ConcaveCreases: the sums over a window of candidates (about `origin`, so that the second moments
+// keep their precision), from an integral image.
+struct Moments {
+  std::array<double, 10> m{};  // count, x, y, z, xx, xy, xz, yy, yz, zz
+  void Add(const Eigen::Vector3d& p) {
+    const double v[10] = {1,
+                          p.x(),
+                          p.y(),
+                          p.z(),
+                          p.x() * p.x(),
+                          p.x() * p.y(),
+                          p.x() * p.z(),
+                          p.y() * p.y(),
+                          p.y() * p.z(),
+                          p.z() * p.z()};
+    for (int k = 0; k < 10; ++k) m[k] += v[k];
+  }
+};
+
+// The summed-area table of the candidates' moments over the box [u0, u1) x [v0, v1) of the grid.
+class MomentImage {
+ public:
+  MomentImage(const Cloud& cloud, const std::vector<uint8_t>& candidate, int u0, int v0, int u1,
+              int v1, const Eigen::Vector3d& origin)
+      : u0_(u0), v0_(v0), w_(u1 - u0 + 1), h_(v1 - v0 + 1), sums_(static_cast<size_t>(w_) * h_) {
+    const int width = static_cast<int>(cloud.width);
+    for (int v = v0; v < v1; ++v) {
+      Moments row;
+      for (int u = u0; u < u1; ++u) {
+        const int i = v * width + u;
+        if (candidate[i]) row.Add(cloud[i].getVector3fMap().cast<double>() - origin);
+        const Moments& above = At(u - u0 + 1, v - v0);
+        Moments& here = At(u - u0 + 1, v - v0 + 1);
+        for (int k = 0; k < 10; ++k) here.m[k] = above.m[k] + row.m[k];
+      }
+    }
+  }
+  // The moments of the candidates in [ua, ub) x [va, vb), clamped to the box.
+  Moments Window(int ua, int va, int ub, int vb) const {
+    ua = std::clamp(ua - u0_, 0, w_ - 1);
+    ub = std::clamp(ub - u0_, 0, w_ - 1);
+    va = std::clamp(va - v0_, 0, h_ - 1);
+    vb = std::clamp(vb - v0_, 0, h_ - 1);
+    Moments out;
+    const Moments &a = At(ub, vb), &b = At(ua, vb), &c = At(ub, va), &d = At(ua, va);
+    for (int k = 0; k < 10; ++k) out.m[k] = a.m[k] - b.m[k] - c.m[k] + d.m[k];
+    return out;
+  }
+
+ private:
+  const Moments& At(int x, int y) const { return sums_[static_cast<size_t>(y) * w_ + x]; }
+  Moments& At(int x, int y) { return sums_[static_cast<size_t>(y) * w_ + x]; }
+  int u0_, v0_, w_, h_;
+  std::vector<Moments> sums_;
+};
+
+// The normal of the least-squares plane of a window's points; zero with fewer than 3, or when the
+// points' RMS distance to that plane exceeds max_rms (metres): the window then holds more than one
+// surface, such as an occluder's and what it hides.
+Eigen::Vector3f PlaneNormal(const Moments& s, double max_rms) {
+  const double n = s.m[0];
+  if (n < 3) return Eigen::Vector3f::Zero();
+  const Eigen::Vector3d mean(s.m[1] / n, s.m[2] / n, s.m[3] / n);
+  Eigen::Matrix3d cov;
+  cov << s.m[4] / n, s.m[5] / n, s.m[6] / n, s.m[5] / n, s.m[7] / n, s.m[8] / n, s.m[6] / n,
+      s.m[8] / n, s.m[9] / n;
+  cov -= mean * mean.transpose();
+  Eigen::SelfAdjointEigenSolver<Eigen::Matrix3d> solver;
+  solver.computeDirect(cov);
+  if (solver.eigenvalues()(0) > max_rms * max_rms) return Eigen::Vector3f::Zero();
+  return solver.eigenvectors().col(0).cast<float>().normalized();
+}
+
 }  // namespace
+
+std::vector<uint8_t> ConcaveCreases(const Cloud& cloud, const std::vector<uint8_t>& candidate,
+                                    const std::vector<int>& candidates, double fx,
+                                    const Eigen::Vector3d& camera, double radius, double angle_deg,
+                                    double tolerance) {
+  std::vector<uint8_t> crease(candidate.size(), 0);
+  if (candidates.empty()) return crease;
+  const int width = static_cast<int>(cloud.width);
+  const int height = static_cast<int>(cloud.height);
+  int u0 = width, v0 = height, u1 = 0, v1 = 0;
+  for (int i : candidates) {
+    u0 = std::min(u0, i % width);
+    u1 = std::max(u1, i % width + 1);
+    v0 = std::min(v0, i / width);
+    v1 = std::max(v1, i / width + 1);
+  }
+  const Eigen::Vector3d origin = cloud[candidates.front()].getVector3fMap().cast<double>();
+  const MomentImage moments(cloud, candidate, u0, v0, u1, v1, origin);
+  const Eigen::Vector3f eye = camera.cast<float>();
+  // Each candidate's normal (towards the camera) and pixel radius.
+  std::vector<Eigen::Vector3f> normal(candidate.size(), Eigen::Vector3f::Zero());
+  std::vector<int> pixels(candidate.size(), 0);
+  for (int i : candidates) {
+    const Eigen::Vector3f p = cloud[i].getVector3fMap();
+    const double distance = (p - eye).norm();
+    const int r =
+        std::clamp(static_cast<int>(std::lround(fx * radius / distance)), 1, kMaxNormalWindow);
+    const int u = i % width, v = i / width;
+    Eigen::Vector3f n =
+        PlaneNormal(moments.Window(u - r, v - r, u + r + 1, v + r + 1), kMaxPlaneRms * radius);
+    if (n.dot(eye - p) < 0) n = -n;
+    normal[i] = n;
+    pixels[i] = r;
+  }
+  const float bound = static_cast<float>(-2 * std::sin(angle_deg * std::numbers::pi / 360));
+  const float max_distance2 = static_cast<float>(16 * radius * radius);
+  const float tol2 = static_cast<float>(tolerance * tolerance);
+  const int steps[4][2] = {{1, 0}, {0, 1}, {1, 1}, {1, -1}};
+  for (int i : candidates) {
+    if (normal[i].isZero()) continue;
+    const int u = i % width, v = i / width;
+    const int s = 2 * pixels[i];
+    const Eigen::Vector3f p = cloud[i].getVector3fMap();
+    for (const auto& step : steps) {
+      const int uu = u + s * step[0], vv = v + s * step[1];
+      if (uu < 0 || uu >= width || vv < 0 || vv >= height) continue;
+      const int j = vv * width + uu;
+      if (!candidate[j] || normal[j].isZero()) continue;
+      const Eigen::Vector3f d = p - cloud[j].getVector3fMap();
+      const float d2 = d.squaredNorm();
+      if (d2 > max_distance2 || d2 == 0) continue;
+      if ((normal[i] - normal[j]).dot(d) >= bound * std::sqrt(d2)) continue;
+      // Only a crease the clusters could cross: candidates all the way, each within `tolerance` of
+      // the last (an occluder's silhouette against what it hides is no crease).
+      bool joined = true;
+      for (int k = 1; k <= s && joined; ++k) {
+        const int a = (v + (k - 1) * step[1]) * width + u + (k - 1) * step[0];
+        const int b = (v + k * step[1]) * width + u + k * step[0];
+        joined = candidate[b] &&
+                 (cloud[b].getVector3fMap() - cloud[a].getVector3fMap()).squaredNorm() < tol2;
+      }
+      if (!joined) continue;
+      for (int k = 0; k <= s; ++k) crease[(v + k * step[1]) * width + u + k * step[0]] = 1;
+    }
+  }
+  for (std::size_t i = 0; i < crease.size(); ++i) crease[i] = crease[i] && candidate[i];
+  return crease;
+}
+
+void AttachPending(const Cloud& cloud, const std::vector<uint8_t>& pending, double tolerance,
+                   int window, std::vector<std::vector<int>>& clusters) {
+  const int width = static_cast<int>(cloud.width);
+  const int height = static_cast<int>(cloud.height);
+  const float tol2 = static_cast<float>(tolerance * tolerance);
+  std::vector<int> label(pending.size(), -1);
+  std::deque<int> queue;
+  for (int c = 0; c < static_cast<int>(clusters.size()); ++c) {
+    for (int i : clusters[c]) {
+      label[i] = c;
+      queue.push_back(i);
+    }
+  }
+  while (!queue.empty()) {
+    const int i = queue.front();
+    queue.pop_front();
+    const int u = i % width, v = i / width;
+    const Eigen::Vector3f p = cloud[i].getVector3fMap();
+    for (int vv = std::max(v - window, 0); vv <= std::min(v + window, height - 1); ++vv) {
+      for (int uu = std::max(u - window, 0); uu <= std::min(u + window, width - 1); ++uu) {
+        const int j = vv * width + uu;
+        if (!pending[j] || label[j] >= 0) continue;
+        if ((cloud[j].getVector3fMap() - p).squaredNorm() >= tol2) continue;
+        label[j] = label[i];
+        clusters[label[i]].push_back(j);
+        queue.push_back(j);
+      }
+    }
+  }
+  for (std::vector<int>& cluster : clusters) std::sort(cluster.begin(), cluster.end());
+}
 
 std::vector<std::vector<int>> GridClusters(const Cloud& cloud,
                                            const std::vector<uint8_t>& candidate, double tolerance,

@@ -57,4 +57,35 @@ std::vector<std::vector<int>> OccludedGroups(const std::vector<std::vector<int>>
                                              const std::vector<float>& depth, int width, int height,
                                              double margin, int min_lines);
 
+// Concave creases (beyond the paper; the convexity criterion of Stein et al., "Object
+// Partitioning using Local Convexity", CVPR 2014, on the pixel grid). Where one object stands on
+// or against another, their surfaces meet at a concave edge, while an object's own edges (a box's,
+// a can's rim) are convex. Each candidate's normal is the least-squares plane of the candidates
+// within `radius` metres of it on the grid (pixel radius fx * radius / distance to the camera,
+// clamped to [1, kMaxNormalWindow]; integral images, so O(1) a point), turned towards the camera;
+// a point has none when the window's RMS distance to its plane is over kMaxPlaneRms * radius (the
+// window spans an occluder and what it hides; across a 90-degree crease the RMS is ~0.3 radius).
+// Two candidates p, q `2 radius` apart along a row, a column or a diagonal, no farther than
+// 4 radius in 3D, meet at a concave edge when (n_p - n_q) . (p - q) / |p - q| < -2 sin(angle / 2)
+// (for a sharp crease the left side is -2 sin(bend / 2) times the cosine of the pair's slant to
+// it; 0 on a plane, positive across a convex edge), and when the pixels of the segment between
+// them are all candidates, each within `tolerance` metres of the last (else the clusters would not
+// join them anyway: an occluder's silhouette and the surface it hides meet at no crease). Those
+// pixels are flagged: the returned mask (one byte per point of `cloud`, 1 = crease) marks a band
+// along each concave edge that clustering must not cross. `camera` is the camera centre in the
+// cloud's frame. O(candidates + bounding box of the candidates).
+inline constexpr int kMaxNormalWindow = 12;
+inline constexpr double kMaxPlaneRms = 0.5;
+
+std::vector<uint8_t> ConcaveCreases(const Cloud& cloud, const std::vector<uint8_t>& candidate,
+                                    const std::vector<int>& candidates, double fx,
+                                    const Eigen::Vector3d& camera, double radius, double angle_deg,
+                                    double tolerance);
+
+// Gives the points of `pending` (one flag per point) to the clusters: a breadth-first growth from
+// the clustered points through pending points within `window` pixels and `tolerance` metres, so
+// each joins the cluster that reaches it first; pending points no cluster reaches stay out. The
+// clusters stay ascending. O(pending (2 window + 1)^2).
+void AttachPending(const Cloud& cloud, const std::vector<uint8_t>& pending, double tolerance,
+                   int window, std::vector<std::vector<int>>& clusters);
 }  // namespace odu::client::internal

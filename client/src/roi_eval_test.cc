@@ -46,6 +46,7 @@
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_format.h"
 #include "odu/client/roi.h"
+#include "roi_clusters.h"
 
 namespace odu::client {
 namespace {
@@ -397,14 +398,19 @@ TEST_F(RoiEval, DefaultsOnMosd) {
   std::printf("median stage ms: filter %.1f, plane %.1f, prism %.1f, clusters %.1f, crop %.1f\n",
               s.median_filter_ms, s.median_plane_ms, s.median_prism_ms, s.median_clusters_ms,
               s.median_crop_ms);
-  // The issue's target on the scenes whose objects do not touch, and guards at the measured
-  // levels (deterministic: RANSAC has a fixed seed) less about one or two objects: 15/15 apart,
-  // 39/40 isolated, 51/92 found and 54/77 ROIs right when written.
+  // Issue 11's targets on the scenes whose objects do not touch, and guards at the measured levels
+  // (deterministic: RANSAC has a fixed seed) less about two objects or three ROIs: 15/15 apart,
+  // 39/40 isolated, 82/92 found and 94/123 ROIs right when written (issue 4's defaults: 51/92,
+  // 54/77).
   EXPECT_EQ(s.errors, 0);
-  EXPECT_GE(s.apart_recall(), 0.90);
+  EXPECT_GE(s.apart_recall(), 0.95);
   EXPECT_GE(s.isolated ? static_cast<double>(s.isolated_found) / s.isolated : 0, 0.925);
-  EXPECT_GE(s.recall(), 0.53);
-  EXPECT_GE(s.precision(), 0.67);
+  EXPECT_GE(s.recall(), 0.87);
+  EXPECT_GE(s.precision(), 0.74);
+  // The half no option was chosen on, on its own (46/51 found, 55/76 ROIs right when written).
+  const Summary reporting = Summarize(scores, Half::kReporting);
+  EXPECT_GE(reporting.recall(), 0.86);
+  EXPECT_GE(reporting.precision(), 0.69);
 }
 
 // The three clustering methods and the padding, everything else at its default.
@@ -502,12 +508,54 @@ TEST(RoiRealData, LoadPcdRefusesARealUnorganizedCloud) {
   EXPECT_NE(s.message().find("HEIGHT 1"), std::string::npos) << s;
 }
 
+// The options of ExtractRois as issue 4 shipped them (before the concave-crease cut): the
+// baseline of issue 11's changes, run beside the new defaults so that times compare.
+RoiOptions IssueFourDefaults() {
+  RoiOptions options;
+  options.crease_angle_deg = 0;
+  return options;
+}
+
+// Issue 11: the concave-crease cut and its parameters, one at a time around the defaults, each
+// row on the choosing half (where the defaults were chosen), the reporting half and all 18. Slow;
+// run with --gtest_also_run_disabled_tests.
+TEST_F(RoiEval, DISABLED_CreaseSweep) {
+  PrintSummaryHeader();
+  auto run = [&](const std::string& name, auto set) {
+    RoiOptions options;
+    set(options);
+    PrintHalves(name, Run(options, false));
+  };
+  run("issue-4 defaults (no crease cut)", [](RoiOptions& o) { o = IssueFourDefaults(); });
+  run("defaults", [](RoiOptions&) {});
+  for (double v : {20.0, 30.0, 60.0}) {
+    run(absl::StrCat("crease_angle_deg ", v), [&](RoiOptions& o) { o.crease_angle_deg = v; });
+  }
+  for (double v : {0.005, 0.0075, 0.015, 0.02}) {
+    run(absl::StrCat("normal_radius ", v), [&](RoiOptions& o) { o.normal_radius = v; });
+  }
+  const std::pair<const char*, OcclusionMerge> merges[] = {
+      {"occlusion kOff", OcclusionMerge::kOff},
+      {"occlusion kReplace", OcclusionMerge::kReplace},
+  };
+  for (const auto& named : merges) {
+    const OcclusionMerge merge = named.second;  // clang 14 cannot capture a structured binding
+    run(named.first, [&](RoiOptions& o) { o.occlusion_merge = merge; });
+  }
+  for (double v : {0.0075, 0.015}) {
+    run(absl::StrCat("cluster_tolerance ", v), [&](RoiOptions& o) { o.cluster_tolerance = v; });
+  }
+  for (int v : {100, 1000}) {
+    run(absl::StrCat("min_cluster_points ", v), [&](RoiOptions& o) { o.min_cluster_points = v; });
+  }
+}
+
 // How the defaults were chosen: one parameter at a time around the defaults, on the same 18
 // clouds (there is no held-out set). Slow; run with --gtest_also_run_disabled_tests.
 TEST_F(RoiEval, DISABLED_Sweep) {
   PrintSummaryHeader();
   auto run = [&](const std::string& name, auto set) {
-    RoiOptions options;
+    RoiOptions options = IssueFourDefaults();
     options.occlusion_merge = OcclusionMerge::kOff;  // as when the defaults were chosen
     set(options);
     PrintHalves(name, Run(options, false));

@@ -9,6 +9,7 @@
 #include <cmath>
 #include <fstream>
 #include <limits>
+#include <numbers>
 #include <opencv2/core.hpp>
 #include <opencv2/imgcodecs.hpp>
 #include <optional>
@@ -63,6 +64,7 @@ struct Box {
   double sx, sy, height;  // size, metres
   double yaw = 0;         // radians
   std::array<uint8_t, 3> rgb;
+  double z0 = 0;  // its bottom's height above the table (> 0: it stands on another box)
 };
 
 struct Scene {
@@ -108,7 +110,8 @@ double HitBox(const Box& b, Vec3 o, Vec3 d) {
   const Vec3 ob = to_box(o - Vec3{b.cx, b.cy, 0});
   const Vec3 db = to_box(d);
   double t0 = 0, t1 = std::numeric_limits<double>::infinity();
-  const double lo[3] = {-b.sx / 2, -b.sy / 2, 0}, hi[3] = {b.sx / 2, b.sy / 2, b.height};
+  const double lo[3] = {-b.sx / 2, -b.sy / 2, b.z0};
+  const double hi[3] = {b.sx / 2, b.sy / 2, b.z0 + b.height};
   const double oo[3] = {ob.x, ob.y, ob.z}, dd[3] = {db.x, db.y, db.z};
   for (int k = 0; k < 3; ++k) {
     if (std::abs(dd[k]) < 1e-12) {
@@ -188,7 +191,7 @@ PixelBox ProjectedBox(const Box& b, double z_min = 0,
   const double c = std::cos(b.yaw), s = std::sin(b.yaw);
   for (double ex : {-0.5, 0.5}) {
     for (double ey : {-0.5, 0.5}) {
-      for (double z : {z_min, b.height}) {
+      for (double z : {b.z0 + z_min, b.z0 + b.height}) {
         const double lx = ex * b.sx, ly = ey * b.sy;
         const Vec3 p{b.cx + c * lx - s * ly, b.cy + s * lx + c * ly, z};
         const Vec3 q = camera_from_world.Apply(p);
@@ -336,6 +339,73 @@ TEST(RoiTest, TouchingBoxesBecomeOneRoi) {
   EXPECT_EQ(apart->rois.size(), 2u);
 }
 
+// A box standing on a larger, flat one: the lower box's top meets the upper box's sides at a
+// concave edge, so the concave-crease cut gives each its ROI; without it they are one cluster.
+TEST(RoiTest, BoxStandingOnAnotherIsCutAtTheConcaveEdge) {
+  Scene scene;
+  scene.boxes = {
+      {0.0, 0.45, 0.24, 0.16, 0.05, 0.0, {200, 150, 0}},        // flat, 5 cm high
+      {0.02, 0.46, 0.08, 0.06, 0.14, 0.3, {0, 90, 200}, 0.05},  // on its top, turned
+  };
+  const Rendered r = Render(scene);
+  absl::StatusOr<RoiResult> result = ExtractRois(r.View(), kIntrinsics, {});
+  ASSERT_TRUE(result.ok()) << result.status();
+  ASSERT_EQ(result->rois.size(), 2u);
+  for (int k = 0; k < 2; ++k) {
+    const PixelBox truth = ProjectedBox(scene.boxes[k]);
+    const auto [roi, iou] = BestMatch(*result, truth);
+    ASSERT_NE(roi, nullptr);
+    EXPECT_GE(iou, 0.8) << k << ": truth " << Str(truth) << " roi " << Str(roi->points_box);
+    // Nearly all of the ROI's points are on that box (the crease band is shared out by growth).
+    const long on_box = std::count_if(roi->indices.begin(), roi->indices.end(),
+                                      [&](int i) { return r.label[i] == 1 + k; });
+    EXPECT_GE(on_box, 0.97 * static_cast<double>(roi->indices.size())) << k;
+  }
+  RoiOptions no_cut;
+  no_cut.crease_angle_deg = 0;
+  absl::StatusOr<RoiResult> joined = ExtractRois(r.View(), kIntrinsics, no_cut);
+  ASSERT_TRUE(joined.ok()) << joined.status();
+  EXPECT_EQ(joined->rois.size(), 1u);
+}
+
+// Two thin boxes meeting at an angle, a V that opens towards the camera: their faces meet at a
+// concave edge and the cut parts them (without it they are one cluster). Their heights differ:
+// flush tops would join them past the crease, as flush faces do in TouchingBoxesBecomeOneRoi. The
+// same two turned into a V that points at the camera meet at a convex edge, like one object's own
+// corner: one ROI.
+TEST(RoiTest, BoxesMeetingAtAConcaveEdgeAreTwoAtAConvexOneStayOne) {
+  const double yaw = std::numbers::pi / 4;  // the faces meet at a right angle
+  const double half = 0.06;                 // half of each box's 12 cm width
+  auto v_shape = [&](double sign) {         // sign +1: the V opens towards the camera
+    Scene scene;
+    const double cx = half * std::cos(yaw), cy = 0.45 - sign * half * std::sin(yaw);
+    scene.boxes = {
+        {-cx, cy, 0.12, 0.01, 0.10, sign * yaw, {220, 0, 0}},
+        {cx, cy, 0.12, 0.01, 0.14, -sign * yaw, {0, 200, 0}},  // taller: the tops are not flush
+    };
+    return scene;
+  };
+  const Scene concave = v_shape(+1);
+  const Rendered r = Render(concave);
+  absl::StatusOr<RoiResult> result = ExtractRois(r.View(), kIntrinsics, {});
+  ASSERT_TRUE(result.ok()) << result.status();
+  ASSERT_EQ(result->rois.size(), 2u);
+  for (int k = 0; k < 2; ++k) {
+    const auto [roi, iou] = BestMatch(*result, ProjectedBox(concave.boxes[k]));
+    ASSERT_NE(roi, nullptr);
+    EXPECT_GE(iou, 0.7) << k;
+  }
+  RoiOptions no_cut;
+  no_cut.crease_angle_deg = 0;
+  absl::StatusOr<RoiResult> joined = ExtractRois(r.View(), kIntrinsics, no_cut);
+  ASSERT_TRUE(joined.ok()) << joined.status();
+  EXPECT_EQ(joined->rois.size(), 1u);
+
+  absl::StatusOr<RoiResult> convex = ExtractRois(Render(v_shape(-1)).View(), kIntrinsics, {});
+  ASSERT_TRUE(convex.ok()) << convex.status();
+  EXPECT_EQ(convex->rois.size(), 1u);
+}
+
 // A long low box lying behind a tall narrow one that hides its middle: the paper's extraction
 // sees the long box as two clusters, one each side of the occluder.
 Scene OccludedLongBox() {
@@ -390,7 +460,8 @@ TEST(RoiTest, ObjectCutInTwoByANearerOneIsOfferedWhole) {
     if (!added->rois[k].occlusion_union) halves.push_back(k);
   }
   EXPECT_EQ(whole->parts, halves);
-  EXPECT_EQ(whole->num_points,
+  // At least the halves' points (a fragment under min_cluster_points joins the union unlisted).
+  EXPECT_GE(whole->num_points,
             added->rois[halves[0]].num_points + added->rois[halves[1]].num_points);
   EXPECT_TRUE(std::is_sorted(whole->indices.begin(), whole->indices.end()));
   for (const Roi& roi : added->rois) {

@@ -17,14 +17,17 @@
 // refit O(V); hull O(V + (width + height) log(width + height)); prism O(V + n H); clusters
 // O(n (2 w + 1)^2) on the grid (w = organized_window), O(n k log n) with the k-d tree (k points
 // within cluster_tolerance, ~300 at 1 m); occlusion merge O(N); crops O(crop area). Memory O(N).
-// A 640x480 Kinect cloud takes ~15 ms (median of the mOSD clouds, 9-38 ms; ~12 ms without the
-// occlusion merge) with the defaults (docs/EVALUATION.md).
+// The concave-crease cut adds O(n) (normals by integral images over the candidates' bounding box).
+// A 640x480 Kinect cloud takes ~35 ms (median of the mOSD clouds, ~2.2x issue 4's ~16 ms measured
+// in the same run: the crease cut's normals) with the defaults (docs/EVALUATION.md).
 //
 // Beyond the paper, an object cut in two by a nearer one in front of it is offered whole as well
-// as in parts (RoiOptions::occlusion_merge).
+// as in parts (RoiOptions::occlusion_merge), and objects that touch or stand on one another are
+// cut apart where their surfaces meet at a concave edge (RoiOptions::crease_angle_deg).
 //
 // What the method cannot do (the paper's 2D-3D extraction is meant for objects standing apart):
-// objects closer than cluster_tolerance (touching, stacked) come out as one ROI; two objects side
+// objects closer than cluster_tolerance that meet at no concave edge (two boxes side by side with
+// flush faces, a box on another with flush fronts) come out as one ROI; two objects side
 // by side behind a nearer one that hides the gap between them are also offered as one union ROI
 // (besides each alone); an object whose footprint is outside the visible table (cut by the
 // image's bottom edge) or that stands beyond the table's edge is dropped.
@@ -122,7 +125,7 @@ enum class OcclusionMerge {
 };
 
 // Every field has its default, tuned on the 18 mOSD clouds (Kinect, objects on a table 0.6-1.2 m
-// away; no held-out set): docs/EVALUATION.md.
+// away); the concave-crease cut's on the choosing half of them only (issue 11): docs/EVALUATION.md.
 struct RoiOptions {
   // --- Range filter: points whose depth (z in the camera frame) is outside [min_depth, max_depth]
   // are dropped before anything else. Metres.
@@ -157,6 +160,21 @@ struct RoiOptions {
   // surfaces fall apart.
   double cluster_tolerance = 0.01;
   int organized_window = 2;  // kOrganizedGrid: neighbours within this many pixels, [1, 8]
+  // --- Concave-crease cut (beyond the paper): objects that touch, or stand on one another, meet
+  // at a concave edge, an object's own edges are convex (Stein et al. 2014's local convexity).
+  // Where the surface normals of two candidates 2 normal_radius apart bend by more than
+  // crease_angle_deg towards each other (concave), the band between them is kept out of the
+  // clusters, which are then grown into it; so an object on another's top, a can against a box,
+  // two cans side by side become separate clusters. Two boxes side by side with flush faces meet
+  // at no crease and stay one. 0 = off. Degrees: far above the normals' noise (a few degrees for a
+  // Kinect over a 1 cm radius at 1 m), below a stacked or touching pair's crease (60-90; the
+  // smoothed normals see less). 45 was chosen on half of the mOSD clouds (30, 60 lose precision or
+  // recall there; docs/EVALUATION.md).
+  double crease_angle_deg = 45;
+  // Metres: the normals are the least-squares planes of the candidates within this radius (in
+  // pixels fx * normal_radius / distance, at most 12). Half the smallest object face worth
+  // separating; 1 cm is ~5 px at 1 m.
+  double normal_radius = 0.01;
   // --- Occlusion merge (beyond the paper): clusters on either side of a nearer object, with only
   // nearer objects (or missing depth) between them along at least occlusion_min_lines grid rows
   // and columns, may be one object seen round an occluder. "Nearer" means in front of the straight
@@ -238,7 +256,7 @@ struct RoiResult {
 // view (null xyz, an empty or unorganized (height 1) cloud); FAILED_PRECONDITION when there is no
 // table (fewer than min_table_points points on the best plane, which includes an all-NaN cloud).
 // A table with nothing on it is OK with no ROIs. Objects closer than cluster_tolerance to each
-// other (touching, stacked) come out as one ROI: the paper's method has no way to split them.
+// other come out as one ROI unless they meet at a concave edge (RoiOptions::crease_angle_deg).
 absl::StatusOr<RoiResult> ExtractRois(const CloudView& cloud, const Intrinsics& intrinsics,
                                       const RoiOptions& options = {});
 
