@@ -50,6 +50,7 @@ using internal::OccludedGroups;
 using internal::PclOrganizedClusters;
 using internal::Plane;
 using internal::PlaneInliers;
+using internal::Tolerance;
 
 using Clock = std::chrono::steady_clock;
 
@@ -357,15 +358,27 @@ std::vector<std::vector<int>> Clusters(const FilteredCloud& filtered, const Pris
                                        const Intrinsics& intrinsics, const Rigid& camera_from_cloud,
                                        const RoiOptions& options) {
   const Cloud& cloud = *filtered.cloud;
+  Tolerance tolerance(options.cluster_tolerance);
+  if (options.tolerance_depth_steps > 0) {
+    std::vector<float> per_point2(cloud.size(), 0);
+    const Eigen::Vector3d depth_row = camera_from_cloud.r.row(2).transpose();
+    const double step = options.tolerance_depth_steps * options.depth_step_coefficient;
+    for (int i : prism.candidates) {
+      const double z =
+          depth_row.dot(cloud[i].getVector3fMap().cast<double>()) + camera_from_cloud.t.z();
+      const double t = std::max(options.cluster_tolerance, step * z * z);
+      per_point2[i] = static_cast<float>(t * t);
+    }
+    tolerance = Tolerance(options.cluster_tolerance, std::move(per_point2));
+  }
   const std::vector<uint8_t>* candidate = &prism.candidate;
   const std::vector<int>* candidates = &prism.candidates;
   std::vector<uint8_t> crease, off_crease;
   std::vector<int> off_crease_list;
   if (options.crease_angle_deg > 0) {
     const Eigen::Vector3d camera_centre = -camera_from_cloud.r.transpose() * camera_from_cloud.t;
-    crease =
-        ConcaveCreases(cloud, prism.candidate, prism.candidates, intrinsics.fx, camera_centre,
-                       options.normal_radius, options.crease_angle_deg, options.cluster_tolerance);
+    crease = ConcaveCreases(cloud, prism.candidate, prism.candidates, intrinsics.fx, camera_centre,
+                            options.normal_radius, options.crease_angle_deg, tolerance);
     off_crease = prism.candidate;
     for (int i : prism.candidates) {
       if (crease[i]) {
@@ -380,8 +393,7 @@ std::vector<std::vector<int>> Clusters(const FilteredCloud& filtered, const Pris
   std::vector<std::vector<int>> clusters;
   switch (options.cluster_method) {
     case ClusterMethod::kOrganizedGrid:
-      clusters =
-          GridClusters(cloud, *candidate, options.cluster_tolerance, options.organized_window);
+      clusters = GridClusters(cloud, *candidate, tolerance, options.organized_window);
       break;
     case ClusterMethod::kOrganizedPcl:
       clusters = PclOrganizedClusters(cloud, *candidates, options.cluster_tolerance);
@@ -391,7 +403,7 @@ std::vector<std::vector<int>> Clusters(const FilteredCloud& filtered, const Pris
       break;
   }
   if (!crease.empty()) {
-    AttachPending(cloud, crease, options.cluster_tolerance, options.organized_window, clusters);
+    AttachPending(cloud, crease, tolerance, options.organized_window, clusters);
   }
   return clusters;
 }
@@ -641,6 +653,12 @@ absl::Status RoiOptions::Validate() const {
   }
   if (!(Finite(normal_radius) && normal_radius > 0)) {
     return BadOption("normal_radius", normal_radius, "> 0");
+  }
+  if (!(Finite(tolerance_depth_steps) && tolerance_depth_steps >= 0)) {
+    return BadOption("tolerance_depth_steps", tolerance_depth_steps, ">= 0");
+  }
+  if (!(Finite(depth_step_coefficient) && depth_step_coefficient > 0)) {
+    return BadOption("depth_step_coefficient", depth_step_coefficient, "> 0");
   }
   if (occlusion_min_lines < 1) {
     return BadOption("occlusion_min_lines", occlusion_min_lines, ">= 1");

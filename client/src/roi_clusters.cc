@@ -124,7 +124,7 @@ Eigen::Vector3f PlaneNormal(const Moments& s, double max_rms) {
 std::vector<uint8_t> ConcaveCreases(const Cloud& cloud, const std::vector<uint8_t>& candidate,
                                     const std::vector<int>& candidates, double fx,
                                     const Eigen::Vector3d& camera, double radius, double angle_deg,
-                                    double tolerance) {
+                                    const Tolerance& tolerance) {
   std::vector<uint8_t> crease(candidate.size(), 0);
   if (candidates.empty()) return crease;
   const int width = static_cast<int>(cloud.width);
@@ -156,7 +156,6 @@ std::vector<uint8_t> ConcaveCreases(const Cloud& cloud, const std::vector<uint8_
   }
   const float bound = static_cast<float>(-2 * std::sin(angle_deg * std::numbers::pi / 360));
   const float max_distance2 = static_cast<float>(16 * radius * radius);
-  const float tol2 = static_cast<float>(tolerance * tolerance);
   const int steps[4][2] = {{1, 0}, {0, 1}, {1, 1}, {1, -1}};
   for (int i : candidates) {
     if (normal[i].isZero()) continue;
@@ -178,8 +177,9 @@ std::vector<uint8_t> ConcaveCreases(const Cloud& cloud, const std::vector<uint8_
       for (int k = 1; k <= s && joined; ++k) {
         const int a = (v + (k - 1) * step[1]) * width + u + (k - 1) * step[0];
         const int b = (v + k * step[1]) * width + u + k * step[0];
-        joined = candidate[b] &&
-                 (cloud[b].getVector3fMap() - cloud[a].getVector3fMap()).squaredNorm() < tol2;
+        joined =
+            candidate[b] && (cloud[b].getVector3fMap() - cloud[a].getVector3fMap()).squaredNorm() <
+                                tolerance.Squared(a, b);
       }
       if (!joined) continue;
       for (int k = 0; k <= s; ++k) crease[(v + k * step[1]) * width + u + k * step[0]] = 1;
@@ -189,11 +189,11 @@ std::vector<uint8_t> ConcaveCreases(const Cloud& cloud, const std::vector<uint8_
   return crease;
 }
 
-void AttachPending(const Cloud& cloud, const std::vector<uint8_t>& pending, double tolerance,
-                   int window, std::vector<std::vector<int>>& clusters) {
+void AttachPending(const Cloud& cloud, const std::vector<uint8_t>& pending,
+                   const Tolerance& tolerance, int window,
+                   std::vector<std::vector<int>>& clusters) {
   const int width = static_cast<int>(cloud.width);
   const int height = static_cast<int>(cloud.height);
-  const float tol2 = static_cast<float>(tolerance * tolerance);
   std::vector<int> label(pending.size(), -1);
   std::deque<int> queue;
   for (int c = 0; c < static_cast<int>(clusters.size()); ++c) {
@@ -211,7 +211,7 @@ void AttachPending(const Cloud& cloud, const std::vector<uint8_t>& pending, doub
       for (int uu = std::max(u - window, 0); uu <= std::min(u + window, width - 1); ++uu) {
         const int j = vv * width + uu;
         if (!pending[j] || label[j] >= 0) continue;
-        if ((cloud[j].getVector3fMap() - p).squaredNorm() >= tol2) continue;
+        if ((cloud[j].getVector3fMap() - p).squaredNorm() >= tolerance.Squared(i, j)) continue;
         label[j] = label[i];
         clusters[label[i]].push_back(j);
         queue.push_back(j);
@@ -222,11 +222,10 @@ void AttachPending(const Cloud& cloud, const std::vector<uint8_t>& pending, doub
 }
 
 std::vector<std::vector<int>> GridClusters(const Cloud& cloud,
-                                           const std::vector<uint8_t>& candidate, double tolerance,
-                                           int window) {
+                                           const std::vector<uint8_t>& candidate,
+                                           const Tolerance& tolerance, int window) {
   const int width = static_cast<int>(cloud.width);
   const int height = static_cast<int>(cloud.height);
-  const float tol2 = static_cast<float>(tolerance * tolerance);
   std::vector<int> parent(candidate.size(), -1);
   for (std::size_t i = 0; i < candidate.size(); ++i) {
     if (candidate[i]) parent[i] = static_cast<int>(i);
@@ -242,7 +241,9 @@ std::vector<std::vector<int>> GridClusters(const Cloud& cloud,
           if (uu < 0 || uu >= width) continue;
           const int j = i + dv * width + du;
           if (!candidate[j]) continue;
-          if ((cloud[j].getVector3fMap() - p).squaredNorm() < tol2) Unite(parent, i, j);
+          if ((cloud[j].getVector3fMap() - p).squaredNorm() < tolerance.Squared(i, j)) {
+            Unite(parent, i, j);
+          }
         }
       }
     }

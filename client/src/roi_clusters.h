@@ -20,8 +20,8 @@ namespace odu::client::internal {
 // candidates within `window` pixels (half the window is scanned; the other half scans it) that are
 // closer than `tolerance` (metres) in 3D. Clusters in order of their first point; no size filter.
 std::vector<std::vector<int>> GridClusters(const Cloud& cloud,
-                                           const std::vector<uint8_t>& candidate, double tolerance,
-                                           int window);
+                                           const std::vector<uint8_t>& candidate,
+                                           const Tolerance& tolerance, int window);
 
 // kOrganizedPcl: pcl::OrganizedConnectedComponentSegmentation over the candidates' 4-neighbours;
 // no size filter.
@@ -80,12 +80,12 @@ inline constexpr double kMaxPlaneRms = 0.5;
 std::vector<uint8_t> ConcaveCreases(const Cloud& cloud, const std::vector<uint8_t>& candidate,
                                     const std::vector<int>& candidates, double fx,
                                     const Eigen::Vector3d& camera, double radius, double angle_deg,
-                                    double tolerance);
+                                    const Tolerance& tolerance);
 
 // Gives the points of `pending` (one flag per point) to the clusters: a breadth-first growth from
 // the clustered points through pending points within `window` pixels and `tolerance` metres, so
 // each joins the cluster that reaches it first; pending points no cluster reaches stay out. The
 // clusters stay ascending. O(pending (2 window + 1)^2).
-void AttachPending(const Cloud& cloud, const std::vector<uint8_t>& pending, double tolerance,
-                   int window, std::vector<std::vector<int>>& clusters);
+void AttachPending(const Cloud& cloud, const std::vector<uint8_t>& pending,
+                   const Tolerance& tolerance, int window, std::vector<std::vector<int>>& clusters);
 }  // namespace odu::client::internal

@@ -513,12 +513,13 @@ TEST(RoiRealData, LoadPcdRefusesARealUnorganizedCloud) {
 RoiOptions IssueFourDefaults() {
   RoiOptions options;
   options.crease_angle_deg = 0;
+  options.tolerance_depth_steps = 0;
   return options;
 }
 
-// Issue 11: the concave-crease cut and its parameters, one at a time around the defaults, each
-// row on the choosing half (where the defaults were chosen), the reporting half and all 18. Slow;
-// run with --gtest_also_run_disabled_tests.
+// Issue 11: the concave-crease cut and its parameters, the depth-scaled tolerance, one at a time
+// around the defaults, each row on the choosing half (where the defaults were chosen), the
+// reporting half and all 18. Slow; run with --gtest_also_run_disabled_tests.
 TEST_F(RoiEval, DISABLED_CreaseSweep) {
   PrintSummaryHeader();
   auto run = [&](const std::string& name, auto set) {
@@ -528,6 +529,8 @@ TEST_F(RoiEval, DISABLED_CreaseSweep) {
   };
   run("issue-4 defaults (no crease cut)", [](RoiOptions& o) { o = IssueFourDefaults(); });
   run("defaults", [](RoiOptions&) {});
+  run("tolerance_depth_steps 0 (fixed tolerance)",
+      [](RoiOptions& o) { o.tolerance_depth_steps = 0; });
   for (double v : {20.0, 30.0, 60.0}) {
     run(absl::StrCat("crease_angle_deg ", v), [&](RoiOptions& o) { o.crease_angle_deg = v; });
   }

@@ -10,8 +10,10 @@
 #include <pcl/point_types.h>
 
 #include <Eigen/Core>
+#include <algorithm>
 #include <limits>
 #include <opencv2/core.hpp>
+#include <utility>
 #include <vector>
 
 namespace odu::client::internal {
@@ -29,6 +31,25 @@ struct Plane {
   double Height(const pcl::PointXYZ& p) const {
     return n.x() * p.x + n.y() * p.y + n.z() * p.z + d;
   }
+};
+
+// The distance under which two candidates are joined into one cluster, squared (metres^2):
+// RoiOptions::cluster_tolerance, or per point max(cluster_tolerance, tolerance_depth_steps *
+// depth_step_coefficient * z^2) (z its depth along the camera's axis), and for a pair the larger of
+// its two points'.
+class Tolerance {
+ public:
+  explicit Tolerance(double metres) : fixed2_(static_cast<float>(metres * metres)) {}
+  // One squared tolerance per point of the cloud (only the candidates' are read).
+  Tolerance(double metres, std::vector<float> per_point2)
+      : fixed2_(static_cast<float>(metres * metres)), per_point2_(std::move(per_point2)) {}
+  float Squared(int i, int j) const {
+    return per_point2_.empty() ? fixed2_ : std::max(per_point2_[i], per_point2_[j]);
+  }
+
+ private:
+  float fixed2_;
+  std::vector<float> per_point2_;
 };
 
 // The points of `valid` (indices into `cloud`) whose |Height| <= distance, in the order of

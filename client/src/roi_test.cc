@@ -73,6 +73,8 @@ struct Scene {
   // A vertical wall at world y = wall_y behind the table, when set.
   std::optional<double> wall_y;
   double noise = 0.0015;  // depth noise sigma at 1 m, metres (grows with z^2, as a Kinect's)
+  // When > 0, depth is quantized in disparity as a Kinect's: steps of depth_step * z^2 metres.
+  double depth_step = 0;
   uint32_t seed = 7;
 };
 
@@ -173,7 +175,8 @@ Rendered Render(const Scene& scene, const Rigid& world_from_camera = WorldFromCa
       r.rgb[3 * i + 2] = colour[2];
       if (label < 0) continue;
       // t is the camera-frame depth (dc has z = 1); the noise is along the ray.
-      const double z = best * (1 + scene.noise * best * gauss(rng));
+      double z = best * (1 + scene.noise * best * gauss(rng));
+      if (scene.depth_step > 0) z = 1 / (std::round(1 / (z * scene.depth_step)) * scene.depth_step);
       r.xyz[3 * i] = static_cast<float>(dc.x * z);
       r.xyz[3 * i + 1] = static_cast<float>(dc.y * z);
       r.xyz[3 * i + 2] = static_cast<float>(z);
@@ -406,6 +409,33 @@ TEST(RoiTest, BoxesMeetingAtAConcaveEdgeAreTwoAtAConvexOneStayOne) {
   EXPECT_EQ(convex->rois.size(), 1u);
 }
 
+// A box 2.2 m away, turned 45 degrees so that both visible faces slope away, seen by a Kinect-like
+// sensor (noise sigma 1.425e-3 z^2, depth quantized in steps of 2.85e-3 z^2 = 1.4 cm there): a
+// fixed 1 cm tolerance cannot join neighbours across a step, so each face falls apart into strips;
+// the tolerance that grows with the depth step (1.5 steps = 2.1 cm there) keeps the box whole.
+TEST(RoiTest, DepthScaledToleranceKeepsAFarSlopedBoxWhole) {
+  Scene scene;
+  scene.boxes = {{0.0, 0.6, 0.2, 0.2, 0.2, std::numbers::pi / 4, {0, 120, 200}}};
+  scene.table_y0 = 0.1;
+  scene.table_y1 = 1.0;
+  scene.noise = 1.425e-3;
+  scene.depth_step = 2.85e-3;
+  const Rigid far_camera = WorldFromCamera({0, -1.2, 1.3}, {0, 0.6, 0});
+  const Rendered r = Render(scene, far_camera);
+  const PixelBox truth = ProjectedBox(scene.boxes[0], 0, far_camera);
+  absl::StatusOr<RoiResult> result = ExtractRois(r.View(), kIntrinsics, {});
+  ASSERT_TRUE(result.ok()) << result.status();
+  ASSERT_EQ(result->rois.size(), 1u);
+  EXPECT_GE(Iou(result->rois[0].points_box, truth), 0.8)
+      << "truth " << Str(truth) << " roi " << Str(result->rois[0].points_box);
+
+  RoiOptions fixed;
+  fixed.tolerance_depth_steps = 0;
+  absl::StatusOr<RoiResult> broken = ExtractRois(r.View(), kIntrinsics, fixed);
+  ASSERT_TRUE(broken.ok()) << broken.status();
+  EXPECT_LT(BestMatch(*broken, truth).second, 0.8) << broken->rois.size() << " ROIs";
+}
+
 // A long low box lying behind a tall narrow one that hides its middle: the paper's extraction
 // sees the long box as two clusters, one each side of the occluder.
 Scene OccludedLongBox() {
@@ -607,6 +637,11 @@ TEST(RoiTest, BadOptionsAreInvalidArgumentNamingTheField) {
       {"plane_samples", [](RoiOptions& o) { o.plane_samples = 2; }},
       {"min_table_points", [](RoiOptions& o) { o.min_table_points = 0; }},
       {"hull_margin", [](RoiOptions& o) { o.hull_margin = -0.01; }},
+      {"crease_angle_deg", [](RoiOptions& o) { o.crease_angle_deg = -1; }},
+      {"crease_angle_deg", [](RoiOptions& o) { o.crease_angle_deg = 180; }},
+      {"normal_radius", [](RoiOptions& o) { o.normal_radius = 0; }},
+      {"tolerance_depth_steps", [](RoiOptions& o) { o.tolerance_depth_steps = -1; }},
+      {"depth_step_coefficient", [](RoiOptions& o) { o.depth_step_coefficient = 0; }},
       {"up",
        [](RoiOptions& o) {
          o.up = std::array<double, 3>{0, 0, 0};

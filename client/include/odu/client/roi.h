@@ -159,6 +159,17 @@ struct RoiOptions {
   // neighbouring pixels (2.85e-3 z^2 m for a Kinect: 6.4 mm at 1.5 m, 11 mm at 2 m) or sloped
   // surfaces fall apart.
   double cluster_tolerance = 0.01;
+  // ... and where the sensor's depth step is coarser, at least tolerance_depth_steps steps:
+  // a point at depth z (camera frame) joins neighbours within max(cluster_tolerance,
+  // tolerance_depth_steps * depth_step_coefficient * z^2) (kOrganizedGrid; the other two methods
+  // keep cluster_tolerance). On a sloped surface neighbouring pixels differ by one depth step plus
+  // their spacing (2 px = 7.6 mm at 2 m), so 1.5 steps (17 mm at 2 m, under the floor up to 1.53 m)
+  // keeps a far sloped surface in one piece; mOSD's objects (0.6-1.2 m) never reach it. 0 = a fixed
+  // cluster_tolerance (issue 4).
+  double tolerance_depth_steps = 1.5;
+  // The sensor's depth step in metres per metre^2 of depth: a structured-light Kinect's disparity
+  // step is 2.85e-3 z^2 (Khoshelham & Elberink 2012; its noise sigma ~1.425e-3 z^2).
+  double depth_step_coefficient = 2.85e-3;
   int organized_window = 2;  // kOrganizedGrid: neighbours within this many pixels, [1, 8]
   // --- Concave-crease cut (beyond the paper): objects that touch, or stand on one another, meet
   // at a concave edge, an object's own edges are convex (Stein et al. 2014's local convexity).
