@@ -527,7 +527,8 @@ TEST_F(RoiEval, DISABLED_CreaseSweep) {
     set(options);
     PrintHalves(name, Run(options, false));
   };
-  run("issue-4 defaults (no crease cut)", [](RoiOptions& o) { o = IssueFourDefaults(); });
+  run("issue-4 defaults (no crease cut, fixed tolerance)",
+      [](RoiOptions& o) { o = IssueFourDefaults(); });
   run("defaults", [](RoiOptions&) {});
   run("tolerance_depth_steps 0 (fixed tolerance)",
       [](RoiOptions& o) { o.tolerance_depth_steps = 0; });

@@ -18,8 +18,9 @@
 // O(n (2 w + 1)^2) on the grid (w = organized_window), O(n k log n) with the k-d tree (k points
 // within cluster_tolerance, ~300 at 1 m); occlusion merge O(N); crops O(crop area). Memory O(N).
 // The concave-crease cut adds O(n) (normals by integral images over the candidates' bounding box).
-// A 640x480 Kinect cloud takes ~35 ms (median of the mOSD clouds, ~2.2x issue 4's ~16 ms measured
-// in the same run: the crease cut's normals) with the defaults (docs/EVALUATION.md).
+// A 640x480 Kinect cloud takes ~40 ms (median of the mOSD clouds on a loaded 2-core machine; issue
+// 4's options took 17.8 ms in the same run: the crease cut's normals are most of the difference)
+// with the defaults (docs/EVALUATION.md).
 //
 // Beyond the paper, an object cut in two by a nearer one in front of it is offered whole as well
 // as in parts (RoiOptions::occlusion_merge), and objects that touch or stand on one another are
