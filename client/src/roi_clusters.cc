@@ -139,9 +139,15 @@ std::vector<uint8_t> ConcaveCreases(const Cloud& cloud, const std::vector<uint8_
   const Eigen::Vector3d origin = cloud[candidates.front()].getVector3fMap().cast<double>();
   const MomentImage moments(cloud, candidate, u0, v0, u1, v1, origin);
   const Eigen::Vector3f eye = camera.cast<float>();
-  // Each candidate's normal (towards the camera) and pixel radius.
-  std::vector<Eigen::Vector3f> normal(candidate.size(), Eigen::Vector3f::Zero());
-  std::vector<int> pixels(candidate.size(), 0);
+  // Each candidate's normal (towards the camera) and pixel radius, over the bounding box only.
+  const int box_width = u1 - u0;
+  std::vector<Eigen::Vector3f> box_normal(static_cast<std::size_t>(box_width) * (v1 - v0),
+                                          Eigen::Vector3f::Zero());
+  std::vector<int> box_pixels(box_normal.size(), 0);
+  auto slot = [&](int i) {
+    return static_cast<std::size_t>(i / width - v0) * box_width + (i % width - u0);
+  };
+  auto normal = [&](int i) -> Eigen::Vector3f& { return box_normal[slot(i)]; };
   for (int i : candidates) {
     const Eigen::Vector3f p = cloud[i].getVector3fMap();
     const double distance = (p - eye).norm();
@@ -151,26 +157,26 @@ std::vector<uint8_t> ConcaveCreases(const Cloud& cloud, const std::vector<uint8_
     Eigen::Vector3f n =
         PlaneNormal(moments.Window(u - r, v - r, u + r + 1, v + r + 1), kMaxPlaneRms * radius);
     if (n.dot(eye - p) < 0) n = -n;
-    normal[i] = n;
-    pixels[i] = r;
+    normal(i) = n;
+    box_pixels[slot(i)] = r;
   }
   const float bound = static_cast<float>(-2 * std::sin(angle_deg * std::numbers::pi / 360));
   const float max_distance2 = static_cast<float>(16 * radius * radius);
   const int steps[4][2] = {{1, 0}, {0, 1}, {1, 1}, {1, -1}};
   for (int i : candidates) {
-    if (normal[i].isZero()) continue;
+    if (normal(i).isZero()) continue;
     const int u = i % width, v = i / width;
-    const int s = 2 * pixels[i];
+    const int s = 2 * box_pixels[slot(i)];
     const Eigen::Vector3f p = cloud[i].getVector3fMap();
     for (const auto& step : steps) {
       const int uu = u + s * step[0], vv = v + s * step[1];
       if (uu < 0 || uu >= width || vv < 0 || vv >= height) continue;
       const int j = vv * width + uu;
-      if (!candidate[j] || normal[j].isZero()) continue;
+      if (!candidate[j] || normal(j).isZero()) continue;
       const Eigen::Vector3f d = p - cloud[j].getVector3fMap();
       const float d2 = d.squaredNorm();
       if (d2 > max_distance2 || d2 == 0) continue;
-      if ((normal[i] - normal[j]).dot(d) >= bound * std::sqrt(d2)) continue;
+      if ((normal(i) - normal(j)).dot(d) >= bound * std::sqrt(d2)) continue;
       // Only a crease the clusters could cross: candidates all the way, each within `tolerance` of
       // the last (an occluder's silhouette against what it hides is no crease).
       bool joined = true;
