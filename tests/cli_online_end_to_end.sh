@@ -133,6 +133,15 @@ if [ -n "$data" ] && [ -f "$data/mosd/test/test0.pcd" ]; then
   "$cli" rois "$data/mosd/test/test0.pcd" --intrinsics 1,2,3 2> "$work/err"; rc=$?
   set -e
   [ "$rc" = 3 ] && grep -q "fx,fy,cx,cy" "$work/err" || fail "bad intrinsics exited $rc"
+  # The concave-crease cut (issue 11) separates test44's touching objects: more ROIs than with
+  # the cut off; an angle out of range is refused naming the option.
+  with=$("$cli" rois "$data/mosd/test/test44.pcd" --json | grep -c '"width"')
+  without=$("$cli" rois "$data/mosd/test/test44.pcd" --json --crease-angle 0 | grep -c '"width"')
+  [ "$with" -gt "$without" ] || fail "crease cut: $with ROIs with it, $without without"
+  set +e
+  "$cli" rois "$data/mosd/test/test44.pcd" --crease-angle 200 2> "$work/err"; rc=$?
+  set -e
+  [ "$rc" = 3 ] && grep -q "crease_angle_deg" "$work/err" || fail "bad crease angle exited $rc: $(cat "$work/err")"
 fi
 
 if [ -n "$data" ] && [ -f "$data/smvs-dvd/catalog.tsv" ]; then
