@@ -187,10 +187,12 @@ int Main(int argc, char** argv) {
   for (auto& [label, v] : by_label) {
     std::sort(v.begin(), v.end(),
               [](const Entry& a, const Entry& b) { return Hash(a.source, 0) < Hash(b.source, 0); });
+    const size_t n_views = static_cast<size_t>(views_per_label);
+    const size_t n_queries = static_cast<size_t>(queries_per_label);
     for (size_t i = 0; i < v.size(); ++i) {
-      if (i < static_cast<size_t>(views_per_label)) {
+      if (i < n_views) {
         new_catalog.push_back(v[i]);
-      } else if (i < static_cast<size_t>(views_per_label + queries_per_label)) {
+      } else if (i < n_views + n_queries) {
         queries.push_back(v[i]);
       }
     }
