@@ -55,8 +55,8 @@ absl::StatusOr<Extracted> Extract(const CloudFlags& f) {
   client::RoiOptions options;
   if (f.occlusion_merge == "off") options.occlusion_merge = client::OcclusionMerge::kOff;
   if (f.occlusion_merge == "replace") options.occlusion_merge = client::OcclusionMerge::kReplace;
-  if (f.crease_angle_deg >= 0) options.crease_angle_deg = f.crease_angle_deg;
-  if (f.normal_radius >= 0) options.normal_radius = f.normal_radius;
+  options.crease_angle_deg = f.crease_angle_deg;
+  options.normal_radius = f.normal_radius;
   absl::StatusOr<client::RoiResult> r = client::ExtractRois(cloud->View(), *k, options);
   if (!r.ok()) {
     return absl::Status(r.status().code(), f.cloud + ": " + std::string(r.status().message()));

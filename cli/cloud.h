@@ -4,6 +4,7 @@
 
 #include <string>
 
+#include "odu/client/roi.h"
 #include "online.h"
 
 namespace odu::cli {
@@ -14,11 +15,11 @@ struct CloudFlags {
   std::string annotate;
   bool json = false;
   std::string occlusion_merge = "add";  // add | replace | off (client::OcclusionMerge)
-  // client::RoiOptions::crease_angle_deg (0 = no concave-crease cut) and normal_radius (metres);
-  // the defaults are RoiOptions' (cloud.cc).
-  double crease_angle_deg = -1;  // < 0: RoiOptions' default
-  double normal_radius = -1;     // < 0: RoiOptions' default
-  int in_flight = 2;             // recognize-cloud: ROIs recognized at once
+  // client::RoiOptions::crease_angle_deg (0 = no concave-crease cut) and normal_radius (metres),
+  // with RoiOptions' defaults; ExtractRois refuses values out of range, naming the field.
+  double crease_angle_deg = client::RoiOptions{}.crease_angle_deg;
+  double normal_radius = client::RoiOptions{}.normal_radius;
+  int in_flight = 2;  // recognize-cloud: ROIs recognized at once
 };
 
 // Prints the ROI boxes of an organized PCD (JSON: {"rois": [{"x","y","width","height",...}]};

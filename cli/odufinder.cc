@@ -290,9 +290,11 @@ void AddCloudCommands(CommandLine* cl) {
         ->capture_default_str();
     c->add_option("--crease-angle", cloud.crease_angle_deg,
                   "degrees: touching objects are cut apart where their surfaces meet at a "
-                  "concave edge sharper than this (0 = off; default 45)");
+                  "concave edge sharper than this (0 = off)")
+        ->capture_default_str();
     c->add_option("--normal-radius", cloud.normal_radius,
-                  "metres: the neighbourhood of the crease cut's surface normals (default 0.01)");
+                  "metres: the neighbourhood of the crease cut's surface normals")
+        ->capture_default_str();
   }
   rcloud->add_option("--server", cl->online.server, "odufinder-server HOST:PORT")
       ->capture_default_str();

@@ -442,7 +442,15 @@ absl::Status Model::SecondLook(const FeatureSet& query, const RecognizerOptions&
       [](const Detection* a, const Detection* b) { return StrongerEvidence(*a, *b); });
   VerificationOptions fine = options.verification;
   fine.match_depth = options.refine_match_depth;
+  // A small query was already matched exhaustively in the first pass
+  // (VerificationOptions::exhaustive_query_features): a view verified there would give the same
+  // result again, which cannot replace the detection's evidence.
+  const bool first_pass_exhaustive =
+      MatchesExhaustively(query.keypoints.size(), options.verification);
   for (size_t k = 0; k < n; ++k) {
+    if (first_pass_exhaustive && candidates->view_inliers.count(order[k]->best_view) != 0) {
+      continue;
+    }
     // Its view with the most inliers, else its best-scored one.
     if (absl::Status st =
             VerifyCandidate(query, order[k]->best_view, fine, true, candidates, &out->objects);

@@ -233,19 +233,20 @@ void Accept(const Correspondences& c, const cv::Matx33d& hm, const std::vector<u
   cv::perspectiveTransform(outline, projected, cv::Mat(hm));
   std::array<cv::Point2f, 4> corners{projected[0], projected[1], projected[2], projected[3]};
   if (!PlausibleOutline(corners, diag)) return;
-  std::vector<int> indices;
+  const int inliers =
+      static_cast<int>(std::count_if(mask.begin(), mask.end(), [](uchar m) { return m != 0; }));
+  if (inliers <= out->inliers) return;
+  out->inlier_query_indices.clear();
   std::vector<cv::Point2f> inlier_pts;
   for (size_t i = 0; i < mask.size(); ++i) {
     if (mask[i] == 0) continue;
-    indices.push_back(c.query_indices[i]);
+    out->inlier_query_indices.push_back(c.query_indices[i]);
     inlier_pts.push_back(c.query_points[i]);
   }
-  if (static_cast<int>(inlier_pts.size()) <= out->inliers) return;
   out->homography = hm;
   out->corners = corners;
-  out->inliers = static_cast<int>(inlier_pts.size());
+  out->inliers = inliers;
   out->similarity = similarity;
-  out->inlier_query_indices = std::move(indices);
   out->box = cv::boundingRect(inlier_pts) & cv::Rect(0, 0, query.image_width, query.image_height);
 }
 

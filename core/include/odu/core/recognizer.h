@@ -107,7 +107,9 @@ struct Recognition {
   // the others by score (view-level retrieval).
   std::vector<RankedView> views;
   bool unknown = true;
-  int refined = 0;  // views verified again by the second look (RecognizerOptions::refine_top)
+  // Objects the second look (RecognizerOptions::refine_top) covered; of a small query matched
+  // exhaustively in the first pass, only views not verified there are matched again.
+  int refined = 0;
   int num_keypoints = 0;
   double radius = 0;                       // clustering radius used, pixels
   std::vector<std::vector<int>> clusters;  // keypoint indices per cluster

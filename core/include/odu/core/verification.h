@@ -60,11 +60,14 @@ struct FeatureSet {
 };
 
 struct VerificationResult {
-  int matches = 0;          // ratio-test matches that agree with the dominant rotation
-  int inliers = 0;          // RANSAC inliers of a non-degenerate homography; 0 otherwise
-  bool similarity = false;  // the inliers are a similarity's (similarity_min_matches)
-  bool verified = false;    // inliers >= min_inliers
-  cv::Matx33d homography = cv::Matx33d::eye();  // view pixels -> query pixels
+  int matches = 0;  // ratio-test matches that agree with the dominant rotation
+  // RANSAC inliers of the model with more of them whose outline is plausible: the homography, or
+  // the similarity fallback (VerificationOptions::similarity_min_matches); 0 when neither.
+  int inliers = 0;
+  bool similarity = false;  // the inliers are the similarity's
+  // inliers >= min_inliers for a homography, >= similarity_min_matches for a similarity.
+  bool verified = false;
+  cv::Matx33d homography = cv::Matx33d::eye();  // view pixels -> query pixels (either model)
   std::array<cv::Point2f, 4> corners{};         // view outline in query pixels
   cv::Rect box;                                 // bounding box of the inliers' query points
   std::vector<int> inlier_query_indices;        // indices into the query's keypoints
