@@ -24,5 +24,6 @@ USER odu
 VOLUME ["/var/lib/odufinder"]
 EXPOSE 50051
 HEALTHCHECK --interval=10s --timeout=3s --start-period=60s \
-  CMD ["/usr/local/bin/odufinder", "health", "--server", "localhost:50051", "--deadline", "2"]
+  CMD ["/usr/local/bin/odufinder", "health", "--server", "localhost:50051", \
+       "--tls-ca", "/etc/odufinder/tls/ca.pem", "--deadline", "2"]
 ENTRYPOINT ["/usr/local/bin/odufinder-server", "--config", "/etc/odufinder/server.toml"]

@@ -19,3 +19,7 @@ odu_bench(make_small_crops)
 find_package(spdlog REQUIRED)
 odu_bench(bench_server odu_server odu_client odu_test_support spdlog::spdlog)
 odu_bench(bench_startup odu_library odu_test_support)
+# Trust (docs/SECURITY.md): TLS and the token check per call, and the handshake.
+odu_bench(bench_tls odu_server odu_test_support spdlog::spdlog)
+target_compile_definitions(bench_tls PRIVATE ODU_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
+odu_bench(bench_bounds odu_library odu_test_support)

@@ -3,4 +3,4 @@ target_include_directories(odu_cli_lib PUBLIC ${CMAKE_CURRENT_SOURCE_DIR})
 target_link_libraries(odu_cli_lib PUBLIC odu_core odu_client odu_client_roi nlohmann_json::nlohmann_json CLI11::CLI11
                                    PRIVATE odu_warnings)
 add_executable(odufinder odufinder.cc)
-target_link_libraries(odufinder PRIVATE odu_cli_lib CLI11::CLI11 odu_warnings)
+target_link_libraries(odufinder PRIVATE odu_cli_lib odu_auth CLI11::CLI11 odu_warnings)

@@ -142,10 +142,9 @@ int RoisCommand(const CloudFlags& f) {
 int RecognizeCloudCommand(const CloudFlags& f, const OnlineFlags& online) {
   absl::StatusOr<Extracted> e = Extract(f);
   if (!e.ok()) return Fail(e.status());
-  client::ClientOptions co;
-  co.address = online.server;
-  co.deadline_s = online.deadline_s;
-  absl::StatusOr<std::unique_ptr<client::Client>> c = client::Client::Connect(co);
+  absl::StatusOr<client::ClientOptions> co = ClientOptionsFrom(online);
+  if (!co.ok()) return Fail(co.status());
+  absl::StatusOr<std::unique_ptr<client::Client>> c = client::Client::Connect(*co);
   if (!c.ok()) return Fail(c.status());
   cv::Mat img = f.annotate.empty() ? cv::Mat() : Image(e->cloud);
   nlohmann::json all = nlohmann::json::array();

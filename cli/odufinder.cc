@@ -18,6 +18,7 @@
 #include <vector>
 
 #include "absl/strings/str_format.h"
+#include "auth.h"
 #include "catalog.h"
 #include "cloud.h"
 #include "eval.h"
@@ -204,7 +205,38 @@ struct CommandLine {
   CloudFlags cloud;
   CLI::App* rois = nullptr;
   CLI::App* recognize_cloud = nullptr;
+  // token new
+  CLI::App* token_new = nullptr;
+  std::string token_name, token_role;
 };
+
+// `token new --name NAME --role ROLE`: a fresh token for a caller, and its tokens-file line
+// (server/src/auth.h); the server never sees the token itself until the caller sends it.
+void AddTokenCommand(CommandLine* cl) {
+  CLI::App* token = cl->app.add_subcommand("token", "bearer tokens for the server's --auth-tokens");
+  token->require_subcommand(1);
+  CLI::App* nw = token->add_subcommand(
+      "new",
+      "print a fresh random token (line 1, for the caller) and its line for the tokens "
+      "file (line 2, for the server)");
+  nw->add_option("--name", cl->token_name, "who holds it, 1..64 of [A-Za-z0-9._@-]")->required();
+  nw->add_option("--role", cl->token_role, "reader, robot or admin")
+      ->required()
+      ->check(CLI::IsMember({"reader", "robot", "admin"}));
+  cl->token_new = nw;
+}
+
+int RunTokenNew(const CommandLine& cl) {
+  if (absl::Status s = server::CheckIdentityName(cl.token_name); !s.ok()) {
+    return Fail(absl::InvalidArgumentError("--name " + std::string(s.message())));
+  }
+  absl::StatusOr<std::string> token = server::NewToken();
+  if (!token.ok()) return Fail(token.status());
+  std::cout << *token << "\n"
+            << server::TokenFileLine(cl.token_name, *server::ParseRole(cl.token_role), *token)
+            << "\n";
+  return 0;
+}
 
 // Images (ROIs) one command sends at once (Client::RecognizeAll).
 void AddInFlightFlag(CLI::App* command, int* in_flight, const std::string& what) {
@@ -232,6 +264,7 @@ void AddRecognizeCommand(CommandLine* cl) {
   rec->add_option("--model", cl->model_path, "model file (without it: ask the server)");
   rec->add_option("--server", cl->online.server, "odufinder-server HOST:PORT when no --model")
       ->capture_default_str();
+  AddConnectionFlags(rec, cl->online);
   rec->add_option("images", cl->images, "image files")->required();
   rec->add_option("--annotate", cl->annotate, "write the image with clusters, boxes and labels");
   rec->add_flag("--json", cl->json, "JSON output");
@@ -248,6 +281,7 @@ void AddEvalCommand(CommandLine* cl) {
   ev->add_option("--server", cl->online.server,
                  "without --model/--catalog: evaluate the model of this server")
       ->capture_default_str();
+  AddConnectionFlags(ev, cl->online);
   model_opt->excludes(catalog_opt);
   ev->add_option("--queries", cl->queries_path, "queries manifest")->required();
   ev->add_option("--json", cl->json_out, "write the report as JSON here");
@@ -298,6 +332,7 @@ void AddCloudCommands(CommandLine* cl) {
   }
   rcloud->add_option("--server", cl->online.server, "odufinder-server HOST:PORT")
       ->capture_default_str();
+  AddConnectionFlags(rcloud, cl->online);
   AddInFlightFlag(rcloud, &cloud.in_flight, "ROIs");
   cl->rois = rois;
   cl->recognize_cloud = rcloud;
@@ -471,6 +506,7 @@ int Main(int argc, char** argv) {
   AddCalibrateCommand(&cl);
   cl.online_commands = AddOnlineCommands(cl.app, cl.online);
   AddCloudCommands(&cl);
+  AddTokenCommand(&cl);
   try {
     cl.app.parse(argc, argv);
   } catch (const CLI::ParseError& e) {
@@ -480,6 +516,7 @@ int Main(int argc, char** argv) {
   Progress progress;
 
   if (*cl.build) return RunBuild(cl, progress);
+  if (*cl.token_new) return RunTokenNew(cl);
   for (CLI::App* c : cl.online_commands) {
     if (*c) return RunOnline(*c, cl.online);
   }

@@ -36,10 +36,9 @@ absl::StatusOr<std::string> ReadFile(const std::string& path) {
 }
 
 absl::StatusOr<std::unique_ptr<client::Client>> Connect(const OnlineFlags& f) {
-  client::ClientOptions o;
-  o.address = f.server;
-  o.deadline_s = f.deadline_s;
-  return client::Client::Connect(o);
+  absl::StatusOr<client::ClientOptions> o = ClientOptionsFrom(f);
+  if (!o.ok()) return o.status();
+  return client::Client::Connect(*o);
 }
 
 // FNV-1a over label and bytes: the same image imported under the same label twice has the
@@ -313,7 +312,8 @@ int Stats(client::Client& cl, const OnlineFlags& f) {
                                  {"retrain_running", s->retrain_running},
                                  {"retrain_phase", s->retrain_progress.phase},
                                  {"recognize_calls", s->recognize_calls},
-                                 {"add_view_calls", s->add_view_calls}})
+                                 {"add_view_calls", s->add_view_calls},
+                                 {"calls_by_identity", s->calls_by_identity}})
                      .dump(2)
               << "\n";
   } else {
@@ -330,6 +330,10 @@ int Stats(client::Client& cl, const OnlineFlags& f) {
                               static_cast<unsigned long long>(s->retrain_progress.done),
                               static_cast<unsigned long long>(s->retrain_progress.total))
             : "");
+    for (const auto& [name, calls] : s->calls_by_identity) {
+      std::cout << absl::StrFormat("  %s: %llu calls\n", name,
+                                   static_cast<unsigned long long>(calls));
+    }
   }
   return 0;
 }
@@ -337,8 +341,9 @@ int Stats(client::Client& cl, const OnlineFlags& f) {
 int Backup(client::Client& cl, const OnlineFlags& f) {
   absl::StatusOr<uint64_t> r = cl.Backup(f.backup_path);
   if (!r.ok()) return Fail(r.status());
-  std::cout << (f.json ? nlohmann::json({{"path", f.backup_path}, {"bytes", *r}}).dump() + "\n"
-                       : absl::StrFormat("backup written on the server: %s (%llu bytes)\n",
+  std::cout << (f.json ? nlohmann::json({{"name", f.backup_path}, {"bytes", *r}}).dump() + "\n"
+                       : absl::StrFormat("backup written in the server's backup folder: %s "
+                                         "(%llu bytes)\n",
                                          f.backup_path, static_cast<unsigned long long>(*r)));
   return 0;
 }
@@ -353,6 +358,45 @@ int Health(client::Client& cl, const OnlineFlags& f) {
 
 }  // namespace
 
+void AddConnectionFlags(CLI::App* c, OnlineFlags& f) {
+  c->add_option("--tls-ca", f.tls_ca, "PEM CA the server's certificate must chain to: use TLS");
+  c->add_option("--tls-cert", f.tls_cert, "PEM client certificate (mTLS; with --tls-key)");
+  c->add_option("--tls-key", f.tls_key, "PEM private key of --tls-cert");
+  c->add_option("--tls-server-name", f.tls_server_name,
+                "name the server's certificate must carry, when not --server's host");
+  c->add_option("--token-file", f.token_file,
+                "file holding the bearer token (default: $ODUFINDER_TOKEN)");
+}
+
+absl::StatusOr<client::ClientOptions> ClientOptionsFrom(const OnlineFlags& f) {
+  client::ClientOptions o;
+  o.address = f.server;
+  o.deadline_s = f.deadline_s;
+  o.tls_server_name = f.tls_server_name;
+  const std::pair<const std::string*, std::string*> files[] = {
+      {&f.tls_ca, &o.tls_root_certs_pem},
+      {&f.tls_cert, &o.tls_cert_chain_pem},
+      {&f.tls_key, &o.tls_private_key_pem}};
+  for (const auto& [path, into] : files) {
+    if (path->empty()) continue;
+    absl::StatusOr<std::string> text = ReadFile(*path);
+    if (!text.ok()) return text.status();
+    *into = *std::move(text);
+  }
+  if (!f.token_file.empty()) {
+    absl::StatusOr<std::string> token = ReadFile(f.token_file);
+    if (!token.ok()) return token.status();
+    o.token = *std::move(token);
+    if (!o.token.empty() && o.token.back() == '\n') o.token.pop_back();
+    if (!o.token.empty() && o.token.back() == '\r') o.token.pop_back();
+    if (o.token.empty())
+      return absl::InvalidArgumentError("--token-file " + f.token_file + " is empty");
+  } else if (const char* env = std::getenv("ODUFINDER_TOKEN"); env != nullptr && *env != '\0') {
+    o.token = env;
+  }
+  return o;
+}
+
 std::vector<CLI::App*> AddOnlineCommands(CLI::App& app, OnlineFlags& f) {
   std::vector<CLI::App*> cmds;
   auto common = [&](CLI::App* c) {
@@ -360,6 +404,7 @@ std::vector<CLI::App*> AddOnlineCommands(CLI::App& app, OnlineFlags& f) {
         ->capture_default_str();
     c->add_flag("--json", f.json, "JSON output");
     c->add_option("--deadline", f.deadline_s, "seconds per call")->capture_default_str();
+    AddConnectionFlags(c, f);
     cmds.push_back(c);
     return c;
   };
@@ -389,7 +434,9 @@ std::vector<CLI::App*> AddOnlineCommands(CLI::App& app, OnlineFlags& f) {
   common(app.add_subcommand("stats", "library and server statistics"));
   CLI::App* bk = common(app.add_subcommand(
       "backup", "write a consistent copy of the database on the server's machine"));
-  bk->add_option("path", f.backup_path, "absolute path on the server (must not exist)")->required();
+  bk->add_option("name", f.backup_path,
+                 "file name inside the server's --backup-dir (must not exist)")
+      ->required();
   common(app.add_subcommand("health", "is the server serving? (exit 0 = SERVING)"));
   return cmds;
 }

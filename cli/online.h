@@ -13,6 +13,9 @@ namespace odu::cli {
 
 struct OnlineFlags {
   std::string server = "localhost:50051";
+  // Transport and identity (docs/SECURITY.md): PEM files, and the token's file.
+  std::string tls_ca, tls_cert, tls_key, tls_server_name;
+  std::string token_file;
   bool json = false;
   double deadline_s = 30;
   // import
@@ -33,6 +36,15 @@ struct OnlineFlags {
   uint64_t view_id = 0;
   std::string backup_path;
 };
+
+// --tls-ca, --tls-cert, --tls-key, --tls-server-name and --token-file on `c`, every command
+// that talks to the server.
+void AddConnectionFlags(CLI::App* c, OnlineFlags& f);
+
+// The client options of the flags: the PEM files and the token read (the token from
+// --token-file, its trailing newline dropped, else from $ODUFINDER_TOKEN); an error names the
+// file that cannot be read.
+absl::StatusOr<client::ClientOptions> ClientOptionsFrom(const OnlineFlags& f);
 
 // Registers import, add-view, retrain, cancel-retrain, objects, views, delete-view,
 // delete-object, stats, backup and health on `app`; returns them for dispatch.

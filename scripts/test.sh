@@ -32,7 +32,7 @@ step() {
 unit_tests=(features_test vocabulary_tree_test inverted_index_test segmentation_test
             verification_test calibration_test recognizer_test model_io_test training_sample_test
             thread_pool_test mutex_test model_options_test sqlite_store_test sha256_test library_test
-            input_check_test roi_test)
+            input_check_test auth_test roi_test)
 for check in $checks; do
   case "$check" in
     format) step format bash scripts/check-format.sh ;;

@@ -11,20 +11,34 @@ target_link_libraries(odu_input_check
   PUBLIC ${OpenCV_LIBS} absl::status absl::statusor
   PRIVATE absl::strings absl::str_format odu_warnings)
 
+# Identities, roles and the tokens file (auth.h), and backups confined to --backup-dir: gRPC-free
+# too, so that their test runs under asan; the CLI links it for `odufinder token new`.
+find_package(OpenSSL REQUIRED)
+add_library(odu_auth STATIC src/auth.cc src/backup_dir.cc)
+target_include_directories(odu_auth PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/src)
+target_link_libraries(odu_auth
+  PUBLIC odu_core odu_storage odu_input_check absl::status absl::statusor
+  PRIVATE OpenSSL::Crypto absl::strings absl::str_format absl::flat_hash_map odu_warnings)
+
 add_library(odu_server STATIC src/health.cc src/model_options_proto.cc src/service.cc)
 add_library(odu::server ALIAS odu_server)
 target_include_directories(odu_server PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/src)
 target_link_libraries(odu_server
-  PUBLIC odu_library odu_input_check odu_core odu_storage odu_proto absl::flat_hash_map
+  PUBLIC odu_library odu_auth odu_input_check odu_core odu_storage odu_proto absl::flat_hash_map
          spdlog::spdlog nlohmann_json::nlohmann_json
   PRIVATE absl::str_format
   PRIVATE odu_warnings)
 
 add_executable(odufinder-server src/main.cc)
-target_link_libraries(odufinder-server PRIVATE odu_server CLI11::CLI11 gRPC::grpc++_reflection absl::str_format
+target_link_libraries(odufinder-server PRIVATE odu_server CLI11::CLI11 gRPC::grpc++_reflection absl::str_format OpenSSL::Crypto
                                                odu_warnings)
 
 add_executable(input_check_test src/input_check_test.cc)
 target_link_libraries(input_check_test PRIVATE odu_input_check GTest::gtest_main GTest::gmock
                                                odu_warnings)
 gtest_discover_tests(input_check_test DISCOVERY_TIMEOUT 60 PROPERTIES LABELS unit)
+
+add_executable(auth_test src/auth_test.cc)
+target_link_libraries(auth_test PRIVATE odu_auth odu_storage GTest::gtest_main GTest::gmock
+                                        odu_warnings)
+gtest_discover_tests(auth_test DISCOVERY_TIMEOUT 60 PROPERTIES LABELS unit)

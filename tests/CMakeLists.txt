@@ -58,6 +58,17 @@ target_compile_definitions(server_test PRIVATE
 add_dependencies(server_test odufinder-server)
 gtest_discover_tests(server_test DISCOVERY_TIMEOUT 60 PROPERTIES TIMEOUT 900 COST 10)
 
+# Trust (issue 12): TLS, mTLS, tokens, roles, backups, audit against a real server.
+add_executable(security_test server_harness.cc security_test.cc)
+target_link_libraries(security_test PRIVATE odu_proto odu_client odu_test_support odu_core
+                                            nlohmann_json::nlohmann_json GTest::gtest_main
+                                            gRPC::grpc++ ${OpenCV_LIBS} Threads::Threads odu_warnings)
+target_compile_definitions(security_test PRIVATE
+  ODU_SERVER_BIN="$<TARGET_FILE:odufinder-server>" ODU_CLI_BIN="$<TARGET_FILE:odufinder>"
+  ODU_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
+add_dependencies(security_test odufinder-server odufinder)
+gtest_discover_tests(security_test DISCOVERY_TIMEOUT 60 PROPERTIES TIMEOUT 300 COST 5)
+
 # Deployment files: YAML structure, probes, and that the server accepts the shipped configs.
 find_package(Python3 REQUIRED COMPONENTS Interpreter)
 add_test(NAME deploy_check

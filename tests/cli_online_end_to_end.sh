@@ -3,7 +3,9 @@
 # import (twice: the second adds nothing), retrain --wait, recognize --json (one image, and
 # three in flight), eval, objects, views, stats, backup, delete-view, delete-object, health; the
 # exit codes and messages on bad input and on a stopped server. With ../shared/data (or
-# $ODU_DATA): the same on a smvs-dvd subset (first 30 DVDs and their queries).
+# $ODU_DATA): the same on a smvs-dvd subset (first 30 DVDs and their queries). Then trust
+# (issue 12): `token new`, a TLS server with a tokens file, --token-file and $ODUFINDER_TOKEN,
+# --tls-ca, and the refusals (plaintext beyond loopback, a token in plaintext, no token).
 # Usage: cli_online_end_to_end.sh ODUFINDER ODUFINDER_SERVER OPENCV_SAMPLES [DATA_DIR]
 set -euo pipefail
 cli="$1"; srv="$2"; samples="$3"; data="${ODU_DATA:-${4:-}}"
@@ -15,9 +17,11 @@ fail() { echo "FAIL: $*" >&2; [ -f "$work/server.log" ] && tail -20 "$work/serve
 
 start_server() {
   rm -f "$work/port"
-  "$srv" --listen 127.0.0.1:0 --db "$work/$1" --port-file "$work/port" --branching 8 --levels 4 \
+  mkdir -p "$work/backups"
+  local db=$1; shift
+  "$srv" --listen 127.0.0.1:0 --db "$work/$db" --port-file "$work/port" --branching 8 --levels 4 \
     --max-keypoints 600 --upsample-first-octave false --calibration-queries 40 \
-    2>> "$work/server.log" &
+    --backup-dir "$work/backups" "$@" 2>> "$work/server.log" &
   pid=$!
   for _ in $(seq 300); do [ -s "$work/port" ] && break; sleep 0.1; done
   [ -s "$work/port" ] || fail "server did not start"
@@ -91,12 +95,18 @@ grep -q '"recall_at_1": 1' "$work/eval.json" || fail "online eval: $(cat "$work/
 view=$(grep -o '"view_id": [0-9]*' "$work/views.json" | head -1 | grep -o '[0-9]*')
 [ -n "$view" ] || fail "views box: $(cat "$work/views.json")"
 "$cli" stats --server "$S" --json | grep -q '"views": 6' || fail "stats"
-"$cli" backup "$work/backup.db" --server "$S" --json | grep -q '"bytes"' || fail "backup"
-[ -s "$work/backup.db" ] || fail "backup file missing"
+"$cli" backup backup.db --server "$S" --json | grep -q '"bytes"' || fail "backup"
+[ -s "$work/backups/backup.db" ] || fail "backup file missing"
 set +e
-"$cli" backup "$work/backup.db" --server "$S" 2> "$work/err"; rc=$?
+"$cli" backup backup.db --server "$S" 2> "$work/err"; rc=$?
 set -e
 [ "$rc" = 6 ] || fail "backup over an existing file exited $rc (want 6 ALREADY_EXISTS)"
+set +e
+"$cli" backup "$work/elsewhere.db" --server "$S" 2> "$work/err"; rc=$?
+set -e
+[ "$rc" = 3 ] && grep -q "file name inside the server's --backup-dir" "$work/err" \
+  || fail "backup to a path exited $rc: $(cat "$work/err")"
+[ ! -e "$work/elsewhere.db" ] || fail "a backup was written outside the backup folder"
 "$cli" delete-view "$view" --server "$S" | grep -q "and its object" || fail "delete-view"
 "$cli" delete-object baboon --server "$S" --json | grep -qE '"views_deleted": ?1' || fail "delete-object"
 
@@ -163,4 +173,45 @@ if [ -n "$data" ] && [ -f "$data/smvs-dvd/catalog.tsv" ]; then
 else
   echo "smvs-dvd part skipped: no ../shared/data (or \$ODU_DATA)"
 fi
+# Trust: a TLS server with a tokens file made by `token new`.
+"$cli" token new --name ops --role admin > "$work/ops.out" || fail "token new"
+[ "$(wc -l < "$work/ops.out")" = 2 ] || fail "token new: $(cat "$work/ops.out")"
+head -1 "$work/ops.out" > "$work/ops.token"
+"$cli" token new --name cam-7 --role reader > "$work/cam.out"
+tail -n 1 -q "$work/ops.out" "$work/cam.out" > "$work/tokens.tsv"
+grep -q "$(head -1 "$work/ops.out")" "$work/tokens.tsv" && fail "the tokens file holds a token"
+set +e
+"$cli" token new --name "bad name" --role admin 2> "$work/err"; rc=$?
+set -e
+[ "$rc" = 3 ] || fail "token new with a bad name exited $rc"
+bash "$(dirname "$0")/../scripts/make-certs.sh" "$work/certs" > /dev/null || fail "make-certs.sh"
+set +e
+"$srv" --listen 0.0.0.0:0 --db "$work/open.db" 2> "$work/err"; rc=$?
+set -e
+[ "$rc" = 2 ] && grep -q -- "--insecure" "$work/err" || fail "plaintext on 0.0.0.0 exited $rc"
+start_server tls.db --tls-cert "$work/certs/server.pem" --tls-key "$work/certs/server.key" \
+  --auth-tokens "$work/tokens.tsv"
+tls=(--tls-ca "$work/certs/ca.pem")
+set +e
+"$cli" stats --server "$S" "${tls[@]}" 2> "$work/err"; rc=$?
+set -e
+[ "$rc" = 16 ] && grep -q "needs a bearer token" "$work/err" || fail "no token exited $rc"
+"$cli" stats --server "$S" "${tls[@]}" --token-file "$work/ops.token" | grep -q "ops: 1 calls" \
+  || fail "stats with --token-file"
+set +e
+ODUFINDER_TOKEN=$(head -1 "$work/cam.out") "$cli" delete-object x --server "$S" "${tls[@]}" \
+  2> "$work/err"; rc=$?
+set -e
+[ "$rc" = 7 ] && grep -q "needs role admin; cam-7 has role reader" "$work/err" \
+  || fail "a reader's delete-object exited $rc: $(cat "$work/err")"
+set +e
+"$cli" stats --server "$S" --deadline 2 --token-file "$work/ops.token" 2> "$work/err"; rc=$?
+set -e
+[ "$rc" = 14 ] || fail "plaintext to a TLS server exited $rc"
+set +e
+"$cli" stats --server "10.0.0.1:50051" --token-file "$work/ops.token" 2> "$work/err"; rc=$?
+set -e
+[ "$rc" = 3 ] && grep -q "refusing to send a token in plaintext" "$work/err" \
+  || fail "a token in plaintext beyond loopback exited $rc"
+stop_server
 echo "cli online end to end: ok"

@@ -52,9 +52,17 @@ if "StatefulSet" in k8s:
     pod = ss["template"]["spec"]
     c = pod["containers"][0]
     port = next(p["containerPort"] for p in c["ports"] if p["name"] == "grpc")
+    # The kubelet's gRPC probe has no TLS: the probe is the CLI's health check over TLS.
     for probe in ("readinessProbe", "livenessProbe"):
-        check(c.get(probe, {}).get("grpc", {}).get("port") == port,
-              f"StatefulSet {probe} is not a gRPC probe on port {port}")
+        cmd = c.get(probe, {}).get("exec", {}).get("command", [])
+        check(cmd[:2] == ["/usr/local/bin/odufinder", "health"] and f"localhost:{port}" in cmd
+              and "--tls-ca" in cmd, f"StatefulSet {probe} is not `odufinder health` over TLS on {port}")
+    secret_mounts = {m["mountPath"] for m in c["volumeMounts"]}
+    vols = {v["name"]: v for v in pod.get("volumes", [])}
+    check("/etc/odufinder/tls" in secret_mounts and "secret" in vols.get("tls", {}),
+          "StatefulSet does not mount the TLS secret at /etc/odufinder/tls")
+    check("/etc/odufinder/tokens" in secret_mounts and "secret" in vols.get("tokens", {}),
+          "StatefulSet does not mount the tokens secret at /etc/odufinder/tokens")
     check("requests" in c.get("resources", {}), "StatefulSet container has no resource requests")
     check(pod.get("securityContext", {}).get("runAsNonRoot") is True, "pod may run as root")
     check(ss.get("volumeClaimTemplates"), "StatefulSet has no volumeClaimTemplates (PVC)")
@@ -79,18 +87,28 @@ for name, text in configs.items():
         check(key in flags, f"{name}: key '{key}' is not an odufinder-server option")
     # A fleet server: calls from several robots run side by side (docs/FLEET.md).
     check(cfg.get("opencv-threads") == 1, f"{name}: opencv-threads is not 1")
+    # Listening beyond loopback: TLS and tokens (docs/SECURITY.md), never --insecure.
+    for key in ("tls-cert", "tls-key", "auth-tokens", "backup-dir"):
+        check(key in cfg, f"{name}: no {key} (the shipped configs serve TLS with tokens)")
+    check(not cfg.get("insecure", False), f"{name}: insecure")
 
 compose = docs.get("deploy/compose.yaml", [{}])[0]
 svc = compose.get("services", {}).get("odufinder", {})
 check("healthcheck" in svc, "compose service has no healthcheck")
 check(any(str(v).endswith(":/var/lib/odufinder") for v in svc.get("volumes", [])),
       "compose does not put the database on a volume")
+targets = {sec.get("target") for sec in svc.get("secrets", [])}
+for t in ("/etc/odufinder/tls/server.pem", "/etc/odufinder/tls/server.key",
+          "/etc/odufinder/tokens/tokens.tsv"):
+    check(t in targets, f"compose does not mount the secret {t}")
+check("--tls-ca" in svc.get("healthcheck", {}).get("test", []), "compose healthcheck without TLS")
 
 unit = open(os.path.join(root, "deploy/systemd/odufinder.service")).read()
 check("ExecStart=/usr/local/bin/odufinder-server" in unit, "systemd unit does not start the server")
 check("OPENCV_IO_MAX_IMAGE_PIXELS" in unit, "systemd unit lacks the OpenCV image-size limit")
 check("Environment=GLIBC_TUNABLES=glibc.malloc.hugetlb=1" in unit, "systemd unit lacks the huge-page tunable")
 check(re.search(r"^User=(?!root)\w+", unit, re.M), "systemd unit runs as root")
+check("ExecReload=/bin/kill -HUP $MAINPID" in unit, "systemd unit: reload does not send SIGHUP")
 
 docker = open(os.path.join(root, "Dockerfile")).read()
 check(len(re.findall(r"^FROM debian:12", docker, re.M)) == 2, "Dockerfile is not two Debian 12 stages")
@@ -100,15 +118,30 @@ check("ENV GLIBC_TUNABLES=glibc.malloc.hugetlb=1" in docker, "Dockerfile lacks t
 check(svc.get("environment", {}).get("GLIBC_TUNABLES") == "glibc.malloc.hugetlb=1",
       "compose lacks the huge-page tunable")
 check("HEALTHCHECK" in docker and "odufinder-server" in docker, "Dockerfile: healthcheck or server entrypoint missing")
+check('"--tls-ca"' in docker, "Dockerfile healthcheck without TLS")
 
-# The server starts with each shipped configuration (db and listen overridden) and stops on SIGTERM.
+# The server starts with each shipped configuration (db, listen and the secrets' paths overridden,
+# certificates made by scripts/make-certs.sh) and stops on SIGTERM; without the secrets it refuses
+# to start, naming the missing file.
 for name, text in configs.items():
     with tempfile.TemporaryDirectory() as tmp:
         cfg = os.path.join(tmp, "server.toml")
         open(cfg, "w").write(text)
         port_file = os.path.join(tmp, "port")
+        missing = subprocess.run([server, "--config", cfg, "--db", os.path.join(tmp, "m.db")],
+                                 capture_output=True, text=True)
+        check(missing.returncode == 2 and "/etc/odufinder/tls/server.pem" in missing.stderr,
+              f"{name} without its secrets: exit {missing.returncode}, {missing.stderr.strip()}")
+        subprocess.run(["bash", os.path.join(root, "scripts/make-certs.sh"), tmp],
+                       check=True, capture_output=True)
+        open(os.path.join(tmp, "tokens.tsv"), "w").write("# none yet\n")
         p = subprocess.Popen([server, "--config", cfg, "--db", os.path.join(tmp, "l.db"),
-                              "--listen", "127.0.0.1:0", "--port-file", port_file],
+                              "--listen", "127.0.0.1:0", "--port-file", port_file,
+                              "--tls-cert", os.path.join(tmp, "server.pem"),
+                              "--tls-key", os.path.join(tmp, "server.key"),
+                              "--auth-tokens", os.path.join(tmp, "tokens.tsv"),
+                              "--backup-dir", os.path.join(tmp, "backups"),
+                              "--audit-log", os.path.join(tmp, "audit.jsonl")],
                              stderr=subprocess.PIPE, text=True)
         for _ in range(200):
             if os.path.exists(port_file) or p.poll() is not None:

@@ -201,8 +201,9 @@ std::shared_ptr<grpc::Channel> ServerProcess::NewChannel() const {
   args.SetMaxSendMessageSize(64 << 20);
   // Its own TCP connection, not one shared with the other channels of this process.
   args.SetInt(GRPC_ARG_USE_LOCAL_SUBCHANNEL_POOL, 1);
-  return grpc::CreateCustomChannel("127.0.0.1:" + std::to_string(port_),
-                                   grpc::InsecureChannelCredentials(), args);
+  return grpc::CreateCustomChannel(
+      "127.0.0.1:" + std::to_string(port_),
+      options_.credentials ? options_.credentials : grpc::InsecureChannelCredentials(), args);
 }
 
 void ServerProcess::Connect() {

@@ -43,6 +43,9 @@ struct ServerOptions {
   // A database to start from: the file (and its -wal / -shm companions, if any) is copied
   // into the temporary directory before the first start. Empty = a new, empty library.
   std::string seed_db;
+  // The harness's channels' credentials (a TLS server needs SslCredentials with its CA, an
+  // mTLS one a client certificate too); null = plaintext.
+  std::shared_ptr<grpc::ChannelCredentials> credentials;
   // How long Start() waits for the port file and health SERVING.
   std::chrono::milliseconds start_timeout{60000};
 };

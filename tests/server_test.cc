@@ -605,6 +605,7 @@ TEST(Server, JsonLogsAreOneObjectPerLine) {
 
   std::map<std::string, int> calls;  // method -> lines
   bool saw_bad_label = false, saw_retrain_started = false, saw_stopped = false;
+  int audits = 0;
   std::istringstream lines(server->Log());
   std::string line;
   const std::regex text_format(R"(^\d{4}-\d\d-\d\d \d\d:\d\d:\d\d)");
@@ -626,16 +627,22 @@ TEST(Server, JsonLogsAreOneObjectPerLine) {
       if (c["status"] == "INVALID_ARGUMENT" && c["method"] == "AddView") {
         saw_bad_label = c["message"].get<std::string>().find("cheese") != std::string::npos;
       }
+    } else if (j.contains("audit")) {
+      // A call that changed the library (docs/SECURITY.md): its audit object.
+      EXPECT_TRUE(j["audit"]["method"].is_string() && j["audit"]["identity"] == "anonymous")
+          << line;
+      ++audits;
     } else {
       ASSERT_TRUE(j["message"].is_string()) << line;
       const std::string m = j["message"].get<std::string>();
-      saw_retrain_started |= m.rfind("retrain 1 started by ipv4:127.0.0.1:", 0) == 0;
+      saw_retrain_started |= m.rfind("retrain 1 started by anonymous at ipv4:127.0.0.1:", 0) == 0;
       saw_stopped |= m == "stopped";
     }
   }
   EXPECT_EQ(calls["AddView"], static_cast<int>(Catalog().size()) + 1);
   EXPECT_EQ(calls["Retrain"], 1);
   EXPECT_EQ(calls["Recognize"], 1);
+  EXPECT_EQ(audits, calls["AddView"] + calls["Retrain"]) << "one audit line per change";
   EXPECT_TRUE(saw_bad_label) << "the refused AddView's line names the label";
   EXPECT_TRUE(saw_retrain_started);
   EXPECT_TRUE(saw_stopped);
@@ -776,12 +783,12 @@ TEST(Server, AddViewIsIdempotentPerRequestId) {
   EXPECT_EQ(second.num_keypoints(), first.num_keypoints());
   EXPECT_EQ(GetStats(stub).views(), views);
 
-  // The request id wins over the content: a retry must never create a second view.
+  // A request id is bound to what it added: another label or image under it is ALREADY_EXISTS
+  // naming the original view, and never creates a second view.
   s = AddView(stub, "another-label", Catalog()[0].jpeg, "same-request", &relabelled);
-  ASSERT_TRUE(s.ok()) << s.error_message();
-  EXPECT_TRUE(relabelled.duplicate());
-  EXPECT_EQ(relabelled.view_id(), first.view_id());
-  EXPECT_EQ(relabelled.object_id(), first.object_id());
+  EXPECT_EQ(s.error_code(), grpc::ALREADY_EXISTS) << s.error_message();
+  EXPECT_NE(s.error_message().find("view " + std::to_string(first.view_id())), std::string::npos)
+      << s.error_message();
   v1::GetStatsResponse st = GetStats(stub);
   EXPECT_EQ(st.views(), views);
   EXPECT_EQ(st.objects(), 11u) << "no object \"another-label\" created";

@@ -11,6 +11,7 @@
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_format.h"
 #include "grpc/health/v1/health.grpc.pb.h"
+#include "odu/core/address.h"
 #include "odu/core/mutex.h"
 #include "odu/core/thread_pool.h"
 #include "odufinder/v1/odufinder.grpc.pb.h"
@@ -117,6 +118,31 @@ absl::Status ClientOptions::Validate() const {
         absl::StrCat("keepalive ", keepalive_time_ms, "/", keepalive_timeout_ms,
                      " ms: time must be >= 1000 ms and timeout >= 100 ms"));
   }
+  if (tls_cert_chain_pem.empty() != tls_private_key_pem.empty()) {
+    return absl::InvalidArgumentError(
+        "a client certificate and its private key go together (mTLS: both, or neither)");
+  }
+  if (!tls_cert_chain_pem.empty() && tls_root_certs_pem.empty()) {
+    return absl::InvalidArgumentError(
+        "a client certificate (mTLS) needs TLS: give the root certificates (--tls-ca) too");
+  }
+  if (!tls_server_name.empty() && tls_root_certs_pem.empty()) {
+    return absl::InvalidArgumentError("tls_server_name needs TLS (--tls-ca)");
+  }
+  for (size_t i = 0; i < token.size(); ++i) {
+    const auto c = static_cast<unsigned char>(token[i]);
+    if (c < 0x21 || c > 0x7E) {
+      return absl::InvalidArgumentError(absl::StrCat(
+          "the token has byte ", absl::Hex(c, absl::kZeroPad2), " at offset ", i,
+          "; a token is printable ASCII without spaces (a token file's trailing newline is "
+          "dropped, nothing else)"));
+    }
+  }
+  if (!token.empty() && tls_root_certs_pem.empty() && !core::IsLoopbackAddress(address)) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("refusing to send a token in plaintext to ", address,
+                     ", which is not a loopback address: use TLS (--tls-ca with the site CA)"));
+  }
   if (max_message_bytes < (1 << 16)) {
     return absl::InvalidArgumentError(
         absl::StrCat("max_message_bytes is ", max_message_bytes, ", must be >= 65536"));
@@ -144,6 +170,10 @@ struct Client::Impl {
 
   void Prepare(grpc::ClientContext* ctx, double deadline_s) const {
     ctx->set_deadline(DeadlineIn(deadline_s > 0 ? deadline_s : options.deadline_s));
+    Authorize(ctx);
+  }
+  void Authorize(grpc::ClientContext* ctx) const {
+    if (!options.token.empty()) ctx->AddMetadata("authorization", "Bearer " + options.token);
   }
 
   // One unary call without retry (the operator's calls: a person sees the error at once).
@@ -171,6 +201,7 @@ struct Client::Impl {
       grpc::ClientContext ctx;
       const double left_ms = budget_ms - (NowMs() - start);
       ctx.set_deadline(DeadlineIn(std::max(0.001, left_ms / 1000)));
+      Authorize(&ctx);
       s = rpc(&ctx);
       const bool retryable =
           s.error_code() == grpc::UNAVAILABLE || s.error_code() == grpc::CANCELLED;
@@ -214,7 +245,12 @@ absl::StatusOr<std::unique_ptr<Client>> Client::Connect(const ClientOptions& opt
   } else {
     grpc::SslCredentialsOptions ssl;
     ssl.pem_root_certs = options.tls_root_certs_pem;
+    ssl.pem_cert_chain = options.tls_cert_chain_pem;
+    ssl.pem_private_key = options.tls_private_key_pem;
     creds = grpc::SslCredentials(ssl);
+    if (!options.tls_server_name.empty()) {
+      args.SetSslTargetNameOverride(options.tls_server_name);
+    }
   }
   auto impl = std::make_unique<Impl>();
   impl->options = options;
@@ -347,6 +383,7 @@ absl::StatusOr<ModelStats> Client::Retrain(
   const v1::RetrainRequest req = internal::RetrainRequestOf(options);
   grpc::ClientContext ctx;
   if (options.deadline_s > 0) ctx.set_deadline(DeadlineIn(options.deadline_s));
+  impl_->Authorize(&ctx);
   std::unique_ptr<grpc::ClientReader<v1::RetrainProgress>> reader = impl_->stub->Retrain(&ctx, req);
   v1::RetrainProgress msg;
   std::optional<ModelStats> model;
@@ -434,12 +471,13 @@ absl::StatusOr<ServerStats> Client::GetStats() {
                           resp.retrain_progress().total()};
   out.recognize_calls = resp.recognize_calls();
   out.add_view_calls = resp.add_view_calls();
+  for (const auto& [name, calls] : resp.calls_by_identity()) out.calls_by_identity[name] = calls;
   return out;
 }
 
-absl::StatusOr<uint64_t> Client::Backup(const std::string& server_path) {
+absl::StatusOr<uint64_t> Client::Backup(const std::string& name) {
   v1::BackupRequest req;
-  req.set_path(server_path);
+  req.set_name(name);
   v1::BackupResponse resp;
   if (absl::Status s = impl_->Unary(&v1::Odufinder::Stub::Backup, req, &resp, 3600); !s.ok()) {
     return s;

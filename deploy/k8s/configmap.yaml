@@ -15,3 +15,14 @@ data:
     drain-seconds = 20
     # one OpenCV thread per call: calls from several robots run side by side (docs/FLEET.md)
     opencv-threads = 1
+    # Trust (docs/SECURITY.md). TLS from mounted secrets (scripts/make-certs.sh makes them); the
+    # server does not start without these files, and never serves plaintext beyond loopback unless
+    # told --insecure. Callers need a token or a known client certificate (tokens file: NAME TAB
+    # ROLE TAB SHA256 lines from `odufinder token new`). Both are re-read when they change.
+    tls-cert = "/etc/odufinder/tls/server.pem"
+    tls-key = "/etc/odufinder/tls/server.key"
+    # mTLS: robots present certificates signed by the site CA.
+    # tls-client-ca = "/etc/odufinder/tls/ca.pem"
+    auth-tokens = "/etc/odufinder/tokens/tokens.tsv"
+    backup-dir = "/var/lib/odufinder/backups"
+    audit-log = "/var/lib/odufinder/audit.jsonl"

@@ -41,14 +41,20 @@ spec:
               memory: 4Gi
             limits:
               memory: 16Gi
+          # The kubelet's gRPC probe speaks plaintext only; the server speaks TLS: the probe is
+          # the CLI's health check over TLS (health needs no token).
           readinessProbe:
-            grpc:
-              port: 50051
+            exec:
+              command: ["/usr/local/bin/odufinder", "health", "--server", "localhost:50051",
+                        "--tls-ca", "/etc/odufinder/tls/ca.pem", "--deadline", "2"]
             periodSeconds: 5
+            timeoutSeconds: 3
             failureThreshold: 2
           livenessProbe:
-            grpc:
-              port: 50051
+            exec:
+              command: ["/usr/local/bin/odufinder", "health", "--server", "localhost:50051",
+                        "--tls-ca", "/etc/odufinder/tls/ca.pem", "--deadline", "2"]
+            timeoutSeconds: 3
             initialDelaySeconds: 60
             periodSeconds: 20
             failureThreshold: 3
@@ -56,12 +62,32 @@ spec:
             - name: library
               mountPath: /var/lib/odufinder
             - name: config
-              mountPath: /etc/odufinder
+              mountPath: /etc/odufinder/server.toml
+              subPath: server.toml
+              readOnly: true
+            # Secrets are mounted as folders (not subPath), so that a rotated secret reaches
+            # the pod and the server re-reads it without a restart.
+            - name: tls
+              mountPath: /etc/odufinder/tls
+              readOnly: true
+            - name: tokens
+              mountPath: /etc/odufinder/tokens
               readOnly: true
       volumes:
         - name: config
           configMap:
             name: odufinder-config
+        # kubectl create secret generic odufinder-tls --from-file=server.pem \
+        #   --from-file=server.key --from-file=ca.pem     (scripts/make-certs.sh DIR)
+        - name: tls
+          secret:
+            secretName: odufinder-tls
+            defaultMode: 0440  # group 10001 (fsGroup) reads the key
+        # kubectl create secret generic odufinder-tokens --from-file=tokens.tsv
+        - name: tokens
+          secret:
+            secretName: odufinder-tokens
+            defaultMode: 0440
   volumeClaimTemplates:
     - metadata:
         name: library

@@ -314,20 +314,31 @@ bool IsWhitespace(char32_t cp) {
          cp == 0x2028 || cp == 0x2029 || cp == 0x202F || cp == 0x205F || cp == 0x3000;
 }
 
+// Characters that change how the text around them is shown without being seen themselves:
+// the bidirectional controls (a label "abc<RLO>gpj.exe" reads "abcexe.jpg") and the zero-width
+// characters (two labels that look the same but are not). Unicode's Bidi_Control property and
+// the zero-width format characters.
+bool IsInvisibleFormat(char32_t cp) {
+  return cp == 0x061C || cp == 0x200E || cp == 0x200F || (cp >= 0x202A && cp <= 0x202E) ||
+         (cp >= 0x2066 && cp <= 0x2069) || cp == 0x200B || cp == 0x200C || cp == 0x200D ||
+         cp == 0x2060 || cp == 0xFEFF || cp == 0x180E;
+}
+
 // `s` in double quotes, safe to log and to send as a gRPC status message: control characters
 // and invalid bytes as \xNN, quote and backslash escaped, cut after 64 characters.
-std::string Quote(std::string_view s) {
-  constexpr int kMaxChars = 64;
-  std::string out = "\"";
+std::string Escape(std::string_view s, int max_chars, bool quotes) {
+  std::string out;
   size_t pos = 0;
-  for (int chars = 0; pos < s.size() && chars < kMaxChars; ++chars) {
+  for (int chars = 0; pos < s.size() && chars < max_chars; ++chars) {
     char32_t cp = 0;
     const int len = DecodeUtf8(s, pos, &cp);
     if (len == 0 || IsControl(cp)) {
       for (int i = 0; i < std::max(len, 1); ++i) {
         absl::StrAppend(&out, absl::StrFormat("\\x%02X", Byte(s, pos + i)));
       }
-    } else if (cp == '"' || cp == '\\') {
+    } else if (IsInvisibleFormat(cp)) {
+      absl::StrAppend(&out, absl::StrFormat("\\u%04X", uint32_t{cp}));
+    } else if (quotes && (cp == '"' || cp == '\\')) {
       absl::StrAppend(&out, "\\", std::string(1, static_cast<char>(cp)));
     } else {
       out.append(s.substr(pos, len));
@@ -335,9 +346,10 @@ std::string Quote(std::string_view s) {
     pos += std::max(len, 1);
   }
   if (pos < s.size()) out += "...";
-  out += "\"";
   return out;
 }
+
+std::string Quote(std::string_view s) { return "\"" + Escape(s, 64, true) + "\""; }
 
 absl::Status CheckAsciiId(const char* name, std::string_view id, size_t min_bytes,
                           size_t max_bytes) {
@@ -486,6 +498,9 @@ absl::StatusOr<cv::Mat> DecodeChecked(std::string_view bytes, const ImageLimits&
   return image;
 }
 
+std::string QuoteForLog(std::string_view s) { return Quote(s); }
+std::string EscapeForLog(std::string_view s, int max_chars) { return Escape(s, max_chars, false); }
+
 absl::Status CheckLabel(std::string_view label) {
   if (label.empty()) return absl::InvalidArgumentError("label is empty");
   if (label.size() > static_cast<size_t>(kMaxLabelBytes)) {
@@ -507,6 +522,12 @@ absl::Status CheckLabel(std::string_view label) {
                                                      absl::StrFormat("U+%04X", uint32_t{cp}),
                                                      " at offset ", pos, ": ", Quote(label)));
     }
+    if (IsInvisibleFormat(cp)) {
+      return absl::InvalidArgumentError(absl::StrCat(
+          "label has invisible format character ", absl::StrFormat("U+%04X", uint32_t{cp}),
+          " (a bidirectional control or a zero-width character) at offset ", pos, ": ",
+          Quote(label)));
+    }
     if (pos == 0) first = cp;
     last = cp;
     pos += len;
@@ -517,6 +538,37 @@ absl::Status CheckLabel(std::string_view label) {
   if (IsWhitespace(last)) {
     return absl::InvalidArgumentError(
         absl::StrCat("label has trailing whitespace: ", Quote(label)));
+  }
+  return absl::OkStatus();
+}
+
+absl::Status CheckSource(std::string_view source) {
+  if (source.size() > static_cast<size_t>(kMaxSourceBytes)) {
+    return absl::InvalidArgumentError(absl::StrCat("source is ", source.size(), " bytes, limit is ",
+                                                   kMaxSourceBytes, ": ", Quote(source)));
+  }
+  for (size_t pos = 0; pos < source.size();) {
+    char32_t cp = 0;
+    const int len = DecodeUtf8(source, pos, &cp);
+    if (len == 0 || IsControl(cp) || IsInvisibleFormat(cp)) {
+      return absl::InvalidArgumentError(absl::StrCat(
+          "source has ", len == 0 ? "invalid UTF-8" : "a control or invisible character",
+          " at offset ", pos, ", must be printable text: ", Quote(source)));
+    }
+    pos += len;
+  }
+  return absl::OkStatus();
+}
+
+absl::Status CheckScope(const std::vector<std::string_view>& scope) {
+  if (scope.size() > static_cast<size_t>(kMaxScopeLabels)) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("scope has ", scope.size(), " labels, at most ", kMaxScopeLabels));
+  }
+  for (size_t i = 0; i < scope.size(); ++i) {
+    if (absl::Status s = CheckLabel(scope[i]); !s.ok()) {
+      return absl::InvalidArgumentError(absl::StrCat("scope[", i, "]: ", s.message()));
+    }
   }
   return absl::OkStatus();
 }

@@ -16,6 +16,7 @@
 #include <opencv2/imgcodecs.hpp>
 #include <string>
 #include <string_view>
+#include <vector>
 
 #include "absl/status/status.h"
 #include "absl/status/statusor.h"
@@ -92,9 +93,22 @@ inline constexpr int kMaxTopN = 100;
 
 // An object label: 1..kMaxLabelBytes bytes of valid UTF-8 (no overlong forms, surrogates or
 // code points above U+10FFFF), no control characters (C0, DEL, C1 U+0080..U+009F), and no
-// leading or trailing whitespace (Unicode White_Space, e.g. U+0020, U+00A0, U+3000). Messages
+// leading or trailing whitespace (Unicode White_Space, e.g. U+0020, U+00A0, U+3000), and no
+// bidirectional controls or zero-width characters (U+061C, U+200B..U+200F, U+202A..U+202E,
+// U+2060, U+2066..U+2069, U+180E, U+FEFF), which make two labels look alike or text read
+// backwards. Messages
 // quote the label with control characters and invalid bytes as \xNN, cut to 64 characters.
 absl::Status CheckLabel(std::string_view label);
+
+// A view's source ("robot", "catalog", a file name): empty, or up to kMaxSourceBytes bytes of
+// valid UTF-8 without control or invisible format characters.
+inline constexpr int kMaxSourceBytes = 128;
+absl::Status CheckSource(std::string_view source);
+
+// A Recognize scope: at most kMaxScopeLabels labels, each one a valid label (CheckLabel); the
+// message names the offending entry's index.
+inline constexpr int kMaxScopeLabels = 10000;
+absl::Status CheckScope(const std::vector<std::string_view>& scope);
 
 // A request id: 1..kMaxRequestIdBytes bytes of printable ASCII without space (0x21..0x7E),
 // so that it can be logged and grepped as one field.
@@ -102,6 +116,14 @@ absl::Status CheckRequestId(std::string_view id);
 
 // A robot id: empty (anonymous) or up to kMaxRobotIdBytes bytes of 0x21..0x7E, as a request id.
 absl::Status CheckRobotId(std::string_view id);
+
+// `s` in double quotes, safe in a log line, a terminal and a gRPC status message: control
+// characters (C0, DEL, C1) and invalid UTF-8 bytes as \xNN, quote and backslash escaped, cut
+// after 64 characters ("..." marks the cut).
+std::string QuoteForLog(std::string_view s);
+// `s` as one log field: control characters and invalid UTF-8 bytes as \xNN (no raw newline,
+// ESC or NUL), cut after `max_chars` characters ("..." marks the cut); quotes kept as they are.
+std::string EscapeForLog(std::string_view s, int max_chars = 64);
 
 // top_n: 0 (kDefaultTopN) or 1..kMaxTopN.
 absl::Status CheckTopN(int top_n);

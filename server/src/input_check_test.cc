@@ -19,6 +19,7 @@ namespace odu::server {
 namespace {
 
 using ::testing::HasSubstr;
+using ::testing::Not;
 
 cv::Mat RandomTexture(int width, int height, int type, uint64_t seed = 1) {
   cv::Mat image(height, width, type);
@@ -476,6 +477,61 @@ TEST(CheckLabelTest, QuotesSafely) {
   EXPECT_THAT(message, HasSubstr("\"\\\"\\\\\\x02\\x02"));
   EXPECT_LT(message.size(), 400u);
   for (char c : message) EXPECT_GE(static_cast<unsigned char>(c), 0x20);
+}
+
+TEST(CheckLabelTest, RefusesBidiControlsAndZeroWidthCharacters) {
+  EXPECT_TRUE(CheckLabel("\xD8\xB9\xD8\xB1\xD8\xA8\xD9\x8A").ok()) << "right-to-left text is fine";
+  for (const std::string& cp : {std::string("\xE2\x80\xAE"),  // U+202E RLO
+                                std::string("\xE2\x81\xA6"),  // U+2066 LRI
+                                std::string("\xE2\x80\x8F"),  // U+200F RLM
+                                std::string("\xE2\x80\x8B"),  // U+200B ZWSP
+                                std::string("\xE2\x80\x8D"),  // U+200D ZWJ
+                                std::string("\xEF\xBB\xBF"),  // U+FEFF BOM
+                                std::string("\xD8\x9C")}) {   // U+061C ALM
+    const absl::Status s = CheckLabel("cereal" + cp + "box");
+    EXPECT_EQ(s.code(), absl::StatusCode::kInvalidArgument);
+    EXPECT_THAT(s.message(), HasSubstr("invisible format character U+"));
+    EXPECT_THAT(s.message(), HasSubstr("at offset 6"));
+    EXPECT_THAT(std::string(s.message()), Not(HasSubstr(cp))) << "escaped in the message";
+    EXPECT_THAT(s.message(), HasSubstr("\\u"));
+  }
+}
+
+TEST(CheckSourceTest, AllowsPrintableTextOnly) {
+  EXPECT_TRUE(CheckSource("").ok());
+  EXPECT_TRUE(CheckSource("catalog 2026/12, photo #3 \xC3\xA9").ok());
+  EXPECT_EQ(CheckSource(std::string(129, 'a')).code(), absl::StatusCode::kInvalidArgument);
+  for (const std::string& bad :
+       {std::string("a\nb"), std::string("a\x1B[2Jb"), std::string("a\0b", 3),
+        std::string("a\xFF"
+                    "b"),
+        std::string("a\xE2\x80\xAE"
+                    "b")}) {
+    const absl::Status s = CheckSource(bad);
+    EXPECT_EQ(s.code(), absl::StatusCode::kInvalidArgument) << bad;
+    EXPECT_THAT(s.message(), HasSubstr("at offset 1"));
+  }
+}
+
+TEST(CheckScopeTest, ChecksEveryLabelAndNamesTheEntry) {
+  EXPECT_TRUE(CheckScope({}).ok());
+  EXPECT_TRUE(CheckScope({"box", "cereal"}).ok());
+  const absl::Status s = CheckScope({"box", "bad\nlabel"});
+  EXPECT_EQ(s.code(), absl::StatusCode::kInvalidArgument);
+  EXPECT_THAT(s.message(), HasSubstr("scope[1]: label has control character U+000A"));
+  std::vector<std::string_view> many(kMaxScopeLabels + 1, "x");
+  EXPECT_THAT(CheckScope(many).message(), HasSubstr("at most 10000"));
+}
+
+TEST(EscapeForLogTest, NothingRawReachesALogLine) {
+  EXPECT_EQ(EscapeForLog("plain \"text\""), "plain \"text\"");
+  EXPECT_EQ(EscapeForLog("a\nb\x1B[31mc", 64), "a\\x0Ab\\x1B[31mc");
+  EXPECT_EQ(EscapeForLog(std::string("a\0b", 3)), "a\\x00b");
+  EXPECT_EQ(EscapeForLog("x\xE2\x80\xAEy"), "x\\u202Ey");
+  EXPECT_EQ(EscapeForLog("\xC3"), "\\xC3") << "invalid UTF-8 as bytes";
+  const std::string cut = EscapeForLog(std::string(100000, 'a'));
+  EXPECT_EQ(cut, std::string(64, 'a') + "...") << "a 100 KB string is cut";
+  EXPECT_EQ(EscapeForLog(std::string(600, 'b'), 512).size(), 515u);
 }
 
 TEST(CheckRequestIdTest, ChecksPrintableAscii) {

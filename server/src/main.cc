@@ -3,10 +3,20 @@
 // Start-up: open (or create) the database, load the active model and every view, then serve
 // health SERVING. SIGTERM / SIGINT: health NOT_SERVING, new calls UNAVAILABLE, in-flight calls
 // drained up to --drain-seconds (then health watches end and gRPC stops), WAL checkpointed,
-// exit 0.
+// exit 0. SIGHUP: the tokens file is re-read at once (it is also polled every second; the TLS
+// certificates are re-read by gRPC every --tls-reload-seconds).
+//
+// Transport: plaintext on loopback addresses only, unless --insecure; --tls-cert/--tls-key
+// serve TLS, --tls-client-ca requires client certificates signed by that CA (docs/SECURITY.md).
 #include <grpcpp/ext/proto_server_reflection_plugin.h>
 #include <grpcpp/grpcpp.h>
+#include <grpcpp/security/server_credentials.h>
+#include <grpcpp/security/tls_certificate_provider.h>
+#include <grpcpp/security/tls_credentials_options.h>
+#include <openssl/pem.h>
+#include <openssl/x509.h>
 #include <signal.h>
+#include <spdlog/sinks/basic_file_sink.h>
 #include <spdlog/sinks/stdout_sinks.h>
 #include <spdlog/spdlog.h>
 
@@ -21,11 +31,16 @@
 #include <memory>
 #include <opencv2/core/utility.hpp>
 #include <string>
+#include <system_error>
 #include <thread>
 
+#include "absl/strings/str_cat.h"
 #include "absl/strings/str_format.h"
+#include "auth.h"
+#include "backup_dir.h"
 #include "health.h"
 #include "log_format.h"
+#include "odu/core/address.h"
 #include "odu/core/model_options_flags.h"
 #include "odu/library/library.h"
 #include "odu/storage/sqlite_store.h"
@@ -67,6 +82,13 @@ struct ServerFlags {
   odu::library::LibraryOptions library;
   odu::storage::SqliteOptions store_options;
   int opencv_threads = 1;
+  // Trust (docs/SECURITY.md).
+  std::string tls_cert, tls_key, tls_client_ca;
+  int tls_reload_seconds = 1;
+  bool insecure = false;
+  std::string auth_tokens;
+  std::string backup_dir;
+  std::string audit_log;
 };
 
 // Registers every flag of `f` on `app`, in the order --help lists them.
@@ -79,6 +101,24 @@ void AddServerFlags(CLI::App* app, ServerFlags* f) {
   app->add_option("--db", f->db, "SQLite database file (created with an empty library when absent)")
       ->required();
   app->add_option("--port-file", f->port_file, "write the bound port to this file once serving");
+  app->add_option("--tls-cert", f->tls_cert, "PEM certificate chain: serve TLS (with --tls-key)");
+  app->add_option("--tls-key", f->tls_key, "PEM private key of --tls-cert");
+  app->add_option("--tls-client-ca", f->tls_client_ca,
+                  "PEM CA: require client certificates it signed (mTLS)");
+  app->add_option("--tls-reload-seconds", f->tls_reload_seconds,
+                  "how often the TLS files are re-read (rotation without a restart)")
+      ->check(CLI::Range(1, 3600))
+      ->capture_default_str();
+  app->add_flag("--insecure", f->insecure,
+                "allow plaintext on a non-loopback --listen (anyone on the network can call)");
+  app->add_option("--auth-tokens", f->auth_tokens,
+                  "tokens file (NAME TAB ROLE TAB SHA256 lines): callers need a token or a "
+                  "known client certificate; without it every caller is admin");
+  app->add_option("--backup-dir", f->backup_dir,
+                  "folder Backup writes into (by file name); without it Backup is refused");
+  app->add_option("--audit-log", f->audit_log,
+                  "append the audit lines (one JSON object per call that changes the library) "
+                  "here instead of the log");
   app->add_option("--log-format", f->log_format, "text, or json: one JSON object per call")
       ->check(CLI::IsMember({"text", "json"}))
       ->capture_default_str();
@@ -152,6 +192,7 @@ sigset_t BlockStopSignals() {
   sigemptyset(&signals);
   sigaddset(&signals, SIGTERM);
   sigaddset(&signals, SIGINT);
+  sigaddset(&signals, SIGHUP);
   pthread_sigmask(SIG_BLOCK, &signals, nullptr);
   return signals;
 }
@@ -207,12 +248,81 @@ absl::StatusOr<std::unique_ptr<odu::library::Library>> OpenLibrary(const ServerF
   return lib;
 }
 
+// A start-up check of a PEM file: it parses as what it should be. gRPC would only log each
+// failed handshake.
+absl::Status CheckPem(const std::string& path, const char* flag, bool key) {
+  FILE* fp = std::fopen(path.c_str(), "r");
+  if (fp == nullptr) {
+    return absl::InvalidArgumentError(
+        absl::StrCat(flag, " ", path, ": cannot open: ", std::generic_category().message(errno)));
+  }
+  bool ok = false;
+  if (key) {
+    EVP_PKEY* k = PEM_read_PrivateKey(fp, nullptr, nullptr, nullptr);
+    ok = k != nullptr;
+    EVP_PKEY_free(k);
+  } else {
+    X509* c = PEM_read_X509(fp, nullptr, nullptr, nullptr);
+    ok = c != nullptr;
+    X509_free(c);
+  }
+  std::fclose(fp);
+  if (!ok) {
+    return absl::InvalidArgumentError(
+        absl::StrCat(flag, " ", path, " is not a PEM ", key ? "private key" : "certificate"));
+  }
+  return absl::OkStatus();
+}
+
+// The transport flags, checked: TLS files that parse, and plaintext beyond loopback only with
+// --insecure.
+absl::Status CheckTransport(const ServerFlags& f) {
+  if (f.tls_cert.empty() != f.tls_key.empty()) {
+    return absl::InvalidArgumentError("--tls-cert and --tls-key go together");
+  }
+  if (!f.tls_client_ca.empty() && f.tls_cert.empty()) {
+    return absl::InvalidArgumentError("--tls-client-ca (mTLS) needs --tls-cert and --tls-key");
+  }
+  if (!f.tls_cert.empty()) {
+    if (absl::Status s = CheckPem(f.tls_cert, "--tls-cert", false); !s.ok()) return s;
+    if (absl::Status s = CheckPem(f.tls_key, "--tls-key", true); !s.ok()) return s;
+    if (!f.tls_client_ca.empty()) {
+      if (absl::Status s = CheckPem(f.tls_client_ca, "--tls-client-ca", false); !s.ok()) return s;
+    }
+  }
+  if (f.tls_cert.empty() && !odu::core::IsLoopbackAddress(f.listen) && !f.insecure) {
+    return absl::InvalidArgumentError(absl::StrCat(
+        "--listen ", f.listen,
+        " is not a loopback address and the server has no TLS: anyone who reaches it could "
+        "call it in plaintext. Give --tls-cert and --tls-key (docs/SECURITY.md), listen on "
+        "127.0.0.1, or pass --insecure on a network you trust"));
+  }
+  return absl::OkStatus();
+}
+
+std::shared_ptr<grpc::ServerCredentials> ServerCredentials(const ServerFlags& f) {
+  if (f.tls_cert.empty()) return grpc::InsecureServerCredentials();
+  // gRPC re-reads the files every interval and uses what it read for new handshakes; the
+  // connections already up keep theirs (rotation drops nothing).
+  auto provider = std::make_shared<grpc::experimental::FileWatcherCertificateProvider>(
+      f.tls_key, f.tls_cert, f.tls_client_ca, static_cast<unsigned>(f.tls_reload_seconds));
+  grpc::experimental::TlsServerCredentialsOptions options(provider);
+  options.watch_identity_key_cert_pairs();
+  if (f.tls_client_ca.empty()) {
+    options.set_cert_request_type(GRPC_SSL_DONT_REQUEST_CLIENT_CERTIFICATE);
+  } else {
+    options.watch_root_certs();
+    options.set_cert_request_type(GRPC_SSL_REQUEST_AND_REQUIRE_CLIENT_CERTIFICATE_AND_VERIFY);
+  }
+  return grpc::experimental::TlsServerCredentials(options);
+}
+
 // The gRPC server with our services, listening; null (or *port 0) when it cannot listen.
 std::unique_ptr<grpc::Server> StartServer(const ServerFlags& f, grpc::Service* service,
                                           odu::server::HealthService* health, int* port) {
   grpc::reflection::InitProtoReflectionServerBuilderPlugin();
   grpc::ServerBuilder builder;
-  builder.AddListeningPort(f.listen, grpc::InsecureServerCredentials(), port);
+  builder.AddListeningPort(f.listen, ServerCredentials(f), port);
   builder.SetMaxReceiveMessageSize(static_cast<int>(f.max_message_bytes));
   builder.SetMaxSendMessageSize(static_cast<int>(f.max_message_bytes));
   builder.RegisterService(service);
@@ -269,6 +379,48 @@ int Main(int argc, char** argv) {
   flags.service.json_logs = log.json;
   if (absl::Status s = flags.service.image_limits.Validate(); !s.ok()) return Fail(s, 2);
   if (absl::Status s = flags.library.model.Validate(); !s.ok()) return Fail(s, 2);
+  if (absl::Status s = odu::library::CheckRetrainBounds(flags.library.model); !s.ok()) {
+    return Fail(s, 2);
+  }
+  if (absl::Status s = CheckTransport(flags); !s.ok()) return Fail(s, 2);
+  if (!flags.auth_tokens.empty()) {
+    absl::StatusOr<std::unique_ptr<odu::server::TokenFile>> tokens =
+        odu::server::TokenFile::Open(flags.auth_tokens);
+    if (!tokens.ok()) return Fail(tokens.status(), 2);
+    flags.service.tokens = *std::move(tokens);
+  }
+  if (!flags.backup_dir.empty()) {
+    if (absl::Status s = odu::server::CheckBackupDir(flags.backup_dir); !s.ok()) return Fail(s, 2);
+    flags.service.backup_dir = flags.backup_dir;
+  }
+  if (!flags.audit_log.empty()) {
+    try {
+      flags.service.audit = spdlog::basic_logger_mt("audit", flags.audit_log);
+    } catch (const spdlog::spdlog_ex& e) {
+      return Fail(absl::InvalidArgumentError("--audit-log " + flags.audit_log + ": " + e.what()),
+                  2);
+    }
+    flags.service.audit->set_pattern("%v");
+    flags.service.audit->flush_on(spdlog::level::info);
+  }
+  if (flags.tls_cert.empty() && !odu::core::IsLoopbackAddress(flags.listen)) {
+    log.Warn("--insecure: serving PLAINTEXT on " + flags.listen +
+             ": anyone who reaches it can read the traffic and call it");
+  }
+  log.Info(absl::StrCat(
+      "transport: ",
+      flags.tls_cert.empty() ? "plaintext"
+                             : (flags.tls_client_ca.empty() ? "TLS"
+                                                            : "mTLS (client certificates "
+                                                              "signed by " +
+                                                                  flags.tls_client_ca + ")"),
+      "; callers: ",
+      flags.service.tokens == nullptr
+          ? "every caller is admin (no --auth-tokens)"
+          : absl::StrCat(flags.service.tokens->table()->tokens(), " tokens, ",
+                         flags.service.tokens->table()->certificates(), " certificate names from ",
+                         flags.auth_tokens),
+      "; backups: ", flags.backup_dir.empty() ? "refused (no --backup-dir)" : flags.backup_dir));
 
   log.Info(HugePagesReport());
   SetOpenCvThreads(flags.opencv_threads, log);
@@ -293,7 +445,31 @@ int Main(int argc, char** argv) {
   }
 
   int sig = 0;
-  sigwait(&signals, &sig);
+  for (;;) {
+    const timespec poll{1, 0};
+    sig = sigtimedwait(&signals, nullptr, &poll);
+    if (sig == SIGTERM || sig == SIGINT) break;
+    if (sig == SIGHUP) {
+      log.Info(absl::StrCat(
+          "SIGHUP: re-reading ",
+          flags.auth_tokens.empty() ? "nothing (no --auth-tokens)" : flags.auth_tokens,
+          flags.tls_cert.empty()
+              ? ""
+              : absl::StrCat("; TLS files are re-read every ", flags.tls_reload_seconds, " s")));
+    }
+    if (flags.service.tokens != nullptr) {
+      bool changed = false;
+      absl::Status s = flags.service.tokens->Reload(sig == SIGHUP, &changed);
+      if (!s.ok()) {
+        log.Error("tokens file not reloaded, the previous one stays in use: " +
+                  std::string(s.message()));
+      } else if (changed) {
+        log.Info(absl::StrCat("tokens file ", flags.auth_tokens,
+                              " reloaded: ", flags.service.tokens->table()->tokens(), " tokens, ",
+                              flags.service.tokens->table()->certificates(), " certificate names"));
+      }
+    }
+  }
   log.Info(std::string("signal ") + (sig == SIGTERM ? "SIGTERM" : "SIGINT") + ": draining");
   DrainAndStop(flags.drain_seconds, **svc, health, *server, log);
   if (absl::Status s = (*lib)->store().Checkpoint(); !s.ok()) {

@@ -3,11 +3,13 @@
 #include <spdlog/spdlog.h>
 
 #include <chrono>
+#include <ctime>
 #include <filesystem>
 #include <nlohmann/json.hpp>
 
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_format.h"
+#include "backup_dir.h"
 #include "log_format.h"
 #include "model_options_proto.h"
 
@@ -105,7 +107,98 @@ void FillProgress(const library::RetrainStatus& s, v1::RetrainProgress* out) {
   if (s.finished && s.status.ok()) FillModel(s.model, out->mutable_model());
 }
 
+bool ChangesLibrary(std::string_view method) {
+  return method == "AddView" || method == "DeleteView" || method == "DeleteObject" ||
+         method == "Retrain" || method == "CancelRetrain" || method == "Backup";
+}
+
+// Now, as 2026-12-20T20:39:53.123Z.
+std::string UtcNow() {
+  const auto now = std::chrono::system_clock::now();
+  const std::time_t t = std::chrono::system_clock::to_time_t(now);
+  std::tm tm{};
+  gmtime_r(&t, &tm);
+  char buf[32];
+  std::strftime(buf, sizeof(buf), "%Y-%m-%dT%H:%M:%S", &tm);
+  const int ms = static_cast<int>(
+      std::chrono::duration_cast<std::chrono::milliseconds>(now.time_since_epoch()).count() % 1000);
+  return absl::StrFormat("%s.%03dZ", buf, ms);
+}
+
+// A caller's string for a log field: escaped and cut (EscapeForLog).
+std::string LogField(std::string_view s) { return EscapeForLog(s, 64); }
+
 }  // namespace
+
+// One log line per call: method, peer, identity, robot id, target, status, latency, model
+// version; and for a call that changes the library, one audit line.
+class Service::CallLog {
+ public:
+  CallLog(const Service& service, grpc::CallbackServerContext* ctx, const char* method,
+          std::string_view target, std::string_view robot_id)
+      : service_(service),
+        method_(method),
+        peer_(LogField(ctx->peer())),
+        target_(LogField(target)),
+        robot_id_(LogField(robot_id)),
+        start_(NowSeconds()) {}
+  void SetIdentity(const Identity& who) { identity_ = who; }
+  std::string identity() const { return identity_ ? identity_->name : "-"; }
+  void Done(const grpc::Status& status, int64_t model_version, const std::string& extra = {}) {
+    const double ms = (NowSeconds() - start_) * 1000;
+    // Our messages quote what callers sent (cut and escaped); escaped again here for whatever a
+    // lower layer put in, but cut later: they say what was wrong.
+    const std::string message = EscapeForLog(status.error_message(), 512);
+    nlohmann::json j = {{"method", method_},
+                        {"peer", peer_},
+                        {"status", CodeName(status.error_code())},
+                        {"latency_ms", ms},
+                        {"model_version", model_version}};
+    if (identity_) {
+      j["identity"] = identity_->name;
+      j["role"] = RoleName(identity_->role);
+    }
+    if (!robot_id_.empty()) j["robot_id"] = robot_id_;
+    if (!target_.empty()) j["target"] = target_;
+    if (!status.ok()) j["message"] = message;
+    if (!extra.empty()) j["detail"] = extra;
+    const std::string who =
+        identity_ ? absl::StrCat(" ", identity_->name, "/", RoleName(identity_->role)) : " -";
+    const std::string text = absl::StrFormat(
+        "%s %s%s%s%s %s %.1f ms model %d%s%s", method_, peer_, who,
+        robot_id_.empty() ? "" : " robot " + robot_id_,
+        target_.empty() ? "" : " target \"" + target_ + "\"", CodeName(status.error_code()), ms,
+        model_version, status.ok() ? "" : ": " + message, extra.empty() ? "" : " " + extra);
+    service_.log_->info("{}", CallBody(service_.options_.json_logs, j, text));
+    if (ChangesLibrary(method_)) Audit(status);
+  }
+
+ private:
+  void Audit(const grpc::Status& status) const {
+    nlohmann::json a = {{"time", UtcNow()},
+                        {"identity", identity_ ? identity_->name : ""},
+                        {"role", identity_ ? RoleName(identity_->role) : ""},
+                        {"via", identity_ ? identity_->via : ""},
+                        {"peer", peer_},
+                        {"method", method_},
+                        {"target", target_},
+                        {"status", CodeName(status.error_code())}};
+    if (!robot_id_.empty()) a["robot_id"] = robot_id_;
+    if (service_.options_.audit) {
+      service_.options_.audit->info("{}", JsonDump(a));
+    } else if (service_.options_.json_logs) {
+      service_.log_->info("\"audit\":{}", JsonDump(a));
+    } else {
+      service_.log_->info("audit {}", JsonDump(a));
+    }
+  }
+
+  const Service& service_;
+  const char* method_;
+  std::string peer_, target_, robot_id_;
+  std::optional<Identity> identity_;
+  double start_;
+};
 
 grpc::Status ToGrpc(const absl::Status& s) {
   if (s.ok()) return grpc::Status::OK;
@@ -113,34 +206,6 @@ grpc::Status ToGrpc(const absl::Status& s) {
 }
 
 // ---------------------------------------------------------------------------------------------
-
-// One log line per call: method, peer, status, latency, model version.
-class Service::CallLog {
- public:
-  CallLog(const Service& service, grpc::CallbackServerContext* ctx, const char* method)
-      : service_(service), method_(method), peer_(ctx->peer()), start_(NowSeconds()) {}
-  void Done(const grpc::Status& status, int64_t model_version, const std::string& extra = {}) {
-    const double ms = (NowSeconds() - start_) * 1000;
-    nlohmann::json j = {{"method", method_},
-                        {"peer", peer_},
-                        {"status", CodeName(status.error_code())},
-                        {"latency_ms", ms},
-                        {"model_version", model_version}};
-    if (!status.ok()) j["message"] = status.error_message();
-    if (!extra.empty()) j["detail"] = extra;
-    const std::string text = absl::StrFormat("%s %s %s %.1f ms model %d%s%s", method_, peer_,
-                                             CodeName(status.error_code()), ms, model_version,
-                                             status.ok() ? "" : ": " + status.error_message(),
-                                             extra.empty() ? "" : " " + extra);
-    service_.log_->info("{}", CallBody(service_.options_.json_logs, j, text));
-  }
-
- private:
-  const Service& service_;
-  const char* method_;
-  std::string peer_;
-  double start_;
-};
 
 // A served call, from its handler's entry until its answer is handed to gRPC (Drain waits for
 // it); its arrival and its answer restart Drain's quiet spell.
@@ -178,11 +243,85 @@ Service::Service(library::Library& library, const ServiceOptions& options,
 
 Service::~Service() = default;
 
+absl::StatusOr<Identity> Service::Identify(grpc::CallbackServerContext* ctx, const char* method) {
+  std::optional<std::string> common_name;
+  if (std::shared_ptr<const grpc::AuthContext> auth = ctx->auth_context();
+      auth != nullptr && auth->IsPeerAuthenticated()) {
+    for (const grpc::string_ref& v : auth->FindPropertyValues("x509_common_name")) {
+      common_name = std::string(v.data(), v.size());
+      break;
+    }
+  }
+  if (options_.tokens == nullptr) {
+    // No --auth-tokens: everyone is admin (the loopback default; docs/SECURITY.md).
+    return common_name ? Identity{*common_name, Role::kAdmin, "certificate"}
+                       : Identity{"anonymous", Role::kAdmin, "none"};
+  }
+  const std::shared_ptr<const TokenTable> table = options_.tokens->table();
+  std::optional<Identity> who;
+  const auto& metadata = ctx->client_metadata();
+  if (auto it = metadata.find("authorization"); it != metadata.end()) {
+    const std::optional<std::string_view> token =
+        BearerToken(std::string_view(it->second.data(), it->second.size()));
+    if (!token) {
+      return absl::UnauthenticatedError("the authorization metadata is not \"Bearer TOKEN\"");
+    }
+    who = table->FindToken(*token);
+    if (!who) {
+      return absl::UnauthenticatedError(
+          "the bearer token is not in the server's tokens file (revoked, or mistyped)");
+    }
+  } else if (common_name) {
+    who = table->FindCertificate(*common_name);
+    if (!who) {
+      return absl::UnauthenticatedError(absl::StrCat(
+          "the client certificate's common name ", QuoteForLog(*common_name),
+          " is not an x509 line of the server's tokens file, and the call has no bearer token"));
+    }
+  } else {
+    return absl::UnauthenticatedError(
+        absl::StrCat(method,
+                     " needs a bearer token (metadata authorization: Bearer TOKEN; odufinder "
+                     "--token-file or ODUFINDER_TOKEN) or a client certificate the server knows"));
+  }
+  return *who;
+}
+
+absl::Status Service::Permit(const Identity& who, const char* method) {
+  const std::optional<Role> needs = RequiredRole(method);
+  if (!needs) return absl::InternalError(absl::StrCat(method, " has no role in auth.cc"));
+  if (static_cast<int>(who.role) < static_cast<int>(*needs)) {
+    return absl::PermissionDeniedError(absl::StrCat(method, " needs role ", RoleName(*needs), "; ",
+                                                    who.name, " has role ", RoleName(who.role)));
+  }
+  return absl::OkStatus();
+}
+
+absl::Status Service::Authorize(grpc::CallbackServerContext* ctx, const char* method,
+                                CallLog* log) {
+  absl::StatusOr<Identity> who = Identify(ctx, method);
+  if (!who.ok()) return who.status();
+  log->SetIdentity(*who);
+  CountCall(who->name);
+  return Permit(*who, method);
+}
+
+void Service::CountCall(const std::string& identity) {
+  core::MutexLock lock(&identity_mu_);
+  ++calls_by_identity_[identity];
+}
+
 grpc::ServerUnaryReactor* Service::Run(grpc::CallbackServerContext* ctx, const char* method,
                                        std::atomic<int>* in_flight, int limit,
-                                       std::function<grpc::Status(int64_t*)> work) {
+                                       std::function<grpc::Status(int64_t*)> work,
+                                       std::string_view target, std::string_view robot_id) {
   grpc::ServerUnaryReactor* reactor = ctx->DefaultReactor();
-  auto log = std::make_shared<CallLog>(*this, ctx, method);
+  auto log = std::make_shared<CallLog>(*this, ctx, method, target, robot_id);
+  if (absl::Status s = Authorize(ctx, method, log.get()); !s.ok()) {
+    log->Done(ToGrpc(s), library_.model_version());
+    reactor->Finish(ToGrpc(s));
+    return reactor;
+  }
   std::shared_ptr<CallToken> call = Enter();
   if (call == nullptr) {
     const grpc::Status s = ShuttingDown();
@@ -274,105 +413,103 @@ grpc::ServerUnaryReactor* Service::Recognize(grpc::CallbackServerContext* ctx,
                                              const v1::RecognizeRequest* req,
                                              v1::RecognizeResponse* resp) {
   ++recognize_calls_;
-  return Run(ctx, "Recognize", &recognize_in_flight_, options_.max_concurrent_recognize,
-             [this, ctx, req, resp](int64_t* version) -> grpc::Status {
-               const double t0 = NowSeconds();
-               if (absl::Status s = CheckTopN(req->top_n()); !s.ok()) return ToGrpc(s);
-               if (absl::Status s = CheckRobotId(req->robot_id()); !s.ok()) return ToGrpc(s);
-               if (req->scope_size() > 10000) {
-                 return grpc::Status(
-                     grpc::INVALID_ARGUMENT,
-                     absl::StrCat("scope has ", req->scope_size(), " labels, at most 10000"));
-               }
-               absl::StatusOr<cv::Mat> img = DecodeChecked(req->image(), options_.image_limits);
-               if (!img.ok()) return ToGrpc(img.status());
-               const double t_decode = NowSeconds();
-               library::RecognizeParams p;
-               p.top_n = req->top_n() == 0 ? kDefaultTopN : req->top_n();
-               p.clusters = !req->disable_clusters();
-               p.verify = !req->disable_verification();
-               p.scope.assign(req->scope().begin(), req->scope().end());
-               absl::StatusOr<library::RecognizeResult> r =
-                   library_.Recognize(*img, p, [ctx] { return Expired(ctx); });
-               if (!r.ok()) return ToGrpc(r.status());
-               *version = r->model_version;
-               const core::Recognition& rec = r->recognition;
-               for (size_t i = 0; i < rec.objects.size(); ++i) {
-                 const core::Detection& d = rec.objects[i];
-                 v1::Detection* out = resp->add_detections();
-                 out->set_object_id(r->object_ids[i]);
-                 out->set_label(d.label);
-                 out->set_view_id(d.best_view);
-                 out->set_score(d.score);
-                 out->set_confidence(d.confidence);
-                 out->set_accepted(d.accepted);
-                 out->set_inliers(d.inliers);
-                 out->set_matches(d.matches);
-                 if (!d.box.empty()) {
-                   out->mutable_box()->set_x(d.box.x);
-                   out->mutable_box()->set_y(d.box.y);
-                   out->mutable_box()->set_width(d.box.width);
-                   out->mutable_box()->set_height(d.box.height);
-                 }
-                 out->set_clusters(static_cast<int32_t>(d.clusters.size()));
-               }
-               resp->set_unknown(rec.unknown);
-               resp->set_model_version(r->model_version);
-               resp->set_num_keypoints(rec.num_keypoints);
-               resp->set_num_clusters(static_cast<int32_t>(rec.clusters.size()));
-               v1::StageTimes* t = resp->mutable_times();
-               t->set_decode_ms((t_decode - t0) * 1000);
-               t->set_features_ms(rec.times.features_ms);
-               t->set_quantize_ms(rec.times.quantize_ms);
-               t->set_cluster_ms(rec.times.cluster_ms);
-               t->set_query_ms(rec.times.query_ms);
-               t->set_verify_ms(rec.times.verify_ms);
-               t->set_total_ms((NowSeconds() - t0) * 1000);
-               return grpc::Status::OK;
-             });
+  return Run(
+      ctx, "Recognize", &recognize_in_flight_, options_.max_concurrent_recognize,
+      [this, ctx, req, resp](int64_t* version) -> grpc::Status {
+        const double t0 = NowSeconds();
+        if (absl::Status s = CheckTopN(req->top_n()); !s.ok()) return ToGrpc(s);
+        if (absl::Status s = CheckRobotId(req->robot_id()); !s.ok()) return ToGrpc(s);
+        // Before any image work: a bad scope costs no SIFT.
+        const std::vector<std::string_view> scope(req->scope().begin(), req->scope().end());
+        if (absl::Status s = CheckScope(scope); !s.ok()) return ToGrpc(s);
+        absl::StatusOr<cv::Mat> img = DecodeChecked(req->image(), options_.image_limits);
+        if (!img.ok()) return ToGrpc(img.status());
+        const double t_decode = NowSeconds();
+        library::RecognizeParams p;
+        p.top_n = req->top_n() == 0 ? kDefaultTopN : req->top_n();
+        p.clusters = !req->disable_clusters();
+        p.verify = !req->disable_verification();
+        p.scope.assign(req->scope().begin(), req->scope().end());
+        absl::StatusOr<library::RecognizeResult> r =
+            library_.Recognize(*img, p, [ctx] { return Expired(ctx); });
+        if (!r.ok()) return ToGrpc(r.status());
+        *version = r->model_version;
+        const core::Recognition& rec = r->recognition;
+        for (size_t i = 0; i < rec.objects.size(); ++i) {
+          const core::Detection& d = rec.objects[i];
+          v1::Detection* out = resp->add_detections();
+          out->set_object_id(r->object_ids[i]);
+          out->set_label(d.label);
+          out->set_view_id(d.best_view);
+          out->set_score(d.score);
+          out->set_confidence(d.confidence);
+          out->set_accepted(d.accepted);
+          out->set_inliers(d.inliers);
+          out->set_matches(d.matches);
+          if (!d.box.empty()) {
+            out->mutable_box()->set_x(d.box.x);
+            out->mutable_box()->set_y(d.box.y);
+            out->mutable_box()->set_width(d.box.width);
+            out->mutable_box()->set_height(d.box.height);
+          }
+          out->set_clusters(static_cast<int32_t>(d.clusters.size()));
+        }
+        resp->set_unknown(rec.unknown);
+        resp->set_model_version(r->model_version);
+        resp->set_num_keypoints(rec.num_keypoints);
+        resp->set_num_clusters(static_cast<int32_t>(rec.clusters.size()));
+        v1::StageTimes* t = resp->mutable_times();
+        t->set_decode_ms((t_decode - t0) * 1000);
+        t->set_features_ms(rec.times.features_ms);
+        t->set_quantize_ms(rec.times.quantize_ms);
+        t->set_cluster_ms(rec.times.cluster_ms);
+        t->set_query_ms(rec.times.query_ms);
+        t->set_verify_ms(rec.times.verify_ms);
+        t->set_total_ms((NowSeconds() - t0) * 1000);
+        return grpc::Status::OK;
+      },
+      {}, req->robot_id());
 }
 
 grpc::ServerUnaryReactor* Service::AddView(grpc::CallbackServerContext* ctx,
                                            const v1::AddViewRequest* req,
                                            v1::AddViewResponse* resp) {
   ++add_view_calls_;
-  return Run(ctx, "AddView", &add_view_in_flight_, options_.max_concurrent_add_view,
-             [this, req, resp](int64_t* version) -> grpc::Status {
-               if (absl::Status s = CheckLabel(req->label()); !s.ok()) return ToGrpc(s);
-               if (absl::Status s = CheckRequestId(req->request_id()); !s.ok()) {
-                 return ToGrpc(s);
-               }
-               if (absl::Status s = CheckRobotId(req->robot_id()); !s.ok()) return ToGrpc(s);
-               if (req->source().size() > 128) {
-                 return grpc::Status(
-                     grpc::INVALID_ARGUMENT,
-                     absl::StrCat("source is ", req->source().size(), " bytes, at most 128"));
-               }
-               absl::StatusOr<cv::Mat> img = DecodeChecked(req->image(), options_.image_limits);
-               if (!img.ok()) return ToGrpc(img.status());
-               library::AddViewParams p;
-               if (!req->mask().empty()) {
-                 absl::StatusOr<cv::Mat> mask =
-                     DecodeMask(req->mask(), img->cols, img->rows, options_.image_limits);
-                 if (!mask.ok()) return ToGrpc(mask.status());
-                 p.mask = *std::move(mask);
-               }
-               p.label = req->label();
-               p.request_id = req->request_id();
-               p.source = req->source();
-               p.robot_id = req->robot_id();
-               p.image_bytes = req->image();
-               p.image = *std::move(img);
-               absl::StatusOr<library::AddViewResult> r = library_.AddView(p);
-               if (!r.ok()) return ToGrpc(r.status());
-               *version = r->model_version;
-               resp->set_view_id(r->view_id);
-               resp->set_object_id(r->object_id);
-               resp->set_duplicate(r->duplicate);
-               resp->set_model_version(r->model_version);
-               resp->set_num_keypoints(r->num_keypoints);
-               return grpc::Status::OK;
-             });
+  return Run(
+      ctx, "AddView", &add_view_in_flight_, options_.max_concurrent_add_view,
+      [this, req, resp](int64_t* version) -> grpc::Status {
+        if (absl::Status s = CheckLabel(req->label()); !s.ok()) return ToGrpc(s);
+        if (absl::Status s = CheckRequestId(req->request_id()); !s.ok()) {
+          return ToGrpc(s);
+        }
+        if (absl::Status s = CheckRobotId(req->robot_id()); !s.ok()) return ToGrpc(s);
+        if (absl::Status s = CheckSource(req->source()); !s.ok()) return ToGrpc(s);
+        absl::StatusOr<cv::Mat> img = DecodeChecked(req->image(), options_.image_limits);
+        if (!img.ok()) return ToGrpc(img.status());
+        library::AddViewParams p;
+        if (!req->mask().empty()) {
+          absl::StatusOr<cv::Mat> mask =
+              DecodeMask(req->mask(), img->cols, img->rows, options_.image_limits);
+          if (!mask.ok()) return ToGrpc(mask.status());
+          p.mask = *std::move(mask);
+        }
+        p.label = req->label();
+        p.request_id = req->request_id();
+        p.source = req->source();
+        p.robot_id = req->robot_id();
+        p.image_bytes = req->image();
+        p.image = *std::move(img);
+        absl::StatusOr<library::AddViewResult> r = library_.AddView(p);
+        if (!r.ok()) return ToGrpc(r.status());
+        *version = r->model_version;
+        resp->set_view_id(r->view_id);
+        resp->set_object_id(r->object_id);
+        resp->set_duplicate(r->duplicate);
+        resp->set_model_version(r->model_version);
+        resp->set_num_keypoints(r->num_keypoints);
+        return grpc::Status::OK;
+      },
+      req->label(), req->robot_id());
 }
 
 grpc::ServerUnaryReactor* Service::CancelRetrain(grpc::CallbackServerContext* ctx,
@@ -398,42 +535,51 @@ grpc::ServerUnaryReactor* Service::ListObjects(grpc::CallbackServerContext* ctx,
 grpc::ServerUnaryReactor* Service::GetObject(grpc::CallbackServerContext* ctx,
                                              const v1::GetObjectRequest* req,
                                              v1::GetObjectResponse* resp) {
-  return Run(ctx, "GetObject", &other_in_flight_, 64, [this, req, resp](int64_t*) {
-    if (absl::Status s = CheckLabel(req->label()); !s.ok()) return ToGrpc(s);
-    absl::StatusOr<storage::ObjectRecord> o = library_.store().GetObject(req->label());
-    if (!o.ok()) return ToGrpc(o.status());
-    FillObject(*o, resp->mutable_object());
-    absl::StatusOr<std::vector<storage::ViewRecord>> views = library_.store().ListViews(o->id);
-    if (!views.ok()) return ToGrpc(views.status());
-    for (const storage::ViewRecord& v : *views) FillView(v, resp->add_views());
-    return grpc::Status::OK;
-  });
+  return Run(
+      ctx, "GetObject", &other_in_flight_, 64,
+      [this, req, resp](int64_t*) {
+        if (absl::Status s = CheckLabel(req->label()); !s.ok()) return ToGrpc(s);
+        absl::StatusOr<storage::ObjectRecord> o = library_.store().GetObject(req->label());
+        if (!o.ok()) return ToGrpc(o.status());
+        FillObject(*o, resp->mutable_object());
+        absl::StatusOr<std::vector<storage::ViewRecord>> views = library_.store().ListViews(o->id);
+        if (!views.ok()) return ToGrpc(views.status());
+        for (const storage::ViewRecord& v : *views) FillView(v, resp->add_views());
+        return grpc::Status::OK;
+      },
+      req->label());
 }
 
 grpc::ServerUnaryReactor* Service::DeleteView(grpc::CallbackServerContext* ctx,
                                               const v1::DeleteViewRequest* req,
                                               v1::DeleteViewResponse* resp) {
-  return Run(ctx, "DeleteView", &other_in_flight_, 64, [this, req, resp](int64_t*) {
-    if (req->view_id() == 0) {
-      return grpc::Status(grpc::INVALID_ARGUMENT, "view_id is 0; view ids start at 1");
-    }
-    absl::StatusOr<bool> r = library_.DeleteView(req->view_id());
-    if (!r.ok()) return ToGrpc(r.status());
-    resp->set_object_deleted(*r);
-    return grpc::Status::OK;
-  });
+  return Run(
+      ctx, "DeleteView", &other_in_flight_, 64,
+      [this, req, resp](int64_t*) {
+        if (req->view_id() == 0) {
+          return grpc::Status(grpc::INVALID_ARGUMENT, "view_id is 0; view ids start at 1");
+        }
+        absl::StatusOr<bool> r = library_.DeleteView(req->view_id());
+        if (!r.ok()) return ToGrpc(r.status());
+        resp->set_object_deleted(*r);
+        return grpc::Status::OK;
+      },
+      absl::StrCat(req->view_id()));
 }
 
 grpc::ServerUnaryReactor* Service::DeleteObject(grpc::CallbackServerContext* ctx,
                                                 const v1::DeleteObjectRequest* req,
                                                 v1::DeleteObjectResponse* resp) {
-  return Run(ctx, "DeleteObject", &other_in_flight_, 64, [this, req, resp](int64_t*) {
-    if (absl::Status s = CheckLabel(req->label()); !s.ok()) return ToGrpc(s);
-    absl::StatusOr<std::vector<uint64_t>> r = library_.DeleteObject(req->label());
-    if (!r.ok()) return ToGrpc(r.status());
-    resp->set_views_deleted(r->size());
-    return grpc::Status::OK;
-  });
+  return Run(
+      ctx, "DeleteObject", &other_in_flight_, 64,
+      [this, req, resp](int64_t*) {
+        if (absl::Status s = CheckLabel(req->label()); !s.ok()) return ToGrpc(s);
+        absl::StatusOr<std::vector<uint64_t>> r = library_.DeleteObject(req->label());
+        if (!r.ok()) return ToGrpc(r.status());
+        resp->set_views_deleted(r->size());
+        return grpc::Status::OK;
+      },
+      req->label());
 }
 
 grpc::ServerUnaryReactor* Service::GetStats(grpc::CallbackServerContext* ctx,
@@ -452,35 +598,33 @@ grpc::ServerUnaryReactor* Service::GetStats(grpc::CallbackServerContext* ctx,
     if (s.retrain) FillProgress(*s.retrain, resp->mutable_retrain_progress());
     resp->set_recognize_calls(recognize_calls_);
     resp->set_add_view_calls(add_view_calls_);
+    core::MutexLock lock(&identity_mu_);
+    for (const auto& [name, calls] : calls_by_identity_) {
+      (*resp->mutable_calls_by_identity())[name] = calls;
+    }
     return grpc::Status::OK;
   });
 }
 
 grpc::ServerUnaryReactor* Service::Backup(grpc::CallbackServerContext* ctx,
                                           const v1::BackupRequest* req, v1::BackupResponse* resp) {
-  return Run(ctx, "Backup", &other_in_flight_, 2, [this, req, resp](int64_t*) {
-    const std::filesystem::path path(req->path());
-    if (req->path().empty() || !path.is_absolute()) {
-      return grpc::Status(
-          grpc::INVALID_ARGUMENT,
-          absl::StrCat("backup path \"", req->path(), "\" must be an absolute path on the server"));
-    }
-    std::error_code ec;
-    if (std::filesystem::exists(path, ec)) {
-      return grpc::Status(grpc::ALREADY_EXISTS,
-                          absl::StrCat(req->path(), " exists; a backup never overwrites"));
-    }
-    if (!std::filesystem::is_directory(path.parent_path(), ec)) {
-      return grpc::Status(
-          grpc::FAILED_PRECONDITION,
-          absl::StrCat("directory ", path.parent_path().string(), " does not exist on the server"));
-    }
-    const double t0 = NowSeconds();
-    if (absl::Status s = library_.store().Backup(req->path()); !s.ok()) return ToGrpc(s);
-    resp->set_bytes(std::filesystem::file_size(path, ec));
-    resp->set_seconds(NowSeconds() - t0);
-    return grpc::Status::OK;
-  });
+  return Run(
+      ctx, "Backup", &other_in_flight_, 2,
+      [this, req, resp](int64_t*) {
+        if (options_.backup_dir.empty()) {
+          return grpc::Status(grpc::FAILED_PRECONDITION,
+                              "this server takes no backups: it was started without --backup-dir");
+        }
+        if (absl::Status s = CheckBackupName(req->name()); !s.ok()) return ToGrpc(s);
+        const double t0 = NowSeconds();
+        absl::StatusOr<uint64_t> bytes =
+            BackupInto(library_.store(), options_.backup_dir, req->name());
+        if (!bytes.ok()) return ToGrpc(bytes.status());
+        resp->set_bytes(*bytes);
+        resp->set_seconds(NowSeconds() - t0);
+        return grpc::Status::OK;
+      },
+      req->name());
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -591,12 +735,14 @@ class ImmediateWriteReactor : public grpc::ServerWriteReactor<v1::RetrainProgres
 
 grpc::ServerWriteReactor<v1::RetrainProgress>* Service::Retrain(grpc::CallbackServerContext* ctx,
                                                                 const v1::RetrainRequest* req) {
-  auto log = std::make_shared<CallLog>(*this, ctx, "Retrain");
-  std::shared_ptr<CallToken> call = Enter();
+  auto log =
+      std::make_shared<CallLog>(*this, ctx, "Retrain", std::string_view{}, std::string_view{});
   auto fail = [&](const grpc::Status& s) {
     log->Done(s, library_.model_version());
     return new ImmediateWriteReactor(s);
   };
+  if (absl::Status s = Authorize(ctx, "Retrain", log.get()); !s.ok()) return fail(ToGrpc(s));
+  std::shared_ptr<CallToken> call = Enter();
   if (call == nullptr) return fail(ShuttingDown());
   // The options set in the request on top of the current model's; StartRetrain validates
   // the result (core/model_options.h has the limits).
@@ -607,8 +753,9 @@ grpc::ServerWriteReactor<v1::RetrainProgress>* Service::Retrain(grpc::CallbackSe
   // Drain cancels the running retrain after setting draining_; one that started meanwhile is
   // cancelled here (its stream then ends like any cancelled retrain's).
   if (draining_) library_.CancelRetrain();
-  log_->info("{}", MessageBody(options_.json_logs, absl::StrCat("retrain ", (*job)->id(),
-                                                                " started by ", ctx->peer())));
+  log_->info("{}", MessageBody(options_.json_logs,
+                               absl::StrCat("retrain ", (*job)->id(), " started by ",
+                                            log->identity(), " at ", LogField(ctx->peer()))));
   auto* reactor = new RetrainReactor(*job, std::move(call), [this, log](const grpc::Status& s) {
     log->Done(s, library_.model_version());
   });

@@ -19,6 +19,8 @@
 #include <thread>
 #include <vector>
 
+#include "absl/container/flat_hash_map.h"
+#include "auth.h"
 #include "input_check.h"
 #include "odu/core/thread_pool.h"
 #include "odu/library/library.h"
@@ -36,6 +38,15 @@ struct ServiceOptions {
   int max_concurrent_add_view = 8;
   ImageLimits image_limits;
   bool json_logs = false;  // one JSON object per call
+  // --auth-tokens: who may call what (auth.h). Null: every caller is admin, as "anonymous"
+  // (or the client certificate's common name under mTLS): the loopback default.
+  std::shared_ptr<TokenFile> tokens;
+  // --backup-dir: Backup creates its files here and nowhere else. Empty: Backup is refused
+  // with FAILED_PRECONDITION.
+  std::string backup_dir;
+  // --audit-log: one JSON line per call that changes the library. Null: those lines go to the
+  // service's log, as "audit" objects.
+  std::shared_ptr<spdlog::logger> audit;
 };
 
 class Service final : public odufinder::v1::Odufinder::CallbackService {
@@ -91,10 +102,21 @@ class Service final : public odufinder::v1::Odufinder::CallbackService {
 
  private:
   class CallLog;
-  // Runs `work` on the pool (or inline when `inline_ok`), finishing the reactor with its status.
+  // Authorizes the caller for `method`, then runs `work` on the pool, finishing the reactor
+  // with its status. `target` (what the call acts on: a label, a view id, a backup name) and
+  // `robot_id` go to the call's log line and, for a call that changes the library, its audit
+  // line, cut and escaped.
   grpc::ServerUnaryReactor* Run(grpc::CallbackServerContext* ctx, const char* method,
                                 std::atomic<int>* in_flight, int limit,
-                                std::function<grpc::Status(int64_t* model_version)> work);
+                                std::function<grpc::Status(int64_t* model_version)> work,
+                                std::string_view target = {}, std::string_view robot_id = {});
+  // Who the caller is (bearer token, else client certificate; UNAUTHENTICATED without a known
+  // identity), noted in `log` and counted, then whether its role allows `method`
+  // (PERMISSION_DENIED naming the method and the role it needs).
+  absl::Status Authorize(grpc::CallbackServerContext* ctx, const char* method, CallLog* log);
+  absl::StatusOr<Identity> Identify(grpc::CallbackServerContext* ctx, const char* method);
+  static absl::Status Permit(const Identity& who, const char* method);
+  void CountCall(const std::string& identity);
 
   Service(library::Library& library, const ServiceOptions& options,
           std::shared_ptr<spdlog::logger> log, std::unique_ptr<core::ThreadPool> pool);
@@ -120,6 +142,8 @@ class Service final : public odufinder::v1::Odufinder::CallbackService {
   std::atomic<int> other_in_flight_{0};
   std::atomic<uint64_t> recognize_calls_{0};
   std::atomic<uint64_t> add_view_calls_{0};
+  core::Mutex identity_mu_;
+  absl::flat_hash_map<std::string, uint64_t> calls_by_identity_ ABSL_GUARDED_BY(identity_mu_);
   const double started_;
   const std::unique_ptr<core::ThreadPool> pool_;  // the workers
 };

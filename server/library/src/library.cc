@@ -365,11 +365,28 @@ absl::StatusOr<RecognizeResult> Library::Recognize(const cv::Mat& image,
   return out;
 }
 
+absl::Status Library::SameRequest(const storage::ViewRecord& seen, const AddViewParams& p) {
+  auto taken = [&](const char* what) {
+    return absl::AlreadyExistsError(
+        absl::StrCat("request_id ", p.request_id, " was used by view ", seen.id, " (label \"",
+                     seen.label, "\") with another ", what,
+                     "; a request_id names one request (a retry sends the same "
+                     "label and image)"));
+  };
+  if (seen.label != p.label) return taken("label");
+  absl::StatusOr<std::string> image = store_->LoadImage(seen.id);
+  if (absl::IsNotFound(image.status())) return absl::OkStatus();  // deleted meanwhile
+  if (!image.ok()) return image.status();
+  if (*image != p.image_bytes) return taken("image");
+  return absl::OkStatus();
+}
+
 absl::StatusOr<AddViewResult> Library::AddView(const AddViewParams& p) {
   // A retry of an acknowledged request must not pay for feature extraction again.
   absl::StatusOr<std::optional<storage::ViewRecord>> seen = store_->FindRequest(p.request_id);
   if (!seen.ok()) return seen.status();
   if (seen->has_value()) {
+    if (absl::Status same = SameRequest(**seen, p); !same.ok()) return same;
     return AddViewResult{(*seen)->id, (*seen)->object_id, true, model_version(),
                          (*seen)->num_keypoints};
   }
@@ -419,6 +436,10 @@ absl::StatusOr<AddViewResult> Library::AddView(const AddViewParams& p) {
   nv.created_at_ms = NowUnixMs();
   absl::StatusOr<storage::AddViewResult> stored = store_->AddView(nv);
   if (!stored.ok()) return Annotate(stored.status(), "storing the view");
+  if (stored->duplicate) {
+    // The same request_id stored by a concurrent call since the check above.
+    if (absl::Status same = SameRequest(stored->view, p); !same.ok()) return same;
+  }
   AddViewResult out{stored->view.id, stored->view.object_id, stored->duplicate,
                     snap ? snap->version : 0, stored->view.num_keypoints};
   if (stored->duplicate || !snap) return out;

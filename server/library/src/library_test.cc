@@ -201,6 +201,84 @@ TEST_F(LibraryTest, AddViewIsVisibleToTheNextRecognize) {
   EXPECT_EQ(library_->Stats().views, 7u);
 }
 
+TEST_F(LibraryTest, ARequestIdIsBoundToTheLabelAndImageItAdded) {
+  const cv::Mat fruits = testing::LoadSample("fruits.jpg");
+  const AddViewResult first = Add("fruits", fruits, "req-1");
+  auto again = [&](const std::string& label, const cv::Mat& image) {
+    AddViewParams p;
+    p.label = label;
+    p.request_id = "req-1";
+    p.image_bytes = Png(image);
+    p.image = image;
+    return library_->AddView(p);
+  };
+  absl::StatusOr<AddViewResult> same = again("fruits", fruits);
+  ASSERT_TRUE(same.ok()) << same.status();
+  EXPECT_TRUE(same->duplicate);
+  EXPECT_EQ(same->view_id, first.view_id);
+  absl::StatusOr<AddViewResult> other_label = again("lemons", fruits);
+  EXPECT_EQ(other_label.status().code(), absl::StatusCode::kAlreadyExists);
+  EXPECT_NE(other_label.status().message().find(absl::StrCat("view ", first.view_id)),
+            absl::string_view::npos)
+      << other_label.status();
+  EXPECT_NE(other_label.status().message().find("another label"), absl::string_view::npos);
+  absl::StatusOr<AddViewResult> other_image = again("fruits", testing::LoadSample("box.png"));
+  EXPECT_EQ(other_image.status().code(), absl::StatusCode::kAlreadyExists);
+  EXPECT_NE(other_image.status().message().find("another image"), absl::string_view::npos);
+  EXPECT_EQ(library_->Stats().views, 1u) << "nothing was added";
+}
+
+TEST(RetrainBoundsTest, RefusesOptionsThatWouldBeAMemoryOrCpuBomb) {
+  EXPECT_TRUE(CheckRetrainBounds(core::ModelOptions{}).ok()) << "the defaults are within";
+  auto refused = [](const std::function<void(core::ModelOptions&)>& change) {
+    core::ModelOptions o;
+    change(o);
+    const absl::Status s = CheckRetrainBounds(o);
+    EXPECT_EQ(s.code(), absl::StatusCode::kInvalidArgument);
+    return std::string(s.message());
+  };
+  EXPECT_NE(
+      refused([](auto& o) { o.features.min_image_side = 4096; }).find("min_image_side is 4096"),
+      std::string::npos);
+  EXPECT_NE(refused([](auto& o) { o.features.max_image_side = 0; }).find("never downscaling"),
+            std::string::npos);
+  EXPECT_NE(refused([](auto& o) { o.features.max_image_side = 4096; }).find("at most 2048"),
+            std::string::npos);
+  EXPECT_NE(refused([](auto& o) { o.features.max_keypoints = 0; }).find("every keypoint"),
+            std::string::npos);
+  EXPECT_NE(refused([](auto& o) { o.features.max_keypoints = 50000; }).find("max_keypoints"),
+            std::string::npos);
+  EXPECT_NE(refused([](auto& o) {
+              o.tree.branching = 256;
+              o.tree.levels = 10;
+            }).find("256^10"),
+            std::string::npos);
+  EXPECT_NE(refused([](auto& o) { o.tree.max_iterations = 1000; }).find("max_iterations"),
+            std::string::npos);
+  EXPECT_NE(refused([](auto& o) {
+              o.max_training_descriptors = 1 << 30;
+            }).find("max_training_descriptors"),
+            std::string::npos);
+  core::ModelOptions edge;
+  edge.tree.branching = 128;
+  edge.tree.levels = 3;  // 2^21 words exactly
+  edge.features.max_image_side = RetrainBounds::kMaxImageSide;
+  edge.features.min_image_side = RetrainBounds::kMaxMinImageSide;
+  EXPECT_TRUE(CheckRetrainBounds(edge).ok());
+}
+
+TEST_F(LibraryTest, ARetrainBeyondTheBoundsIsRefusedBeforeItStarts) {
+  AddCatalog(1);
+  RetrainParams p;
+  p.change = [](core::ModelOptions& o) {
+    o.features.min_image_side = 4096;
+    return absl::OkStatus();
+  };
+  absl::StatusOr<std::shared_ptr<RetrainJob>> job = library_->StartRetrain(p);
+  EXPECT_EQ(job.status().code(), absl::StatusCode::kInvalidArgument);
+  EXPECT_FALSE(library_->Stats().retrain.has_value());
+}
+
 // A retrain held in its index phase while a view is added and another deleted: the new model
 // has the added one and not the deleted one.
 TEST_F(LibraryTest, ViewsAddedAndDeletedDuringARetrainAreCaughtUpAtTheSwap) {

@@ -3,10 +3,12 @@
 // a view added meanwhile is caught up at the swap, a view deleted meanwhile is skipped where it
 // is met and left out at the swap, so neither fails the retrain.
 #include <algorithm>
+#include <chrono>
 #include <limits>
 #include <map>
 #include <optional>
 #include <system_error>
+#include <thread>
 #include <unordered_map>
 #include <unordered_set>
 #include <utility>
@@ -18,6 +20,58 @@
 #include "odu/storage/sha256.h"
 
 namespace odu::library {
+namespace {
+
+// One stored image's features, extracted on a thread of its own while this one polls
+// `cancelled` every 20 ms: a cancel answers CANCELLED within that, however long SIFT takes on
+// the image (2.9 s a view at the retrain bounds, bench_bounds), and leaves the helper to finish
+// on its own, detached; it owns its input and its result, so it touches nothing the retrain or
+// the library may free.
+absl::StatusOr<core::Features> ExtractCancellable(std::string bytes,
+                                                  const core::FeatureOptions& options,
+                                                  uint64_t view_id,
+                                                  const std::function<bool()>& cancelled) {
+  struct State {
+    core::Mutex mu;
+    core::CondVar cv;
+    bool done ABSL_GUARDED_BY(mu) = false;
+    absl::StatusOr<core::Features> result ABSL_GUARDED_BY(mu);
+  };
+  auto state = std::make_shared<State>();
+  std::thread helper;
+  try {
+    helper = std::thread([state, bytes = std::move(bytes), options, view_id] {
+      absl::StatusOr<core::Features> r;
+      absl::StatusOr<cv::Mat> img =
+          core::DecodeImage(std::vector<uint8_t>(bytes.begin(), bytes.end()));
+      if (!img.ok()) {
+        r = Annotate(img.status(), absl::StrCat("stored image of view ", view_id));
+      } else {
+        r = core::ExtractFeatures(*img, options);
+      }
+      core::MutexLock lock(&state->mu);
+      state->result = std::move(r);
+      state->done = true;
+      state->cv.SignalAll();
+    });
+  } catch (const std::system_error& e) {
+    return absl::ResourceExhaustedError(
+        absl::StrCat("cannot start a thread for view ", view_id, "'s features: ", e.what()));
+  }
+  core::MutexLock lock(&state->mu);
+  while (!state->done) {
+    if (cancelled()) {
+      helper.detach();
+      return absl::CancelledError("retrain cancelled");
+    }
+    state->cv.WaitUntil(&state->mu,
+                        std::chrono::steady_clock::now() + std::chrono::milliseconds(20));
+  }
+  helper.join();  // done: it only has to return
+  return std::move(state->result);
+}
+
+}  // namespace
 
 class Library::Retrain {
  public:
@@ -82,7 +136,12 @@ absl::Status Library::Retrain::Features() {
   for (size_t i = 0; i < todo->size(); ++i) {
     if (absl::Status s = StopIfCancelled(); !s.ok()) return s;
     const uint64_t id = (*todo)[i];
-    absl::StatusOr<core::Features> f = lib_.FeaturesFromImage(id, mo_.features);
+    absl::StatusOr<std::string> bytes = lib_.store_->LoadImage(id);
+    absl::StatusOr<core::Features> f =
+        bytes.ok() ? ExtractCancellable(*std::move(bytes), mo_.features, id,
+                                        [this] { return job_.cancel_requested(); })
+                   : absl::StatusOr<core::Features>(bytes.status());
+    if (absl::IsCancelled(f.status())) return f.status();
     absl::Status stored = f.ok() ? lib_.store_->PutFeatures(id, hash_, *f) : f.status();
     if (!stored.ok() && !absl::IsNotFound(stored)) {  // NOT_FOUND: deleted meanwhile
       return Annotate(stored, absl::StrCat("view ", id));
@@ -299,6 +358,41 @@ absl::StatusOr<ModelInfo> Library::Retrain::Swap(std::shared_ptr<Snapshot>* repl
 
 // ---------------------------------------------------------------------------------------------
 
+absl::Status CheckRetrainBounds(const core::ModelOptions& o) {
+  using B = RetrainBounds;
+  auto over = [](const char* name, auto value, auto limit, const char* note = "") {
+    return absl::InvalidArgumentError(absl::StrCat(name, " is ", value,
+                                                   ", a retrain allows at most ", limit, note,
+                                                   " (library.h, RetrainBounds)"));
+  };
+  const core::FeatureOptions& f = o.features;
+  if (f.max_image_side == 0 || f.max_image_side > B::kMaxImageSide) {
+    return over("features.max_image_side", f.max_image_side, B::kMaxImageSide,
+                f.max_image_side == 0 ? " (0, never downscaling, is not allowed)" : "");
+  }
+  if (f.min_image_side > B::kMaxMinImageSide) {
+    return over("features.min_image_side", f.min_image_side, B::kMaxMinImageSide);
+  }
+  if (f.max_keypoints == 0 || f.max_keypoints > B::kMaxKeypoints) {
+    return over("features.max_keypoints", f.max_keypoints, B::kMaxKeypoints,
+                f.max_keypoints == 0 ? " (0, every keypoint, is not allowed)" : "");
+  }
+  double words = 1;
+  for (int i = 0; i < o.tree.levels; ++i) words *= o.tree.branching;
+  if (words > static_cast<double>(B::kMaxWords)) {
+    return absl::InvalidArgumentError(absl::StrCat(
+        "tree.branching ^ tree.levels is ", o.tree.branching, "^", o.tree.levels, " = ", words,
+        " words, a retrain allows at most ", B::kMaxWords, " (library.h, RetrainBounds)"));
+  }
+  if (o.tree.max_iterations > B::kMaxIterations) {
+    return over("tree.max_iterations", o.tree.max_iterations, B::kMaxIterations);
+  }
+  if (o.max_training_descriptors > B::kMaxTrainingDescriptors) {
+    return over("max_training_descriptors", o.max_training_descriptors, B::kMaxTrainingDescriptors);
+  }
+  return absl::OkStatus();
+}
+
 absl::StatusOr<std::shared_ptr<RetrainJob>> Library::StartRetrain(const RetrainParams& params) {
   std::shared_ptr<Snapshot> snap = current();
   core::ModelOptions mo = snap ? snap->options : options_.model;
@@ -307,6 +401,7 @@ absl::StatusOr<std::shared_ptr<RetrainJob>> Library::StartRetrain(const RetrainP
   }
   mo.tree.num_threads = options_.retrain_threads;
   if (absl::Status s = mo.Validate(); !s.ok()) return s;
+  if (absl::Status s = CheckRetrainBounds(mo); !s.ok()) return s;
   absl::StatusOr<uint64_t> n = store_->CountViews();
   if (!n.ok()) return n.status();
   if (*n == 0) {

@@ -17,6 +17,7 @@
 
 #include <cstdint>
 #include <functional>
+#include <map>
 #include <memory>
 #include <optional>
 #include <string>
@@ -39,9 +40,19 @@ struct ClientOptions {
   int keepalive_time_ms = 10000;     // ping an idle connection this often
   int keepalive_timeout_ms = 5000;   // and drop it when the ping is not answered in time
   int max_message_bytes = 16 << 20;  // largest request or response
-  // TLS: PEM root certificates; empty = plaintext (a trusted network). The server has no TLS
-  // yet; the field is here so that robots need no code change when it does.
+  // TLS: the PEM root certificates the server's certificate must chain to (the site CA);
+  // empty = plaintext, which the server accepts only on loopback unless started --insecure.
   std::string tls_root_certs_pem;
+  // mTLS: this client's PEM certificate chain and private key (both or neither; with TLS).
+  std::string tls_cert_chain_pem;
+  std::string tls_private_key_pem;
+  // The name the server's certificate is checked against when it is not the address's host
+  // (e.g. an IP address with a certificate for "odufinder.site"). Empty = the host.
+  std::string tls_server_name;
+  // A bearer token (`odufinder token new`), sent as "authorization: Bearer TOKEN" with every
+  // call. Refused (INVALID_ARGUMENT at Connect) without TLS to a non-loopback address: a token
+  // in plaintext is anyone's on the network.
+  std::string token;
   absl::Status Validate() const;
 };
 
@@ -166,6 +177,7 @@ struct ServerStats {
   bool retrain_running = false;
   RetrainProgress retrain_progress;
   uint64_t recognize_calls = 0, add_view_calls = 0;
+  std::map<std::string, uint64_t> calls_by_identity;  // per tokens-file name
 };
 
 class Client {
@@ -205,8 +217,9 @@ class Client {
   absl::StatusOr<bool> DeleteView(uint64_t view_id);                // true: the object went with it
   absl::StatusOr<uint64_t> DeleteObject(const std::string& label);  // views deleted
   absl::StatusOr<ServerStats> GetStats();
-  // A backup of the library written on the SERVER's machine at `server_path`. Bytes written.
-  absl::StatusOr<uint64_t> Backup(const std::string& server_path);
+  // A backup of the library written on the SERVER's machine, as file `name` in its
+  // --backup-dir (FAILED_PRECONDITION when it has none). Bytes written.
+  absl::StatusOr<uint64_t> Backup(const std::string& name);
   // grpc.health.v1: true when SERVING. UNAVAILABLE when the server cannot be reached.
   absl::StatusOr<bool> Health();
 

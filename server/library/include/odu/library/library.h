@@ -98,6 +98,22 @@ struct AddViewResult {
   int num_keypoints = 0;
 };
 
+// What a retrain may ask for, whoever asks (an admin's request or the server's first-model
+// flags), so that no option turns a retrain into a memory or CPU bomb: SIFT's memory grows
+// with the pixels (about 235 bytes a pixel with the doubled first octave), the tree with K^L,
+// the k-means with the training sample. StartRetrain refuses more with INVALID_ARGUMENT
+// naming the option, the value and the limit. Tighter than core/model_options.h's limits,
+// which also bound offline builds.
+struct RetrainBounds {
+  static constexpr int kMaxImageSide = 2048;       // features.max_image_side; 0 (never) refused
+  static constexpr int kMaxMinImageSide = 1024;    // features.min_image_side
+  static constexpr int kMaxKeypoints = 20000;      // features.max_keypoints; 0 (all) refused
+  static constexpr uint64_t kMaxWords = 1u << 21;  // tree.branching ^ tree.levels
+  static constexpr int kMaxIterations = 100;       // tree.max_iterations
+  static constexpr int kMaxTrainingDescriptors = 8'000'000;  // 1 GB of descriptors
+};
+absl::Status CheckRetrainBounds(const core::ModelOptions& options);
+
 struct RetrainParams {
   // Changes the current model's options (the first model's, before the first retrain) into
   // the new model's, which are then validated; nullptr keeps them. A non-OK status is the
@@ -189,6 +205,8 @@ class Library {
   // `cancelled` is polled between stages; CANCELLED when it returns true.
   absl::StatusOr<RecognizeResult> Recognize(const cv::Mat& image, const RecognizeParams& params,
                                             const std::function<bool()>& cancelled) const;
+  // A request_id seen before: the view stored then (duplicate = true) when the label and the
+  // image bytes are the same, ALREADY_EXISTS naming that view when either differs.
   absl::StatusOr<AddViewResult> AddView(const AddViewParams& params);
   // FAILED_PRECONDITION when a retrain runs (naming it) or the library has no views.
   absl::StatusOr<std::shared_ptr<RetrainJob>> StartRetrain(const RetrainParams& params);
@@ -205,6 +223,8 @@ class Library {
  private:
   struct Snapshot;
   class FeatureCache;
+  // OK when `p` is the request that stored `seen` again (same label and image bytes).
+  absl::Status SameRequest(const storage::ViewRecord& seen, const AddViewParams& p);
   class Retrain;  // the phases (retrain.cc)
   Library(std::unique_ptr<storage::Store> store, const LibraryOptions& options,
           std::unique_ptr<core::ThreadPool> housekeeping);
