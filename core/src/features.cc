@@ -1,14 +1,19 @@
 #include "odu/core/features.h"
 
 #include <algorithm>
+#include <chrono>
 #include <cmath>
+#include <memory>
 #include <numeric>
 #include <opencv2/features2d.hpp>
 #include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
+#include <system_error>
+#include <thread>
 
 #include "absl/strings/str_cat.h"
 #include "byte_io.h"
+#include "odu/core/mutex.h"
 
 namespace odu::core {
 
@@ -114,6 +119,43 @@ absl::StatusOr<cv::Mat> DecodeImage(const std::vector<uint8_t>& bytes) {
         absl::StrCat("image could not be decoded (", bytes.size(), " bytes)"));
   }
   return img;
+}
+
+absl::StatusOr<Features> ExtractFeaturesCancellable(const cv::Mat& image,
+                                                    const FeatureOptions& options,
+                                                    const std::function<bool()>& cancelled,
+                                                    std::thread* abandoned) {
+  struct State {
+    Mutex mu;
+    CondVar cv;
+    bool done ABSL_GUARDED_BY(mu) = false;
+    absl::StatusOr<Features> result ABSL_GUARDED_BY(mu);
+  };
+  auto state = std::make_shared<State>();
+  std::thread helper;
+  try {
+    helper = std::thread([state, image, options] {  // `image` shares the pixels: they stay
+      absl::StatusOr<Features> r = ExtractFeatures(image, options);
+      MutexLock lock(&state->mu);
+      state->result = std::move(r);
+      state->done = true;
+      state->cv.SignalAll();
+    });
+  } catch (const std::system_error& e) {
+    return absl::ResourceExhaustedError(
+        absl::StrCat("cannot start a thread for feature extraction: ", e.what()));
+  }
+  MutexLock lock(&state->mu);
+  while (!state->done) {
+    if (cancelled && cancelled()) {
+      *abandoned = std::move(helper);
+      return absl::CancelledError("cancelled during feature extraction");
+    }
+    state->cv.WaitUntil(&state->mu,
+                        std::chrono::steady_clock::now() + std::chrono::milliseconds(20));
+  }
+  helper.join();  // done: it only has to return
+  return std::move(state->result);
 }
 
 }  // namespace odu::core

@@ -2,9 +2,12 @@
 
 #include <gtest/gtest.h>
 
+#include <atomic>
+#include <chrono>
 #include <cmath>
 #include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
+#include <thread>
 
 #include "test_support.h"
 
@@ -127,6 +130,46 @@ TEST(FeaturesTest, DecodesJpeg) {
   absl::StatusOr<cv::Mat> img = DecodeImage(jpeg);
   ASSERT_TRUE(img.ok());
   EXPECT_EQ(img->channels(), 3);
+}
+
+TEST(FeaturesTest, CancellableExtractionGivesTheSameFeaturesOrStopsWhenCancelled) {
+  const cv::Mat img = testing::LoadSample("graf1.png");
+  FeatureOptions o;
+  absl::StatusOr<Features> plain = ExtractFeatures(img, o);
+  std::thread abandoned;
+  absl::StatusOr<Features> same = ExtractFeaturesCancellable(
+      img, o, [] { return false; }, &abandoned);
+  ASSERT_TRUE(plain.ok() && same.ok());
+  EXPECT_EQ(same->size(), plain->size());
+  EXPECT_EQ(cv::norm(same->descriptors, plain->descriptors, cv::NORM_L1), 0);
+  EXPECT_FALSE(abandoned.joinable()) << "nothing to abandon when it ran to the end";
+  EXPECT_EQ(ExtractFeaturesCancellable(
+                img, o, [] { return true; }, &abandoned)
+                .status()
+                .code(),
+            absl::StatusCode::kCancelled);
+  ASSERT_TRUE(abandoned.joinable());
+  abandoned.join();
+  // Cancelled while SIFT runs on a large image: CANCELLED, not the features (the helper is
+  // handed over and finishes alone; the image it holds stays valid after this scope).
+  std::atomic<bool> stop{false};
+  std::thread canceller([&] {
+    std::this_thread::sleep_for(std::chrono::milliseconds(30));
+    stop = true;
+  });
+  {
+    cv::Mat big;
+    cv::resize(img, big, cv::Size(4000, 3000));
+    o.max_image_side = 2048;
+    o.max_keypoints = 20000;
+    o.upsample_first_octave = true;
+    absl::StatusOr<Features> r = ExtractFeaturesCancellable(
+        big, o, [&stop] { return stop.load(); }, &abandoned);
+    EXPECT_EQ(r.status().code(), absl::StatusCode::kCancelled);
+  }
+  canceller.join();
+  ASSERT_TRUE(abandoned.joinable());
+  abandoned.join();  // the helper finishes on its own, on its own copy of the image
 }
 
 TEST(FeaturesTest, UntexturedImageGivesNoKeypoints) {

@@ -81,6 +81,13 @@ Library::~Library() {
     t = std::move(retrain_thread_);
   }
   if (t.joinable()) t.join();
+  // Extractions a cancelled retrain abandoned (FeaturesFromImage): each finishes its one view.
+  std::vector<std::thread> stragglers;
+  {
+    core::MutexLock lock(&stragglers_mu_);
+    stragglers.swap(stragglers_);
+  }
+  for (std::thread& s : stragglers) s.join();
   {
     core::MutexLock lock(&snapshot_mu_);
     snapshot_.reset();  // the served model is not retired: its words stay
@@ -298,13 +305,22 @@ absl::StatusOr<core::Features> ExtractMasked(const cv::Mat& image, const cv::Mat
 }  // namespace
 
 absl::StatusOr<core::Features> Library::FeaturesFromImage(uint64_t view_id,
-                                                          const core::FeatureOptions& options) {
+                                                          const core::FeatureOptions& options,
+                                                          const std::function<bool()>& cancelled) {
   absl::StatusOr<std::string> bytes = store_->LoadImage(view_id);
   if (!bytes.ok()) return bytes.status();
   std::vector<uint8_t> buf(bytes->begin(), bytes->end());
   absl::StatusOr<cv::Mat> img = core::DecodeImage(buf);
   if (!img.ok()) return Annotate(img.status(), absl::StrCat("stored image of view ", view_id));
-  return core::ExtractFeatures(*img, options);
+  if (!cancelled) return core::ExtractFeatures(*img, options);
+  std::thread abandoned;
+  absl::StatusOr<core::Features> f =
+      core::ExtractFeaturesCancellable(*img, options, cancelled, &abandoned);
+  if (abandoned.joinable()) {
+    core::MutexLock lock(&stragglers_mu_);
+    stragglers_.push_back(std::move(abandoned));  // joined by ~Library
+  }
+  return f;
 }
 
 absl::StatusOr<RecognizeResult> Library::Recognize(const cv::Mat& image,

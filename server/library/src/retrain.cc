@@ -20,59 +20,6 @@
 #include "odu/storage/sha256.h"
 
 namespace odu::library {
-namespace {
-
-// One stored image's features, extracted on a thread of its own while this one polls
-// `cancelled` every 20 ms: a cancel answers CANCELLED within that, however long SIFT takes on
-// the image (2.9 s a view at the retrain bounds, bench_bounds), and leaves the helper to finish
-// on its own, detached; it owns its input and its result, so it touches nothing the retrain or
-// the library may free.
-absl::StatusOr<core::Features> ExtractCancellable(std::string bytes,
-                                                  const core::FeatureOptions& options,
-                                                  uint64_t view_id,
-                                                  const std::function<bool()>& cancelled) {
-  struct State {
-    core::Mutex mu;
-    core::CondVar cv;
-    bool done ABSL_GUARDED_BY(mu) = false;
-    absl::StatusOr<core::Features> result ABSL_GUARDED_BY(mu);
-  };
-  auto state = std::make_shared<State>();
-  std::thread helper;
-  try {
-    helper = std::thread([state, bytes = std::move(bytes), options, view_id] {
-      absl::StatusOr<core::Features> r;
-      absl::StatusOr<cv::Mat> img =
-          core::DecodeImage(std::vector<uint8_t>(bytes.begin(), bytes.end()));
-      if (!img.ok()) {
-        r = Annotate(img.status(), absl::StrCat("stored image of view ", view_id));
-      } else {
-        r = core::ExtractFeatures(*img, options);
-      }
-      core::MutexLock lock(&state->mu);
-      state->result = std::move(r);
-      state->done = true;
-      state->cv.SignalAll();
-    });
-  } catch (const std::system_error& e) {
-    return absl::ResourceExhaustedError(
-        absl::StrCat("cannot start a thread for view ", view_id, "'s features: ", e.what()));
-  }
-  core::MutexLock lock(&state->mu);
-  while (!state->done) {
-    if (cancelled()) {
-      helper.detach();
-      return absl::CancelledError("retrain cancelled");
-    }
-    state->cv.WaitUntil(&state->mu,
-                        std::chrono::steady_clock::now() + std::chrono::milliseconds(20));
-  }
-  helper.join();  // done: it only has to return
-  return std::move(state->result);
-}
-
-}  // namespace
-
 class Library::Retrain {
  public:
   Retrain(Library& library, RetrainJob& job, const core::ModelOptions& options)
@@ -136,11 +83,10 @@ absl::Status Library::Retrain::Features() {
   for (size_t i = 0; i < todo->size(); ++i) {
     if (absl::Status s = StopIfCancelled(); !s.ok()) return s;
     const uint64_t id = (*todo)[i];
-    absl::StatusOr<std::string> bytes = lib_.store_->LoadImage(id);
+    // The extraction is abandoned on cancel (core::ExtractFeaturesCancellable, joined by
+    // ~Library): a cancel does not wait for the view in hand.
     absl::StatusOr<core::Features> f =
-        bytes.ok() ? ExtractCancellable(*std::move(bytes), mo_.features, id,
-                                        [this] { return job_.cancel_requested(); })
-                   : absl::StatusOr<core::Features>(bytes.status());
+        lib_.FeaturesFromImage(id, mo_.features, [this] { return job_.cancel_requested(); });
     if (absl::IsCancelled(f.status())) return f.status();
     absl::Status stored = f.ok() ? lib_.store_->PutFeatures(id, hash_, *f) : f.status();
     if (!stored.ok() && !absl::IsNotFound(stored)) {  // NOT_FOUND: deleted meanwhile

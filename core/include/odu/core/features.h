@@ -5,7 +5,9 @@
 #pragma once
 
 #include <cstdint>
+#include <functional>
 #include <opencv2/core.hpp>
+#include <thread>
 #include <vector>
 
 #include "absl/status/statusor.h"
@@ -57,6 +59,18 @@ struct FeatureOptions {
 // Extracts SIFT keypoints and descriptors from an 8-bit grayscale or BGR image.
 // Thread safety: safe to call concurrently (no shared state).
 absl::StatusOr<Features> ExtractFeatures(const cv::Mat& image, const FeatureOptions& options);
+
+// ExtractFeatures on a thread of its own while the calling thread polls `cancelled` every
+// 20 ms: CANCELLED within that once it returns true, however long SIFT takes on the image (a
+// retrain's cancel must not wait for the view in hand: 2.65 s at the retrain bounds, docs/
+// BENCHMARKS.md). The helper is then handed over in `*abandoned` (which must not be null): it
+// finishes on its own (it holds its own reference to the image and owns its result), and the
+// caller joins it before the process or anything it outlives ends. RESOURCE_EXHAUSTED when no
+// thread can be started.
+absl::StatusOr<Features> ExtractFeaturesCancellable(const cv::Mat& image,
+                                                    const FeatureOptions& options,
+                                                    const std::function<bool()>& cancelled,
+                                                    std::thread* abandoned);
 
 // Decodes an encoded image (JPEG, PNG, ...) to 8-bit BGR; INVALID_ARGUMENT when it is not one.
 absl::StatusOr<cv::Mat> DecodeImage(const std::vector<uint8_t>& bytes);

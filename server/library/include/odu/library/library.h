@@ -245,8 +245,12 @@ class Library {
   // made, for the caller to store (LoadSnapshot's repair, the retrain's catch-up at the swap).
   absl::StatusOr<std::vector<storage::Store::ViewWords>> IndexViewsWithoutWords(
       const std::vector<uint64_t>& ids, const core::FeatureOptions& options, core::Model& model);
-  absl::StatusOr<core::Features> FeaturesFromImage(uint64_t view_id,
-                                                   const core::FeatureOptions& options);
+  // A stored image's features; with `cancelled`, abandoned (CANCELLED) as soon as it returns
+  // true (core::ExtractFeaturesCancellable; the helper goes to stragglers_, joined by
+  // ~Library).
+  absl::StatusOr<core::Features> FeaturesFromImage(
+      uint64_t view_id, const core::FeatureOptions& options,
+      const std::function<bool()>& cancelled = nullptr);
   // What verification reads of a view: features and words from the store, through the cache.
   // `lenient`: a view deleted meanwhile reads as a view without features (no evidence), for a
   // retrain's calibration, which runs while views may be deleted; strict (NOT_FOUND fails the
@@ -267,6 +271,9 @@ class Library {
   mutable core::Mutex retrain_mu_;
   std::shared_ptr<RetrainJob> retrain_ ABSL_GUARDED_BY(retrain_mu_);
   std::thread retrain_thread_ ABSL_GUARDED_BY(retrain_mu_);
+  // Feature extractions a cancelled retrain left to finish (at most one per cancel).
+  core::Mutex stragglers_mu_;
+  std::vector<std::thread> stragglers_ ABSL_GUARDED_BY(stragglers_mu_);
   int64_t next_job_id_ ABSL_GUARDED_BY(retrain_mu_) = 1;
 
   // One thread deleting retired models' words; declared last so that it is stopped (running
