@@ -8,7 +8,7 @@ PACKAGES=(
   libgrpc++-dev protobuf-compiler-grpc libprotobuf-dev protobuf-compiler
   libabsl-dev libeigen3-dev libsqlite3-dev sqlite3 libspdlog-dev
   libgtest-dev libgmock-dev libbenchmark-dev
-  libcli11-dev nlohmann-json3-dev libpcl-dev libssl-dev python3 python3-yaml
+  libcli11-dev nlohmann-json3-dev libpcl-dev libssl-dev openssl python3 python3-yaml
   clang-14 clang-format clang-tidy-14
 )
 missing=()

@@ -248,7 +248,9 @@ absl::StatusOr<Identity> Service::Identify(grpc::CallbackServerContext* ctx, con
   if (std::shared_ptr<const grpc::AuthContext> auth = ctx->auth_context();
       auth != nullptr && auth->IsPeerAuthenticated()) {
     for (const grpc::string_ref& v : auth->FindPropertyValues("x509_common_name")) {
-      common_name = std::string(v.data(), v.size());
+      // The CA signed it, but it still reaches logs and statistics: escaped and cut like any
+      // caller string (a tokens-file name never needs escaping, so a match is unaffected).
+      common_name = EscapeForLog(std::string_view(v.data(), v.size()), 64);
       break;
     }
   }
@@ -275,7 +277,7 @@ absl::StatusOr<Identity> Service::Identify(grpc::CallbackServerContext* ctx, con
     who = table->FindCertificate(*common_name);
     if (!who) {
       return absl::UnauthenticatedError(absl::StrCat(
-          "the client certificate's common name ", QuoteForLog(*common_name),
+          "the client certificate's common name \"", *common_name, "\"",
           " is not an x509 line of the server's tokens file, and the call has no bearer token"));
     }
   } else {
