@@ -12,9 +12,6 @@
 //
 // Usage: bench_tls [--rounds=7] [--calls=200] [--handshakes=40] [--jpeg-kb=100] [--dir=/tmp]
 #include <grpcpp/grpcpp.h>
-#include <grpcpp/security/server_credentials.h>
-#include <grpcpp/security/tls_certificate_provider.h>
-#include <grpcpp/security/tls_credentials_options.h>
 #include <spdlog/sinks/basic_file_sink.h>
 #include <spdlog/spdlog.h>
 #include <unistd.h>
@@ -41,6 +38,7 @@
 #include "odufinder/v1/odufinder.grpc.pb.h"
 #include "service.h"
 #include "test_support.h"
+#include "tls.h"
 
 namespace {
 
@@ -196,16 +194,11 @@ int Main(int argc, char** argv) {
   if (!lib.ok()) Die(std::string(lib.status().message()));
   auto log = spdlog::basic_logger_mt("bench", "/dev/null");  // the call lines, as the server's
 
-  // The credentials odufinder-server builds for --tls-cert/--tls-key (main.cc): gRPC's
-  // file-watching provider, re-reading the files every second.
-  auto provider = std::make_shared<grpc::experimental::FileWatcherCertificateProvider>(
-      certs + "/server.key", certs + "/server.pem", 1);
-  grpc::experimental::TlsServerCredentialsOptions tso(provider);
-  tso.watch_identity_key_cert_pairs();
-  tso.set_cert_request_type(GRPC_SSL_DONT_REQUEST_CLIENT_CERTIFICATE);
   Endpoint plain = Serve(**lib, grpc::InsecureServerCredentials(), nullptr, log);
-  Endpoint tls =
-      Serve(**lib, grpc::experimental::TlsServerCredentials(tso), std::move(*tokens), log);
+  // The credentials odufinder-server builds for --tls-cert/--tls-key (tls.h).
+  Endpoint tls = Serve(
+      **lib, odu::server::TlsServerCredentials(certs + "/server.pem", certs + "/server.key", "", 1),
+      std::move(*tokens), log);
   grpc::SslCredentialsOptions sco;
   sco.pem_root_certs = ReadFile(certs + "/ca.pem");
   const auto tls_creds = grpc::SslCredentials(sco);

@@ -1,10 +1,10 @@
 #include "auth.h"
 
 #include <openssl/crypto.h>
-#include <openssl/evp.h>
 #include <sys/random.h>
 #include <sys/stat.h>
 
+#include <algorithm>
 #include <cerrno>
 #include <cstring>
 #include <fstream>
@@ -16,6 +16,7 @@
 #include "absl/strings/match.h"
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_split.h"
+#include "odu/storage/sha256.h"
 
 namespace odu::server {
 namespace {
@@ -24,35 +25,11 @@ namespace {
 absl::string_view A(std::string_view s) { return {s.data(), s.size()}; }
 std::string_view S(absl::string_view s) { return {s.data(), s.size()}; }
 
-bool Sha256(std::string_view bytes, std::array<uint8_t, 32>* out) {
-  unsigned int len = 0;
-  return EVP_Digest(bytes.data(), bytes.size(), out->data(), &len, EVP_sha256(), nullptr) == 1 &&
-         len == 32;
-}
-
-bool ParseHex32(std::string_view hex, std::array<uint8_t, 32>* out) {
-  if (hex.size() != 64) return false;
-  auto nibble = [](char c) -> int {
-    if (c >= '0' && c <= '9') return c - '0';
-    if (c >= 'a' && c <= 'f') return c - 'a' + 10;
-    return -1;  // uppercase is refused: the format says lowercase
-  };
-  for (size_t i = 0; i < 32; ++i) {
-    const int hi = nibble(hex[2 * i]), lo = nibble(hex[2 * i + 1]);
-    if (hi < 0 || lo < 0) return false;
-    (*out)[i] = static_cast<uint8_t>(hi * 16 + lo);
-  }
-  return true;
-}
-
-std::string Hex(const std::array<uint8_t, 32>& d) {
-  static constexpr char kDigits[] = "0123456789abcdef";
-  std::string s;
-  for (uint8_t b : d) {
-    s += kDigits[b >> 4];
-    s += kDigits[b & 15];
-  }
-  return s;
+// The tokens file's hash field: SHA-256 as storage::Sha256Hex writes it (64 lowercase hex).
+bool IsLowerHexSha256(std::string_view hex) {
+  return hex.size() == 64 && std::all_of(hex.begin(), hex.end(), [](char c) {
+           return (c >= '0' && c <= '9') || (c >= 'a' && c <= 'f');
+         });
 }
 
 }  // namespace
@@ -150,20 +127,19 @@ absl::StatusOr<TokenTable> TokenTable::Parse(std::string_view text, std::string_
       t.certificates_.push_back({std::string(f[0]), *role, "certificate"});
       continue;
     }
-    TokenEntry e{std::string(f[0]), *role, {}};
-    if (!ParseHex32(f[2], &e.sha256)) {
+    if (!IsLowerHexSha256(f[2])) {
       return fail(
           "third field is neither x509 nor a SHA-256 in lowercase hex (64 characters); "
           "the file holds hashes of tokens, never the tokens (odufinder token new)");
     }
-    t.tokens_.push_back(std::move(e));
+    t.tokens_.push_back({std::string(f[0]), *role, std::string(f[2])});
   }
   return t;
 }
 
 std::optional<Identity> TokenTable::FindToken(std::string_view token) const {
-  std::array<uint8_t, 32> digest{};
-  if (!Sha256(token, &digest)) return std::nullopt;
+  const std::string digest = storage::Sha256Hex(token);
+  if (digest.size() != 64) return std::nullopt;  // OpenSSL failed
   const TokenEntry* found = nullptr;
   for (const TokenEntry& e : tokens_) {
     // Every entry is compared, whatever matched before: the time does not depend on where
@@ -258,9 +234,7 @@ absl::StatusOr<std::string> NewToken() {
 }
 
 std::string TokenFileLine(std::string_view name, Role role, std::string_view token) {
-  std::array<uint8_t, 32> d{};
-  Sha256(token, &d);
-  return absl::StrCat(A(name), "\t", RoleName(role), "\t", Hex(d));
+  return absl::StrCat(A(name), "\t", RoleName(role), "\t", storage::Sha256Hex(token));
 }
 
 }  // namespace odu::server

@@ -10,7 +10,6 @@
 // hashes, never tokens: reading it does not let anyone call the server.
 #pragma once
 
-#include <array>
 #include <chrono>
 #include <cstdint>
 #include <functional>
@@ -65,7 +64,7 @@ class TokenTable {
   struct TokenEntry {
     std::string name;
     Role role;
-    std::array<uint8_t, 32> sha256;
+    std::string sha256;  // 64 lowercase hex, as storage::Sha256Hex writes it
   };
   std::vector<TokenEntry> tokens_;
   std::vector<Identity> certificates_;

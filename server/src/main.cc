@@ -11,8 +11,6 @@
 #include <grpcpp/ext/proto_server_reflection_plugin.h>
 #include <grpcpp/grpcpp.h>
 #include <grpcpp/security/server_credentials.h>
-#include <grpcpp/security/tls_certificate_provider.h>
-#include <grpcpp/security/tls_credentials_options.h>
 #include <openssl/pem.h>
 #include <openssl/x509.h>
 #include <signal.h>
@@ -45,6 +43,7 @@
 #include "odu/library/library.h"
 #include "odu/storage/sqlite_store.h"
 #include "service.h"
+#include "tls.h"
 
 namespace {
 
@@ -87,7 +86,6 @@ struct ServerFlags {
   int tls_reload_seconds = 1;
   bool insecure = false;
   std::string auth_tokens;
-  std::string backup_dir;
   std::string audit_log;
 };
 
@@ -114,7 +112,7 @@ void AddServerFlags(CLI::App* app, ServerFlags* f) {
   app->add_option("--auth-tokens", f->auth_tokens,
                   "tokens file (NAME TAB ROLE TAB SHA256 lines): callers need a token or a "
                   "known client certificate; without it every caller is admin");
-  app->add_option("--backup-dir", f->backup_dir,
+  app->add_option("--backup-dir", f->service.backup_dir,
                   "folder Backup writes into (by file name); without it Backup is refused");
   app->add_option("--audit-log", f->audit_log,
                   "append the audit lines (one JSON object per call that changes the library) "
@@ -302,19 +300,8 @@ absl::Status CheckTransport(const ServerFlags& f) {
 
 std::shared_ptr<grpc::ServerCredentials> ServerCredentials(const ServerFlags& f) {
   if (f.tls_cert.empty()) return grpc::InsecureServerCredentials();
-  // gRPC re-reads the files every interval and uses what it read for new handshakes; the
-  // connections already up keep theirs (rotation drops nothing).
-  auto provider = std::make_shared<grpc::experimental::FileWatcherCertificateProvider>(
-      f.tls_key, f.tls_cert, f.tls_client_ca, static_cast<unsigned>(f.tls_reload_seconds));
-  grpc::experimental::TlsServerCredentialsOptions options(provider);
-  options.watch_identity_key_cert_pairs();
-  if (f.tls_client_ca.empty()) {
-    options.set_cert_request_type(GRPC_SSL_DONT_REQUEST_CLIENT_CERTIFICATE);
-  } else {
-    options.watch_root_certs();
-    options.set_cert_request_type(GRPC_SSL_REQUEST_AND_REQUIRE_CLIENT_CERTIFICATE_AND_VERIFY);
-  }
-  return grpc::experimental::TlsServerCredentials(options);
+  return odu::server::TlsServerCredentials(f.tls_cert, f.tls_key, f.tls_client_ca,
+                                           static_cast<unsigned>(f.tls_reload_seconds));
 }
 
 // The gRPC server with our services, listening; null (or *port 0) when it cannot listen.
@@ -389,9 +376,10 @@ int Main(int argc, char** argv) {
     if (!tokens.ok()) return Fail(tokens.status(), 2);
     flags.service.tokens = *std::move(tokens);
   }
-  if (!flags.backup_dir.empty()) {
-    if (absl::Status s = odu::server::CheckBackupDir(flags.backup_dir); !s.ok()) return Fail(s, 2);
-    flags.service.backup_dir = flags.backup_dir;
+  if (!flags.service.backup_dir.empty()) {
+    if (absl::Status s = odu::server::CheckBackupDir(flags.service.backup_dir); !s.ok()) {
+      return Fail(s, 2);
+    }
   }
   if (!flags.audit_log.empty()) {
     try {
@@ -420,7 +408,8 @@ int Main(int argc, char** argv) {
           : absl::StrCat(flags.service.tokens->table()->tokens(), " tokens, ",
                          flags.service.tokens->table()->certificates(), " certificate names from ",
                          flags.auth_tokens),
-      "; backups: ", flags.backup_dir.empty() ? "refused (no --backup-dir)" : flags.backup_dir));
+      "; backups: ",
+      flags.service.backup_dir.empty() ? "refused (no --backup-dir)" : flags.service.backup_dir));
 
   log.Info(HugePagesReport());
   SetOpenCvThreads(flags.opencv_threads, log);
