@@ -20,7 +20,8 @@ target_link_libraries(odu_auth
   PUBLIC odu_core odu_storage odu_input_check absl::status absl::statusor
   PRIVATE OpenSSL::Crypto absl::strings absl::str_format absl::flat_hash_map odu_warnings)
 
-add_library(odu_server STATIC src/health.cc src/model_options_proto.cc src/service.cc src/tls.cc)
+add_library(odu_server STATIC src/health.cc src/model_options_proto.cc src/service.cc src/tls.cc
+                       src/transport.cc)
 add_library(odu::server ALIAS odu_server)
 target_include_directories(odu_server PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/src)
 target_link_libraries(odu_server

@@ -49,7 +49,7 @@ target_include_directories(odu_test_reflection_proto SYSTEM PUBLIC ${CMAKE_CURRE
 target_link_libraries(odu_test_reflection_proto PUBLIC protobuf::libprotobuf gRPC::grpc++)
 
 add_executable(server_test server_harness.cc server_test.cc)
-target_link_libraries(server_test PRIVATE odu_proto odu_test_reflection_proto odu_test_support
+target_link_libraries(server_test PRIVATE odu_proto odu_client odu_test_reflection_proto odu_test_support
                                           odu_core nlohmann_json::nlohmann_json GTest::gtest_main
                                           gRPC::grpc++ ${OpenCV_LIBS} SQLite::SQLite3
                                           Threads::Threads odu_warnings)

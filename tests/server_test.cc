@@ -30,6 +30,7 @@
 #include "google/protobuf/descriptor.pb.h"
 #include "grpc/reflection/v1alpha/reflection.grpc.pb.h"
 #include "nlohmann/json.hpp"
+#include "odu/client/client.h"
 #include "server_harness.h"
 #include "test_support.h"
 
@@ -1085,6 +1086,147 @@ TEST(Server, ConcurrencyLimitRejectsExcessRecognize) {
             << " RESOURCE_EXHAUSTED\n";
   EXPECT_GE(ok, 1);
   EXPECT_GE(exhausted, 1);
+}
+
+TEST(Server, OneCallerCannotTakeEverySlot) {
+  // 4 slots, a caller's share 0.5: one connection gets 2, the next caller still gets in.
+  std::unique_ptr<ServerProcess> server =
+      StartTrained({"--max-concurrent-recognize", "4", "--workers", "1"});
+  ASSERT_NE(server, nullptr);
+  constexpr int kCalls = 6;
+  std::shared_ptr<grpc::Channel> greedy = server->NewChannel();
+  std::latch start(kCalls + 1);
+  std::vector<grpc::Status> statuses(kCalls);
+  std::vector<std::string> retry_after(kCalls);
+  std::vector<std::thread> threads;
+  for (int i = 0; i < kCalls; ++i) {
+    threads.emplace_back([&, i] {
+      auto stub = v1::Odufinder::NewStub(greedy);
+      v1::RecognizeRequest req;
+      req.set_image(LargeQuery());
+      v1::RecognizeResponse r;
+      start.arrive_and_wait();
+      std::unique_ptr<grpc::ClientContext> ctx = ContextWithTimeout(kCallTimeout);
+      statuses[i] = stub->Recognize(ctx.get(), req, &r);
+      const auto& trailers = ctx->GetServerTrailingMetadata();
+      if (auto it = trailers.find("odu-retry-after-ms"); it != trailers.end()) {
+        retry_after[i] = std::string(it->second.data(), it->second.size());
+      }
+    });
+  }
+  start.arrive_and_wait();
+  std::this_thread::sleep_for(300ms);  // the greedy caller's calls have arrived
+  v1::RecognizeResponse other;
+  const grpc::Status other_status = Recognize(server->stub(), Catalog()[1].query, &other);
+  for (std::thread& t : threads) t.join();
+  int ok = 0, refused = 0;
+  for (int i = 0; i < kCalls; ++i) {
+    if (statuses[i].ok()) {
+      ++ok;
+    } else {
+      ++refused;
+      EXPECT_EQ(statuses[i].error_code(), grpc::RESOURCE_EXHAUSTED) << statuses[i].error_message();
+      EXPECT_TRUE(Contains(statuses[i].error_message(), "this caller already has 2 of the 4"))
+          << statuses[i].error_message();
+      EXPECT_EQ(retry_after[i], "100");
+    }
+  }
+  std::cout << kCalls << " concurrent Recognize on one connection, 4 slots, share 0.5: " << ok
+            << " OK, " << refused << " refused; another connection: "
+            << (other_status.ok() ? "OK" : other_status.error_message()) << "\n";
+  EXPECT_EQ(ok, 2);
+  EXPECT_TRUE(other_status.ok()) << other_status.error_code() << " "
+                                 << other_status.error_message();
+  EXPECT_EQ(FirstLabel(other), Catalog()[1].label);
+}
+
+// A robot's connection kept open without calls, with the client library's own keepalive (a
+// ping every 10 s), is neither closed by the server (GOAWAY too_many_pings) nor by the client's
+// ping timeout: its next call goes over the same connection (the same client port in the
+// server's call lines). ODU_IDLE_SECONDS shortens the idle spell (default 180).
+TEST(Server, IdleClientConnectionIsKeptAndReused) {
+  std::unique_ptr<ServerProcess> server = StartEmpty();
+  ASSERT_NE(server, nullptr);
+  odu::client::ClientOptions options;
+  options.address = "127.0.0.1:" + std::to_string(server->port());
+  absl::StatusOr<std::unique_ptr<odu::client::Client>> client =
+      odu::client::Client::Connect(options);
+  ASSERT_TRUE(client.ok()) << client.status();
+  ASSERT_TRUE((*client)->GetStats().ok());
+  double idle_s = 180;
+  if (const char* e = std::getenv("ODU_IDLE_SECONDS")) idle_s = std::atof(e);
+  std::this_thread::sleep_for(std::chrono::milliseconds(static_cast<int64_t>(idle_s * 1000)));
+  absl::StatusOr<odu::client::ServerStats> after = (*client)->GetStats();
+  ASSERT_TRUE(after.ok()) << after.status();
+  // "GetStats ipv4:127.0.0.1:PORT ...": the client side's port of each call's connection.
+  std::vector<std::string> peers;
+  const std::regex line(R"(GetStats (ipv4:127\.0\.0\.1:[0-9]+) )");
+  const std::string log = server->Log();
+  for (std::sregex_iterator it(log.begin(), log.end(), line), end; it != end; ++it) {
+    peers.push_back((*it)[1]);
+  }
+  ASSERT_EQ(peers.size(), 2u) << log;
+  EXPECT_EQ(peers[0], peers[1]) << "the idle connection was replaced after " << idle_s << " s";
+  EXPECT_FALSE(Contains(log, "too_many_pings")) << log;
+  std::cout << "idle " << idle_s << " s with client keepalive " << options.keepalive_time_ms
+            << " ms: the next call reused " << peers[1] << "\n";
+}
+
+// 30 robots upload a 15 MB request each at the same moment, each on its own connection. What
+// gRPC buffers before a handler runs is bounded by --memory-quota-mb (transport.h): the
+// server's peak RSS grows by less than 1.5 x the quota + 64 MB (the requests being checked and
+// the allocator's slack), and the calls it could not buffer are refused, not queued in memory.
+TEST(Server, ConcurrentLargeUploadsStayWithinTheMemoryQuota) {
+  int64_t quota_mb = 128;
+  if (const char* e = std::getenv("ODU_QUOTA_MB")) quota_mb = std::atoll(e);
+  std::unique_ptr<ServerProcess> server =
+      StartEmpty({"--memory-quota-mb", std::to_string(quota_mb)});
+  ASSERT_NE(server, nullptr);
+  const std::optional<int64_t> before_kb = server->ProcStatusKb("VmHWM");
+  ASSERT_TRUE(before_kb.has_value());
+  constexpr int kCalls = 30;
+  std::string payload(15 << 20, '\0');
+  std::mt19937 rng(7);
+  for (char& c : payload) c = static_cast<char>(rng());
+  payload[0] = '\xff';
+  payload[1] = '\xd8';  // a JPEG's first bytes; the rest does not decode
+  std::latch start(kCalls);
+  std::vector<grpc::Status> statuses(kCalls);
+  std::vector<std::thread> threads;
+  for (int i = 0; i < kCalls; ++i) {
+    threads.emplace_back([&, i] {
+      std::shared_ptr<grpc::Channel> channel = server->NewChannel();
+      auto stub = v1::Odufinder::NewStub(channel);
+      v1::RecognizeRequest req;
+      req.set_image(payload);
+      v1::RecognizeResponse r;
+      start.arrive_and_wait();
+      statuses[i] = Recognize(*stub, req, &r);
+    });
+  }
+  for (std::thread& t : threads) t.join();
+  const std::optional<int64_t> after_kb = server->ProcStatusKb("VmHWM");
+  ASSERT_TRUE(after_kb.has_value());
+  std::map<int, int> codes;
+  for (const grpc::Status& s : statuses) ++codes[s.error_code()];
+  const double growth_mb = (*after_kb - *before_kb) / 1024.0;
+  std::cout << kCalls << " concurrent 15 MB uploads, --memory-quota-mb " << quota_mb
+            << ": peak RSS +" << growth_mb << " MB; codes";
+  for (auto [code, n] : codes) std::cout << " " << code << ":" << n;
+  std::cout << "\n";
+  // Refused calls: RESOURCE_EXHAUSTED for a stream gRPC would not buffer, UNAVAILABLE for a
+  // connection its memory reclaimer closed (a client retries on both). The rest get as far as
+  // the image check.
+  for (const grpc::Status& s : statuses) {
+    EXPECT_TRUE(s.error_code() == grpc::INVALID_ARGUMENT ||
+                s.error_code() == grpc::RESOURCE_EXHAUSTED || s.error_code() == grpc::UNAVAILABLE)
+        << s.error_code() << " " << s.error_message();
+  }
+  // Measured on 2 cores (quota 64 / 128 / 256 MB): +108 / +197 / +323 MB; unbounded: +355 MB
+  // (loopback; slow links let every message build up: 30 x 15 MB x 2 copies).
+  EXPECT_LT(growth_mb, quota_mb * 1.5 + 64) << "quota " << quota_mb << " MB";
+  EXPECT_TRUE(server->running());
+  EXPECT_EQ(Health(*server), grpc::health::v1::HealthCheckResponse::SERVING);
 }
 
 // --- retrain ---------------------------------------------------------------------------------

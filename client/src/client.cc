@@ -5,9 +5,12 @@
 #include <algorithm>
 #include <atomic>
 #include <chrono>
+#include <optional>
 #include <random>
+#include <string_view>
 #include <thread>
 
+#include "absl/strings/numbers.h"
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_format.h"
 #include "grpc/health/v1/health.grpc.pb.h"
@@ -42,6 +45,20 @@ absl::Status FromGrpc(const grpc::Status& s, const std::string& address) {
     msg = absl::StrCat("deadline exceeded talking to ", address, ": ", msg);
   }
   return absl::Status(static_cast<absl::StatusCode>(s.error_code()), msg);
+}
+
+// The server's "odu-retry-after-ms" trailer on a RESOURCE_EXHAUSTED admission refusal.
+std::optional<double> RetryAfterMs(const grpc::Status& s, const grpc::ClientContext& ctx) {
+  if (s.error_code() != grpc::RESOURCE_EXHAUSTED) return std::nullopt;
+  const auto& trailers = ctx.GetServerTrailingMetadata();
+  auto it = trailers.find("odu-retry-after-ms");
+  if (it == trailers.end()) return std::nullopt;
+  double ms = 0;
+  if (!absl::SimpleAtod(absl::string_view(it->second.data(), it->second.size()), &ms) ||
+      !(ms >= 0) || ms > 60000) {
+    return std::nullopt;
+  }
+  return ms;
 }
 
 Detection FromProto(const v1::Detection& d) {
@@ -203,11 +220,21 @@ struct Client::Impl {
       ctx.set_deadline(DeadlineIn(std::max(0.001, left_ms / 1000)));
       Authorize(&ctx);
       s = rpc(&ctx);
-      const bool retryable =
-          s.error_code() == grpc::UNAVAILABLE || s.error_code() == grpc::CANCELLED;
-      if (!retryable || attempt >= options.max_attempts) return s;
-      std::uniform_real_distribution<double> jitter(0.8, 1.2);
-      const double sleep_ms = std::min(backoff, options.max_backoff_s) * 1000 * jitter(rng);
+      const bool down = s.error_code() == grpc::UNAVAILABLE || s.error_code() == grpc::CANCELLED;
+      // An admission refusal (the server's slots are full) says when to come back.
+      const std::optional<double> retry_after_ms = RetryAfterMs(s, ctx);
+      if ((!down && !retry_after_ms) || attempt >= options.max_attempts) return s;
+      double sleep_ms;
+      if (retry_after_ms) {
+        // Full jitter over [0, 2 x max(hint, backoff)]: robots refused together come back
+        // spread out, not in lockstep.
+        std::uniform_real_distribution<double> spread(0.0, 2.0);
+        sleep_ms = std::max(*retry_after_ms, std::min(backoff, options.max_backoff_s) * 1000) *
+                   spread(rng);
+      } else {
+        std::uniform_real_distribution<double> jitter(0.8, 1.2);
+        sleep_ms = std::min(backoff, options.max_backoff_s) * 1000 * jitter(rng);
+      }
       if (NowMs() - start + sleep_ms >= budget_ms) return s;
       std::this_thread::sleep_for(std::chrono::microseconds(static_cast<int64_t>(sleep_ms * 1000)));
       backoff *= 2;

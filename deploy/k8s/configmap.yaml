@@ -10,6 +10,10 @@ data:
     db = "/var/lib/odufinder/library.db"
     log-format = "json"
     max-concurrent-recognize = 8
+    caller-share = 0.5
+    memory-quota-mb = 512
+    # connections live long behind a Service: rebalance over replicas every 30 minutes
+    max-connection-age-seconds = 1800
     max-message-bytes = 16777216
     max-image-pixels = 40000000
     drain-seconds = 20

@@ -44,6 +44,7 @@
 #include "odu/storage/sqlite_store.h"
 #include "service.h"
 #include "tls.h"
+#include "transport.h"
 
 namespace {
 
@@ -87,6 +88,25 @@ struct ServerFlags {
   bool insecure = false;
   std::string auth_tokens;
   std::string audit_log;
+  // Connections (transport.h), in the flags' units.
+  double min_client_ping_s = 5, keepalive_s = 60, keepalive_timeout_s = 20;
+  double max_connection_idle_s = 1800, max_connection_age_s = 0, max_connection_age_grace_s = 300;
+  int max_streams_per_connection = 16;
+  int64_t memory_quota_mb = 512;
+
+  odu::server::TransportOptions Transport() const {
+    const auto ms = [](double s) { return static_cast<int64_t>(s * 1000); };
+    odu::server::TransportOptions t;
+    t.min_client_ping_interval_ms = static_cast<int>(ms(min_client_ping_s));
+    t.keepalive_time_ms = static_cast<int>(ms(keepalive_s));
+    t.keepalive_timeout_ms = static_cast<int>(ms(keepalive_timeout_s));
+    t.max_connection_idle_ms = ms(max_connection_idle_s);
+    t.max_connection_age_ms = ms(max_connection_age_s);
+    t.max_connection_age_grace_ms = ms(max_connection_age_grace_s);
+    t.max_streams_per_connection = max_streams_per_connection;
+    t.memory_quota_bytes = memory_quota_mb << 20;
+    return t;
+  }
 };
 
 // Registers every flag of `f` on `app`, in the order --help lists them.
@@ -133,6 +153,45 @@ void AddServerFlags(CLI::App* app, ServerFlags* f) {
   app->add_option("--max-concurrent-add-view", f->service.max_concurrent_add_view,
                   "AddView calls queued or running; more fail with RESOURCE_EXHAUSTED")
       ->check(CLI::Range(1, 10000))
+      ->capture_default_str();
+  app->add_option("--caller-share", f->service.caller_share,
+                  "share of the Recognize and AddView slots one caller (a token's or client "
+                  "certificate's name; without --auth-tokens, one connection) may hold")
+      ->check(CLI::Range(0.01, 1.0))
+      ->capture_default_str();
+  app->add_option("--min-client-ping-seconds", f->min_client_ping_s,
+                  "shortest interval between a client's pings on a connection without calls "
+                  "(more often: GOAWAY too_many_pings; the client library pings every 10 s)")
+      ->check(CLI::Range(1.0, 3600.0))
+      ->capture_default_str();
+  app->add_option("--keepalive-seconds", f->keepalive_s,
+                  "the server pings a connection without calls this often")
+      ->check(CLI::Range(1.0, 86400.0))
+      ->capture_default_str();
+  app->add_option("--keepalive-timeout-seconds", f->keepalive_timeout_s,
+                  "and closes it when the ping is not answered in time")
+      ->check(CLI::Range(1.0, 3600.0))
+      ->capture_default_str();
+  app->add_option("--max-connection-idle-seconds", f->max_connection_idle_s,
+                  "close a connection without calls for this long (0 = never)")
+      ->check(CLI::Range(0.0, 2e6))
+      ->capture_default_str();
+  app->add_option("--max-connection-age-seconds", f->max_connection_age_s,
+                  "ask a connection this old to go, so clients spread over replicas (0 = never)")
+      ->check(CLI::Range(0.0, 2e6))
+      ->capture_default_str();
+  app->add_option("--max-connection-age-grace-seconds", f->max_connection_age_grace_s,
+                  "how long an aged connection's calls may still run")
+      ->check(CLI::Range(0.0, 2e6))
+      ->capture_default_str();
+  app->add_option("--max-streams-per-connection", f->max_streams_per_connection,
+                  "calls one connection may have open at once (HTTP/2 streams)")
+      ->check(CLI::Range(1, 10000))
+      ->capture_default_str();
+  app->add_option("--memory-quota-mb", f->memory_quota_mb,
+                  "memory gRPC may hold for all connections' buffers, received requests "
+                  "included; above it streams are refused with RESOURCE_EXHAUSTED (0 = unbounded)")
+      ->check(CLI::Range(int64_t{0}, int64_t{1} << 20))
       ->capture_default_str();
   app->add_option("--max-message-bytes", f->max_message_bytes,
                   "largest request accepted; larger ones get RESOURCE_EXHAUSTED")
@@ -310,6 +369,7 @@ std::unique_ptr<grpc::Server> StartServer(const ServerFlags& f, grpc::Service* s
   grpc::reflection::InitProtoReflectionServerBuilderPlugin();
   grpc::ServerBuilder builder;
   builder.AddListeningPort(f.listen, ServerCredentials(f), port);
+  odu::server::ApplyTransport(f.Transport(), &builder);
   builder.SetMaxReceiveMessageSize(static_cast<int>(f.max_message_bytes));
   builder.SetMaxSendMessageSize(static_cast<int>(f.max_message_bytes));
   builder.RegisterService(service);
@@ -364,6 +424,7 @@ int Main(int argc, char** argv) {
   const sigset_t signals = BlockStopSignals();
   const ServerLog log = StartLogging(flags);
   flags.service.json_logs = log.json;
+  if (absl::Status s = flags.Transport().Validate(); !s.ok()) return Fail(s, 2);
   if (absl::Status s = flags.service.image_limits.Validate(); !s.ok()) return Fail(s, 2);
   if (absl::Status s = flags.library.model.Validate(); !s.ok()) return Fail(s, 2);
   if (absl::Status s = odu::library::CheckRetrainBounds(flags.library.model); !s.ok()) {

@@ -3,6 +3,7 @@
 #include <spdlog/spdlog.h>
 
 #include <chrono>
+#include <cmath>
 #include <ctime>
 #include <filesystem>
 #include <nlohmann/json.hpp>
@@ -16,6 +17,12 @@
 namespace odu::server {
 namespace v1 = odufinder::v1;
 namespace {
+
+// An admission refusal's trailer: the call may be retried after about this long (the client
+// library backs off with jitter from it; docs/FLEET.md). Other RESOURCE_EXHAUSTED answers (a
+// message too large, gRPC's memory quota) carry none and are not retried.
+constexpr char kRetryAfterKey[] = "odu-retry-after-ms";
+constexpr char kRetryAfterMs[] = "100";
 
 double NowSeconds() {
   return std::chrono::duration<double>(std::chrono::steady_clock::now().time_since_epoch()).count();
@@ -299,13 +306,37 @@ absl::Status Service::Permit(const Identity& who, const char* method) {
   return absl::OkStatus();
 }
 
-absl::Status Service::Authorize(grpc::CallbackServerContext* ctx, const char* method,
-                                CallLog* log) {
+absl::Status Service::Authorize(grpc::CallbackServerContext* ctx, const char* method, CallLog* log,
+                                std::string* caller) {
   absl::StatusOr<Identity> who = Identify(ctx, method);
   if (!who.ok()) return who.status();
   log->SetIdentity(*who);
   CountCall(who->name);
+  // Whose share of the call slots this call takes: a known identity's, else the connection's
+  // (every caller is "anonymous" without tokens or client certificates).
+  *caller = who->via == "none" ? "peer " + ctx->peer() : "identity " + who->name;
   return Permit(*who, method);
+}
+
+int Service::CallerLimit(int limit) const {
+  return std::max(1, static_cast<int>(std::ceil(limit * options_.caller_share)));
+}
+
+bool Service::TakeCallerSlot(const std::string& key, int caller_limit) {
+  core::MutexLock lock(&slots_mu_);
+  int& held = caller_slots_[key];
+  if (held >= caller_limit) {
+    if (held == 0) caller_slots_.erase(key);
+    return false;
+  }
+  ++held;
+  return true;
+}
+
+void Service::ReleaseCallerSlot(const std::string& key) {
+  core::MutexLock lock(&slots_mu_);
+  auto it = caller_slots_.find(key);
+  if (it != caller_slots_.end() && --it->second <= 0) caller_slots_.erase(it);
 }
 
 void Service::CountCall(const std::string& identity) {
@@ -319,7 +350,8 @@ grpc::ServerUnaryReactor* Service::Run(grpc::CallbackServerContext* ctx, const c
                                        std::string_view target, std::string_view robot_id) {
   grpc::ServerUnaryReactor* reactor = ctx->DefaultReactor();
   auto log = std::make_shared<CallLog>(*this, ctx, method, target, robot_id);
-  if (absl::Status s = Authorize(ctx, method, log.get()); !s.ok()) {
+  std::string caller;
+  if (absl::Status s = Authorize(ctx, method, log.get(), &caller); !s.ok()) {
     log->Done(ToGrpc(s), library_.model_version());
     reactor->Finish(ToGrpc(s));
     return reactor;
@@ -337,10 +369,26 @@ grpc::ServerUnaryReactor* Service::Run(grpc::CallbackServerContext* ctx, const c
                    absl::StrCat(method, ": ", limit,
                                 " calls are already queued or running; retry with backoff"));
     log->Done(s, library_.model_version());
+    ctx->AddTrailingMetadata(kRetryAfterKey, kRetryAfterMs);
     reactor->Finish(s);
     return reactor;
   }
-  pool_->Submit([this, ctx, reactor, log, in_flight, call, work = std::move(work)]() mutable {
+  // One caller (a robot, or one connection without identities) may hold only its share of
+  // the slots, so that it cannot starve the others.
+  std::string slot_key = absl::StrCat(method, " ", caller);
+  if (const int caller_limit = CallerLimit(limit); !TakeCallerSlot(slot_key, caller_limit)) {
+    in_flight->fetch_sub(1);
+    grpc::Status s(
+        grpc::RESOURCE_EXHAUSTED,
+        absl::StrCat(method, ": this caller already has ", caller_limit, " of the ", limit,
+                     " slots (--caller-share ", options_.caller_share, "); retry with backoff"));
+    log->Done(s, library_.model_version());
+    ctx->AddTrailingMetadata(kRetryAfterKey, kRetryAfterMs);
+    reactor->Finish(s);
+    return reactor;
+  }
+  pool_->Submit([this, ctx, reactor, log, in_flight, call, work = std::move(work),
+                 slot_key = std::move(slot_key)]() mutable {
     grpc::Status s;
     int64_t version = library_.model_version();
     if (Expired(ctx)) {
@@ -350,6 +398,7 @@ grpc::ServerUnaryReactor* Service::Run(grpc::CallbackServerContext* ctx, const c
       s = work(&version);
     }
     in_flight->fetch_sub(1);
+    ReleaseCallerSlot(slot_key);
     log->Done(s, version);
     reactor->Finish(s);
     call.reset();
@@ -743,7 +792,9 @@ grpc::ServerWriteReactor<v1::RetrainProgress>* Service::Retrain(grpc::CallbackSe
     log->Done(s, library_.model_version());
     return new ImmediateWriteReactor(s);
   };
-  if (absl::Status s = Authorize(ctx, "Retrain", log.get()); !s.ok()) return fail(ToGrpc(s));
+  std::string caller;  // a retrain takes no call slot: only one runs at a time
+  if (absl::Status s = Authorize(ctx, "Retrain", log.get(), &caller); !s.ok())
+    return fail(ToGrpc(s));
   std::shared_ptr<CallToken> call = Enter();
   if (call == nullptr) return fail(ShuttingDown());
   // The options set in the request on top of the current model's; StartRetrain validates

@@ -36,6 +36,9 @@ struct ServiceOptions {
   int workers = 2;                   // threads for decoding, features, storage
   int max_concurrent_recognize = 8;  // queued + running; beyond: RESOURCE_EXHAUSTED
   int max_concurrent_add_view = 8;
+  // The share of each limit one caller may hold (at least one slot): a caller is a token's or
+  // client certificate's identity, or, without either, one connection (gRPC peer).
+  double caller_share = 0.5;
   ImageLimits image_limits;
   bool json_logs = false;  // one JSON object per call
   // --auth-tokens: who may call what (auth.h). Null: every caller is admin, as "anonymous"
@@ -113,7 +116,12 @@ class Service final : public odufinder::v1::Odufinder::CallbackService {
   // Who the caller is (bearer token, else client certificate; UNAUTHENTICATED without a known
   // identity), noted in `log` and counted, then whether its role allows `method`
   // (PERMISSION_DENIED naming the method and the role it needs).
-  absl::Status Authorize(grpc::CallbackServerContext* ctx, const char* method, CallLog* log);
+  // `caller` is set to whose share of the call slots the call takes.
+  absl::Status Authorize(grpc::CallbackServerContext* ctx, const char* method, CallLog* log,
+                         std::string* caller);
+  int CallerLimit(int limit) const;
+  bool TakeCallerSlot(const std::string& key, int caller_limit);
+  void ReleaseCallerSlot(const std::string& key);
   absl::StatusOr<Identity> Identify(grpc::CallbackServerContext* ctx, const char* method);
   static absl::Status Permit(const Identity& who, const char* method);
   void CountCall(const std::string& identity);
@@ -142,6 +150,8 @@ class Service final : public odufinder::v1::Odufinder::CallbackService {
   std::atomic<int> other_in_flight_{0};
   std::atomic<uint64_t> recognize_calls_{0};
   std::atomic<uint64_t> add_view_calls_{0};
+  core::Mutex slots_mu_;
+  absl::flat_hash_map<std::string, int> caller_slots_ ABSL_GUARDED_BY(slots_mu_);  // held, > 0
   core::Mutex identity_mu_;
   absl::flat_hash_map<std::string, uint64_t> calls_by_identity_ ABSL_GUARDED_BY(identity_mu_);
   const double started_;

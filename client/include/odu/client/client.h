@@ -37,8 +37,10 @@ struct ClientOptions {
   // How long one connection attempt (TCP + HTTP/2 handshake) may take before it is abandoned.
   // A loaded server or a slow Wi-Fi link needs more than the retry backoff.
   double connect_timeout_s = 5;
-  int keepalive_time_ms = 10000;     // ping an idle connection this often
-  int keepalive_timeout_ms = 5000;   // and drop it when the ping is not answered in time
+  int keepalive_time_ms = 10000;  // ping an idle connection this often
+  // and drop the connection when a ping is not answered in time. A synchronous client reads an
+  // idle connection only at gRPC's backup poll (every 5 s), so this must be well above 5 s.
+  int keepalive_timeout_ms = 20000;
   int max_message_bytes = 16 << 20;  // largest request or response
   // TLS: the PEM root certificates the server's certificate must chain to (the site CA);
   // empty = plaintext, which the server accepts only on loopback unless started --insecure.
