@@ -11,7 +11,9 @@ target_link_libraries(odu_library
           odu_warnings)
 
 # Over the in-memory FakeStore: no files, no server process.
+find_package(SQLite3 REQUIRED)  # the retention test reads the database file directly
 add_executable(library_test src/library_test.cc)
-target_link_libraries(library_test PRIVATE odu_library odu_storage_fake odu_test_support
-                                           GTest::gtest_main odu_warnings)
+target_link_libraries(library_test PRIVATE odu_library odu_storage odu_storage_fake
+                                           odu_test_support SQLite::SQLite3 GTest::gtest_main
+                                           odu_warnings)
 gtest_discover_tests(library_test DISCOVERY_TIMEOUT 60 PROPERTIES TIMEOUT 900 LABELS unit COST 10)

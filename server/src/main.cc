@@ -213,6 +213,11 @@ void AddServerFlags(CLI::App* app, ServerFlags* f) {
   app->add_option("--calibration-queries", f->library.calibration_queries,
                   "warped stored images a retrain fits the confidence model on (0 = none)")
       ->capture_default_str();
+  app->add_option("--keep-models", f->library.keep_models,
+                  "replaced models whose rows (tree, parameters) are kept as history; failed and "
+                  "cancelled retrains' models are always deleted")
+      ->check(CLI::Range(0, 1000))
+      ->capture_default_str();
   app->add_option("--retrain-threads", f->library.retrain_threads, "threads of the tree build")
       ->check(CLI::Range(1, 256))
       ->capture_default_str();

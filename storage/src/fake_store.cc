@@ -2,7 +2,9 @@
 
 #include <algorithm>
 #include <chrono>
+#include <optional>
 #include <utility>
+#include <vector>
 
 #include "absl/strings/str_cat.h"
 #include "odu/storage/sha256.h"
@@ -63,6 +65,12 @@ struct FakeStore::State {
     }
     views.erase(it);
   }
+  void EraseModel(int64_t id) ABSL_EXCLUSIVE_LOCKS_REQUIRED(mu) {
+    for (auto w = words.begin(); w != words.end();) {
+      w = w->first.first == id ? words.erase(w) : std::next(w);
+    }
+    models.erase(id);
+  }
   ObjectRecord* ObjectById(uint64_t id) ABSL_EXCLUSIVE_LOCKS_REQUIRED(mu) {
     for (auto& [label, o] : objects) {
       if (o.id == id) return &o;
@@ -109,6 +117,11 @@ size_t FakeStore::WordRowsOf(int64_t model_id) const {
   size_t n = 0;
   for (const auto& [key, w] : state_->words) n += key.first == model_id ? 1 : 0;
   return n;
+}
+
+int64_t FakeStore::LastModelId() const {
+  core::MutexLock l(&state_->mu);
+  return state_->last_model;
 }
 
 size_t FakeStore::NumModels() const {
@@ -382,6 +395,48 @@ absl::Status FakeStore::DeleteModelWords(int64_t model_id) {
     w = w->first.first == model_id ? words.erase(w) : std::next(w);
   }
   return absl::OkStatus();
+}
+
+absl::Status FakeStore::DeleteModel(int64_t model_id) {
+  static constexpr absl::string_view kOp = "DeleteModel";
+  if (absl::Status h = Enter(kOp); !h.ok()) return h;
+  core::MutexLock l(&state_->mu);
+  if (absl::Status found = state_->RequireModel(model_id, kOp); !found.ok()) return found;
+  if (state_->models.at(model_id).active) {
+    return absl::FailedPreconditionError(
+        absl::StrCat(kOp, ": model ", model_id, " is the active model"));
+  }
+  state_->EraseModel(model_id);
+  return absl::OkStatus();
+}
+
+absl::StatusOr<int> FakeStore::PruneModels(int keep_retired, bool never_activated) {
+  static constexpr absl::string_view kOp = "PruneModels";
+  if (keep_retired < 0) {
+    return absl::InvalidArgumentError(
+        absl::StrCat(kOp, ": keep_retired is ", keep_retired, ", must be >= 0"));
+  }
+  if (absl::Status h = Enter(kOp); !h.ok()) return h;
+  core::MutexLock l(&state_->mu);
+  std::optional<int64_t> active;
+  for (const auto& [id, m] : state_->models) {
+    if (m.active) active = id;
+  }
+  std::vector<int64_t> doomed;
+  int kept = 0;
+  for (auto it = state_->models.rbegin(); it != state_->models.rend(); ++it) {
+    const int64_t id = it->first;
+    if (it->second.active) continue;
+    if (!active || id > *active) {
+      if (never_activated) doomed.push_back(id);
+    } else if (kept < keep_retired) {
+      ++kept;
+    } else {
+      doomed.push_back(id);
+    }
+  }
+  for (int64_t id : doomed) state_->EraseModel(id);
+  return static_cast<int>(doomed.size());
 }
 
 absl::Status FakeStore::SetCalibration(int64_t model_id, const std::string& calibration) {

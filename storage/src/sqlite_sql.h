@@ -109,6 +109,15 @@ inline constexpr absl::string_view kSetActiveModel =
     "UPDATE models SET active = (id = ?1) WHERE active != (id = ?1)";
 inline constexpr absl::string_view kDeleteOlderWords = "DELETE FROM words WHERE model_id < ?1";
 inline constexpr absl::string_view kDeleteModelWords = "DELETE FROM words WHERE model_id = ?1";
+// Words first (the cascade would do it too, one row at a time through the foreign key).
+inline constexpr absl::string_view kDeleteModel = "DELETE FROM models WHERE id = ?1";
+inline constexpr absl::string_view kActiveModelId = "SELECT id FROM models WHERE active = 1";
+inline constexpr absl::string_view kModelsToPrune =
+    "SELECT id FROM models WHERE active = 0 AND ("
+    " (?2 AND id > COALESCE((SELECT id FROM models WHERE active = 1), 0)) OR"
+    " (id < (SELECT id FROM models WHERE active = 1) AND id NOT IN ("
+    "   SELECT id FROM models WHERE active = 0 AND id < (SELECT id FROM models WHERE active = 1)"
+    "   ORDER BY id DESC LIMIT ?1))) ORDER BY id";
 inline constexpr absl::string_view kModelIsActive =
     "SELECT 1 FROM models WHERE id = ?1 AND active = 1";
 inline constexpr absl::string_view kSetCalibration =

@@ -462,18 +462,70 @@ absl::Status SqliteStore::DeleteWordsBefore(int64_t model_id) {
   });
 }
 
+namespace {
+
+// NOT_FOUND for an unknown model, FAILED_PRECONDITION for the active one.
+absl::Status RequireInactiveModel(Connection& c, int64_t model_id, absl::string_view op) {
+  if (absl::Status found = RequireModel(c, model_id, op); !found.ok()) return found;
+  absl::StatusOr<bool> active = Exists(c, kModelIsActive, op, model_id);
+  if (!active.ok()) return active.status();
+  if (*active) {
+    return absl::FailedPreconditionError(
+        absl::StrCat(op, ": model ", model_id, " is the active model; it stays"));
+  }
+  return absl::OkStatus();
+}
+
+}  // namespace
+
 absl::Status SqliteStore::DeleteModelWords(int64_t model_id) {
   static constexpr absl::string_view kOp = "DeleteModelWords";
   return Write(kOp, [&](Connection& c) -> absl::Status {
-    if (absl::Status found = RequireModel(c, model_id, kOp); !found.ok()) return found;
-    absl::StatusOr<bool> active = Exists(c, kModelIsActive, kOp, model_id);
-    if (!active.ok()) return active.status();
-    if (*active) {
-      return absl::FailedPreconditionError(
-          absl::StrCat(kOp, ": model ", model_id, " is the active model; its words stay"));
-    }
+    if (absl::Status s = RequireInactiveModel(c, model_id, kOp); !s.ok()) return s;
     return RunWithId(c, kDeleteModelWords, kOp, model_id);
   });
+}
+
+absl::Status SqliteStore::DeleteModel(int64_t model_id) {
+  static constexpr absl::string_view kOp = "DeleteModel";
+  return Write(kOp, [&](Connection& c) -> absl::Status {
+    if (absl::Status s = RequireInactiveModel(c, model_id, kOp); !s.ok()) return s;
+    if (absl::Status w = RunWithId(c, kDeleteModelWords, kOp, model_id); !w.ok()) return w;
+    return RunWithId(c, kDeleteModel, kOp, model_id);
+  });
+}
+
+absl::StatusOr<int> SqliteStore::PruneModels(int keep_retired, bool never_activated) {
+  static constexpr absl::string_view kOp = "PruneModels";
+  if (keep_retired < 0) {
+    return absl::InvalidArgumentError(
+        absl::StrCat(kOp, ": keep_retired is ", keep_retired, ", must be >= 0"));
+  }
+  int deleted = 0;
+  absl::Status s = Write(kOp, [&](Connection& c) -> absl::Status {
+    deleted = 0;
+    std::vector<int64_t> ids;
+    {
+      absl::StatusOr<Statement> q = c.Prepare(kModelsToPrune, kOp);
+      if (!q.ok()) return q.status();
+      q->BindInt(1, keep_retired);
+      q->BindInt(2, never_activated ? 1 : 0);
+      for (;;) {
+        absl::StatusOr<bool> row = q->Step();
+        if (!row.ok()) return row.status();
+        if (!*row) break;
+        ids.push_back(q->ColumnInt(0));
+      }
+    }
+    for (int64_t id : ids) {
+      if (absl::Status w = RunWithId(c, kDeleteModelWords, kOp, id); !w.ok()) return w;
+      if (absl::Status m = RunWithId(c, kDeleteModel, kOp, id); !m.ok()) return m;
+    }
+    deleted = static_cast<int>(ids.size());
+    return absl::OkStatus();
+  });
+  if (!s.ok()) return s;
+  return deleted;
 }
 
 absl::Status SqliteStore::SetCalibration(int64_t model_id, const std::string& calibration) {

@@ -58,6 +58,8 @@ class SqliteStore final : public Store {
   absl::Status ActivateModel(int64_t model_id, const std::vector<ViewWords>& catch_up) override;
   absl::Status DeleteWordsBefore(int64_t model_id) override;
   absl::Status DeleteModelWords(int64_t model_id) override;
+  absl::Status DeleteModel(int64_t model_id) override;
+  absl::StatusOr<int> PruneModels(int keep_retired, bool never_activated) override;
   absl::Status SetCalibration(int64_t model_id, const std::string& calibration) override;
   absl::StatusOr<std::optional<ModelRecord>> LoadActiveModel() override;
   absl::Status ForEachWords(

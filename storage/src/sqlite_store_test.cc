@@ -741,6 +741,45 @@ TEST_F(SqliteStoreTest, LoadActiveModelIsNulloptOnAFreshDatabase) {
   EXPECT_FALSE(model->has_value());
 }
 
+// Retention: retired models beyond the kept count and models never activated go, rows and
+// words; the active model and a newer one being trained (never_activated = false) stay.
+TEST_F(SqliteStoreTest, PruneModelsKeepsTheActiveTheNewestRetiredAndTheOneInTraining) {
+  const ViewRecord v = Add(MakeView("mug", "req-1", 5));
+  std::vector<int64_t> m;
+  for (int i = 0; i < 6; ++i) {
+    m.push_back(CreateModel("tree " + std::to_string(i)));
+    ASSERT_TRUE(store_->PutWords(m.back(), {{v.id, MakeWords(5, i)}}).ok());
+  }
+  // Nothing active yet: only never_activated pruning deletes (every model).
+  absl::StatusOr<int> none = store_->PruneModels(1, false);
+  ASSERT_TRUE(none.ok()) << none.status();
+  EXPECT_EQ(*none, 0);
+  ASSERT_TRUE(store_->ActivateModel(m[3], {}).ok());
+  EXPECT_EQ(store_->DeleteModel(m[3]).code(), absl::StatusCode::kFailedPrecondition);
+  EXPECT_EQ(store_->DeleteModel(999).code(), absl::StatusCode::kNotFound);
+  EXPECT_EQ(store_->PruneModels(-1, false).status().code(), absl::StatusCode::kInvalidArgument);
+  // m0..m2 retired, m4 and m5 newer (in training): keep 1 retired -> m0, m1 go.
+  absl::StatusOr<int> pruned = store_->PruneModels(1, false);
+  ASSERT_TRUE(pruned.ok()) << pruned.status();
+  EXPECT_EQ(*pruned, 2);
+  RawDb raw(path_);
+  EXPECT_EQ(raw.Int("SELECT COUNT(*) FROM models"), 4);
+  EXPECT_EQ(raw.Int("SELECT COUNT(*) FROM models WHERE id IN (" + std::to_string(m[0]) + "," +
+                    std::to_string(m[1]) + ")"),
+            0);
+  EXPECT_EQ(raw.Int("SELECT COUNT(*) FROM words"), 4);
+  // A failed retrain's model: deleted whole.
+  ASSERT_TRUE(store_->DeleteModel(m[5]).ok());
+  EXPECT_EQ(raw.Int("SELECT COUNT(*) FROM words WHERE model_id = " + std::to_string(m[5])), 0);
+  // Start-up: the never-activated m4 goes too; keep 0 drops m2.
+  pruned = store_->PruneModels(0, true);
+  ASSERT_TRUE(pruned.ok()) << pruned.status();
+  EXPECT_EQ(*pruned, 2);
+  EXPECT_EQ(raw.Int("SELECT COUNT(*) FROM models"), 1);
+  EXPECT_EQ(raw.Int("SELECT id FROM models"), m[3]);
+  EXPECT_EQ(raw.Int("SELECT COUNT(*) FROM words"), 1);
+}
+
 TEST_F(SqliteStoreTest, ActivateModelSwitchesAndDeleteWordsBeforeDropsOlderWords) {
   const ViewRecord v1 = Add(MakeView("mug", "req-1", 5));
   const ViewRecord v2 = Add(MakeView("cup", "req-2", 6));

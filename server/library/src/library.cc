@@ -26,6 +26,10 @@ absl::Status LibraryOptions::Validate() const {
     return absl::InvalidArgumentError(
         absl::StrCat("retrain_threads is ", retrain_threads, ", must be >= 1"));
   }
+  if (keep_models < 0 || keep_models > 1000) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("keep_models is ", keep_models, ", must be 0..1000"));
+  }
   return absl::OkStatus();
 }
 
@@ -102,17 +106,27 @@ std::shared_ptr<Library::Snapshot> Library::MakeSnapshot(int64_t version, const 
   return std::shared_ptr<Snapshot>(new Snapshot(version, info, std::move(model)),
                                    [this](Snapshot* s) {
                                      if (s->retired.load(std::memory_order_acquire)) {
-                                       DeleteWordsLater(s->version);
+                                       RetireLater(s->version);
                                      }
                                      delete s;
                                    });
 }
 
-void Library::DeleteWordsLater(int64_t model_id) {
+void Library::RetireLater(int64_t model_id) {
   storage::Store* store = store_.get();
+  const int keep = options_.keep_models;
   // Housekeeping only (the words are never read again): an error leaves them to the next
-  // start-up, which deletes the words of every model older than the active one.
-  housekeeping_->Submit([store, model_id] { (void)store->DeleteModelWords(model_id); });
+  // start-up. Pruning here never touches a model newer than the active one (a retrain that
+  // may be running).
+  housekeeping_->Submit([store, model_id, keep] {
+    (void)store->DeleteModelWords(model_id);
+    (void)store->PruneModels(keep, /*never_activated=*/false);
+  });
+}
+
+void Library::DeleteModelLater(int64_t model_id) {
+  storage::Store* store = store_.get();
+  housekeeping_->Submit([store, model_id] { (void)store->DeleteModel(model_id); });
 }
 
 core::FeatureLoader Library::LoaderFor(int64_t model_id, uint64_t feature_hash,
@@ -179,6 +193,7 @@ absl::StatusOr<std::unique_ptr<Library>> Library::Open(
   absl::StatusOr<std::optional<storage::ModelRecord>> active = lib->store_->LoadActiveModel();
   if (!active.ok()) return Annotate(active.status(), "loading the active model");
   if (!active->has_value()) {
+    lib->PruneAtStart(log);
     if (log) log("no model yet: AddView stores views; Recognize needs a Retrain first");
     return lib;
   }
@@ -189,9 +204,24 @@ absl::StatusOr<std::unique_ptr<Library>> Library::Open(
     log(absl::StrCat("old models' words not deleted (they take space, nothing else): ",
                      d.message()));
   }
+  lib->PruneAtStart(log);
   core::MutexLock lock(&lib->snapshot_mu_);
   lib->snapshot_ = *std::move(snap);
   return lib;
+}
+
+void Library::PruneAtStart(const std::function<void(const std::string&)>& log) {
+  // No retrain runs yet: models never activated are what failed, cancelled or crashed
+  // retrains left.
+  absl::StatusOr<int> pruned = store_->PruneModels(options_.keep_models, true);
+  if (!log) return;
+  if (!pruned.ok()) {
+    log(absl::StrCat("old and unfinished models not deleted (they take space, nothing else): ",
+                     pruned.status().message()));
+  } else if (*pruned > 0) {
+    log(absl::StrCat("deleted ", *pruned, " model", *pruned == 1 ? "" : "s",
+                     " of unfinished retrains or beyond --keep-models ", options_.keep_models));
+  }
 }
 
 absl::StatusOr<std::shared_ptr<Library::Snapshot>> Library::LoadSnapshot(

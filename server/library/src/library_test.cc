@@ -4,10 +4,12 @@
 #include "odu/library/library.h"
 
 #include <gtest/gtest.h>
+#include <sqlite3.h>
 
 #include <atomic>
 #include <chrono>
 #include <condition_variable>
+#include <filesystem>
 #include <future>
 #include <mutex>
 #include <opencv2/imgcodecs.hpp>
@@ -16,6 +18,8 @@
 #include <vector>
 
 #include "odu/storage/fake_store.h"
+#include "odu/storage/sha256.h"
+#include "odu/storage/sqlite_store.h"
 #include "test_support.h"
 
 namespace odu::library {
@@ -370,12 +374,11 @@ TEST_P(CancelDuringPhase, EndsCancelledAndKeepsTheModel) {
   EXPECT_EQ(library_->model_version(), before);
   EXPECT_FALSE(library_->CancelRetrain());  // nothing runs now
   EXPECT_EQ(Recognize(testing::LoadSample("graf1.png")), "graf1");
-  // Every model row but the served one has no words left.
-  const int64_t newest = static_cast<int64_t>(fake_->NumModels());
-  EXPECT_TRUE(testing::WaitUntil([&] {
-    return newest == before || fake_->WordRowsOf(newest) == 0;
-  })) << fake_->WordRowsOf(newest)
-      << " word rows left under cancelled model " << newest;
+  // The cancelled model (if it got as far as being stored) is deleted, its words with it.
+  const int64_t newest = fake_->LastModelId();
+  EXPECT_TRUE(testing::WaitUntil([&] { return fake_->NumModels() == 1; }))
+      << fake_->NumModels() << " models stored after a cancel in " << phase;
+  EXPECT_EQ(fake_->WordRowsOf(newest), newest == before ? 6u : 0u);
   EXPECT_EQ(fake_->WordRowsOf(before), 6u);
   // And the next retrain runs.
   const RetrainStatus again = RetrainAndWait();
@@ -428,7 +431,7 @@ TEST_F(LibraryTest, RetiredModelsWordsGoWhenItsLastRecognitionEnds) {
   EXPECT_EQ(fake_->WordRowsOf(done.model.version), 6u);
 }
 
-TEST_F(LibraryTest, AFailedRetrainsWordsAreDeletedAndTheModelServesOn) {
+TEST_F(LibraryTest, AFailedRetrainsModelIsDeletedAndTheModelServesOn) {
   AddCatalog(6);
   ASSERT_TRUE(RetrainAndWait().status.ok());
   const int64_t before = library_->model_version();
@@ -440,10 +443,126 @@ TEST_F(LibraryTest, AFailedRetrainsWordsAreDeletedAndTheModelServesOn) {
   EXPECT_EQ(failed.phase, kPhaseFailed);
   fake_->SetHook(nullptr);
   EXPECT_EQ(library_->model_version(), before);
-  const int64_t failed_model = static_cast<int64_t>(fake_->NumModels());
+  const int64_t failed_model = fake_->LastModelId();
   ASSERT_GT(failed_model, before);
-  EXPECT_TRUE(testing::WaitUntil([&] { return fake_->WordRowsOf(failed_model) == 0; }));
+  // Deleted whole: row and words.
+  EXPECT_TRUE(testing::WaitUntil([&] { return fake_->NumModels() == 1; })) << fake_->NumModels();
+  EXPECT_EQ(fake_->WordRowsOf(failed_model), 0u);
   EXPECT_EQ(Recognize(testing::LoadSample("graf1.png")), "graf1");
+}
+
+// One integer from the database file (a second connection, read-only).
+int64_t SqlInt(const std::string& path, const char* sql) {
+  sqlite3* db = nullptr;
+  int64_t v = -1;
+  if (sqlite3_open_v2(path.c_str(), &db, SQLITE_OPEN_READONLY, nullptr) == SQLITE_OK) {
+    sqlite3_stmt* st = nullptr;
+    if (sqlite3_prepare_v2(db, sql, -1, &st, nullptr) == SQLITE_OK &&
+        sqlite3_step(st) == SQLITE_ROW) {
+      v = sqlite3_column_int64(st, 0);
+    }
+    sqlite3_finalize(st);
+  }
+  sqlite3_close(db);
+  return v;
+}
+
+// Retention over 20 retrains that end done, cancelled (in the tree, index and calibration
+// phases) or abandoned by a "crash" (the library closed mid-retrain): the models and words
+// left are the active model's, the kept history's (keep_models) and nothing else, and the
+// database's used pages stop growing.
+TEST(LibraryRetention, TwentyRetrainAndCancelCyclesDoNotGrowTheDatabase) {
+  const std::filesystem::path dir =
+      std::filesystem::temp_directory_path() /
+      ("odu-retention-" + std::to_string(::getpid()) + "-" +
+       std::to_string(std::chrono::steady_clock::now().time_since_epoch().count()));
+  std::filesystem::create_directories(dir);
+  const std::string db = (dir / "library.db").string();
+  LibraryOptions o = TestOptions();
+  o.keep_models = 1;
+  auto open = [&]() -> std::unique_ptr<Library> {
+    absl::StatusOr<std::unique_ptr<storage::Store>> store = storage::OpenSqliteStore(db, {});
+    EXPECT_TRUE(store.ok()) << store.status();
+    if (!store.ok()) return nullptr;
+    absl::StatusOr<std::unique_ptr<Library>> lib = Library::Open(*std::move(store), o);
+    EXPECT_TRUE(lib.ok()) << lib.status();
+    return lib.ok() ? *std::move(lib) : nullptr;
+  };
+  std::unique_ptr<Library> lib = open();
+  ASSERT_NE(lib, nullptr);
+  constexpr int kViews = 4;
+  for (int i = 0; i < kViews; ++i) {
+    const std::string& name = testing::SampleCatalog()[i];
+    const cv::Mat image = testing::LoadSample(name);
+    AddViewParams p;
+    p.label = Stem(name);
+    p.request_id = "req-" + name;
+    p.image_bytes = Png(image);
+    p.image = image;
+    ASSERT_TRUE(lib->AddView(p).ok());
+  }
+  const char* const kPhases[] = {kPhaseTree, kPhaseIndex, kPhaseCalibration};
+  const char* kUsedPages =
+      "SELECT (SELECT page_count FROM pragma_page_count) - "
+      "(SELECT freelist_count FROM pragma_freelist_count)";
+  std::vector<int64_t> used;
+  for (int cycle = 0; cycle < 20; ++cycle) {
+    absl::StatusOr<std::shared_ptr<RetrainJob>> job = lib->StartRetrain({});
+    ASSERT_TRUE(job.ok()) << job.status();
+    const int kind = cycle % 5;  // 0: done, 1-3: cancelled in a phase, 4: "crash"
+    if (kind >= 1 && kind <= 3) {
+      std::atomic<bool> cancelled{false};
+      Library* l = lib.get();
+      (*job)->Subscribe([&, phase = kPhases[kind - 1], l](const RetrainStatus& s) {
+        if (s.phase == phase && !cancelled.exchange(true)) l->CancelRetrain();
+      });
+      const RetrainStatus done = Wait(**job);
+      EXPECT_EQ(done.phase, kPhaseCancelled) << "cycle " << cycle << ": " << done.status;
+    } else if (kind == 4) {
+      // A retrain cut short by a crash: the library is closed (which cancels its retrain),
+      // then what a SIGKILLed retrain leaves is written as it would be (a model row never
+      // activated, with every view's words), for the next Open to find.
+      lib.reset();
+      {
+        absl::StatusOr<std::unique_ptr<storage::Store>> store = storage::OpenSqliteStore(db, {});
+        ASSERT_TRUE(store.ok()) << store.status();
+        storage::ModelRecord m;
+        m.parameters_json = "{}";
+        m.tree = std::string(4096, 't');
+        m.sha256 = storage::Sha256Hex(m.tree);
+        absl::StatusOr<int64_t> id = (*store)->CreateModel(m);
+        ASSERT_TRUE(id.ok()) << id.status();
+        std::vector<storage::Store::ViewWords> words;
+        for (uint64_t v = 1; v <= kViews; ++v) words.push_back({v, std::vector<uint32_t>(300, 7)});
+        ASSERT_TRUE((*store)->PutWords(*id, words).ok());
+      }
+      lib = open();
+      ASSERT_NE(lib, nullptr);
+    } else {
+      EXPECT_TRUE(Wait(**job).status.ok()) << "cycle " << cycle;
+    }
+    // Housekeeping runs behind the calls: wait for it to settle.
+    const int64_t active = lib->model_version();
+    const bool settled = testing::WaitUntil(
+        [&] {
+          return SqlInt(db, "SELECT COUNT(*) FROM models WHERE active = 0") <= o.keep_models &&
+                 SqlInt(db, "SELECT COUNT(*) FROM words") == kViews;
+        },
+        30);
+    EXPECT_TRUE(settled) << "cycle " << cycle << ": " << SqlInt(db, "SELECT COUNT(*) FROM models")
+                         << " models, " << SqlInt(db, "SELECT COUNT(*) FROM words")
+                         << " word rows, active " << active;
+    used.push_back(SqlInt(db, kUsedPages));
+  }
+  lib.reset();
+  std::cout << "used pages per cycle:";
+  for (int64_t u : used) std::cout << " " << u;
+  std::cout << "\n";
+  // Steady state: the last cycles use no more pages than the first full ones.
+  const int64_t early = *std::max_element(used.begin(), used.begin() + 6);
+  const int64_t late = *std::max_element(used.begin() + 14, used.end());
+  EXPECT_LE(late, early);
+  std::filesystem::remove_all(dir);
 }
 
 // A view stored without words under the active model (a restore, a manual edit) is quantized

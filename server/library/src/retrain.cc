@@ -390,8 +390,8 @@ void Library::RunRetrain(const std::shared_ptr<RetrainJob>& job,
   } else {
     last.phase = absl::IsCancelled(info.status()) ? kPhaseCancelled : kPhaseFailed;
     last.status = info.status();
-    // The words stored under a model that will never be served.
-    if (retrain.model_id() != 0) DeleteWordsLater(retrain.model_id());
+    // The model and its words: it will never be served.
+    if (retrain.model_id() != 0) DeleteModelLater(retrain.model_id());
   }
   // Retired: its words go when its last recognition ends (now, when none is running).
   if (replaced) replaced->retired.store(true, std::memory_order_release);

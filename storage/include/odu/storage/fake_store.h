@@ -44,6 +44,7 @@ class FakeStore final : public Store {
   // Counts for tests: views with words under `model_id`; models stored.
   size_t WordRowsOf(int64_t model_id) const;
   size_t NumModels() const;
+  int64_t LastModelId() const;  // the newest model ever created (0: none), deleted or not
 
   absl::StatusOr<AddViewResult> AddView(const NewView& view) override;
   absl::StatusOr<bool> DeleteView(uint64_t view_id) override;
@@ -68,6 +69,8 @@ class FakeStore final : public Store {
   absl::Status ActivateModel(int64_t model_id, const std::vector<ViewWords>& catch_up) override;
   absl::Status DeleteWordsBefore(int64_t model_id) override;
   absl::Status DeleteModelWords(int64_t model_id) override;
+  absl::Status DeleteModel(int64_t model_id) override;
+  absl::StatusOr<int> PruneModels(int keep_retired, bool never_activated) override;
   absl::Status SetCalibration(int64_t model_id, const std::string& calibration) override;
   absl::StatusOr<std::optional<ModelRecord>> LoadActiveModel() override;
   absl::Status ForEachWords(

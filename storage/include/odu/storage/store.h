@@ -145,6 +145,16 @@ class Store {
   // recognition ended, or a retrain that failed. NOT_FOUND for an unknown model;
   // FAILED_PRECONDITION for the active model (its words are what the library is loaded from).
   virtual absl::Status DeleteModelWords(int64_t model_id) = 0;
+  // Deletes a model that was never activated or is retired: its row (tree, calibration) and
+  // every word stored under it. NOT_FOUND for an unknown model; FAILED_PRECONDITION for the
+  // active model.
+  virtual absl::Status DeleteModel(int64_t model_id) = 0;
+  // Retention, while no retrain is running: deletes the rows and words of every inactive
+  // model older than the active one except the `keep_retired` newest of them, and, when
+  // `never_activated`, of every inactive model newer than the active one (or every model, with
+  // none active): retrains that failed, were cancelled or were cut short by a crash. Returns
+  // how many models were deleted. INVALID_ARGUMENT for a negative `keep_retired`.
+  virtual absl::StatusOr<int> PruneModels(int keep_retired, bool never_activated) = 0;
   // Replaces a model's calibration blob. NOT_FOUND for an unknown model.
   virtual absl::Status SetCalibration(int64_t model_id, const std::string& calibration) = 0;
   // The active model, or nullopt for a library never trained. DATA_LOSS when the stored tree

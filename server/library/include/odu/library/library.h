@@ -64,6 +64,11 @@ struct LibraryOptions {
   int retrain_threads = 2;
   // Threads indexing the views at start-up and at the end of a retrain's index pass.
   int load_threads = 2;
+  // Retention: how many replaced models keep their row (tree, parameters, calibration: the
+  // history GetStats and a rollback by hand can use); their words go once no recognition uses
+  // them. Models of failed or cancelled retrains are deleted whole, at the failure and (those
+  // a crash left) at start-up. 0..1000.
+  int keep_models = 2;
   absl::Status Validate() const;
 };
 
@@ -235,9 +240,14 @@ class Library {
                                          std::unique_ptr<core::Model> model);
   absl::StatusOr<std::shared_ptr<Snapshot>> LoadSnapshot(
       const storage::ModelRecord& record, const std::function<void(const std::string&)>& log);
-  // Queues the deletion of a model's words (housekeeping: an error leaves them to the next
-  // start-up, which deletes every model's older than the active one).
-  void DeleteWordsLater(int64_t model_id);
+  // Queues the retirement of a replaced model (housekeeping): its words are deleted, and the
+  // models beyond options_.keep_models with them. An error leaves them to the next start-up,
+  // which deletes the words of every model older than the active one and prunes the rest.
+  void RetireLater(int64_t model_id);
+  // Queues the deletion of a model that will never be served (a failed or cancelled retrain).
+  void DeleteModelLater(int64_t model_id);
+  // Start-up retention (no retrain runs): Store::PruneModels(keep_models, never_activated).
+  void PruneAtStart(const std::function<void(const std::string&)>& log);
   void RunRetrain(const std::shared_ptr<RetrainJob>& job, const core::ModelOptions& options);
   // Quantizes and indexes into `model` each of `ids` (views without words under it): features
   // from the store, or extracted from the stored image under `options` (and stored) when the
