@@ -23,3 +23,5 @@ odu_bench(bench_startup odu_library odu_test_support)
 odu_bench(bench_tls odu_server odu_test_support spdlog::spdlog)
 target_compile_definitions(bench_tls PRIVATE ODU_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
 odu_bench(bench_bounds odu_library odu_test_support)
+# Decoding (docs/BENCHMARKS.md): TurboJPEG in DecodeChecked against cv::imdecode.
+odu_bench(bench_decode odu_input_check odu_test_support)

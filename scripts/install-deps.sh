@@ -9,6 +9,7 @@ PACKAGES=(
   libabsl-dev libeigen3-dev libsqlite3-dev sqlite3 libspdlog-dev
   libgtest-dev libgmock-dev libbenchmark-dev
   libcli11-dev nlohmann-json3-dev libpcl-dev libssl-dev openssl python3 python3-yaml
+  libturbojpeg0-dev prometheus-cpp-dev
   clang-14 clang-format clang-tidy-14
 )
 missing=()

@@ -4,12 +4,16 @@ add_subdirectory(library)
 find_package(spdlog REQUIRED)
 # The checks on untrusted image bytes, apart from the service so that their unit test (run
 # under the asan preset too) links neither gRPC nor protobuf.
-add_library(odu_input_check STATIC src/input_check.cc)
+# JPEG through libjpeg-turbo's TurboJPEG API (jpeg_decode.h: it reports the corrupt data that
+# cv::imdecode hides).
+find_package(PkgConfig REQUIRED)
+pkg_check_modules(TURBOJPEG REQUIRED IMPORTED_TARGET libturbojpeg)
+add_library(odu_input_check STATIC src/input_check.cc src/jpeg_decode.cc)
 target_include_directories(odu_input_check PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/src)
 target_include_directories(odu_input_check SYSTEM PUBLIC ${OpenCV_INCLUDE_DIRS})
 target_link_libraries(odu_input_check
   PUBLIC ${OpenCV_LIBS} absl::status absl::statusor
-  PRIVATE absl::strings absl::str_format odu_warnings)
+  PRIVATE PkgConfig::TURBOJPEG absl::strings absl::str_format odu_warnings)
 
 # Identities, roles and the tokens file (auth.h), and backups confined to --backup-dir: gRPC-free
 # too, so that their test runs under asan; the CLI links it for `odufinder token new`.

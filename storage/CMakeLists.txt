@@ -12,6 +12,7 @@ add_library(odu_storage
   src/sqlite_schema.cc
   src/sqlite_sql.cc
   src/sqlite_store.cc
+  src/watched_store.cc
   src/words_prefetch.cc
 )
 add_library(odu::storage ALIAS odu_storage)

@@ -48,14 +48,20 @@ add_library(odu_test_reflection_proto STATIC ${odu_refl_out}.pb.cc ${odu_refl_ou
 target_include_directories(odu_test_reflection_proto SYSTEM PUBLIC ${CMAKE_CURRENT_BINARY_DIR}/proto)
 target_link_libraries(odu_test_reflection_proto PUBLIC protobuf::libprotobuf gRPC::grpc++)
 
+# Storage faults under a running server (fault_inject.c, LD_PRELOADed into it by server_test).
+add_library(odu_fault_inject SHARED fault_inject.c)
+target_link_libraries(odu_fault_inject PRIVATE ${CMAKE_DL_LIBS})
+target_compile_options(odu_fault_inject PRIVATE -Wall -Wextra -Werror)
+
 add_executable(server_test server_harness.cc server_test.cc)
 target_link_libraries(server_test PRIVATE odu_proto odu_client odu_test_reflection_proto odu_test_support
                                           odu_core nlohmann_json::nlohmann_json GTest::gtest_main
                                           gRPC::grpc++ ${OpenCV_LIBS} SQLite::SQLite3
                                           Threads::Threads odu_warnings)
 target_compile_definitions(server_test PRIVATE
-  ODU_SERVER_BIN="$<TARGET_FILE:odufinder-server>")
-add_dependencies(server_test odufinder-server)
+  ODU_SERVER_BIN="$<TARGET_FILE:odufinder-server>"
+  ODU_FAULT_INJECT="$<TARGET_FILE:odu_fault_inject>")
+add_dependencies(server_test odufinder-server odu_fault_inject)
 gtest_discover_tests(server_test DISCOVERY_TIMEOUT 60 PROPERTIES TIMEOUT 900 COST 10)
 
 # Trust (issue 12): TLS, mTLS, tokens, roles, backups, audit against a real server.

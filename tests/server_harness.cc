@@ -116,6 +116,11 @@ std::string ServerProcess::Log() const { return ReadFile(log_path_); }
   std::vector<char*> argv;
   for (std::string& a : args) argv.push_back(a.data());
   argv.push_back(nullptr);
+  std::vector<std::string> env_strings(options_.env.begin(), options_.env.end());
+  std::vector<char*> envp;
+  for (char** e = environ; *e != nullptr; ++e) envp.push_back(*e);
+  for (std::string& e : env_strings) envp.push_back(e.data());
+  envp.push_back(nullptr);
   const int log_fd = open(log_path_.c_str(), O_WRONLY | O_CREAT | O_APPEND | O_CLOEXEC, 0644);
   if (log_fd < 0) {
     return ::testing::AssertionFailure() << "open " << log_path_ << ": " << std::strerror(errno);
@@ -146,7 +151,7 @@ std::string ServerProcess::Log() const { return ReadFile(log_path_); }
     dup2(log_fd, STDOUT_FILENO);
     dup2(log_fd, STDERR_FILENO);
     close_range(3, ~0U, 0);
-    execv(argv[0], argv.data());
+    execve(argv[0], argv.data(), envp.data());
     const char msg[] = "exec of odufinder-server failed\n";
     [[maybe_unused]] const ssize_t n = write(STDERR_FILENO, msg, sizeof(msg) - 1);
     _exit(127);

@@ -46,6 +46,9 @@ struct ServerOptions {
   // The harness's channels' credentials (a TLS server needs SslCredentials with its CA, an
   // mTLS one a client certificate too); null = plaintext.
   std::shared_ptr<grpc::ChannelCredentials> credentials;
+  // NAME=VALUE entries added to the server's environment (e.g. LD_PRELOAD of the fault
+  // injector, fault_inject.c).
+  std::vector<std::string> env;
   // How long Start() waits for the port file and health SERVING.
   std::chrono::milliseconds start_timeout{60000};
 };

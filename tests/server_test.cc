@@ -161,10 +161,13 @@ v1::GetStatsResponse GetStats(v1::Odufinder::Stub& stub) {
   return resp;
 }
 
-grpc::health::v1::HealthCheckResponse::ServingStatus Health(ServerProcess& server) {
+grpc::health::v1::HealthCheckResponse::ServingStatus Health(ServerProcess& server,
+                                                            const std::string& service = "") {
   grpc::health::v1::HealthCheckResponse resp;
   std::unique_ptr<grpc::ClientContext> ctx = ContextWithTimeout(5s);
-  grpc::Status s = server.health().Check(ctx.get(), grpc::health::v1::HealthCheckRequest(), &resp);
+  grpc::health::v1::HealthCheckRequest req;
+  req.set_service(service);
+  grpc::Status s = server.health().Check(ctx.get(), req, &resp);
   if (!s.ok()) return grpc::health::v1::HealthCheckResponse::UNKNOWN;
   return resp.status();
 }
@@ -929,6 +932,32 @@ TEST(Server, BadImagesAreInvalidArgument) {
   EXPECT_EQ(Health(*server), grpc::health::v1::HealthCheckResponse::SERVING);
 }
 
+// A few hundred bytes claiming 6000x6000 (36 MP, under AddView's 40 MP) are refused by
+// Recognize's own limit (12 MP) before any pixel is allocated; and a scan cut short with an EOI
+// appended, which cv::imdecode decodes grey, is refused as corrupt by both calls.
+TEST(Server, RecognizeHasItsOwnPixelLimitAndCorruptJpegsAreRefused) {
+  std::unique_ptr<ServerProcess> server = StartEmpty();
+  ASSERT_NE(server, nullptr);
+  const std::string bomb = JpegBomb(6000, 6000);
+  v1::RecognizeResponse r;
+  const Clock::time_point t0 = Clock::now();
+  grpc::Status s = Recognize(server->stub(), bomb, &r);
+  const double seconds = SecondsSince(t0);
+  EXPECT_EQ(s.error_code(), grpc::INVALID_ARGUMENT) << s.error_message();
+  EXPECT_TRUE(Contains(s.error_message(), "limit is 12.0 MP")) << s.error_message();
+  std::cout << bomb.size() << "-byte JPEG claiming 6000x6000: refused in " << seconds * 1000
+            << " ms: " << s.error_message() << "\n";
+  const std::string& good = Catalog()[1].jpeg;
+  const std::string cut = good.substr(0, good.size() * 6 / 10) + "\xFF\xD9";
+  s = Recognize(server->stub(), cut, &r);
+  EXPECT_EQ(s.error_code(), grpc::INVALID_ARGUMENT) << s.error_message();
+  EXPECT_TRUE(Contains(s.error_message(), "corrupt JPEG")) << s.error_message();
+  v1::AddViewResponse a;
+  s = AddView(server->stub(), "cut", cut, "cut-1", &a);
+  EXPECT_EQ(s.error_code(), grpc::INVALID_ARGUMENT) << s.error_message();
+  EXPECT_TRUE(Contains(s.error_message(), "corrupt JPEG")) << s.error_message();
+}
+
 TEST(Server, BadArgumentsAreInvalidArgument) {
   std::unique_ptr<ServerProcess> server = StartTrained();
   ASSERT_NE(server, nullptr);
@@ -1227,6 +1256,55 @@ TEST(Server, ConcurrentLargeUploadsStayWithinTheMemoryQuota) {
   EXPECT_LT(growth_mb, quota_mb * 1.5 + 64) << "quota " << quota_mb << " MB";
   EXPECT_TRUE(server->running());
   EXPECT_EQ(Health(*server), grpc::health::v1::HealthCheckResponse::SERVING);
+}
+
+// Storage faults under a running server (tests/fault_inject.c, LD_PRELOADed: writes to the WAL
+// fail while a trigger file exists): a full disk answers AddView RESOURCE_EXHAUSTED, an I/O
+// error INTERNAL (not UNAVAILABLE, which clients would retry forever), neither names a server
+// path; health "odufinder.storage" turns NOT_SERVING while "" stays SERVING and Recognize is
+// served; once the disk writes again, the server's probe brings health back without a caller's
+// write.
+TEST(Server, StorageFaultsShowInHealthAndNotAsUnavailable) {
+  const std::string trigger = std::filesystem::temp_directory_path() /
+                              ("odu-fault-" + std::to_string(getpid()) + "-" +
+                               std::to_string(Clock::now().time_since_epoch().count()));
+  const TrainedLibrary& t = Trained();
+  ASSERT_FALSE(t.db.empty());
+  ServerOptions options;
+  options.seed_db = t.db;
+  options.env = {std::string("LD_PRELOAD=") + ODU_FAULT_INJECT, "ODU_FAULT_FILE=" + trigger};
+  ServerProcess server(options);
+  ASSERT_TRUE(server.Start());
+  using HS = grpc::health::v1::HealthCheckResponse;
+  const Sample& s = Catalog()[3];
+  v1::AddViewResponse added;
+  ASSERT_TRUE(AddView(server.stub(), s.label, s.jpeg, "before-fault", &added).ok());
+  EXPECT_EQ(Health(server, "odufinder.storage"), HS::SERVING);
+
+  for (const std::string& fault : {std::string("ENOSPC"), std::string("EIO")}) {
+    std::ofstream(trigger) << fault;
+    const grpc::Status st = AddView(server.stub(), s.label, s.jpeg, "during-" + fault, &added);
+    EXPECT_EQ(st.error_code(), fault == "ENOSPC" ? grpc::RESOURCE_EXHAUSTED : grpc::INTERNAL)
+        << fault << ": " << st.error_code() << " " << st.error_message();
+    std::cout << fault << ": AddView " << st.error_code() << " " << st.error_message() << "\n";
+    EXPECT_FALSE(Contains(st.error_message(), server.dir())) << st.error_message();
+    EXPECT_FALSE(Contains(st.error_message(), "library.db")) << st.error_message();
+    EXPECT_TRUE(WaitUntil([&] { return Health(server, "odufinder.storage") == HS::NOT_SERVING; }))
+        << fault;
+    EXPECT_EQ(Health(server), HS::SERVING);
+    EXPECT_EQ(Health(server, "odufinder.v1.Odufinder"), HS::SERVING);
+    v1::RecognizeResponse r;
+    ASSERT_TRUE(Recognize(server.stub(), s.query, &r).ok());
+    EXPECT_EQ(FirstLabel(r), s.label);
+  }
+  std::filesystem::remove(trigger);
+  // Nobody writes: the server's own probe (every 5 s) finds the disk writable again.
+  EXPECT_TRUE(WaitUntil([&] { return Health(server, "odufinder.storage") == HS::SERVING; }, 20));
+  EXPECT_TRUE(AddView(server.stub(), s.label, s.jpeg, "after-fault", &added).ok());
+  const std::string log = server.Log();
+  EXPECT_TRUE(Contains(log, "storage cannot write")) << log;
+  EXPECT_TRUE(Contains(log, "storage writes again")) << log;
+  EXPECT_EQ(server.Stop(), 0);
 }
 
 // --- retrain ---------------------------------------------------------------------------------

@@ -83,7 +83,8 @@ absl::StatusOr<uint64_t> BackupInto(storage::Store& store, const std::string& di
   if (absl::Status s = CheckBackupName(name); !s.ok()) return s;
   const int dir_fd = ::open(dir.c_str(), O_RDONLY | O_DIRECTORY | O_CLOEXEC);
   if (dir_fd < 0) {
-    return absl::FailedPreconditionError(absl::StrCat("cannot open --backup-dir ", dir, ": ",
+    // No path: this reaches the caller (the server logged its --backup-dir at start-up).
+    return absl::FailedPreconditionError(absl::StrCat("cannot open the server's backup folder: ",
                                                       std::generic_category().message(errno)));
   }
   struct Closer {
@@ -114,7 +115,7 @@ absl::StatusOr<uint64_t> BackupInto(storage::Store& store, const std::string& di
       return absl::AlreadyExistsError(absl::StrCat(
           "backup ", target, " appeared in the backup folder meanwhile; a backup never replaces"));
     }
-    return absl::UnavailableError(absl::StrCat(
+    return absl::InternalError(absl::StrCat(
         "backup ", target, ": cannot name the copy: ", std::generic_category().message(err)));
   }
   fsync(dir_fd);

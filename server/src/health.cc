@@ -9,8 +9,11 @@ namespace health = grpc::health::v1;
 namespace {
 
 constexpr const char* kOurService = "odufinder.v1.Odufinder";
+constexpr const char* kStorageService = "odufinder.storage";
 
-bool Known(const std::string& service) { return service.empty() || service == kOurService; }
+bool Known(const std::string& service) {
+  return service.empty() || service == kOurService || service == kStorageService;
+}
 
 }  // namespace
 
@@ -92,18 +95,29 @@ HealthService::~HealthService() = default;
 
 HealthService::Status HealthService::StatusOf(const std::string& service) const {
   if (!Known(service)) return health::HealthCheckResponse::SERVICE_UNKNOWN;
-  return serving_ && !shut_down_ ? health::HealthCheckResponse::SERVING
-                                 : health::HealthCheckResponse::NOT_SERVING;
+  const bool up = serving_ && !shut_down_ && (service != kStorageService || storage_writable_);
+  return up ? health::HealthCheckResponse::SERVING : health::HealthCheckResponse::NOT_SERVING;
+}
+
+void HealthService::NotifyWatchers() {
+  for (Watcher* w : watchers_) {
+    w->service_.mu_.AssertHeld();  // w->service_ is this service: mu_ is held
+    w->Update(StatusOf(w->name_));
+  }
 }
 
 void HealthService::SetServing(bool serving) {
   core::MutexLock lock(&mu_);
   if (shut_down_) return;
   serving_ = serving;
-  for (Watcher* w : watchers_) {
-    w->service_.mu_.AssertHeld();  // w->service_ is this service: mu_ is held
-    w->Update(StatusOf(w->name_));
-  }
+  NotifyWatchers();
+}
+
+void HealthService::SetStorageWritable(bool writable) {
+  core::MutexLock lock(&mu_);
+  if (shut_down_ || storage_writable_ == writable) return;
+  storage_writable_ = writable;
+  NotifyWatchers();
 }
 
 void HealthService::Shutdown() {
@@ -123,8 +137,9 @@ grpc::ServerUnaryReactor* HealthService::Check(grpc::CallbackServerContext* ctx,
   core::MutexLock lock(&mu_);
   if (!Known(req->service())) {
     reactor->Finish(grpc::Status(
-        grpc::NOT_FOUND, absl::StrCat("unknown service \"", req->service(),
-                                      "\"; this server has \"\" and \"", kOurService, "\"")));
+        grpc::NOT_FOUND,
+        absl::StrCat("unknown service \"", req->service(), "\"; this server has \"\", \"",
+                     kOurService, "\" and \"", kStorageService, "\"")));
     return reactor;
   }
   resp->set_status(StatusOf(req->service()));

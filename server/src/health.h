@@ -4,7 +4,10 @@
 // with gRPC 1.51: 5.0 s of a 5 s drain, every time). Here Shutdown() sends NOT_SERVING to every
 // watcher and ends its stream with UNAVAILABLE, so the drain waits only for real calls.
 //
-// Services: "" (the whole server) and "odufinder.v1.Odufinder", both with one status. Check of
+// Services: "" (the whole server) and "odufinder.v1.Odufinder", both with one status, and
+// "odufinder.storage": NOT_SERVING also while the storage cannot write (a full disk, an I/O
+// error; storage::WatchedStore), when Recognize still works but AddView, deletions and retrains
+// fail: route writes elsewhere, page the operator. Check of
 // any other name is NOT_FOUND; Watch of another name sends SERVICE_UNKNOWN and stays open
 // (the protocol's rule). Watch sends the current status at once and then each change.
 // Thread-safe; the object must outlive the grpc::Server it is registered with.
@@ -25,6 +28,8 @@ class HealthService final : public grpc::health::v1::Health::CallbackService {
   ~HealthService() override;
 
   void SetServing(bool serving);
+  // Whether the storage can write ("odufinder.storage"); true until told otherwise.
+  void SetStorageWritable(bool writable);
   // NOT_SERVING from now on, for good: open Watch streams get it and end (UNAVAILABLE, "the
   // server is shutting down"); later Watch calls get it and end at once; SetServing is ignored.
   void Shutdown();
@@ -41,7 +46,9 @@ class HealthService final : public grpc::health::v1::Health::CallbackService {
   Status StatusOf(const std::string& service) const ABSL_EXCLUSIVE_LOCKS_REQUIRED(mu_);
 
   mutable core::Mutex mu_;
+  void NotifyWatchers() ABSL_EXCLUSIVE_LOCKS_REQUIRED(mu_);
   bool serving_ ABSL_GUARDED_BY(mu_) = false;
+  bool storage_writable_ ABSL_GUARDED_BY(mu_) = true;
   bool shut_down_ ABSL_GUARDED_BY(mu_) = false;
   std::set<Watcher*> watchers_ ABSL_GUARDED_BY(mu_);
 };

@@ -13,6 +13,7 @@
 #include "absl/status/statusor.h"
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_format.h"
+#include "jpeg_decode.h"
 
 namespace odu::server {
 namespace {
@@ -454,16 +455,32 @@ absl::StatusOr<cv::Mat> DecodeChecked(std::string_view bytes, const ImageLimits&
   }
 
   cv::Mat image;
-  try {
-    // imdecode only reads the buffer; OpenCV has no const Mat constructor over foreign data.
-    // JPEG and PNG are decoded from memory, without the temporary file other formats get.
-    const cv::Mat buffer(1, static_cast<int>(bytes.size()), CV_8UC1,
-                         const_cast<char*>(bytes.data()));
-    image = cv::imdecode(buffer, flags);
-  } catch (const cv::Exception& e) {
-    return absl::InvalidArgumentError(absl::StrCat("cannot decode ", what, ": ", e.err));
-  } catch (const std::bad_alloc&) {
-    return absl::ResourceExhaustedError(absl::StrCat("out of memory decoding ", what));
+  // JPEG into BGR or grey: TurboJPEG, which refuses corrupt data (jpeg_decode.h). CMYK and the
+  // other modes go to cv::imdecode.
+  const int mode = flags & ~cv::IMREAD_IGNORE_ORIENTATION;
+  if (info->format == "jpeg" && flags != cv::IMREAD_UNCHANGED &&
+      (mode == cv::IMREAD_COLOR || mode == cv::IMREAD_GRAYSCALE)) {
+    absl::StatusOr<cv::Mat> turbo = DecodeJpegTurbo(
+        bytes, mode == cv::IMREAD_GRAYSCALE, (flags & cv::IMREAD_IGNORE_ORIENTATION) == 0, what);
+    if (turbo.ok()) {
+      image = *std::move(turbo);
+    } else if (turbo.status().code() != absl::StatusCode::kUnimplemented) {
+      return turbo.status();
+    }
+  }
+  if (image.empty()) {
+    try {
+      // imdecode only reads the buffer; OpenCV has no const Mat constructor over foreign
+      // data. JPEG and PNG are decoded from memory, without the temporary file other formats
+      // get.
+      const cv::Mat buffer(1, static_cast<int>(bytes.size()), CV_8UC1,
+                           const_cast<char*>(bytes.data()));
+      image = cv::imdecode(buffer, flags);
+    } catch (const cv::Exception& e) {
+      return absl::InvalidArgumentError(absl::StrCat("cannot decode ", what, ": ", e.err));
+    } catch (const std::bad_alloc&) {
+      return absl::ResourceExhaustedError(absl::StrCat("out of memory decoding ", what));
+    }
   }
   if (image.empty()) {
     return absl::InvalidArgumentError(

@@ -78,8 +78,11 @@ absl::StatusOr<ImageInfo> InspectImage(std::string_view bytes, const ImageLimits
 // few bytes and a truncated one a scan of its data. A truncated PNG needs no such check: libpng
 // fails on the missing data and cv::imdecode returns an empty image.
 //
-// Corrupt data that libjpeg can decode past (it prints "Corrupt JPEG data" and goes on) is not
-// detected: that costs a full decode.
+// A JPEG decoded to BGR or grey goes through TurboJPEG (jpeg_decode.h), which refuses what
+// libjpeg would decode past with a warning (corrupt entropy-coded data, a scan cut short with
+// an EOI appended, more than 500 progressive scans): INVALID_ARGUMENT "corrupt JPEG ...". Its
+// EXIF orientation is applied as cv::imdecode would. CMYK JPEGs and the other flags go to
+// cv::imdecode, where such damage is not detected.
 absl::StatusOr<cv::Mat> DecodeChecked(std::string_view bytes, const ImageLimits& limits,
                                       int flags = cv::IMREAD_COLOR);
 

@@ -412,7 +412,50 @@ TEST(DecodeCheckedTest, RefusesCorruptScanData) {
   corrupt[sos + 5] = '\x7F';  // the scan's first component id: no such component
   absl::StatusOr<cv::Mat> image = DecodeChecked(corrupt, ImageLimits());
   EXPECT_EQ(image.status().code(), absl::StatusCode::kInvalidArgument);
-  EXPECT_EQ(image.status().message(), "cannot decode JPEG of 64x64: truncated or corrupt");
+  EXPECT_THAT(image.status().message(), HasSubstr("JPEG of 64x64"));
+}
+
+// TurboJPEG decodes what cv::imdecode decodes, pixel for pixel (both are libjpeg-turbo), with
+// the same EXIF rotations.
+TEST(DecodeCheckedTest, JpegPixelsAreCvImdecodesWithEveryExifOrientation) {
+  const std::string jpeg = Encode(RandomTexture(160, 96, CV_8UC3, 5), ".jpg");
+  for (int orientation = 1; orientation <= 8; ++orientation) {
+    const std::string camera = jpeg.substr(0, 2) + ExifOrientation(orientation) + jpeg.substr(2);
+    for (int flags : {int{cv::IMREAD_COLOR}, int{cv::IMREAD_GRAYSCALE},
+                      cv::IMREAD_COLOR | cv::IMREAD_IGNORE_ORIENTATION}) {
+      absl::StatusOr<cv::Mat> ours = DecodeChecked(camera, ImageLimits(), flags);
+      ASSERT_TRUE(ours.ok()) << ours.status();
+      const cv::Mat theirs = cv::imdecode(
+          cv::Mat(1, static_cast<int>(camera.size()), CV_8UC1, const_cast<char*>(camera.data())),
+          flags);
+      ASSERT_EQ(ours->size(), theirs.size()) << "orientation " << orientation << " flags " << flags;
+      ASSERT_EQ(ours->type(), theirs.type());
+      EXPECT_EQ(cv::norm(*ours, theirs, cv::NORM_INF), 0)
+          << "orientation " << orientation << " flags " << flags;
+    }
+  }
+}
+
+// What cv::imdecode decodes past and hands back with grey rows: a scan cut short with an EOI
+// appended (the FF D9 check alone passes it), and scan data with a marker in the middle.
+TEST(DecodeCheckedTest, RefusesCorruptDataThatLibjpegOnlyWarnsAbout) {
+  const std::string jpeg = ColourJpeg();
+  const std::string cut = jpeg.substr(0, jpeg.size() * 6 / 10) + "\xFF\xD9";
+  const size_t sos = FindSegment(jpeg, 0xDA);
+  ASSERT_NE(sos, std::string::npos);
+  std::string marker_inside = jpeg;
+  const size_t middle = sos + (jpeg.size() - sos) / 2;
+  marker_inside[middle] = '\xFF';
+  marker_inside[middle + 1] = '\xD3';  // RST3 where no restart interval was declared
+  for (const std::string& bad : {cut, marker_inside}) {
+    const cv::Mat opencv = cv::imdecode(
+        cv::Mat(1, static_cast<int>(bad.size()), CV_8UC1, const_cast<char*>(bad.data())),
+        cv::IMREAD_COLOR);
+    EXPECT_FALSE(opencv.empty()) << "cv::imdecode refuses this one itself";
+    absl::StatusOr<cv::Mat> image = DecodeChecked(bad, ImageLimits());
+    EXPECT_EQ(image.status().code(), absl::StatusCode::kInvalidArgument) << image.status();
+    EXPECT_THAT(image.status().message(), HasSubstr("corrupt JPEG of 640x480"));
+  }
 }
 
 // --- Labels and ids --------------------------------------------------------------------------

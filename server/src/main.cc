@@ -42,6 +42,7 @@
 #include "odu/core/model_options_flags.h"
 #include "odu/library/library.h"
 #include "odu/storage/sqlite_store.h"
+#include "odu/storage/watched_store.h"
 #include "service.h"
 #include "tls.h"
 #include "transport.h"
@@ -200,6 +201,10 @@ void AddServerFlags(CLI::App* app, ServerFlags* f) {
   app->add_option("--max-image-pixels", f->service.image_limits.max_pixels,
                   "largest image (width x height) accepted, read from its header")
       ->capture_default_str();
+  app->add_option("--max-recognize-pixels", f->service.recognize_max_pixels,
+                  "largest Recognize image (width x height): robot crops are small")
+      ->check(CLI::Range(int64_t{1}, int64_t{1} << 30))
+      ->capture_default_str();
   app->add_option("--max-image-side", f->service.image_limits.max_side,
                   "longest image side accepted, pixels")
       ->capture_default_str();
@@ -288,8 +293,9 @@ void SetOpenCvThreads(int opencv_threads, const ServerLog& log) {
 }
 
 // Opens (or creates) the database and loads the active model and every view.
-absl::StatusOr<std::unique_ptr<odu::library::Library>> OpenLibrary(const ServerFlags& f,
-                                                                   const ServerLog& log) {
+// `*watched` is set to the store's health watcher (owned by the library).
+absl::StatusOr<std::unique_ptr<odu::library::Library>> OpenLibrary(
+    const ServerFlags& f, const ServerLog& log, odu::storage::WatchedStore** watched) {
   const auto t0 = std::chrono::steady_clock::now();
   absl::StatusOr<std::unique_ptr<odu::storage::Store>> store =
       odu::storage::OpenSqliteStore(f.db, f.store_options);
@@ -297,8 +303,10 @@ absl::StatusOr<std::unique_ptr<odu::library::Library>> OpenLibrary(const ServerF
     return absl::Status(store.status().code(), "cannot open database " + f.db + ": " +
                                                    std::string(store.status().message()));
   }
+  auto watching = std::make_unique<odu::storage::WatchedStore>(*std::move(store));
+  *watched = watching.get();
   absl::StatusOr<std::unique_ptr<odu::library::Library>> lib = odu::library::Library::Open(
-      *std::move(store), f.library, [&log](const std::string& m) { log.Info(m); });
+      std::move(watching), f.library, [&log](const std::string& m) { log.Info(m); });
   if (!lib.ok()) {
     return absl::Status(lib.status().code(), "cannot load the library from " + f.db + ": " +
                                                  std::string(lib.status().message()));
@@ -381,6 +389,42 @@ std::unique_ptr<grpc::Server> StartServer(const ServerFlags& f, grpc::Service* s
   builder.RegisterService(health);
   return builder.BuildAndStart();
 }
+
+// Health "odufinder.storage" from the store's write faults, polled once a second by the main
+// loop: NOT_SERVING from a fault, and while faulty a probe write every 5 s, so that health
+// comes back once the disk has room again even if no caller writes.
+class StorageWatch {
+ public:
+  StorageWatch(odu::storage::WatchedStore& store, odu::server::HealthService& health,
+               const ServerLog& log)
+      : store_(store), health_(health), log_(log) {}
+
+  void Poll() {
+    const auto now = std::chrono::steady_clock::now();
+    if (!store_.writable() && now - last_probe_ >= std::chrono::seconds(5)) {
+      last_probe_ = now;
+      (void)store_.ProbeWrite();
+    }
+    const bool writable = store_.writable();
+    if (writable == reported_) return;
+    reported_ = writable;
+    health_.SetStorageWritable(writable);
+    if (writable) {
+      log_.Info("storage writes again: health odufinder.storage SERVING");
+    } else {
+      log_.Error(absl::StrCat("storage cannot write (", store_.write_faults(),
+                              " faults so far; last: ", store_.last_fault(),
+                              "): health odufinder.storage NOT_SERVING; Recognize still served"));
+    }
+  }
+
+ private:
+  odu::storage::WatchedStore& store_;
+  odu::server::HealthService& health_;
+  const ServerLog& log_;
+  bool reported_ = true;
+  std::chrono::steady_clock::time_point last_probe_{};
+};
 
 // Health NOT_SERVING, in-flight calls drained up to drain_seconds, then gRPC stopped.
 void DrainAndStop(double drain_seconds, odu::server::Service& service,
@@ -479,7 +523,8 @@ int Main(int argc, char** argv) {
 
   log.Info(HugePagesReport());
   SetOpenCvThreads(flags.opencv_threads, log);
-  absl::StatusOr<std::unique_ptr<odu::library::Library>> lib = OpenLibrary(flags, log);
+  odu::storage::WatchedStore* storage = nullptr;
+  absl::StatusOr<std::unique_ptr<odu::library::Library>> lib = OpenLibrary(flags, log, &storage);
   if (!lib.ok()) return Fail(lib.status(), 1);
   absl::StatusOr<std::unique_ptr<odu::server::Service>> svc =
       odu::server::Service::Create(**lib, flags.service, log.logger);
@@ -500,10 +545,12 @@ int Main(int argc, char** argv) {
   }
 
   int sig = 0;
+  StorageWatch storage_watch(*storage, health, log);
   for (;;) {
     const timespec poll{1, 0};
     sig = sigtimedwait(&signals, nullptr, &poll);
     if (sig == SIGTERM || sig == SIGINT) break;
+    storage_watch.Poll();
     if (sig == SIGHUP) {
       log.Info(absl::StrCat(
           "SIGHUP: re-reading ",

@@ -473,7 +473,9 @@ grpc::ServerUnaryReactor* Service::Recognize(grpc::CallbackServerContext* ctx,
         // Before any image work: a bad scope costs no SIFT.
         const std::vector<std::string_view> scope(req->scope().begin(), req->scope().end());
         if (absl::Status s = CheckScope(scope); !s.ok()) return ToGrpc(s);
-        absl::StatusOr<cv::Mat> img = DecodeChecked(req->image(), options_.image_limits);
+        ImageLimits limits = options_.image_limits;
+        limits.max_pixels = std::min(limits.max_pixels, options_.recognize_max_pixels);
+        absl::StatusOr<cv::Mat> img = DecodeChecked(req->image(), limits);
         if (!img.ok()) return ToGrpc(img.status());
         const double t_decode = NowSeconds();
         library::RecognizeParams p;

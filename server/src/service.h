@@ -40,6 +40,9 @@ struct ServiceOptions {
   // client certificate's identity, or, without either, one connection (gRPC peer).
   double caller_share = 0.5;
   ImageLimits image_limits;
+  // A lower pixel limit for Recognize: robot crops and camera frames are small, and a small
+  // file claiming a huge image must not buy a large allocation (AddView keeps image_limits).
+  int64_t recognize_max_pixels = 12'000'000;
   bool json_logs = false;  // one JSON object per call
   // --auth-tokens: who may call what (auth.h). Null: every caller is admin, as "anonymous"
   // (or the client certificate's common name under mTLS): the loopback default.

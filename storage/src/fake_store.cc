@@ -397,6 +397,8 @@ absl::Status FakeStore::DeleteModelWords(int64_t model_id) {
   return absl::OkStatus();
 }
 
+absl::Status FakeStore::ProbeWrite() { return Enter("ProbeWrite"); }
+
 absl::Status FakeStore::DeleteModel(int64_t model_id) {
   static constexpr absl::string_view kOp = "DeleteModel";
   if (absl::Status h = Enter(kOp); !h.ok()) return h;

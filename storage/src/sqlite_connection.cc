@@ -9,14 +9,20 @@
 namespace odu::storage::internal {
 
 absl::StatusCode StatusCodeForSqlite(int rc) {
+  if (rc == SQLITE_IOERR_NOMEM) return absl::StatusCode::kResourceExhausted;
   switch (rc & 0xff) {  // the primary code; extended codes refine it
+    // Transient: another connection holds the lock; a retry may succeed.
     case SQLITE_BUSY:
     case SQLITE_LOCKED:
+    case SQLITE_PROTOCOL:
+      return absl::StatusCode::kUnavailable;
+    // The server's storage itself failed (a disk error, a file it cannot open, a read-only
+    // file system): retrying the call does not help, the operator must act (health reports
+    // the storage NOT_SERVING). Not UNAVAILABLE, which clients retry.
     case SQLITE_IOERR:
     case SQLITE_CANTOPEN:
     case SQLITE_READONLY:
-    case SQLITE_PROTOCOL:
-      return absl::StatusCode::kUnavailable;
+      return absl::StatusCode::kInternal;
     case SQLITE_CORRUPT:
     case SQLITE_NOTADB:
       return absl::StatusCode::kDataLoss;
@@ -35,13 +41,15 @@ absl::StatusCode StatusCodeForSqlite(int rc) {
 
 namespace {
 
-absl::Status MakeError(sqlite3* db, int rc, absl::string_view op, const std::string& path) {
+absl::Status MakeError(sqlite3* db, int rc, absl::string_view op) {
   // sqlite3_errmsg describes the last call on `db`; it can be generic ("not an error") when
   // the failing call was on a statement reset since, so the code's own text is added.
   const char* message = db != nullptr ? sqlite3_errmsg(db) : sqlite3_errstr(rc);
-  return absl::Status(StatusCodeForSqlite(rc),
-                      absl::StrCat("SQLite: ", op, " on ", path, ": ", message, " (",
-                                   sqlite3_errstr(rc), ", code ", rc, ")"));
+  // No path: these messages reach callers (the server logs its database's path at start-up;
+  // a failed open is reported with its path by whoever opened it).
+  return absl::Status(
+      StatusCodeForSqlite(rc),
+      absl::StrCat("storage: ", op, ": ", message, " (", sqlite3_errstr(rc), ", code ", rc, ")"));
 }
 
 }  // namespace
@@ -141,7 +149,7 @@ absl::StatusOr<std::unique_ptr<Connection>> Connection::Open(const std::string& 
   sqlite3* db = nullptr;
   const int rc = sqlite3_open_v2(path.c_str(), &db, flags, nullptr);
   if (rc != SQLITE_OK) {
-    absl::Status status = MakeError(db, rc, read_only ? "open (read-only)" : "open", path);
+    absl::Status status = MakeError(db, rc, read_only ? "open (read-only)" : "open");
     sqlite3_close_v2(db);  // a handle is returned even on failure (unless out of memory)
     return status;
   }
@@ -220,7 +228,7 @@ void Connection::Rollback() {
 }
 
 absl::Status Connection::Error(int rc, absl::string_view op) const {
-  return MakeError(db_, rc, op, path_);
+  return MakeError(db_, rc, op);
 }
 
 int64_t Connection::LastInsertRowid() const { return sqlite3_last_insert_rowid(db_); }

@@ -91,6 +91,17 @@ absl::Status SqliteStore::Backup(const std::string& path) {
   return SyncDirectory(std::filesystem::path(path).parent_path());
 }
 
+absl::Status SqliteStore::ProbeWrite() {
+  static constexpr absl::string_view kOp = "ProbeWrite";
+  return Write(kOp, [&](Connection& c) -> absl::Status {
+    // Rewrites the header's user_version with its own value (nothing reads it): one page
+    // through the WAL and an fsync, as every commit.
+    absl::StatusOr<int64_t> v = QueryInt(c, "PRAGMA user_version", kOp, std::nullopt, 0);
+    if (!v.ok()) return v.status();
+    return c.Exec(absl::StrCat("PRAGMA user_version = ", *v), kOp);
+  });
+}
+
 absl::Status SqliteStore::Checkpoint() {
   core::MutexLock lock(&write_mu_);
   absl::StatusOr<Statement> s = writer_->Prepare(kCheckpoint, "Checkpoint");

@@ -68,6 +68,7 @@ class SqliteStore final : public Store {
   absl::StatusOr<std::vector<uint64_t>> ViewsWithoutWords(int64_t model_id) override;
   absl::Status Backup(const std::string& path) override;
   absl::Status Checkpoint() override;
+  absl::Status ProbeWrite() override;
   absl::StatusOr<std::string> IntegrityCheck() override;
 
   // For the test hooks of sqlite_store_testing.h.

@@ -970,8 +970,10 @@ TEST_F(SqliteStoreTest, BadOptionsAndPathsAreInvalidArguments) {
   }
   EXPECT_EQ(OpenSqliteStore(":memory:").status().code(), absl::StatusCode::kInvalidArgument);
   EXPECT_EQ(OpenSqliteStore("").status().code(), absl::StatusCode::kInvalidArgument);
-  EXPECT_EQ(OpenSqliteStore(dir_.File("no/such/dir.db")).status().code(),
-            absl::StatusCode::kUnavailable);
+  // The storage itself failed: INTERNAL (not UNAVAILABLE, which clients retry), no path.
+  const absl::Status cannot_open = OpenSqliteStore(dir_.File("no/such/dir.db")).status();
+  EXPECT_EQ(cannot_open.code(), absl::StatusCode::kInternal) << cannot_open;
+  EXPECT_EQ(cannot_open.message().find("no/such"), absl::string_view::npos) << cannot_open;
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -1052,7 +1054,7 @@ TEST(SqliteSchemaTest, GarbageFileIsDataLoss) {
     }
     absl::StatusOr<std::unique_ptr<Store>> store = OpenSqliteStore(path);
     EXPECT_EQ(store.status().code(), absl::StatusCode::kDataLoss) << store.status();
-    EXPECT_NE(store.status().message().find(path), std::string::npos) << store.status();
+    EXPECT_EQ(store.status().message().find(path), std::string::npos) << store.status();
     EXPECT_NE(store.status().message().find("not a database"), std::string::npos) << store.status();
   }
 }
@@ -1268,7 +1270,8 @@ TEST_F(SqliteStoreTest, WriteLockHeldElsewhereIsUnavailable) {
         std::chrono::duration<double>(std::chrono::steady_clock::now() - start).count();
     EXPECT_EQ(added.status().code(), absl::StatusCode::kUnavailable) << added.status();
     EXPECT_NE(added.status().message().find("AddView"), std::string::npos) << added.status();
-    EXPECT_NE(added.status().message().find(path_), std::string::npos) << added.status();
+    // No server path: the message reaches callers.
+    EXPECT_EQ(added.status().message().find(path_), std::string::npos) << added.status();
     EXPECT_NE(added.status().message().find("database is locked"), std::string::npos)
         << added.status();
     EXPECT_GE(waited, 0.04);

@@ -80,6 +80,7 @@ class FakeStore final : public Store {
   absl::StatusOr<std::vector<uint32_t>> LoadWords(int64_t model_id, uint64_t view_id) override;
   absl::Status Backup(const std::string& path) override;
   absl::Status Checkpoint() override;
+  absl::Status ProbeWrite() override;
   absl::StatusOr<std::string> IntegrityCheck() override;
 
  private:

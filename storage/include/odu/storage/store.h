@@ -178,6 +178,10 @@ class Store {
   // Moves the write-ahead log into the database file (shutdown). UNAVAILABLE when readers kept
   // it from finishing within the busy timeout (harmless; retry later).
   virtual absl::Status Checkpoint() = 0;
+  // A small write that changes nothing the library reads (health: can the storage write?).
+  // The error a real write would get (RESOURCE_EXHAUSTED for a full disk, INTERNAL for an
+  // I/O error or a read-only file).
+  virtual absl::Status ProbeWrite() = 0;
   // "ok" or the integrity problems found, one per line (SQLite: integrity_check, and
   // foreign_key_check, which integrity_check leaves out). Reads the whole file.
   virtual absl::StatusOr<std::string> IntegrityCheck() = 0;
