@@ -24,13 +24,16 @@ target_link_libraries(odu_auth
   PUBLIC odu_core odu_storage odu_input_check absl::status absl::statusor
   PRIVATE OpenSSL::Crypto absl::strings absl::str_format absl::flat_hash_map odu_warnings)
 
-add_library(odu_server STATIC src/health.cc src/model_options_proto.cc src/service.cc src/tls.cc
-                       src/transport.cc)
+# Metrics (metrics.h): prometheus-cpp (Debian prometheus-cpp-dev) serves the text format over
+# HTTP; histograms and label handling are not ours to write.
+find_package(prometheus-cpp REQUIRED)
+add_library(odu_server STATIC src/health.cc src/metrics.cc src/model_options_proto.cc
+                       src/service.cc src/tls.cc src/transport.cc)
 add_library(odu::server ALIAS odu_server)
 target_include_directories(odu_server PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/src)
 target_link_libraries(odu_server
   PUBLIC odu_library odu_auth odu_input_check odu_core odu_storage odu_proto absl::flat_hash_map
-         spdlog::spdlog nlohmann_json::nlohmann_json
+         spdlog::spdlog nlohmann_json::nlohmann_json prometheus-cpp::core prometheus-cpp::pull
   PRIVATE absl::str_format
   PRIVATE odu_warnings)
 

@@ -4,8 +4,12 @@
 // Most tests start from a copy of one trained library (the 10 SampleCatalog images, fast tree
 // settings), built once per test process; each test gets its own server and database, so the
 // tests are independent and may run in any order or in parallel.
+#include <arpa/inet.h>
 #include <gtest/gtest.h>
+#include <netinet/in.h>
 #include <sqlite3.h>
+#include <sys/socket.h>
+#include <unistd.h>
 
 #include <algorithm>
 #include <atomic>
@@ -1305,6 +1309,116 @@ TEST(Server, StorageFaultsShowInHealthAndNotAsUnavailable) {
   EXPECT_TRUE(Contains(log, "storage cannot write")) << log;
   EXPECT_TRUE(Contains(log, "storage writes again")) << log;
   EXPECT_EQ(server.Stop(), 0);
+}
+
+// GET http://127.0.0.1:port/path, the whole response (headers too); "" when it cannot connect.
+std::string HttpGet(int port, const std::string& path) {
+  const int fd = socket(AF_INET, SOCK_STREAM | SOCK_CLOEXEC, 0);
+  if (fd < 0) return "";
+  sockaddr_in addr{};
+  addr.sin_family = AF_INET;
+  addr.sin_port = htons(static_cast<uint16_t>(port));
+  addr.sin_addr.s_addr = htonl(INADDR_LOOPBACK);
+  std::string out;
+  if (connect(fd, reinterpret_cast<sockaddr*>(&addr), sizeof addr) == 0) {
+    const std::string req = "GET " + path + " HTTP/1.0\r\nHost: 127.0.0.1\r\n\r\n";
+    if (send(fd, req.data(), req.size(), MSG_NOSIGNAL) == static_cast<ssize_t>(req.size())) {
+      char buf[65536];
+      for (ssize_t n; (n = recv(fd, buf, sizeof buf, 0)) > 0;) out.append(buf, n);
+    }
+  }
+  close(fd);
+  return out;
+}
+
+// The value of the sample of `name` whose labels include every one of `labels` (k="v"), or -1.
+double MetricValue(const std::string& text, const std::string& name,
+                   const std::vector<std::string>& labels = {}) {
+  std::istringstream in(text);
+  for (std::string line; std::getline(in, line);) {
+    if (line.rfind(name, 0) != 0) continue;
+    const char next = line.size() > name.size() ? line[name.size()] : '\0';
+    if (next != '{' && next != ' ') continue;
+    bool all = true;
+    for (const std::string& l : labels) all = all && Contains(line, l);
+    if (all) return std::stod(line.substr(line.rfind(' ') + 1));
+  }
+  return -1;
+}
+
+// Prometheus metrics after known calls: counts by method and code, stage histograms, refusals,
+// the library's gauges; no robot-chosen string becomes a label.
+TEST(Server, MetricsCountKnownCalls) {
+  std::unique_ptr<ServerProcess> server = StartTrained(
+      {"--metrics-listen", "127.0.0.1:0", "--max-concurrent-recognize", "1", "--workers", "1"});
+  ASSERT_NE(server, nullptr);
+  std::smatch m;
+  const std::string log = server->Log();
+  ASSERT_TRUE(
+      std::regex_search(log, m, std::regex(R"(metrics on http://127\.0\.0\.1:([0-9]+)/metrics)")))
+      << log;
+  const int port = std::stoi(m[1]);
+  for (int i = 0; i < 3; ++i) {
+    v1::RecognizeRequest req;
+    req.set_image(Catalog()[i].query);
+    req.set_robot_id("robot-chosen-string-xyz");
+    v1::RecognizeResponse r;
+    ASSERT_TRUE(Recognize(server->stub(), req, &r).ok());
+  }
+  v1::RecognizeResponse r;
+  EXPECT_EQ(Recognize(server->stub(), std::string(), &r).error_code(), grpc::INVALID_ARGUMENT);
+  GetStats(server->stub());
+  GetStats(server->stub());
+  const std::string text = HttpGet(port, "/metrics");
+  ASSERT_TRUE(Contains(text, "200 OK")) << text;
+  EXPECT_EQ(MetricValue(text, "odufinder_calls_total", {"method=\"Recognize\"", "code=\"OK\""}), 3)
+      << text;
+  EXPECT_EQ(MetricValue(text, "odufinder_calls_total",
+                        {"method=\"Recognize\"", "code=\"INVALID_ARGUMENT\""}),
+            1);
+  EXPECT_EQ(MetricValue(text, "odufinder_calls_total", {"method=\"GetStats\"", "code=\"OK\""}), 2);
+  EXPECT_EQ(MetricValue(text, "odufinder_call_seconds_count", {"method=\"Recognize\""}), 4);
+  for (const char* stage : {"decode", "sift", "quantize", "query", "verify"}) {
+    EXPECT_EQ(MetricValue(text, "odufinder_recognize_stage_seconds_count",
+                          {std::string("stage=\"") + stage + "\""}),
+              3)
+        << stage;
+  }
+  EXPECT_GT(MetricValue(text, "odufinder_recognize_stage_seconds_sum", {"stage=\"sift\""}), 0);
+  EXPECT_EQ(MetricValue(text, "odufinder_calls_by_identity_total", {"identity=\"anonymous\""}), 6);
+  EXPECT_EQ(MetricValue(text, "odufinder_in_flight", {"method=\"Recognize\""}), 0);
+  EXPECT_EQ(MetricValue(text, "odufinder_model_version"), Trained().version);
+  EXPECT_EQ(MetricValue(text, "odufinder_views"), 10);
+  EXPECT_EQ(MetricValue(text, "odufinder_objects"), 10);
+  EXPECT_GT(MetricValue(text, "odufinder_index_bytes"), 0);
+  EXPECT_EQ(MetricValue(text, "odufinder_retrain_phase", {"phase=\"idle\""}), 1);
+  EXPECT_EQ(MetricValue(text, "odufinder_storage_writable"), 1);
+  EXPECT_EQ(MetricValue(text, "odufinder_storage_write_faults_total"), 0);
+  EXPECT_FALSE(Contains(text, "robot-chosen-string-xyz"));
+
+  // Refusals at admission: one slot, 6 concurrent calls on 6 connections.
+  std::vector<std::thread> threads;
+  std::atomic<int> refused{0};
+  std::latch start(6);
+  for (int i = 0; i < 6; ++i) {
+    threads.emplace_back([&] {
+      auto stub = v1::Odufinder::NewStub(server->NewChannel());
+      v1::RecognizeRequest req;
+      req.set_image(LargeQuery());
+      v1::RecognizeResponse resp;
+      start.arrive_and_wait();
+      if (Recognize(*stub, req, &resp).error_code() == grpc::RESOURCE_EXHAUSTED) ++refused;
+    });
+  }
+  for (std::thread& t : threads) t.join();
+  const std::string after = HttpGet(port, "/metrics");
+  ASSERT_GT(refused.load(), 0);
+  EXPECT_EQ(
+      MetricValue(after, "odufinder_refused_total", {"method=\"Recognize\"", "reason=\"slots\""}),
+      refused.load());
+  EXPECT_EQ(MetricValue(after, "odufinder_calls_total",
+                        {"method=\"Recognize\"", "code=\"RESOURCE_EXHAUSTED\""}),
+            refused.load());
 }
 
 // --- retrain ---------------------------------------------------------------------------------

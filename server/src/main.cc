@@ -38,6 +38,7 @@
 #include "backup_dir.h"
 #include "health.h"
 #include "log_format.h"
+#include "metrics.h"
 #include "odu/core/address.h"
 #include "odu/core/model_options_flags.h"
 #include "odu/library/library.h"
@@ -89,6 +90,8 @@ struct ServerFlags {
   bool insecure = false;
   std::string auth_tokens;
   std::string audit_log;
+  std::string metrics_listen;
+  bool metrics_public = false;
   // Connections (transport.h), in the flags' units.
   double min_client_ping_s = 5, keepalive_s = 60, keepalive_timeout_s = 20;
   double max_connection_idle_s = 1800, max_connection_age_s = 0, max_connection_age_grace_s = 300;
@@ -138,6 +141,12 @@ void AddServerFlags(CLI::App* app, ServerFlags* f) {
   app->add_option("--audit-log", f->audit_log,
                   "append the audit lines (one JSON object per call that changes the library) "
                   "here instead of the log");
+  app->add_option("--metrics-listen", f->metrics_listen,
+                  "serve Prometheus metrics over HTTP at HOST:PORT/metrics (port 0 = any free "
+                  "port; off without it)");
+  app->add_flag("--metrics-public", f->metrics_public,
+                "allow --metrics-listen on a non-loopback address (plain HTTP, no tokens: anyone "
+                "who reaches it reads call counts and caller names)");
   app->add_option("--log-format", f->log_format, "text, or json: one JSON object per call")
       ->check(CLI::IsMember({"text", "json"}))
       ->capture_default_str();
@@ -480,6 +489,17 @@ int Main(int argc, char** argv) {
     return Fail(s, 2);
   }
   if (absl::Status s = CheckTransport(flags); !s.ok()) return Fail(s, 2);
+  if (!flags.metrics_listen.empty() && !odu::core::IsLoopbackAddress(flags.metrics_listen) &&
+      !flags.metrics_public) {
+    return Fail(absl::InvalidArgumentError(absl::StrCat(
+                    "--metrics-listen ", flags.metrics_listen,
+                    " is not a loopback address: metrics are plain HTTP without tokens; "
+                    "pass --metrics-public to serve them there anyway")),
+                2);
+  }
+  if (!flags.metrics_listen.empty()) {
+    flags.service.metrics = std::make_shared<odu::server::Metrics>();
+  }
   if (!flags.auth_tokens.empty()) {
     absl::StatusOr<std::unique_ptr<odu::server::TokenFile>> tokens =
         odu::server::TokenFile::Open(flags.auth_tokens);
@@ -529,6 +549,34 @@ int Main(int argc, char** argv) {
   absl::StatusOr<std::unique_ptr<odu::server::Service>> svc =
       odu::server::Service::Create(**lib, flags.service, log.logger);
   if (!svc.ok()) return Fail(svc.status(), 1);
+  std::unique_ptr<odu::server::MetricsServer> metrics_server;
+  if (flags.service.metrics) {
+    odu::library::Library* library = lib->get();
+    absl::StatusOr<std::unique_ptr<odu::server::MetricsServer>> m =
+        odu::server::MetricsServer::Start(
+            flags.metrics_listen, *flags.service.metrics, [library, storage] {
+              const odu::library::LibraryStats st = library->Stats();
+              odu::server::ScrapeValues v;
+              v.model_version = static_cast<double>(st.model_version);
+              v.views = static_cast<double>(st.views);
+              v.objects = static_cast<double>(st.objects);
+              v.words = static_cast<double>(st.words);
+              v.index_bytes = static_cast<double>(st.memory_bytes);
+              if (st.retrain) {
+                v.retrain_phase = st.retrain->phase;
+                v.retrain_done = static_cast<double>(st.retrain->done);
+                v.retrain_total = static_cast<double>(st.retrain->total);
+              }
+              v.storage_writable = storage->writable() ? 1 : 0;
+              v.storage_write_faults = static_cast<double>(storage->write_faults());
+              return v;
+            });
+    if (!m.ok()) return Fail(m.status(), 2);
+    metrics_server = *std::move(m);
+    log.Info(absl::StrCat("metrics on http://",
+                          flags.metrics_listen.substr(0, flags.metrics_listen.rfind(':')), ":",
+                          metrics_server->port(), "/metrics"));
+  }
   odu::server::HealthService health;  // ours, not gRPC's default (health.h says why)
   int port = 0;
   std::unique_ptr<grpc::Server> server = StartServer(flags, svc->get(), &health, &port);

@@ -153,6 +153,10 @@ class Service::CallLog {
   std::string identity() const { return identity_ ? identity_->name : "-"; }
   void Done(const grpc::Status& status, int64_t model_version, const std::string& extra = {}) {
     const double ms = (NowSeconds() - start_) * 1000;
+    if (service_.options_.metrics) {
+      service_.options_.metrics->CountCall(method_, CodeName(status.error_code()), ms / 1000,
+                                           identity_ ? identity_->name : "");
+    }
     // Our messages quote what callers sent (cut and escaped); escaped again here for whatever a
     // lower layer put in, but cut later: they say what was wrong.
     const std::string message = EscapeForLog(status.error_message(), 512);
@@ -368,6 +372,7 @@ grpc::ServerUnaryReactor* Service::Run(grpc::CallbackServerContext* ctx, const c
     grpc::Status s(grpc::RESOURCE_EXHAUSTED,
                    absl::StrCat(method, ": ", limit,
                                 " calls are already queued or running; retry with backoff"));
+    if (options_.metrics) options_.metrics->CountRefusal(method, "slots");
     log->Done(s, library_.model_version());
     ctx->AddTrailingMetadata(kRetryAfterKey, kRetryAfterMs);
     reactor->Finish(s);
@@ -382,12 +387,14 @@ grpc::ServerUnaryReactor* Service::Run(grpc::CallbackServerContext* ctx, const c
         grpc::RESOURCE_EXHAUSTED,
         absl::StrCat(method, ": this caller already has ", caller_limit, " of the ", limit,
                      " slots (--caller-share ", options_.caller_share, "); retry with backoff"));
+    if (options_.metrics) options_.metrics->CountRefusal(method, "caller_share");
     log->Done(s, library_.model_version());
     ctx->AddTrailingMetadata(kRetryAfterKey, kRetryAfterMs);
     reactor->Finish(s);
     return reactor;
   }
-  pool_->Submit([this, ctx, reactor, log, in_flight, call, work = std::move(work),
+  if (options_.metrics) options_.metrics->AddInFlight(method, 1);
+  pool_->Submit([this, ctx, method, reactor, log, in_flight, call, work = std::move(work),
                  slot_key = std::move(slot_key)]() mutable {
     grpc::Status s;
     int64_t version = library_.model_version();
@@ -399,6 +406,7 @@ grpc::ServerUnaryReactor* Service::Run(grpc::CallbackServerContext* ctx, const c
     }
     in_flight->fetch_sub(1);
     ReleaseCallerSlot(slot_key);
+    if (options_.metrics) options_.metrics->AddInFlight(method, -1);
     log->Done(s, version);
     reactor->Finish(s);
     call.reset();
@@ -519,6 +527,11 @@ grpc::ServerUnaryReactor* Service::Recognize(grpc::CallbackServerContext* ctx,
         t->set_query_ms(rec.times.query_ms);
         t->set_verify_ms(rec.times.verify_ms);
         t->set_total_ms((NowSeconds() - t0) * 1000);
+        if (options_.metrics) {
+          options_.metrics->ObserveStages(
+              {t_decode - t0, rec.times.features_ms / 1000, rec.times.quantize_ms / 1000,
+               (rec.times.cluster_ms + rec.times.query_ms) / 1000, rec.times.verify_ms / 1000});
+        }
         return grpc::Status::OK;
       },
       {}, req->robot_id());

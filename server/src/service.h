@@ -22,6 +22,7 @@
 #include "absl/container/flat_hash_map.h"
 #include "auth.h"
 #include "input_check.h"
+#include "metrics.h"
 #include "odu/core/thread_pool.h"
 #include "odu/library/library.h"
 #include "odufinder/v1/odufinder.grpc.pb.h"
@@ -53,6 +54,8 @@ struct ServiceOptions {
   // --audit-log: one JSON line per call that changes the library. Null: those lines go to the
   // service's log, as "audit" objects.
   std::shared_ptr<spdlog::logger> audit;
+  // --metrics-listen: calls, latencies, stages, refusals counted here. Null: none.
+  std::shared_ptr<Metrics> metrics;
 };
 
 class Service final : public odufinder::v1::Odufinder::CallbackService {
