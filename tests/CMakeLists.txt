@@ -60,7 +60,8 @@ target_link_libraries(server_test PRIVATE odu_proto odu_client odu_test_reflecti
                                           Threads::Threads odu_warnings)
 target_compile_definitions(server_test PRIVATE
   ODU_SERVER_BIN="$<TARGET_FILE:odufinder-server>"
-  ODU_FAULT_INJECT="$<TARGET_FILE:odu_fault_inject>")
+  ODU_FAULT_INJECT="$<TARGET_FILE:odu_fault_inject>"
+  ODU_TEMPLATE_CACHE_DIR="${CMAKE_CURRENT_BINARY_DIR}/template-cache")
 add_dependencies(server_test odufinder-server odu_fault_inject)
 gtest_discover_tests(server_test DISCOVERY_TIMEOUT 60 PROPERTIES TIMEOUT 900 COST 10)
 

@@ -5,10 +5,13 @@
 // settings), built once per test process; each test gets its own server and database, so the
 // tests are independent and may run in any order or in parallel.
 #include <arpa/inet.h>
+#include <fcntl.h>
 #include <gtest/gtest.h>
 #include <netinet/in.h>
 #include <sqlite3.h>
+#include <sys/file.h>
 #include <sys/socket.h>
+#include <sys/stat.h>
 #include <unistd.h>
 
 #include <algorithm>
@@ -297,39 +300,85 @@ struct TrainedLibrary {
   std::string sha256;  // of the model's tree
 };
 
+// The template is built once per server binary and kept in ODU_TEMPLATE_CACHE_DIR (the build
+// tree), keyed by the binary's size and modification time: every test is its own process
+// (gtest_discover_tests), and building it each time cost ~8 s per test. Processes starting
+// together wait on a lock file for the one that builds it.
+TrainedLibrary BuildTrained() {
+  TrainedLibrary out;
+  const Clock::time_point t0 = Clock::now();
+  auto holder = std::make_unique<ServerProcess>();
+  if (::testing::AssertionResult r = holder->Start(); !r) {
+    ADD_FAILURE() << "template server: " << r.message();
+    return out;
+  }
+  if (::testing::AssertionResult r = AddCatalog(holder->stub()); !r) {
+    ADD_FAILURE() << "template catalog: " << r.message();
+    return out;
+  }
+  const double add_seconds = SecondsSince(t0);
+  RetrainRun run = Retrain(holder->stub());
+  if (!run.status.ok() || !ValidProgress(run.progress, true)) {
+    ADD_FAILURE() << "template retrain: " << run.status.error_code() << " "
+                  << run.status.error_message() << Describe(run.progress);
+    return out;
+  }
+  out.version = run.model().version();
+  out.training_descriptors = run.model().training_descriptors();
+  out.sha256 = run.model().sha256();
+  if (int code = holder->Stop(); code != 0) {
+    ADD_FAILURE() << "template server exited with " << code;
+    return out;
+  }
+  std::cout << "[ template ] trained library (10 views, model " << out.version << ") in "
+            << SecondsSince(t0) << " s: start + AddView " << add_seconds << " s, Retrain "
+            << run.seconds << " s\n";
+  // Stopped cleanly: the WAL is checkpointed into the file, which is all there is to copy.
+  std::error_code ec;
+  const std::string cache_dir = ODU_TEMPLATE_CACHE_DIR;
+  std::filesystem::create_directories(cache_dir, ec);
+  struct stat st {};
+  if (stat(ODU_SERVER_BIN, &st) != 0) {
+    ADD_FAILURE() << "stat " << ODU_SERVER_BIN;
+    return out;
+  }
+  const std::string key = std::to_string(st.st_size) + "-" + std::to_string(st.st_mtim.tv_sec) +
+                          "-" + std::to_string(st.st_mtim.tv_nsec);
+  out.db = cache_dir + "/trained-" + key + ".db";
+  std::filesystem::copy_file(holder->db_path(), out.db + ".tmp",
+                             std::filesystem::copy_options::overwrite_existing, ec);
+  if (ec) {
+    ADD_FAILURE() << "copy the template: " << ec.message();
+    out.db.clear();
+    return out;
+  }
+  std::filesystem::rename(out.db + ".tmp", out.db, ec);
+  std::ofstream(out.db + ".meta") << out.version << " " << out.training_descriptors << " "
+                                  << out.sha256 << "\n";
+  return out;
+}
+
 const TrainedLibrary& Trained() {
-  static std::unique_ptr<ServerProcess> holder;
   static const TrainedLibrary trained = [] {
+    const std::string cache_dir = ODU_TEMPLATE_CACHE_DIR;
+    std::error_code ec;
+    std::filesystem::create_directories(cache_dir, ec);
+    const int lock = open((cache_dir + "/lock").c_str(), O_RDWR | O_CREAT | O_CLOEXEC, 0644);
+    if (lock >= 0) flock(lock, LOCK_EX);
     TrainedLibrary out;
-    const Clock::time_point t0 = Clock::now();
-    holder = std::make_unique<ServerProcess>();
-    if (::testing::AssertionResult r = holder->Start(); !r) {
-      ADD_FAILURE() << "template server: " << r.message();
-      return out;
+    struct stat st {};
+    if (stat(ODU_SERVER_BIN, &st) == 0) {
+      const std::string key = std::to_string(st.st_size) + "-" + std::to_string(st.st_mtim.tv_sec) +
+                              "-" + std::to_string(st.st_mtim.tv_nsec);
+      const std::string db = cache_dir + "/trained-" + key + ".db";
+      std::ifstream meta(db + ".meta");
+      if (meta >> out.version >> out.training_descriptors >> out.sha256 &&
+          std::filesystem::exists(db)) {
+        out.db = db;
+      }
     }
-    if (::testing::AssertionResult r = AddCatalog(holder->stub()); !r) {
-      ADD_FAILURE() << "template catalog: " << r.message();
-      return out;
-    }
-    const double add_seconds = SecondsSince(t0);
-    RetrainRun run = Retrain(holder->stub());
-    if (!run.status.ok() || !ValidProgress(run.progress, true)) {
-      ADD_FAILURE() << "template retrain: " << run.status.error_code() << " "
-                    << run.status.error_message() << Describe(run.progress);
-      return out;
-    }
-    out.version = run.model().version();
-    out.training_descriptors = run.model().training_descriptors();
-    out.sha256 = run.model().sha256();
-    const Clock::time_point t_stop = Clock::now();
-    if (int code = holder->Stop(); code != 0) {
-      ADD_FAILURE() << "template server exited with " << code;
-      return out;
-    }
-    out.db = holder->db_path();
-    std::cout << "[ template ] trained library (10 views, model " << out.version << ") in "
-              << SecondsSince(t0) << " s: start + AddView " << add_seconds << " s, Retrain "
-              << run.seconds << " s, stop " << SecondsSince(t_stop) << " s\n";
+    if (out.db.empty()) out = BuildTrained();
+    if (lock >= 0) close(lock);  // releases the lock
     return out;
   }();
   return trained;

@@ -348,54 +348,72 @@ void Service::CountCall(const std::string& identity) {
   ++calls_by_identity_[identity];
 }
 
+// An admitted call's reactor: a call that ends early (its deadline passed, its client
+// cancelled or went away) gives its slots back at once, not only when a worker reaches it and
+// finds it expired; otherwise calls a client already gave up on would keep refusing others.
+// A cancelled call a worker is already running still finishes its stage, so at most `workers`
+// such calls run beside the limit's.
+class Service::AdmittedReactor final : public grpc::ServerUnaryReactor {
+ public:
+  explicit AdmittedReactor(std::function<void()> release) : release_(std::move(release)) {}
+  void OnCancel() override { release_(); }
+  void OnDone() override { delete this; }
+
+ private:
+  const std::function<void()> release_;  // idempotent
+};
+
 grpc::ServerUnaryReactor* Service::Run(grpc::CallbackServerContext* ctx, const char* method,
                                        std::atomic<int>* in_flight, int limit,
                                        std::function<grpc::Status(int64_t*)> work,
                                        std::string_view target, std::string_view robot_id) {
-  grpc::ServerUnaryReactor* reactor = ctx->DefaultReactor();
   auto log = std::make_shared<CallLog>(*this, ctx, method, target, robot_id);
+  // A call answered without being admitted.
+  const auto answer = [&](const grpc::Status& s, bool retry_after) {
+    grpc::ServerUnaryReactor* reactor = ctx->DefaultReactor();
+    log->Done(s, library_.model_version());
+    if (retry_after) ctx->AddTrailingMetadata(kRetryAfterKey, kRetryAfterMs);
+    reactor->Finish(s);
+    return reactor;
+  };
   std::string caller;
   if (absl::Status s = Authorize(ctx, method, log.get(), &caller); !s.ok()) {
-    log->Done(ToGrpc(s), library_.model_version());
-    reactor->Finish(ToGrpc(s));
-    return reactor;
+    return answer(ToGrpc(s), false);
   }
   std::shared_ptr<CallToken> call = Enter();
-  if (call == nullptr) {
-    const grpc::Status s = ShuttingDown();
-    log->Done(s, library_.model_version());
-    reactor->Finish(s);
-    return reactor;
-  }
+  if (call == nullptr) return answer(ShuttingDown(), false);
   if (in_flight->fetch_add(1) >= limit) {
     in_flight->fetch_sub(1);
-    grpc::Status s(grpc::RESOURCE_EXHAUSTED,
-                   absl::StrCat(method, ": ", limit,
-                                " calls are already queued or running; retry with backoff"));
     if (options_.metrics) options_.metrics->CountRefusal(method, "slots");
-    log->Done(s, library_.model_version());
-    ctx->AddTrailingMetadata(kRetryAfterKey, kRetryAfterMs);
-    reactor->Finish(s);
-    return reactor;
+    return answer(grpc::Status(grpc::RESOURCE_EXHAUSTED,
+                               absl::StrCat(method, ": ", limit,
+                                            " calls are already queued or running; retry with "
+                                            "backoff")),
+                  true);
   }
   // One caller (a robot, or one connection without identities) may hold only its share of
   // the slots, so that it cannot starve the others.
   std::string slot_key = absl::StrCat(method, " ", caller);
   if (const int caller_limit = CallerLimit(limit); !TakeCallerSlot(slot_key, caller_limit)) {
     in_flight->fetch_sub(1);
-    grpc::Status s(
-        grpc::RESOURCE_EXHAUSTED,
-        absl::StrCat(method, ": this caller already has ", caller_limit, " of the ", limit,
-                     " slots (--caller-share ", options_.caller_share, "); retry with backoff"));
     if (options_.metrics) options_.metrics->CountRefusal(method, "caller_share");
-    log->Done(s, library_.model_version());
-    ctx->AddTrailingMetadata(kRetryAfterKey, kRetryAfterMs);
-    reactor->Finish(s);
-    return reactor;
+    return answer(grpc::Status(grpc::RESOURCE_EXHAUSTED,
+                               absl::StrCat(method, ": this caller already has ", caller_limit,
+                                            " of the ", limit, " slots (--caller-share ",
+                                            options_.caller_share, "); retry with backoff")),
+                  true);
   }
   if (options_.metrics) options_.metrics->AddInFlight(method, 1);
-  pool_->Submit([this, ctx, method, reactor, log, in_flight, call, work = std::move(work),
-                 slot_key = std::move(slot_key)]() mutable {
+  // The slots go back once: at the answer, or earlier when the call is cancelled.
+  auto released = std::make_shared<std::atomic<bool>>(false);
+  std::function<void()> release = [this, method, in_flight, released, slot_key]() {
+    if (released->exchange(true)) return;
+    in_flight->fetch_sub(1);
+    ReleaseCallerSlot(slot_key);
+    if (options_.metrics) options_.metrics->AddInFlight(method, -1);
+  };
+  auto* reactor = new AdmittedReactor(release);
+  pool_->Submit([this, ctx, reactor, log, call, release, work = std::move(work)]() mutable {
     grpc::Status s;
     int64_t version = library_.model_version();
     if (Expired(ctx)) {
@@ -404,9 +422,7 @@ grpc::ServerUnaryReactor* Service::Run(grpc::CallbackServerContext* ctx, const c
     } else {
       s = work(&version);
     }
-    in_flight->fetch_sub(1);
-    ReleaseCallerSlot(slot_key);
-    if (options_.metrics) options_.metrics->AddInFlight(method, -1);
+    release();
     log->Done(s, version);
     reactor->Finish(s);
     call.reset();

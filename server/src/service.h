@@ -111,6 +111,7 @@ class Service final : public odufinder::v1::Odufinder::CallbackService {
 
  private:
   class CallLog;
+  class AdmittedReactor;
   // Authorizes the caller for `method`, then runs `work` on the pool, finishing the reactor
   // with its status. `target` (what the call acts on: a label, a view id, a backup name) and
   // `robot_id` go to the call's log line and, for a call that changes the library, its audit
