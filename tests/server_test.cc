@@ -1638,11 +1638,11 @@ TEST(Server, RecognizeAndAddViewDuringRetrainSwap) {
 
   struct ReaderLog {
     std::atomic<int> calls{0}, after_new{0};  // read by the main thread while running
-    int failures = 0, zero_version = 0, right = 0;
+    int failures = 0, zero_version = 0, right = 0, refused = 0;
     std::set<int64_t> versions;
     std::string first_failure;
   };
-  std::vector<ReaderLog> readers(2);
+  std::vector<ReaderLog> readers(4);  // 4 robots recognizing, one adding views
   std::vector<std::thread> threads;
   for (size_t t = 0; t < readers.size(); ++t) {
     threads.emplace_back([&, t] {
@@ -1653,6 +1653,10 @@ TEST(Server, RecognizeAndAddViewDuringRetrainSwap) {
         v1::RecognizeResponse r;
         grpc::Status st = Recognize(*stub, s.query, &r);
         ++log.calls;
+        if (st.error_code() == grpc::RESOURCE_EXHAUSTED) {  // admission: allowed under load
+          ++log.refused;
+          continue;
+        }
         if (!st.ok()) {
           if (log.failures++ == 0) log.first_failure = st.error_message();
           continue;
@@ -1665,7 +1669,7 @@ TEST(Server, RecognizeAndAddViewDuringRetrainSwap) {
     });
   }
   struct WriterLog {
-    int ok = 0, failures = 0;
+    int ok = 0, failures = 0, refused = 0, zero_version = 0;
     std::string first_failure;
     std::vector<std::string> extras;  // labels of the distinct new objects added
     std::atomic<size_t> num_extras{0};
@@ -1689,8 +1693,11 @@ TEST(Server, RecognizeAndAddViewDuringRetrainSwap) {
           AddView(*stub, s.label, image, "during-retrain-" + std::to_string(i), &resp);
       // A robot adds a view now and then; the readers are the load.
       std::this_thread::sleep_for(100ms);
-      if (st.ok()) {
+      if (st.error_code() == grpc::RESOURCE_EXHAUSTED) {
+        ++writer.refused;
+      } else if (st.ok()) {
         ++writer.ok;
+        if (resp.model_version() <= 0) ++writer.zero_version;
         if (extra) {
           writer.extras.push_back(s.label);
           ++writer.num_extras;
@@ -1703,7 +1710,10 @@ TEST(Server, RecognizeAndAddViewDuringRetrainSwap) {
 
   // Let the readers see the old model first.
   const Clock::time_point t0 = Clock::now();
-  while ((readers[0].calls < 2 || readers[1].calls < 2) && SecondsSince(t0) < 60) {
+  const auto all_readers = [&](auto done) {
+    return std::all_of(readers.begin(), readers.end(), done);
+  };
+  while (!all_readers([](const ReaderLog& l) { return l.calls >= 2; }) && SecondsSince(t0) < 60) {
     std::this_thread::sleep_for(20ms);
   }
   retrain_started = true;
@@ -1714,9 +1724,9 @@ TEST(Server, RecognizeAndAddViewDuringRetrainSwap) {
   std::cout << "retrain under load: " << run.seconds << " s\n";
   // Then let them see the new one.
   const Clock::time_point t1 = Clock::now();
-  while (new_version != 0 && SecondsSince(t1) < 60 &&
-         (readers[0].after_new < 3 || readers[1].after_new < 3 ||
-          writer.num_extras < ExtraSamples().size())) {
+  while (new_version != 0 && SecondsSince(t1) < 60 && (!all_readers([](const ReaderLog& l) {
+           return l.after_new >= 3;
+         }) || writer.num_extras < ExtraSamples().size())) {
     std::this_thread::sleep_for(50ms);
   }
   stop = true;
@@ -1725,7 +1735,7 @@ TEST(Server, RecognizeAndAddViewDuringRetrainSwap) {
   for (size_t t = 0; t < readers.size(); ++t) {
     const ReaderLog& log = readers[t];
     std::cout << "reader " << t << ": " << log.calls << " calls, " << log.right << " right, "
-              << log.failures << " failed, versions";
+              << log.failures << " failed, " << log.refused << " refused, versions";
     for (int64_t v : log.versions) std::cout << " " << v;
     std::cout << "\n";
     EXPECT_EQ(log.failures, 0) << log.first_failure;
@@ -1734,8 +1744,10 @@ TEST(Server, RecognizeAndAddViewDuringRetrainSwap) {
     EXPECT_TRUE(log.versions.count(new_version)) << "reader " << t << " never saw the new model";
     EXPECT_GE(log.right, log.calls * 8 / 10);
   }
-  std::cout << "writer: " << writer.ok << " views added, " << writer.failures << " failed\n";
+  std::cout << "writer: " << writer.ok << " views added, " << writer.failures << " failed, "
+            << writer.refused << " refused\n";
   EXPECT_EQ(writer.failures, 0) << writer.first_failure;
+  EXPECT_EQ(writer.zero_version, 0);
   EXPECT_GT(writer.ok, 0);
 
   v1::Odufinder::Stub& stub = server->stub();
