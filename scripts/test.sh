@@ -8,13 +8,15 @@
 #           clang-14 with -Wthread-safety -Werror over every one, so the lock annotations
 #           (ABSL_GUARDED_BY, ...) are checked, and clang-tidy with the checks of .clang-tidy,
 #           warnings as errors, over the non-test sources
+#   fuzz    the libFuzzer targets (tests/fuzz, the fuzz preset) built and each run briefly
+#           ($ODU_FUZZ_SECONDS, default 15) from its seed corpus; scripts/fuzz.sh runs them long
 # Tests that read the real datasets use ../shared/data (or $ODU_DATA) and skip with a message
 # when it is absent. ODU_CHECKS="dev asan" runs some of them; ODU_PRESET (default dev) names
 # the preset of the "dev" step.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/install-deps.sh
-checks="${ODU_CHECKS:-format dev asan clang}"
+checks="${ODU_CHECKS:-format dev asan clang fuzz}"
 preset="${ODU_PRESET:-dev}"
 timings=()
 report() {
@@ -48,6 +50,7 @@ for check in $checks; do
         UBSAN_OPTIONS=print_stacktrace=1:halt_on_error=1 \
         ctest --preset asan -L unit -j 2 --timeout 1200 ;;
     clang) step clang bash scripts/clang-checks.sh ;;
-    *) echo "unknown check $check (format dev asan clang)"; exit 2 ;;
+    fuzz) step fuzz bash scripts/fuzz.sh "${ODU_FUZZ_SECONDS:-15}" ;;
+    *) echo "unknown check $check (format dev asan clang fuzz)"; exit 2 ;;
   esac
 done
