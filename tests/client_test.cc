@@ -16,6 +16,7 @@
 #include <atomic>
 #include <chrono>
 #include <condition_variable>
+#include <latch>
 #include <mutex>
 #include <opencv2/imgcodecs.hpp>
 #include <set>
@@ -364,6 +365,103 @@ class ConcurrencyProbe final : public odufinder::v1::Odufinder::Service {
 
 // RecognizeAll keeps exactly `max_in_flight` calls on the wire (not fewer: it overlaps them;
 // not more: the server's limit), and answers in input order.
+// A stand-in for a full server: the first `refused` Recognize calls are admission refusals
+// (RESOURCE_EXHAUSTED with the server's odu-retry-after-ms trailer, or without it when
+// `with_trailer` is false: a refusal that is not about load); the arrival time of each call is
+// kept.
+class FullServer final : public odufinder::v1::Odufinder::Service {
+ public:
+  FullServer(int refused, bool with_trailer) : refused_(refused), with_trailer_(with_trailer) {}
+  grpc::Status Recognize(grpc::ServerContext* ctx, const odufinder::v1::RecognizeRequest*,
+                         odufinder::v1::RecognizeResponse* resp) override {
+    {
+      std::lock_guard<std::mutex> lock(mu_);
+      arrivals_.push_back(std::chrono::steady_clock::now());
+    }
+    if (calls_.fetch_add(1) < refused_) {
+      if (with_trailer_) ctx->AddTrailingMetadata("odu-retry-after-ms", "20");
+      return grpc::Status(grpc::RESOURCE_EXHAUSTED, "slots full");
+    }
+    resp->add_detections()->set_label("box");
+    return grpc::Status::OK;
+  }
+  int calls() const { return calls_; }
+  std::vector<std::chrono::steady_clock::time_point> arrivals() {
+    std::lock_guard<std::mutex> lock(mu_);
+    return arrivals_;
+  }
+
+ private:
+  const int refused_;
+  const bool with_trailer_;
+  std::atomic<int> calls_{0};
+  std::mutex mu_;
+  std::vector<std::chrono::steady_clock::time_point> arrivals_;
+};
+
+// Admission refusals are retried after a random wait (full jitter over [0, 2 x hint]), so that
+// robots refused together come back spread out; a RESOURCE_EXHAUSTED without the server's hint
+// is not retried.
+TEST(ClientTest, AdmissionRefusalsAreRetriedWithJitter) {
+  {
+    FullServer fake(2, true);
+    int port = 0;
+    std::unique_ptr<grpc::Server> server = StartInProcess(&fake, &port);
+    ASSERT_NE(server, nullptr);
+    client::ClientOptions co;
+    co.address = "127.0.0.1:" + std::to_string(port);
+    co.initial_backoff_s = 0.01;
+    absl::StatusOr<std::unique_ptr<client::Client>> c = client::Client::Connect(co);
+    ASSERT_TRUE(c.ok()) << c.status();
+    absl::StatusOr<client::Recognition> r = (*c)->Recognize("not looked at");
+    ASSERT_TRUE(r.ok()) << r.status();
+    EXPECT_EQ(fake.calls(), 3);
+  }
+  {
+    FullServer fake(1, false);
+    int port = 0;
+    std::unique_ptr<grpc::Server> server = StartInProcess(&fake, &port);
+    ASSERT_NE(server, nullptr);
+    client::ClientOptions co;
+    co.address = "127.0.0.1:" + std::to_string(port);
+    absl::StatusOr<std::unique_ptr<client::Client>> c = client::Client::Connect(co);
+    ASSERT_TRUE(c.ok()) << c.status();
+    EXPECT_EQ((*c)->Recognize("not looked at").status().code(),
+              absl::StatusCode::kResourceExhausted);
+    EXPECT_EQ(fake.calls(), 1);
+  }
+  // 16 clients refused at the same instant come back spread over [0, 40 ms], not together.
+  FullServer fake(16, true);
+  int port = 0;
+  std::unique_ptr<grpc::Server> server = StartInProcess(&fake, &port);
+  ASSERT_NE(server, nullptr);
+  std::vector<std::unique_ptr<client::Client>> clients;
+  for (int i = 0; i < 16; ++i) {
+    client::ClientOptions co;
+    co.address = "127.0.0.1:" + std::to_string(port);
+    co.initial_backoff_s = 0.01;  // below the hint: the hint sets the spread
+    absl::StatusOr<std::unique_ptr<client::Client>> c = client::Client::Connect(co);
+    ASSERT_TRUE(c.ok()) << c.status();
+    clients.push_back(*std::move(c));
+  }
+  std::latch start(16);
+  std::vector<std::thread> threads;
+  for (auto& c : clients) {
+    threads.emplace_back([&start, &c] {
+      start.arrive_and_wait();
+      EXPECT_TRUE(c->Recognize("not looked at").ok());
+    });
+  }
+  for (std::thread& t : threads) t.join();
+  std::vector<std::chrono::steady_clock::time_point> at = fake.arrivals();
+  ASSERT_EQ(at.size(), 32u);
+  std::sort(at.begin(), at.end());
+  // The retries are the 16 latest arrivals; their spread is the jitter's.
+  const double spread_ms = std::chrono::duration<double, std::milli>(at.back() - at[16]).count();
+  std::cout << "16 refused clients retried over " << spread_ms << " ms\n";
+  EXPECT_GT(spread_ms, 10) << "the retries came back together";
+}
+
 TEST(ClientTest, RecognizeAllOverlapsUpToMaxInFlight) {
   std::vector<std::string> images;
   for (int i = 0; i < 8; ++i) images.push_back("image " + std::to_string(i));
