@@ -93,7 +93,7 @@ struct Results {
 
 class LoadClient {
  public:
-  LoadClient(int index, const Flags& f, std::shared_ptr<grpc::ChannelCredentials> creds,
+  LoadClient(int index, const Flags& f, const std::shared_ptr<grpc::ChannelCredentials>& creds,
              const std::string& token, const std::vector<Query>& queries, Results& results)
       : index_(index), flags_(f), token_(token), queries_(queries), results_(results) {
     grpc::ChannelArguments args;
@@ -236,6 +236,7 @@ int Main(int argc, char** argv) {
 
   Results results;
   std::vector<std::unique_ptr<LoadClient>> clients;
+  clients.reserve(static_cast<size_t>(f.clients));
   for (int i = 0; i < f.clients; ++i) {
     clients.push_back(std::make_unique<LoadClient>(i, f, creds, token, queries, results));
   }
@@ -243,6 +244,7 @@ int Main(int argc, char** argv) {
   const Clock::time_point end =
       start + std::chrono::microseconds(static_cast<int64_t>(f.duration_s * 1e6));
   std::vector<std::thread> threads;
+  threads.reserve(static_cast<size_t>(f.clients));
   for (int i = 0; i < f.clients; ++i) {
     threads.emplace_back([&, i] {
       LoadClient& c = *clients[static_cast<size_t>(i)];

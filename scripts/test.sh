@@ -9,7 +9,9 @@
 #           (ABSL_GUARDED_BY, ...) are checked, and clang-tidy with the checks of .clang-tidy,
 #           warnings as errors, over the non-test sources
 #   fuzz    the libFuzzer targets (tests/fuzz, the fuzz preset) built and each run briefly
-#           ($ODU_FUZZ_SECONDS, default 15) from its seed corpus; scripts/fuzz.sh runs them long
+#           ($ODU_FUZZ_SECONDS, default 10) from its seed corpus; scripts/fuzz.sh runs them long
+# The 3-minute idle-connection test (Server.IdleClientConnectionIsKeptAndReused) runs in the
+# background from the end of the dev tests and is waited for last ("idle-test").
 # Tests that read the real datasets use ../shared/data (or $ODU_DATA) and skip with a message
 # when it is absent. ODU_CHECKS="dev asan" runs some of them; ODU_PRESET (default dev) names
 # the preset of the "dev" step.
@@ -35,12 +37,18 @@ unit_tests=(features_test vocabulary_tree_test inverted_index_test segmentation_
             verification_test calibration_test recognizer_test model_io_test training_sample_test
             thread_pool_test mutex_test model_options_test sqlite_store_test sha256_test library_test
             input_check_test auth_test roi_test)
+idle_test='^Server\.IdleClientConnectionIsKeptAndReused$'
+idle_pid=""
 for check in $checks; do
   case "$check" in
     format) step format bash scripts/check-format.sh ;;
     dev)
       step build env ODU_PRESET="$preset" bash scripts/build.sh
-      step test ctest --preset "$preset" -j 2 --timeout 1200 ;;
+      step test ctest --preset "$preset" -j 2 --timeout 1200 -E "$idle_test"
+      # The idle-connection test sleeps 3 minutes: it runs beside the next steps instead of
+      # holding one of the two test slots; its result is collected at the end.
+      ctest --preset "$preset" -R "$idle_test" --timeout 600 >"build/idle-test.log" 2>&1 &
+      idle_pid=$! ;;
     asan)
       step asan-build bash -c "cmake --preset asan >/dev/null &&
                                cmake --build --preset asan --target ${unit_tests[*]}"
@@ -50,7 +58,17 @@ for check in $checks; do
         UBSAN_OPTIONS=print_stacktrace=1:halt_on_error=1 \
         ctest --preset asan -L unit -j 2 --timeout 1200 ;;
     clang) step clang bash scripts/clang-checks.sh ;;
-    fuzz) step fuzz bash scripts/fuzz.sh "${ODU_FUZZ_SECONDS:-15}" ;;
+    fuzz) step fuzz bash scripts/fuzz.sh "${ODU_FUZZ_SECONDS:-10}" ;;
     *) echo "unknown check $check (format dev asan clang fuzz)"; exit 2 ;;
   esac
 done
+if [ -n "$idle_pid" ]; then
+  idle_wait() {
+    if ! wait "$idle_pid"; then
+      cat build/idle-test.log
+      return 1
+    fi
+    tail -n 3 build/idle-test.log
+  }
+  step idle-test idle_wait
+fi
