@@ -81,6 +81,16 @@ struct FakeStore::State {
     if (!models.contains(id)) return absl::NotFoundError(absl::StrCat(op, ": no model ", id));
     return absl::OkStatus();
   }
+  // NOT_FOUND for an unknown model, FAILED_PRECONDITION for the active one (as SQLite's).
+  absl::Status RequireInactiveModel(int64_t id, absl::string_view op)
+      ABSL_EXCLUSIVE_LOCKS_REQUIRED(mu) {
+    if (absl::Status found = RequireModel(id, op); !found.ok()) return found;
+    if (models.at(id).active) {
+      return absl::FailedPreconditionError(
+          absl::StrCat(op, ": model ", id, " is the active model; it stays"));
+    }
+    return absl::OkStatus();
+  }
   // All or nothing, as one transaction.
   absl::Status InsertWords(int64_t model_id, const std::vector<ViewWords>& rows,
                            absl::string_view op) ABSL_EXCLUSIVE_LOCKS_REQUIRED(mu) {
@@ -385,11 +395,7 @@ absl::Status FakeStore::DeleteModelWords(int64_t model_id) {
   static constexpr absl::string_view kOp = "DeleteModelWords";
   if (absl::Status h = Enter(kOp); !h.ok()) return h;
   core::MutexLock l(&state_->mu);
-  if (absl::Status found = state_->RequireModel(model_id, kOp); !found.ok()) return found;
-  if (state_->models.at(model_id).active) {
-    return absl::FailedPreconditionError(
-        absl::StrCat(kOp, ": model ", model_id, " is the active model; its words stay"));
-  }
+  if (absl::Status s = state_->RequireInactiveModel(model_id, kOp); !s.ok()) return s;
   auto& words = state_->words;
   for (auto w = words.begin(); w != words.end();) {
     w = w->first.first == model_id ? words.erase(w) : std::next(w);
@@ -403,11 +409,7 @@ absl::Status FakeStore::DeleteModel(int64_t model_id) {
   static constexpr absl::string_view kOp = "DeleteModel";
   if (absl::Status h = Enter(kOp); !h.ok()) return h;
   core::MutexLock l(&state_->mu);
-  if (absl::Status found = state_->RequireModel(model_id, kOp); !found.ok()) return found;
-  if (state_->models.at(model_id).active) {
-    return absl::FailedPreconditionError(
-        absl::StrCat(kOp, ": model ", model_id, " is the active model"));
-  }
+  if (absl::Status s = state_->RequireInactiveModel(model_id, kOp); !s.ok()) return s;
   state_->EraseModel(model_id);
   return absl::OkStatus();
 }
