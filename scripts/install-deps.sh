@@ -10,6 +10,7 @@ PACKAGES=(
   libgtest-dev libgmock-dev libbenchmark-dev
   libcli11-dev nlohmann-json3-dev libpcl-dev libssl-dev openssl python3 python3-yaml
   libturbojpeg0-dev prometheus-cpp-dev
+  libpq-dev postgresql-15 postgresql-client-15
   clang-14 clang-format clang-tidy-14
 )
 missing=()

@@ -14,14 +14,14 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/install-deps.sh
 cmake --preset tsan
-cmake --build --preset tsan --target mutex_test thread_pool_test inverted_index_test sqlite_store_test library_test \
+cmake --build --preset tsan --target mutex_test thread_pool_test inverted_index_test store_test library_test \
   server_test odufinder-server client_test odufinder
 export TSAN_OPTIONS="suppressions=$PWD/tests/tsan.supp halt_on_error=1 second_deadlock_stack=1"
 build/tsan/core/mutex_test
 build/tsan/core/thread_pool_test
 build/tsan/server/library/library_test
 build/tsan/core/inverted_index_test --gtest_filter='*AddBatch*:*Concurrent*'
-build/tsan/storage/sqlite_store_test
+build/tsan/storage/store_test
 build/tsan/tests/server_test --gtest_filter='Server.RecognizeAndAddViewDuringRetrainSwap:Server.AddViewIsIdempotentPerRequestId:Server.SecondRetrainWhileRunningThenCancel:Server.AcknowledgedViewsSurviveSigkill:Server.RecognizeAcrossSwapsWithoutFeatureCache:Server.ShutdownDrainsAndExitsZero:Server.HealthKnowsTheServerAndItsService'
 build/tsan/tests/client_test --gtest_filter='ClientTest.RecognizeCancelledByAServerShuttingDownIsRetried:ClientTest.RecognizeAllOverlapsUpToMaxInFlight:ClientTest.RecognizeAllAnswersEveryImageInOrder:ClientTest.SeveralRobotProcessesShareOneLibrary'
 echo "tsan: all passed"

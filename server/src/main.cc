@@ -42,6 +42,7 @@
 #include "odu/core/address.h"
 #include "odu/core/model_options_flags.h"
 #include "odu/library/library.h"
+#include "odu/storage/postgres_store.h"
 #include "odu/storage/sqlite_store.h"
 #include "odu/storage/watched_store.h"
 #include "service.h"
@@ -83,6 +84,7 @@ struct ServerFlags {
   odu::server::ServiceOptions service;
   odu::library::LibraryOptions library;
   odu::storage::SqliteOptions store_options;
+  odu::storage::PostgresOptions postgres_options;
   int opencv_threads = 1;
   // Trust (docs/SECURITY.md).
   std::string tls_cert, tls_key, tls_client_ca;
@@ -120,7 +122,9 @@ void AddServerFlags(CLI::App* app, ServerFlags* f) {
   app->allow_config_extras(false);  // a misspelt key is an error, not a silent default
   app->add_option("--listen", f->listen, "address to serve on, HOST:PORT (port 0 = any free port)")
       ->capture_default_str();
-  app->add_option("--db", f->db, "SQLite database file (created with an empty library when absent)")
+  app->add_option("--db", f->db,
+                  "SQLite database file (created with an empty library when absent), or "
+                  "postgresql://USER@HOST:PORT/DBNAME (password from PGPASSFILE / PGPASSWORD)")
       ->required();
   app->add_option("--port-file", f->port_file, "write the bound port to this file once serving");
   app->add_option("--tls-cert", f->tls_cert, "PEM certificate chain: serve TLS (with --tls-key)");
@@ -244,6 +248,15 @@ void AddServerFlags(CLI::App* app, ServerFlags* f) {
                   "disk reads are in flight on a cold start (0 = none)")
       ->check(CLI::Range(0, 16))
       ->capture_default_str();
+  app->add_option("--pg-connections", f->postgres_options.connections,
+                  "PostgreSQL --db: idle connections kept open (more open when calls need them)")
+      ->check(CLI::Range(1, 64))
+      ->capture_default_str();
+  app->add_option("--pg-lock-timeout-ms", f->postgres_options.lock_timeout_ms,
+                  "PostgreSQL --db: how long a write waits for another server's write, then "
+                  "fails UNAVAILABLE having changed nothing")
+      ->check(CLI::Range(1, 600000))
+      ->capture_default_str();
   app->add_option("--opencv-threads", f->opencv_threads,
                   "threads one call's SIFT may use (1 = each call on one core: the most calls/s "
                   "when several robots or ROIs are in flight; 0 = one per core: a lone call is "
@@ -307,7 +320,8 @@ absl::StatusOr<std::unique_ptr<odu::library::Library>> OpenLibrary(
     const ServerFlags& f, const ServerLog& log, odu::storage::WatchedStore** watched) {
   const auto t0 = std::chrono::steady_clock::now();
   absl::StatusOr<std::unique_ptr<odu::storage::Store>> store =
-      odu::storage::OpenSqliteStore(f.db, f.store_options);
+      odu::storage::IsPostgresUri(f.db) ? odu::storage::OpenPostgresStore(f.db, f.postgres_options)
+                                        : odu::storage::OpenSqliteStore(f.db, f.store_options);
   if (!store.ok()) {
     return absl::Status(store.status().code(), "cannot open database " + f.db + ": " +
                                                    std::string(store.status().message()));

@@ -119,4 +119,32 @@ absl::Status ValidateFeatures(const core::Features& features, absl::string_view 
   return absl::OkStatus();
 }
 
+absl::Status ValidateNewView(const NewView& view) {
+  if (absl::Status valid = ValidateFeatures(view.features, "AddView"); !valid.ok()) return valid;
+  if (view.model_id == 0 && !view.words.empty()) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("AddView: ", view.words.size(), " words but no model_id"));
+  }
+  if (view.model_id != 0 && view.words.size() != view.features.keypoints.size()) {
+    return absl::InvalidArgumentError(absl::StrCat("AddView: ", view.words.size(), " words for ",
+                                                   view.features.size(), " keypoints"));
+  }
+  return absl::OkStatus();
+}
+
+ViewRecord RecordOf(const NewView& view, uint64_t view_id, uint64_t object_id, int64_t created_at) {
+  ViewRecord v;
+  v.id = view_id;
+  v.object_id = object_id;
+  v.label = view.label;
+  v.request_id = view.request_id;
+  v.source = view.source;
+  v.robot_id = view.robot_id;
+  v.image_width = view.features.image_width;
+  v.image_height = view.features.image_height;
+  v.num_keypoints = static_cast<int>(view.features.size());
+  v.created_at_ms = created_at;
+  return v;
+}
+
 }  // namespace odu::storage::internal

@@ -1,6 +1,6 @@
-// The SQLite store's blobs (sqlite_store.h): keypoints as 5 little-endian float32 each (x, y,
-// scale, angle, response), descriptors as N x 128 bytes, words as little-endian uint32 each.
-// Private to odu_storage.
+// The stores' blobs (sqlite_store.h; the PostgreSQL store keeps the same): keypoints as 5
+// little-endian float32 each (x, y, scale, angle, response), descriptors as N x 128 bytes, words as
+// little-endian uint32 each. Private to odu_storage.
 //
 // On little-endian hosts the in-memory layout already is the stored one, so encoding borrows the
 // caller's memory and decoding is one memcpy: ForEachWords decodes ~1500 words per view for
@@ -18,6 +18,7 @@
 #include "absl/status/statusor.h"
 #include "absl/strings/string_view.h"
 #include "odu/core/features.h"
+#include "odu/storage/store.h"
 
 namespace odu::storage::internal {
 
@@ -67,5 +68,12 @@ absl::StatusOr<core::Features> DecodeFeatures(absl::string_view keypoints,
 // CV_8UC1 for N keypoints (or empty for none), a non-negative image size. INVALID_ARGUMENT
 // otherwise, with `op` (the Store method) and what was wrong.
 absl::Status ValidateFeatures(const core::Features& features, absl::string_view op);
+
+// AddView's checks of a view that is not a duplicate: features as ValidateFeatures, words only
+// with a model, one word per keypoint. INVALID_ARGUMENT naming what was wrong.
+absl::Status ValidateNewView(const NewView& view);
+
+// The record of `view` stored with these ids and time.
+ViewRecord RecordOf(const NewView& view, uint64_t view_id, uint64_t object_id, int64_t created_at);
 
 }  // namespace odu::storage::internal

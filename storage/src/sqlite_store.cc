@@ -124,16 +124,8 @@ absl::StatusOr<AddViewResult> SqliteStore::AddView(const NewView& view) {
         return absl::OkStatus();
       }
     }
-    if (absl::Status valid = ValidateFeatures(view.features, kOp); !valid.ok()) return valid;
-    if (view.model_id == 0 && !view.words.empty()) {
-      return absl::InvalidArgumentError(
-          absl::StrCat("AddView: ", view.words.size(), " words but no model_id"));
-    }
+    if (absl::Status valid = ValidateNewView(view); !valid.ok()) return valid;
     if (view.model_id != 0) {
-      if (view.words.size() != view.features.keypoints.size()) {
-        return absl::InvalidArgumentError(absl::StrCat(
-            "AddView: ", view.words.size(), " words for ", view.features.size(), " keypoints"));
-      }
       if (absl::Status found = RequireModel(c, view.model_id, kOp); !found.ok()) return found;
     }
     const int64_t created_at = view.created_at_ms != 0 ? view.created_at_ms : NowMs();
@@ -185,17 +177,7 @@ absl::StatusOr<AddViewResult> SqliteStore::AddView(const NewView& view) {
       if (absl::Status inserted = s->Run(); !inserted.ok()) return inserted;
     }
 
-    ViewRecord& v = result.view;
-    v.id = view_id;
-    v.object_id = FromSql(object_id);
-    v.label = view.label;
-    v.request_id = view.request_id;
-    v.source = view.source;
-    v.robot_id = view.robot_id;
-    v.image_width = view.features.image_width;
-    v.image_height = view.features.image_height;
-    v.num_keypoints = static_cast<int>(view.features.size());
-    v.created_at_ms = created_at;
+    result.view = RecordOf(view, view_id, FromSql(object_id), created_at);
     return absl::OkStatus();
   });
   if (!status.ok()) return status;

@@ -79,6 +79,16 @@ struct ModelRecord {
   bool active = false;
 };
 
+// A change that other servers on the same database apply to their in-memory model (replicas,
+// postgres_store.h). Sequence numbers increase in commit order (they may skip values).
+struct Change {
+  enum class Kind { kViewAdded, kViewDeleted, kModelActivated };
+  int64_t seq = 0;
+  Kind kind = Kind::kViewAdded;
+  uint64_t view_id = 0;  // kViewAdded, kViewDeleted
+  int64_t model_id = 0;  // kModelActivated; kViewAdded: the model its words are under (0: none)
+};
+
 class Store {
  public:
   virtual ~Store() = default;
@@ -182,6 +192,27 @@ class Store {
   // The error a real write would get (RESOURCE_EXHAUSTED for a full disk, INTERNAL for an
   // I/O error or a read-only file).
   virtual absl::Status ProbeWrite() = 0;
+  // The change log of a store that several servers share (PostgreSQL). A store one server
+  // owns (SQLite, the fake) has none and answers UNIMPLEMENTED: the server then runs alone.
+  // The newest change's seq (0 for none).
+  virtual absl::StatusOr<int64_t> LastChange() {
+    return absl::UnimplementedError("this store has no change log (one server owns it)");
+  }
+  // Changes with seq > `after_seq`, oldest first, at most `limit` (1..100000). OUT_OF_RANGE when
+  // changes after `after_seq` were already trimmed from the log: the caller must reload.
+  virtual absl::StatusOr<std::vector<Change>> ChangesAfter(int64_t after_seq, int limit) {
+    (void)after_seq;
+    (void)limit;
+    return absl::UnimplementedError("this store has no change log (one server owns it)");
+  }
+  // Waits until a change may have been committed (by any server) or `timeout_ms` passed; only a
+  // wake-up, never a promise: OK either way, and the caller reads ChangesAfter. An error when
+  // the wait could not be set up (the caller then polls).
+  virtual absl::Status WaitForChange(int timeout_ms) {
+    (void)timeout_ms;
+    return absl::UnimplementedError("this store has no change log (one server owns it)");
+  }
+
   // "ok" or the integrity problems found, one per line (SQLite: integrity_check, and
   // foreign_key_check, which integrity_check leaves out). Reads the whole file.
   virtual absl::StatusOr<std::string> IntegrityCheck() = 0;

@@ -63,6 +63,11 @@ class WatchedStore final : public Store {
   absl::Status Checkpoint() override;
   absl::Status ProbeWrite() override;
   absl::StatusOr<std::string> IntegrityCheck() override;
+  absl::StatusOr<int64_t> LastChange() override { return inner_->LastChange(); }
+  absl::StatusOr<std::vector<Change>> ChangesAfter(int64_t after_seq, int limit) override {
+    return inner_->ChangesAfter(after_seq, limit);
+  }
+  absl::Status WaitForChange(int timeout_ms) override { return inner_->WaitForChange(timeout_ms); }
 
  private:
   // Records the outcome of a write and returns it.

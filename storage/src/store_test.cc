@@ -1,12 +1,12 @@
-#include "odu/storage/sqlite_store.h"
-
 #include <gtest/gtest.h>
+#include <libpq-fe.h>
 #include <sqlite3.h>
 #include <unistd.h>
 
 #include <atomic>
 #include <chrono>
 #include <cstdio>
+#include <cstdlib>
 #include <cstring>
 #include <filesystem>
 #include <fstream>
@@ -18,7 +18,12 @@
 #include <vector>
 
 #include "absl/strings/str_cat.h"
+#include "absl/strings/str_replace.h"
+#include "odu/storage/pg_test_server.h"
+#include "odu/storage/postgres_store.h"
 #include "odu/storage/sha256.h"
+#include "odu/storage/sqlite_store.h"
+#include "pg_schema.h"
 #include "sqlite_connection.h"
 #include "sqlite_schema.h"
 #include "sqlite_store_testing.h"
@@ -165,15 +170,86 @@ void ExpectSameView(const ViewRecord& a, const ViewRecord& b) {
   EXPECT_EQ(a.created_at_ms, b.created_at_ms);
 }
 
-class SqliteStoreTest : public ::testing::Test {
- protected:
-  void SetUp() override { Open(); }
+// The PostgreSQL server of this test process, started at its first use and stopped at exit;
+// null (with the reason) when PostgreSQL cannot start here.
+struct SharedPostgres {
+  std::unique_ptr<PostgresTestServer> server;
+  std::string error;
+};
+SharedPostgres& Postgres() {
+  static SharedPostgres* shared = [] {
+    auto* s = new SharedPostgres();
+    absl::StatusOr<std::unique_ptr<PostgresTestServer>> started = PostgresTestServer::Start();
+    if (started.ok()) {
+      s->server = *std::move(started);
+    } else {
+      s->error = started.status().ToString();
+    }
+    std::atexit([] { Postgres().server.reset(); });
+    return s;
+  }();
+  return *shared;
+}
 
+// A store of either backend on a fresh database, and raw access to what it keeps.
+class StoreFixture : public ::testing::Test {
+ protected:
+  virtual bool postgres() const = 0;
+
+  void SetUp() override {
+    if (postgres()) {
+      SharedPostgres& pg = Postgres();
+      if (pg.server == nullptr) GTEST_SKIP() << "PostgreSQL cannot start here: " << pg.error;
+      absl::StatusOr<std::string> uri = pg.server->CreateDatabase();
+      ASSERT_TRUE(uri.ok()) << uri.status();
+      uri_ = *uri;
+      dbname_ = uri_.substr(uri_.rfind('/') + 1);
+    }
+    Open();
+  }
+
+  // (Re)opens the store: SQLite with `options`; PostgreSQL with its defaults.
   void Open(const SqliteOptions& options = {}) {
     store_.reset();
-    absl::StatusOr<std::unique_ptr<Store>> store = OpenSqliteStore(path_, options);
+    absl::StatusOr<std::unique_ptr<Store>> store =
+        postgres() ? OpenPostgresStore(uri_) : OpenSqliteStore(path_, options);
     ASSERT_TRUE(store.ok()) << store.status();
     store_ = *std::move(store);
+  }
+  void OpenPostgres(const PostgresOptions& options) {
+    store_.reset();
+    absl::StatusOr<std::unique_ptr<Store>> store = OpenPostgresStore(uri_, options);
+    ASSERT_TRUE(store.ok()) << store.status();
+    store_ = *std::move(store);
+  }
+  // Reopens with `n` pooled connections (SQLite: read connections).
+  void OpenWithPool(int n) {
+    if (postgres()) {
+      PostgresOptions options;
+      options.connections = n;
+      OpenPostgres(options);
+    } else {
+      SqliteOptions options;
+      options.read_connections = n;
+      Open(options);
+    }
+  }
+
+  // The first column of the first row of `sql` on a connection of its own (-1 for no row).
+  int64_t RawInt(const std::string& sql) {
+    if (!postgres()) return RawDb(path_).Int(sql);
+    absl::StatusOr<std::string> value = Postgres().server->Query(dbname_, sql);
+    EXPECT_TRUE(value.ok()) << value.status();
+    if (!value.ok() || value->empty()) return -1;
+    return std::stoll(*value);
+  }
+  void RawExec(const std::string& sql) {
+    if (!postgres()) {
+      RawDb(path_).Exec(sql);
+      return;
+    }
+    absl::StatusOr<std::string> done = Postgres().server->Query(dbname_, sql);
+    EXPECT_TRUE(done.ok()) << done.status();
   }
 
   ViewRecord Add(const NewView& view) {
@@ -204,10 +280,34 @@ class SqliteStoreTest : public ::testing::Test {
 
   TempDir dir_;
   std::string path_ = dir_.File("library.db");
+  std::string uri_;     // PostgreSQL
+  std::string dbname_;  // PostgreSQL
   std::unique_ptr<Store> store_;
 };
 
-TEST_F(SqliteStoreTest, RoundTripOfAView) {
+// The conformance suite: every test of the Store contract, on both backends.
+class StoreTest : public StoreFixture, public ::testing::WithParamInterface<std::string> {
+ protected:
+  bool postgres() const override { return GetParam() == "postgresql"; }
+};
+INSTANTIATE_TEST_SUITE_P(Backends, StoreTest, ::testing::Values("sqlite", "postgresql"),
+                         [](const ::testing::TestParamInfo<std::string>& param) {
+                           return param.param;
+                         });
+
+// What only the SQLite backend has: its file, pragmas, pool, read-ahead and schema forging.
+class SqliteStoreTest : public StoreFixture {
+ protected:
+  bool postgres() const override { return false; }
+};
+
+// What only the PostgreSQL backend has.
+class PostgresStoreTest : public StoreFixture {
+ protected:
+  bool postgres() const override { return true; }
+};
+
+TEST_P(StoreTest, RoundTripOfAView) {
   const int64_t model = CreateModel("tree bytes");
   NewView view = MakeView("mug", "req-1", 300, model, 5);
   // Values whose bits a lossy path would change: NaN payload, -0, infinity, a denormal.
@@ -267,7 +367,7 @@ TEST_F(SqliteStoreTest, RoundTripOfAView) {
   EXPECT_FALSE(request->has_value());
 }
 
-TEST_F(SqliteStoreTest, EmptyFeaturesAndImageRoundTrip) {
+TEST_P(StoreTest, EmptyFeaturesAndImageRoundTrip) {
   NewView view = MakeView("blank", "req-empty", 0);
   view.features.descriptors = cv::Mat();
   view.image.clear();
@@ -281,7 +381,7 @@ TEST_F(SqliteStoreTest, EmptyFeaturesAndImageRoundTrip) {
   EXPECT_EQ(*image, "");
 }
 
-TEST_F(SqliteStoreTest, CreatedAtDefaultsToNow) {
+TEST_P(StoreTest, CreatedAtDefaultsToNow) {
   const int64_t before = std::chrono::duration_cast<std::chrono::milliseconds>(
                              std::chrono::system_clock::now().time_since_epoch())
                              .count();
@@ -325,7 +425,7 @@ TEST_F(SqliteStoreTest, BlobsAreLittleEndian) {
             static_cast<int64_t>(0xF00DF00DCAFEBEEFULL));
 }
 
-TEST_F(SqliteStoreTest, NonContinuousDescriptorsAreGathered) {
+TEST_P(StoreTest, NonContinuousDescriptorsAreGathered) {
   NewView view = MakeView("mug", "req-1", 10);
   cv::Mat wide(10, 2 * core::kDescriptorSize, CV_8UC1);
   cv::randu(wide, 0, 256);
@@ -337,7 +437,7 @@ TEST_F(SqliteStoreTest, NonContinuousDescriptorsAreGathered) {
   EXPECT_TRUE(SameBytes(features->descriptors, view.features.descriptors));
 }
 
-TEST_F(SqliteStoreTest, RepeatedRequestIdReturnsTheFirstView) {
+TEST_P(StoreTest, RepeatedRequestIdReturnsTheFirstView) {
   const int64_t model = CreateModel("tree");
   const ViewRecord first = Add(MakeView("mug", "req-1", 20, model, 1));
 
@@ -357,7 +457,7 @@ TEST_F(SqliteStoreTest, RepeatedRequestIdReturnsTheFirstView) {
   EXPECT_EQ(features->size(), 20u);
 }
 
-TEST_F(SqliteStoreTest, UnknownModelIsNotFound) {
+TEST_P(StoreTest, UnknownModelIsNotFound) {
   absl::StatusOr<AddViewResult> added = store_->AddView(MakeView("mug", "req-1", 5, 42));
   EXPECT_EQ(added.status().code(), absl::StatusCode::kNotFound) << added.status();
   EXPECT_EQ(*store_->CountViews(), 0u);
@@ -374,7 +474,7 @@ TEST_F(SqliteStoreTest, UnknownModelIsNotFound) {
             absl::StatusCode::kNotFound);
 }
 
-TEST_F(SqliteStoreTest, UnknownViewIsNotFound) {
+TEST_P(StoreTest, UnknownViewIsNotFound) {
   const int64_t model = CreateModel("tree");
   const ViewRecord view = Add(MakeView("mug", "req-1", 5));
   EXPECT_EQ(store_->GetView(view.id + 1).status().code(), absl::StatusCode::kNotFound);
@@ -394,7 +494,7 @@ TEST_F(SqliteStoreTest, UnknownViewIsNotFound) {
   EXPECT_TRUE(AllWords(model).empty());
 }
 
-TEST_F(SqliteStoreTest, InvalidViewsAreRefused) {
+TEST_P(StoreTest, InvalidViewsAreRefused) {
   const int64_t model = CreateModel("tree");
   NewView mismatch = MakeView("mug", "req-1", 10, model);
   mismatch.words.pop_back();
@@ -419,7 +519,7 @@ TEST_F(SqliteStoreTest, InvalidViewsAreRefused) {
   EXPECT_EQ(*store_->CountObjects(), 0u);
 }
 
-TEST_F(SqliteStoreTest, DeleteViewDeletesTheObjectWithItsLastView) {
+TEST_P(StoreTest, DeleteViewDeletesTheObjectWithItsLastView) {
   const ViewRecord a = Add(MakeView("mug", "req-1", 5));
   const ViewRecord b = Add(MakeView("mug", "req-2", 5));
   EXPECT_EQ(a.object_id, b.object_id);
@@ -437,11 +537,10 @@ TEST_F(SqliteStoreTest, DeleteViewDeletesTheObjectWithItsLastView) {
   EXPECT_EQ(*store_->CountObjects(), 0u);
   EXPECT_EQ(store_->DeleteView(b.id).status().code(), absl::StatusCode::kNotFound);
 
-  RawDb raw(path_);
-  EXPECT_EQ(raw.Int("SELECT COUNT(*) FROM features"), 0);
+  EXPECT_EQ(RawInt("SELECT COUNT(*) FROM features"), 0);
 }
 
-TEST_F(SqliteStoreTest, DeleteObjectReturnsItsViewsAndCascades) {
+TEST_P(StoreTest, DeleteObjectReturnsItsViewsAndCascades) {
   const int64_t model = CreateModel("tree");
   const ViewRecord a1 = Add(MakeView("mug", "req-1", 5, model, 1));
   const ViewRecord b1 = Add(MakeView("cup", "req-2", 5, model, 2));
@@ -460,13 +559,12 @@ TEST_F(SqliteStoreTest, DeleteObjectReturnsItsViewsAndCascades) {
   ASSERT_EQ(words.size(), 1u);
   EXPECT_EQ(words[0].first, b1.id);
 
-  RawDb raw(path_);
-  EXPECT_EQ(raw.Int("SELECT COUNT(*) FROM features"), 1);
-  EXPECT_EQ(raw.Int("SELECT COUNT(*) FROM words"), 1);
-  EXPECT_EQ(raw.Int(absl::StrCat("SELECT COUNT(*) FROM features WHERE view_id = ", b1.id)), 1);
+  EXPECT_EQ(RawInt("SELECT COUNT(*) FROM features"), 1);
+  EXPECT_EQ(RawInt("SELECT COUNT(*) FROM words"), 1);
+  EXPECT_EQ(RawInt(absl::StrCat("SELECT COUNT(*) FROM features WHERE view_id = ", b1.id)), 1);
 }
 
-TEST_F(SqliteStoreTest, ListsObjectsByLabelAndViewsById) {
+TEST_P(StoreTest, ListsObjectsByLabelAndViewsById) {
   Add(MakeView("zebra", "req-1", 1));
   const ViewRecord mug1 = Add(MakeView("mug", "req-2", 1));
   Add(MakeView("apple", "req-3", 1));
@@ -492,7 +590,7 @@ TEST_F(SqliteStoreTest, ListsObjectsByLabelAndViewsById) {
   EXPECT_EQ(*store_->CountViews(), 4u);
 }
 
-TEST_F(SqliteStoreTest, IdsAreNeverReused) {
+TEST_P(StoreTest, IdsAreNeverReused) {
   Add(MakeView("mug", "req-1", 1));
   const ViewRecord last = Add(MakeView("cup", "req-2", 1));
   ASSERT_TRUE(store_->DeleteView(last.id).ok());
@@ -501,7 +599,7 @@ TEST_F(SqliteStoreTest, IdsAreNeverReused) {
   EXPECT_GT(next.object_id, last.object_id);
 }
 
-TEST_F(SqliteStoreTest, ForEachWordsVisitsViewsInIdOrder) {
+TEST_P(StoreTest, ForEachWordsVisitsViewsInIdOrder) {
   const int64_t model = CreateModel("tree");
   // Views 3, 7 and 11 come without words; 3 gets them last, 7 never; 1 is deleted.
   std::vector<ViewRecord> added;
@@ -660,7 +758,7 @@ TEST_F(SqliteStoreTest, ForEachWordsReadAheadJumpsOverAGap) {
   EXPECT_GT(counters.rows, 100);
 }
 
-TEST_F(SqliteStoreTest, ForEachFeaturesAndPutFeatures) {
+TEST_P(StoreTest, ForEachFeaturesAndPutFeatures) {
   const ViewRecord v1 = Add(MakeView("mug", "req-1", 5, 0, 1));
   const ViewRecord v2 = Add(MakeView("mug", "req-2", 6, 0, 2));
   const ViewRecord v3 = Add(MakeView("cup", "req-3", 7, 0, 3));
@@ -710,7 +808,7 @@ TEST_F(SqliteStoreTest, ForEachFeaturesAndPutFeatures) {
   EXPECT_EQ(store_->PutFeatures(v1.id, new_hash, bad).code(), absl::StatusCode::kInvalidArgument);
 }
 
-TEST_F(SqliteStoreTest, ViewsWithoutWords) {
+TEST_P(StoreTest, ViewsWithoutWords) {
   const int64_t model = CreateModel("tree");
   Add(MakeView("mug", "req-1", 5, model));
   const ViewRecord v2 = Add(MakeView("mug", "req-2", 5));
@@ -731,7 +829,7 @@ TEST_F(SqliteStoreTest, ViewsWithoutWords) {
   EXPECT_EQ(words[2].second, MakeWords(5, 4));
 }
 
-TEST_F(SqliteStoreTest, LoadActiveModelIsNulloptOnAFreshDatabase) {
+TEST_P(StoreTest, LoadActiveModelIsNulloptOnAFreshDatabase) {
   absl::StatusOr<std::optional<ModelRecord>> model = store_->LoadActiveModel();
   ASSERT_TRUE(model.ok()) << model.status();
   EXPECT_FALSE(model->has_value());
@@ -743,7 +841,7 @@ TEST_F(SqliteStoreTest, LoadActiveModelIsNulloptOnAFreshDatabase) {
 
 // Retention: retired models beyond the kept count and models never activated go, rows and
 // words; the active model and a newer one being trained (never_activated = false) stay.
-TEST_F(SqliteStoreTest, PruneModelsKeepsTheActiveTheNewestRetiredAndTheOneInTraining) {
+TEST_P(StoreTest, PruneModelsKeepsTheActiveTheNewestRetiredAndTheOneInTraining) {
   const ViewRecord v = Add(MakeView("mug", "req-1", 5));
   std::vector<int64_t> m;
   for (int i = 0; i < 6; ++i) {
@@ -762,25 +860,24 @@ TEST_F(SqliteStoreTest, PruneModelsKeepsTheActiveTheNewestRetiredAndTheOneInTrai
   absl::StatusOr<int> pruned = store_->PruneModels(1, false);
   ASSERT_TRUE(pruned.ok()) << pruned.status();
   EXPECT_EQ(*pruned, 2);
-  RawDb raw(path_);
-  EXPECT_EQ(raw.Int("SELECT COUNT(*) FROM models"), 4);
-  EXPECT_EQ(raw.Int("SELECT COUNT(*) FROM models WHERE id IN (" + std::to_string(m[0]) + "," +
-                    std::to_string(m[1]) + ")"),
+  EXPECT_EQ(RawInt("SELECT COUNT(*) FROM models"), 4);
+  EXPECT_EQ(RawInt("SELECT COUNT(*) FROM models WHERE id IN (" + std::to_string(m[0]) + "," +
+                   std::to_string(m[1]) + ")"),
             0);
-  EXPECT_EQ(raw.Int("SELECT COUNT(*) FROM words"), 4);
+  EXPECT_EQ(RawInt("SELECT COUNT(*) FROM words"), 4);
   // A failed retrain's model: deleted whole.
   ASSERT_TRUE(store_->DeleteModel(m[5]).ok());
-  EXPECT_EQ(raw.Int("SELECT COUNT(*) FROM words WHERE model_id = " + std::to_string(m[5])), 0);
+  EXPECT_EQ(RawInt("SELECT COUNT(*) FROM words WHERE model_id = " + std::to_string(m[5])), 0);
   // Start-up: the never-activated m4 goes too; keep 0 drops m2.
   pruned = store_->PruneModels(0, true);
   ASSERT_TRUE(pruned.ok()) << pruned.status();
   EXPECT_EQ(*pruned, 2);
-  EXPECT_EQ(raw.Int("SELECT COUNT(*) FROM models"), 1);
-  EXPECT_EQ(raw.Int("SELECT id FROM models"), m[3]);
-  EXPECT_EQ(raw.Int("SELECT COUNT(*) FROM words"), 1);
+  EXPECT_EQ(RawInt("SELECT COUNT(*) FROM models"), 1);
+  EXPECT_EQ(RawInt("SELECT id FROM models"), m[3]);
+  EXPECT_EQ(RawInt("SELECT COUNT(*) FROM words"), 1);
 }
 
-TEST_F(SqliteStoreTest, ActivateModelSwitchesAndDeleteWordsBeforeDropsOlderWords) {
+TEST_P(StoreTest, ActivateModelSwitchesAndDeleteWordsBeforeDropsOlderWords) {
   const ViewRecord v1 = Add(MakeView("mug", "req-1", 5));
   const ViewRecord v2 = Add(MakeView("cup", "req-2", 6));
 
@@ -834,10 +931,9 @@ TEST_F(SqliteStoreTest, ActivateModelSwitchesAndDeleteWordsBeforeDropsOlderWords
   EXPECT_EQ((*store_->LoadActiveModel())->calibration, "recalibrated");
 
   {
-    RawDb raw(path_);
-    EXPECT_EQ(raw.Int("SELECT COUNT(*) FROM models"), 2);  // kept for history
-    EXPECT_EQ(raw.Int("SELECT COUNT(*) FROM models WHERE active = 1"), 1);
-    EXPECT_EQ(raw.Int(absl::StrCat("SELECT active FROM models WHERE id = ", *m1)), 0);
+    EXPECT_EQ(RawInt("SELECT COUNT(*) FROM models"), 2);  // kept for history
+    EXPECT_EQ(RawInt("SELECT COUNT(*) FROM models WHERE active = 1"), 1);
+    EXPECT_EQ(RawInt(absl::StrCat("SELECT active FROM models WHERE id = ", *m1)), 0);
   }
 
   // A newer model being trained keeps its words when an older one's predecessors go.
@@ -849,7 +945,7 @@ TEST_F(SqliteStoreTest, ActivateModelSwitchesAndDeleteWordsBeforeDropsOlderWords
   EXPECT_EQ(AllWords(m2).size(), 3u);
 }
 
-TEST_F(SqliteStoreTest, DeleteModelWordsDropsOneRetiredModelsWordsOnly) {
+TEST_P(StoreTest, DeleteModelWordsDropsOneRetiredModelsWordsOnly) {
   const ViewRecord v1 = Add(MakeView("mug", "req-1", 5));
   const ViewRecord v2 = Add(MakeView("cup", "req-2", 6));
   const int64_t m1 = CreateModel("first tree");
@@ -875,7 +971,7 @@ TEST_F(SqliteStoreTest, DeleteModelWordsDropsOneRetiredModelsWordsOnly) {
   EXPECT_EQ(store_->DeleteModelWords(42).code(), absl::StatusCode::kNotFound);
 }
 
-TEST_F(SqliteStoreTest, CreateModelChecksTheDigest) {
+TEST_P(StoreTest, CreateModelChecksTheDigest) {
   ModelRecord model = MakeModel("tree");
   model.sha256 = Sha256Hex("another tree");
   EXPECT_EQ(store_->CreateModel(model).status().code(), absl::StatusCode::kInvalidArgument);
@@ -886,17 +982,15 @@ TEST_F(SqliteStoreTest, CreateModelChecksTheDigest) {
   EXPECT_EQ(store_->CreateModel(model).status().code(), absl::StatusCode::kInvalidArgument);
 }
 
-TEST_F(SqliteStoreTest, CorruptedTreeIsDataLoss) {
+TEST_P(StoreTest, CorruptedTreeIsDataLoss) {
   const int64_t model = CreateModel("a tree of bytes");
   ASSERT_TRUE(store_->ActivateModel(model, {}).ok());
-  {
-    RawDb raw(path_);
-    raw.Exec("UPDATE models SET tree = X'00112233'");
-  }
+  RawExec(postgres() ? "UPDATE models SET tree = '\\x00112233'::bytea"
+                     : "UPDATE models SET tree = X'00112233'");
   EXPECT_EQ(store_->LoadActiveModel().status().code(), absl::StatusCode::kDataLoss);
 }
 
-TEST_F(SqliteStoreTest, ReopenedFileHasEverything) {
+TEST_P(StoreTest, ReopenedFileHasEverything) {
   const int64_t model = CreateModel("tree");
   const NewView view = MakeView("mug", "req-1", 40, model, 8);
   const ViewRecord added = Add(view);
@@ -1186,15 +1280,13 @@ TEST_F(SqliteStoreTest, BackupWhileAnotherThreadInserts) {
   EXPECT_EQ(store_->Backup(path_).code(), absl::StatusCode::kInvalidArgument);
 }
 
-TEST_F(SqliteStoreTest, ConcurrentReadersAndWriters) {
+TEST_P(StoreTest, ConcurrentReadersAndWriters) {
   const int64_t model = CreateModel("tree");
   ASSERT_TRUE(store_->ActivateModel(model, {}).ok());
   constexpr int kWriters = 2;
   constexpr int kViewsPerWriter = 60;
   constexpr int kReaders = 4;  // more than the pool below: extra connections are opened
-  SqliteOptions options;
-  options.read_connections = 2;
-  Open(options);
+  OpenWithPool(2);
 
   std::atomic<int> writers_done{0};
   std::vector<absl::Status> errors(kWriters + kReaders);
@@ -1283,10 +1375,8 @@ TEST_F(SqliteStoreTest, WriteLockHeldElsewhereIsUnavailable) {
 }
 
 // A ForEach callback that reads the store again must not wait for its own connection.
-TEST_F(SqliteStoreTest, CallbacksMayReadAndWriteTheStore) {
-  SqliteOptions options;
-  options.read_connections = 1;
-  Open(options);
+TEST_P(StoreTest, CallbacksMayReadAndWriteTheStore) {
+  OpenWithPool(1);
   const int64_t model = CreateModel("tree");
   for (int i = 0; i < 5; ++i) Add(MakeView("mug", absl::StrCat("req-", i), 4, model, i));
   int visited = 0;
@@ -1308,7 +1398,7 @@ TEST_F(SqliteStoreTest, CallbacksMayReadAndWriteTheStore) {
 
 // A small measurement for the log (the full one is bench/bench_storage.cc): ForEachWords over
 // 500 views of 1500 words.
-TEST_F(SqliteStoreTest, ForEachWordsThroughput) {
+TEST_P(StoreTest, ForEachWordsThroughput) {
   const int64_t model = CreateModel("tree");
   constexpr int kViews = 500;
   constexpr int kWords = 1500;
@@ -1333,6 +1423,282 @@ TEST_F(SqliteStoreTest, ForEachWordsThroughput) {
   RecordProperty("for_each_words_views_per_second", static_cast<int>(kViews / seconds));
   std::printf("ForEachWords: %d views x %d words in %.1f ms (%.0f views/s)\n", kViews, kWords,
               1e3 * seconds, kViews / seconds);
+}
+
+// ---------------------------------------------------------------------------------------------
+// PostgreSQL only
+
+// A libpq connection of the test's own (to hold locks while the store works).
+class RawPg {
+ public:
+  explicit RawPg(const std::string& uri) : conn_(PQconnectdb(uri.c_str())) {
+    EXPECT_EQ(PQstatus(conn_), CONNECTION_OK) << PQerrorMessage(conn_);
+  }
+  ~RawPg() { PQfinish(conn_); }
+  void Exec(const std::string& sql) {
+    PGresult* r = PQexec(conn_, sql.c_str());
+    EXPECT_TRUE(PQresultStatus(r) == PGRES_COMMAND_OK || PQresultStatus(r) == PGRES_TUPLES_OK)
+        << sql << ": " << PQresultErrorMessage(r);
+    PQclear(r);
+  }
+
+ private:
+  PGconn* conn_;
+};
+
+TEST_F(PostgresStoreTest, BadOptionsAndUrisAreInvalidArguments) {
+  PostgresOptions options;
+  options.connections = 0;
+  EXPECT_EQ(OpenPostgresStore(uri_, options).status().code(), absl::StatusCode::kInvalidArgument);
+  options = {};
+  options.lock_timeout_ms = 0;
+  EXPECT_EQ(OpenPostgresStore(uri_, options).status().code(), absl::StatusCode::kInvalidArgument);
+  EXPECT_EQ(OpenPostgresStore("host=127.0.0.1").status().code(),
+            absl::StatusCode::kInvalidArgument);
+  // A password in the URI would show in process lists and logs: refused, and not echoed.
+  const std::string with_password = absl::StrReplaceAll(uri_, {{"odu@", "odu:s3cret@"}});
+  const absl::Status refused = OpenPostgresStore(with_password).status();
+  EXPECT_EQ(refused.code(), absl::StatusCode::kInvalidArgument) << refused;
+  EXPECT_NE(refused.message().find("PGPASSFILE"), absl::string_view::npos) << refused;
+  EXPECT_EQ(refused.message().find("s3cret"), absl::string_view::npos) << refused;
+  const absl::Status query_password = OpenPostgresStore(uri_ + "?password=s3cret").status();
+  EXPECT_EQ(query_password.code(), absl::StatusCode::kInvalidArgument) << query_password;
+  EXPECT_TRUE(IsPostgresUri("postgres://a@b/c"));
+  EXPECT_FALSE(IsPostgresUri("/var/lib/odufinder/library.db"));
+}
+
+TEST_F(PostgresStoreTest, UnreachableServerIsUnavailable) {
+  PostgresOptions options;
+  options.connect_timeout_s = 2;
+  // A port nothing listens on (the test server's port + 1 may be taken: try a few).
+  const absl::Status refused =
+      OpenPostgresStore("postgresql://odu@127.0.0.1:1/odu", options).status();
+  EXPECT_EQ(refused.code(), absl::StatusCode::kUnavailable) << refused;
+}
+
+TEST_F(PostgresStoreTest, SchemaIsVersionedNewerAndForeignDatabasesAreRefused) {
+  EXPECT_EQ(RawInt("SELECT version FROM schema_version"), PostgresSchemaVersion());
+  EXPECT_EQ(RawInt("SELECT COUNT(*) FROM schema_version"), 1);
+  store_.reset();
+  RawExec("UPDATE schema_version SET version = 999");
+  const absl::Status newer = OpenPostgresStore(uri_).status();
+  EXPECT_EQ(newer.code(), absl::StatusCode::kFailedPrecondition) << newer;
+  EXPECT_NE(newer.message().find("999"), absl::string_view::npos) << newer;
+  EXPECT_EQ(RawInt("SELECT version FROM schema_version"), 999);  // left alone
+
+  absl::StatusOr<std::string> foreign = Postgres().server->CreateDatabase();
+  ASSERT_TRUE(foreign.ok()) << foreign.status();
+  ASSERT_TRUE(
+      Postgres()
+          .server
+          ->Query(foreign->substr(foreign->rfind('/') + 1), "CREATE TABLE customers(name TEXT)")
+          .ok());
+  const absl::Status not_ours = OpenPostgresStore(*foreign).status();
+  EXPECT_EQ(not_ours.code(), absl::StatusCode::kFailedPrecondition) << not_ours;
+  EXPECT_NE(not_ours.message().find("not an odufinder store"), absl::string_view::npos) << not_ours;
+}
+
+// Replicas starting together: the schema is created once, every opener succeeds.
+TEST_F(PostgresStoreTest, ConcurrentOpensMigrateOnce) {
+  absl::StatusOr<std::string> fresh = Postgres().server->CreateDatabase();
+  ASSERT_TRUE(fresh.ok()) << fresh.status();
+  constexpr int kOpeners = 6;
+  std::vector<absl::Status> results(kOpeners);
+  std::vector<std::thread> threads;
+  for (int i = 0; i < kOpeners; ++i) {
+    threads.emplace_back([&, i] { results[i] = OpenPostgresStore(*fresh).status(); });
+  }
+  for (std::thread& t : threads) t.join();
+  for (const absl::Status& r : results) EXPECT_TRUE(r.ok()) << r;
+  absl::StatusOr<std::string> rows = Postgres().server->Query(
+      fresh->substr(fresh->rfind('/') + 1), "SELECT COUNT(*) FROM schema_version");
+  ASSERT_TRUE(rows.ok()) << rows.status();
+  EXPECT_EQ(*rows, "1");
+}
+
+// Another server holding the write lock past lock_timeout: UNAVAILABLE naming the call,
+// nothing changed, reads go on meanwhile, and the write goes through once the lock is free.
+TEST_F(PostgresStoreTest, WriteLockHeldElsewhereIsUnavailable) {
+  PostgresOptions options;
+  options.lock_timeout_ms = 100;
+  OpenPostgres(options);
+  Add(MakeView("mug", "req-1", 3));
+  {
+    RawPg other(uri_);
+    other.Exec("BEGIN");
+    other.Exec(absl::StrCat("SELECT pg_advisory_xact_lock(", internal::pg::kWriteLockKey, ")"));
+    const auto start = std::chrono::steady_clock::now();
+    absl::StatusOr<AddViewResult> added = store_->AddView(MakeView("cup", "req-2", 3));
+    const double waited =
+        std::chrono::duration<double>(std::chrono::steady_clock::now() - start).count();
+    EXPECT_EQ(added.status().code(), absl::StatusCode::kUnavailable) << added.status();
+    EXPECT_NE(added.status().message().find("AddView"), std::string::npos) << added.status();
+    EXPECT_EQ(added.status().message().find(uri_), std::string::npos) << added.status();
+    EXPECT_GE(waited, 0.09);
+    EXPECT_EQ(*store_->CountViews(), 1u);
+    other.Exec("COMMIT");
+  }
+  Add(MakeView("cup", "req-2", 3));
+  EXPECT_EQ(*store_->CountViews(), 2u);
+}
+
+// The database restarted under a running store: calls fail UNAVAILABLE (retryable) while it
+// is down, and the next call after it is back reconnects; nothing acknowledged is lost.
+TEST_F(PostgresStoreTest, DatabaseRestartIsUnavailableThenReconnects) {
+  const ViewRecord before = Add(MakeView("mug", "req-1", 3));
+  ASSERT_TRUE(Postgres().server->Stop().ok());
+  const absl::StatusOr<uint64_t> down = store_->CountViews();
+  EXPECT_EQ(down.status().code(), absl::StatusCode::kUnavailable) << down.status();
+  const absl::Status add_down = store_->AddView(MakeView("cup", "req-2", 3)).status();
+  EXPECT_EQ(add_down.code(), absl::StatusCode::kUnavailable) << add_down;
+  const absl::Status started = Postgres().server->StartAgain();
+  ASSERT_TRUE(started.ok()) << started;
+  absl::StatusOr<uint64_t> up = store_->CountViews();
+  ASSERT_TRUE(up.ok()) << up.status();
+  EXPECT_EQ(*up, 1u);
+  EXPECT_TRUE(store_->GetView(before.id).ok());
+  // The client retries with the same request id: added once.
+  Add(MakeView("cup", "req-2", 3));
+  absl::StatusOr<AddViewResult> again = store_->AddView(MakeView("cup", "req-2", 3));
+  ASSERT_TRUE(again.ok()) << again.status();
+  EXPECT_TRUE(again->duplicate);
+  EXPECT_EQ(*store_->CountViews(), 2u);
+}
+
+// Text PostgreSQL cannot store (SQLite keeps any bytes; the service checks UTF-8 first).
+TEST_F(PostgresStoreTest, TextThatIsNotUtf8IsInvalidArgument) {
+  const absl::Status bad = store_->AddView(MakeView("mug\xff", "req-1", 3)).status();
+  EXPECT_EQ(bad.code(), absl::StatusCode::kInvalidArgument) << bad;
+  EXPECT_EQ(*store_->CountViews(), 0u);
+  Add(MakeView("mug", "req-1", 3));
+}
+
+// The change log: one row per change a replica must apply, in commit order.
+TEST_F(PostgresStoreTest, ChangeLogRecordsEveryChangeInOrder) {
+  const int64_t model = CreateModel("tree");
+  const ViewRecord a = Add(MakeView("mug", "req-1", 3, model, 1));
+  const ViewRecord b = Add(MakeView("mug", "req-2", 3, model, 2));
+  const ViewRecord c = Add(MakeView("cup", "req-3", 3, model, 3));
+  ASSERT_TRUE(store_->ActivateModel(model, {}).ok());
+  ASSERT_TRUE(store_->DeleteView(c.id).ok());
+  ASSERT_TRUE(store_->DeleteObject("mug").ok());
+  ASSERT_TRUE(store_->AddView(MakeView("mug", "req-1", 3, model, 1)).ok());  // a new view
+  absl::StatusOr<std::string> log = Postgres().server->Query(
+      dbname_,
+      "SELECT string_agg(kind || ':' || COALESCE(view_id, 0) || ':' || COALESCE(model_id, 0),"
+      " ',' ORDER BY seq) FROM changes");
+  ASSERT_TRUE(log.ok()) << log.status();
+  EXPECT_EQ(*log, absl::StrCat("view_added:", a.id, ":", model, ",view_added:", b.id, ":", model,
+                               ",view_added:", c.id, ":", model, ",model_activated:0:", model,
+                               ",view_deleted:", c.id, ":0,view_deleted:", a.id,
+                               ":0,view_deleted:", b.id, ":0,view_added:", c.id + 1, ":", model));
+  // A refused write logs nothing.
+  EXPECT_FALSE(store_->DeleteView(c.id).ok());
+  EXPECT_EQ(RawInt("SELECT COUNT(*) FROM changes"), 8);
+
+  // Read back through the Store interface, in pages.
+  absl::StatusOr<int64_t> last = store_->LastChange();
+  ASSERT_TRUE(last.ok()) << last.status();
+  absl::StatusOr<std::vector<Change>> all = store_->ChangesAfter(0, 100);
+  ASSERT_TRUE(all.ok()) << all.status();
+  ASSERT_EQ(all->size(), 8u);
+  EXPECT_EQ(all->back().seq, *last);
+  EXPECT_EQ((*all)[0].kind, Change::Kind::kViewAdded);
+  EXPECT_EQ((*all)[0].view_id, a.id);
+  EXPECT_EQ((*all)[0].model_id, model);
+  EXPECT_EQ((*all)[3].kind, Change::Kind::kModelActivated);
+  EXPECT_EQ((*all)[3].model_id, model);
+  EXPECT_EQ((*all)[4].kind, Change::Kind::kViewDeleted);
+  EXPECT_EQ((*all)[4].view_id, c.id);
+  absl::StatusOr<std::vector<Change>> page = store_->ChangesAfter((*all)[2].seq, 2);
+  ASSERT_TRUE(page.ok()) << page.status();
+  ASSERT_EQ(page->size(), 2u);
+  EXPECT_EQ((*page)[0].seq, (*all)[3].seq);
+  EXPECT_TRUE(store_->ChangesAfter(*last, 10)->empty());
+  EXPECT_EQ(store_->ChangesAfter(0, 0).status().code(), absl::StatusCode::kInvalidArgument);
+  // Trimmed past what a replica has seen: it must reload.
+  RawExec(absl::StrCat("UPDATE changes_trimmed SET upto = ", (*all)[1].seq));
+  const absl::Status gone = store_->ChangesAfter((*all)[0].seq, 10).status();
+  EXPECT_EQ(gone.code(), absl::StatusCode::kOutOfRange) << gone;
+  EXPECT_TRUE(store_->ChangesAfter((*all)[1].seq, 10).ok());
+}
+
+// LISTEN/NOTIFY wakes a waiting replica as soon as another commits; without a change the wait
+// lasts its timeout.
+TEST_F(PostgresStoreTest, WaitForChangeWakesOnACommitElsewhere) {
+  ASSERT_TRUE(store_->WaitForChange(10).ok());  // sets up the listener
+  const auto t0 = std::chrono::steady_clock::now();
+  ASSERT_TRUE(store_->WaitForChange(300).ok());
+  const double idle = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+  EXPECT_GE(idle, 0.25);
+  absl::StatusOr<std::unique_ptr<Store>> other = OpenPostgresStore(uri_);
+  ASSERT_TRUE(other.ok()) << other.status();
+  std::thread writer([&] {
+    std::this_thread::sleep_for(std::chrono::milliseconds(200));
+    EXPECT_TRUE((*other)->AddView(MakeView("mug", "req-1", 3)).ok());
+  });
+  const auto t1 = std::chrono::steady_clock::now();
+  ASSERT_TRUE(store_->WaitForChange(10000).ok());
+  const double woken = std::chrono::duration<double>(std::chrono::steady_clock::now() - t1).count();
+  writer.join();
+  EXPECT_LT(woken, 5.0);
+  EXPECT_EQ(store_->ChangesAfter(0, 10)->size(), 1u);
+}
+
+TEST_F(SqliteStoreTest, HasNoChangeLog) {
+  EXPECT_EQ(store_->LastChange().status().code(), absl::StatusCode::kUnimplemented);
+  EXPECT_EQ(store_->ChangesAfter(0, 10).status().code(), absl::StatusCode::kUnimplemented);
+  EXPECT_EQ(store_->WaitForChange(10).code(), absl::StatusCode::kUnimplemented);
+}
+
+TEST_F(PostgresStoreTest, IntegrityCheckFindsWhatTheBlobsNoLongerMean) {
+  const int64_t model = CreateModel("tree");
+  const ViewRecord v = Add(MakeView("mug", "req-1", 5, model));
+  ASSERT_TRUE(store_->ProbeWrite().ok());
+  EXPECT_EQ(*store_->IntegrityCheck(), "ok");
+  RawExec("UPDATE models SET tree = '\\x0011'::bytea");
+  RawExec("UPDATE features SET descriptors = '\\x00'::bytea");
+  absl::StatusOr<std::string> check = store_->IntegrityCheck();
+  ASSERT_TRUE(check.ok()) << check.status();
+  EXPECT_NE(check->find(absl::StrCat("model ", model, ": tree does not match")), std::string::npos)
+      << *check;
+  EXPECT_NE(check->find(absl::StrCat("view ", v.id, ": features")), std::string::npos) << *check;
+}
+
+// Backup is pg_dump's custom format: restored into an empty database, it is the library.
+TEST_F(PostgresStoreTest, BackupIsAPgDumpThatRestores) {
+  const int64_t model = CreateModel("tree");
+  ASSERT_TRUE(store_->ActivateModel(model, {}).ok());
+  for (int i = 0; i < 10; ++i) Add(MakeView("mug", absl::StrCat("req-", i), 20, model, i));
+  const std::string path = dir_.File("library.pgdump");
+  absl::Status backup = store_->Backup(path);
+  ASSERT_TRUE(backup.ok()) << backup;
+  EXPECT_FALSE(fs::exists(path + ".partial"));
+  ASSERT_GT(fs::file_size(path), 0u);
+
+  absl::StatusOr<std::string> target = Postgres().server->CreateDatabase();
+  ASSERT_TRUE(target.ok()) << target.status();
+  const char* bin = std::getenv("ODU_PG_BIN");
+  const std::string restore =
+      absl::StrCat(bin != nullptr ? bin : "/usr/lib/postgresql/15/bin", "/pg_restore --no-owner",
+                   " --dbname='", *target, "' '", path, "'");
+  ASSERT_EQ(std::system(restore.c_str()), 0) << restore;
+  absl::StatusOr<std::unique_ptr<Store>> copy = OpenPostgresStore(*target);
+  ASSERT_TRUE(copy.ok()) << copy.status();
+  EXPECT_EQ(*(*copy)->CountViews(), 10u);
+  absl::StatusOr<std::optional<ModelRecord>> active = (*copy)->LoadActiveModel();
+  ASSERT_TRUE(active.ok() && active->has_value()) << active.status();
+  EXPECT_EQ((*active)->id, model);
+  EXPECT_EQ(*(*copy)->IntegrityCheck(), "ok");
+  // Ids go on where the original's did (the identity sequences are in the dump).
+  absl::StatusOr<AddViewResult> next = (*copy)->AddView(MakeView("cup", "req-new", 3));
+  ASSERT_TRUE(next.ok()) << next.status();
+  EXPECT_EQ(next->view.id, 11u);
+
+  PostgresOptions options;
+  options.pg_dump = "/nonexistent/pg_dump";
+  OpenPostgres(options);
+  EXPECT_EQ(store_->Backup(path).code(), absl::StatusCode::kFailedPrecondition);
 }
 
 }  // namespace
