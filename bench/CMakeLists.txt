@@ -25,6 +25,8 @@ target_compile_definitions(bench_tls PRIVATE ODU_SOURCE_DIR="${PROJECT_SOURCE_DI
 odu_bench(bench_bounds odu_library odu_test_support)
 # Decoding (docs/BENCHMARKS.md): TurboJPEG in DecodeChecked against cv::imdecode.
 odu_bench(bench_decode odu_input_check odu_test_support)
+# Replicas (docs/BENCHMARKS.md): PostgreSQL against SQLite, convergence, start-up.
+odu_bench(bench_replicas odu_library odu_pg_testing odu_test_support)
 # Overload (docs/BENCHMARKS.md): odufinder-load, a load generator any operator can run.
 add_executable(odufinder-load odufinder_load.cc)
 target_link_libraries(odufinder-load PRIVATE odu_proto gRPC::grpc++ CLI11::CLI11

@@ -27,7 +27,7 @@ target_include_directories(odu_storage PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/includ
 target_link_libraries(odu_storage
   PUBLIC odu_core absl::status absl::statusor
   PRIVATE SQLite::SQLite3 PkgConfig::LIBPQ OpenSSL::Crypto odu_concurrency absl::strings absl::synchronization
-          absl::function_ref odu_warnings)
+          absl::function_ref absl::time odu_warnings)
 
 # odu_storage_fake: the in-memory Store for tests of the modules above storage (fake_store.h).
 add_library(odu_storage_fake STATIC src/fake_store.cc)

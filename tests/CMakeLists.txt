@@ -108,6 +108,16 @@ target_compile_definitions(robot_pipeline_test PRIVATE ODU_SERVER_BIN="$<TARGET_
 add_dependencies(robot_pipeline_test odufinder-server odufinder)
 gtest_discover_tests(robot_pipeline_test DISCOVERY_TIMEOUT 60 PROPERTIES TIMEOUT 900)
 
+# Replicas (issue 14): three real servers on one real PostgreSQL (odu_pg_testing).
+add_executable(replica_test server_harness.cc replica_test.cc)
+target_include_directories(replica_test PRIVATE ${CMAKE_SOURCE_DIR}/client/src)
+target_link_libraries(replica_test PRIVATE odu_proto odu_client odu_pg_testing odu_test_support odu_core
+                                           GTest::gtest_main gRPC::grpc++ ${OpenCV_LIBS}
+                                           Threads::Threads odu_warnings)
+target_compile_definitions(replica_test PRIVATE ODU_SERVER_BIN="$<TARGET_FILE:odufinder-server>")
+add_dependencies(replica_test odufinder-server)
+gtest_discover_tests(replica_test DISCOVERY_TIMEOUT 60 PROPERTIES TIMEOUT 900 COST 20 LABELS replicas)
+
 # The library module links no gRPC, protobuf or spdlog (its test, and bench_startup).
 set(odu_library_only_bins $<TARGET_FILE:library_test>)
 if(ODU_BUILD_BENCH)

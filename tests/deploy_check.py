@@ -103,6 +103,44 @@ for t in ("/etc/odufinder/tls/server.pem", "/etc/odufinder/tls/server.key",
     check(t in targets, f"compose does not mount the secret {t}")
 check("--tls-ca" in svc.get("healthcheck", {}).get("test", []), "compose healthcheck without TLS")
 
+# Replicas (docs/FLEET.md): compose with PostgreSQL and two servers on it; Kubernetes with a
+# PostgreSQL StatefulSet and a Deployment of replicas behind a headless Service.
+rc = docs.get("deploy/replicas/compose.yaml", [{}])[0].get("services", {})
+replica_svcs = [n for n, s in rc.items() if any("postgresql://" in str(a) for a in s.get("command", []))]
+check("postgres" in rc and "healthcheck" in rc["postgres"], "replicas compose: no postgres with a healthcheck")
+check(len(replica_svcs) >= 2, f"replicas compose: {len(replica_svcs)} servers on PostgreSQL, expected >= 2")
+for n in replica_svcs:
+    s = rc[n]
+    check(s.get("environment", {}).get("PGPASSFILE"), f"replicas compose {n}: no PGPASSFILE")
+    check(not any(re.search(r"postgresql://[^@/]*:[^@/]*@", str(a)) for a in s.get("command", [])),
+          f"replicas compose {n}: a password in the --db URI")
+    check("--tls-ca" in s.get("healthcheck", {}).get("test", []), f"replicas compose {n}: healthcheck without TLS")
+    check(s.get("depends_on", {}).get("postgres", {}).get("condition") == "service_healthy",
+          f"replicas compose {n}: does not wait for a healthy postgres")
+rk = {d["kind"] + "/" + d["metadata"]["name"]: d for rel, ds in docs.items()
+      if rel.startswith("deploy/replicas/") and rel != "deploy/replicas/compose.yaml" for d in ds}
+check("StatefulSet/odufinder-postgres" in rk, "replicas k8s: no PostgreSQL StatefulSet")
+dep = rk.get("Deployment/odufinder-replicas", {}).get("spec", {})
+check(dep.get("replicas", 0) >= 2, "replicas k8s: the Deployment runs fewer than 2 replicas")
+if dep:
+    c = dep["template"]["spec"]["containers"][0]
+    args = c.get("args", [])
+    check("--db" in args and args[args.index("--db") + 1].startswith("postgresql://"),
+          "replicas k8s: --db is not a postgresql:// URI")
+    check(not any(re.search(r"postgresql://[^@/]*:[^@/]*@", a) for a in args),
+          "replicas k8s: a password in the --db URI")
+    check(any(e["name"] == "PGPASSFILE" for e in c.get("env", [])), "replicas k8s: no PGPASSFILE")
+    cmd = c.get("readinessProbe", {}).get("exec", {}).get("command", [])
+    check(cmd[:2] == ["/usr/local/bin/odufinder", "health"] and "--tls-ca" in cmd,
+          "replicas k8s: readiness is not `odufinder health` over TLS")
+    check(dep["template"]["spec"].get("securityContext", {}).get("runAsNonRoot") is True,
+          "replicas k8s: pod may run as root")
+    for a in args:
+        if a.startswith("--"):
+            check(a[2:] in flags, f"replicas k8s: {a} is not an odufinder-server option")
+hs = rk.get("Service/odufinder-replicas", {}).get("spec", {})
+check(hs.get("clusterIP") == "None", "replicas k8s: the Service is not headless (clusterIP: None)")
+
 unit = open(os.path.join(root, "deploy/systemd/odufinder.service")).read()
 check("ExecStart=/usr/local/bin/odufinder-server" in unit, "systemd unit does not start the server")
 check("OPENCV_IO_MAX_IMAGE_PIXELS" in unit, "systemd unit lacks the OpenCV image-size limit")

@@ -56,10 +56,10 @@ std::unique_ptr<grpc::ClientContext> ContextWithTimeout(std::chrono::millisecond
 
 ServerProcess::ServerProcess(ServerOptions options) : options_(std::move(options)) {
   dir_ = MakeTempDir();
-  db_path_ = dir_ + "/library.db";
+  db_path_ = options_.db.empty() ? dir_ + "/library.db" : options_.db;
   port_file_ = dir_ + "/port";
   log_path_ = dir_ + "/server.log";
-  if (!options_.seed_db.empty()) {
+  if (!options_.seed_db.empty() && options_.db.empty()) {
     std::error_code ec;
     fs::copy_file(options_.seed_db, db_path_, ec);
     if (ec) ADD_FAILURE() << "copying " << options_.seed_db << ": " << ec.message();

@@ -40,6 +40,9 @@ struct ServerOptions {
   // More flags, appended after the fast settings; a fast-settings flag named here is not
   // passed (CLI11 refuses repeated options), so {"--calibration-queries", "400"} overrides it.
   std::vector<std::string> extra_args;
+  // The --db to serve instead of the directory's SQLite file: a postgresql:// URI (replicas
+  // share one). seed_db is then ignored.
+  std::string db;
   // A database to start from: the file (and its -wal / -shm companions, if any) is copied
   // into the temporary directory before the first start. Empty = a new, empty library.
   std::string seed_db;

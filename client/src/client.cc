@@ -1,6 +1,9 @@
 #include "odu/client/client.h"
 
+#include <arpa/inet.h>
 #include <grpcpp/grpcpp.h>
+#include <netdb.h>
+#include <sys/socket.h>
 
 #include <algorithm>
 #include <atomic>
@@ -13,6 +16,9 @@
 #include "absl/strings/numbers.h"
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_format.h"
+#include "absl/strings/str_join.h"
+#include "absl/strings/str_split.h"
+#include "channel_target.h"
 #include "grpc/health/v1/health.grpc.pb.h"
 #include "odu/core/address.h"
 #include "odu/core/mutex.h"
@@ -111,6 +117,83 @@ ViewInfo FromProto(const v1::ViewInfo& v) {
   return out;
 }
 
+// The addresses of a comma-separated list ("h1:p1,h2:p2"); one entry for a single address.
+std::vector<std::string> SplitAddresses(const std::string& address) {
+  if (address.find(',') == std::string::npos) return {address};
+  return absl::StrSplit(address, ',', absl::SkipWhitespace());
+}
+
+}  // namespace
+
+namespace internal {
+
+absl::StatusOr<std::string> ChannelTarget(const std::string& address) {
+  const std::vector<std::string> list = SplitAddresses(address);
+  if (list.size() == 1) return address;  // gRPC's own syntax: HOST:PORT, dns:///NAME:PORT, ...
+  // gRPC's static lists take IP literals of one family: names are resolved here, once.
+  std::vector<std::string> v4;
+  std::vector<std::string> v6;
+  for (const std::string& item : list) {
+    const size_t colon = item.rfind(':');
+    if (colon == std::string::npos || colon + 1 == item.size() ||
+        item.find("://") != std::string::npos) {
+      return absl::InvalidArgumentError(absl::StrCat(
+          "server address list entry '", item, "' is not HOST:PORT (a list is HOST:PORT,...; ",
+          "for a DNS name with several records use dns:///NAME:PORT alone)"));
+    }
+    std::string host = item.substr(0, colon);
+    const std::string port = item.substr(colon + 1);
+    if (host.size() >= 2 && host.front() == '[' && host.back() == ']') {
+      host = host.substr(1, host.size() - 2);
+    }
+    in_addr a4{};
+    in6_addr a6{};
+    if (inet_pton(AF_INET, host.c_str(), &a4) == 1) {
+      v4.push_back(absl::StrCat(host, ":", port));
+      continue;
+    }
+    if (inet_pton(AF_INET6, host.c_str(), &a6) == 1) {
+      v6.push_back(absl::StrCat("[", host, "]:", port));
+      continue;
+    }
+    addrinfo hints{};
+    hints.ai_family = AF_INET;
+    hints.ai_socktype = SOCK_STREAM;
+    addrinfo* found = nullptr;
+    if (const int rc = getaddrinfo(host.c_str(), port.c_str(), &hints, &found); rc != 0) {
+      return absl::UnavailableError(absl::StrCat("cannot resolve ", host,
+                                                 " (server address list "
+                                                 "entry '",
+                                                 item, "'): ", gai_strerror(rc)));
+    }
+    for (addrinfo* ai = found; ai != nullptr; ai = ai->ai_next) {
+      char text[INET_ADDRSTRLEN] = {};
+      const auto* sin = reinterpret_cast<const sockaddr_in*>(ai->ai_addr);
+      if (inet_ntop(AF_INET, &sin->sin_addr, text, sizeof(text)) != nullptr) {
+        v4.push_back(absl::StrCat(text, ":", port));
+      }
+    }
+    freeaddrinfo(found);
+  }
+  if (!v4.empty() && !v6.empty()) {
+    return absl::InvalidArgumentError(absl::StrCat(
+        "server address list '", address, "' mixes IPv4 and IPv6 addresses; give one family"));
+  }
+  return v4.empty() ? absl::StrCat("ipv6:", absl::StrJoin(v6, ","))
+                    : absl::StrCat("ipv4:", absl::StrJoin(v4, ","));
+}
+
+}  // namespace internal
+
+namespace {
+
+bool AllLoopback(const std::string& address) {
+  for (const std::string& a : SplitAddresses(address)) {
+    if (!core::IsLoopbackAddress(a)) return false;
+  }
+  return true;
+}
+
 }  // namespace
 
 absl::Status ClientOptions::Validate() const {
@@ -155,7 +238,7 @@ absl::Status ClientOptions::Validate() const {
           "dropped, nothing else)"));
     }
   }
-  if (!token.empty() && tls_root_certs_pem.empty() && !core::IsLoopbackAddress(address)) {
+  if (!token.empty() && tls_root_certs_pem.empty() && !AllLoopback(address)) {
     return absl::InvalidArgumentError(
         absl::StrCat("refusing to send a token in plaintext to ", address,
                      ", which is not a loopback address: use TLS (--tls-ca with the site CA)"));
@@ -279,9 +362,14 @@ absl::StatusOr<std::unique_ptr<Client>> Client::Connect(const ClientOptions& opt
       args.SetSslTargetNameOverride(options.tls_server_name);
     }
   }
+  // Several replicas (a list, or a DNS name with several records): calls spread over them,
+  // and a replica that is down is skipped (its connection fails, the next pick is another).
+  args.SetLoadBalancingPolicyName("round_robin");
+  absl::StatusOr<std::string> target = internal::ChannelTarget(options.address);
+  if (!target.ok()) return target.status();
   auto impl = std::make_unique<Impl>();
   impl->options = options;
-  impl->channel = grpc::CreateCustomChannel(options.address, creds, args);
+  impl->channel = grpc::CreateCustomChannel(*target, creds, args);
   impl->stub = v1::Odufinder::NewStub(impl->channel);
   impl->health = grpc::health::v1::Health::NewStub(impl->channel);
   return std::unique_ptr<Client>(new Client(std::move(impl)));

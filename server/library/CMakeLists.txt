@@ -1,7 +1,7 @@
 # odu_library: the model library (store + in-memory model: AddView, Recognize, the retrain's
 # phases, the snapshot swap, start-up) without gRPC, protobuf or spdlog, in its headers or on
 # its link line (tests/no_grpc_in_library.sh checks the binaries that link it).
-add_library(odu_library src/library.cc src/retrain.cc src/manifest.cc)
+add_library(odu_library src/library.cc src/retrain.cc src/manifest.cc src/follow.cc)
 add_library(odu::library ALIAS odu_library)
 target_include_directories(odu_library PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/include
                                        PRIVATE ${CMAKE_CURRENT_SOURCE_DIR}/src)

@@ -17,6 +17,7 @@
 #include <spdlog/sinks/basic_file_sink.h>
 #include <spdlog/sinks/stdout_sinks.h>
 #include <spdlog/spdlog.h>
+#include <unistd.h>
 
 #include <CLI/CLI.hpp>
 #include <algorithm>
@@ -85,6 +86,7 @@ struct ServerFlags {
   odu::library::LibraryOptions library;
   odu::storage::SqliteOptions store_options;
   odu::storage::PostgresOptions postgres_options;
+  int retrain_lease_s = 30;
   int opencv_threads = 1;
   // Trust (docs/SECURITY.md).
   std::string tls_cert, tls_key, tls_client_ca;
@@ -236,6 +238,19 @@ void AddServerFlags(CLI::App* app, ServerFlags* f) {
                   "cancelled retrains' models are always deleted")
       ->check(CLI::Range(0, 1000))
       ->capture_default_str();
+  app->add_option("--replica-name", f->library.replica_name,
+                  "PostgreSQL --db (replicas): this server's name in the fleet-wide retrain "
+                  "lease and in what other servers answer (default: the host name)");
+  app->add_option("--follow-poll-ms", f->library.follow_poll_ms,
+                  "PostgreSQL --db (replicas): longest wait between reads of the change log "
+                  "(NOTIFY wakes the server sooner)")
+      ->check(CLI::Range(10, 60000))
+      ->capture_default_str();
+  app->add_option("--retrain-lease-seconds", f->retrain_lease_s,
+                  "PostgreSQL --db (replicas): the retrain lease, renewed every third of it; a "
+                  "server that dies mid-retrain blocks other retrains this long")
+      ->check(CLI::Range(1, 3600))
+      ->capture_default_str();
   app->add_option("--retrain-threads", f->library.retrain_threads, "threads of the tree build")
       ->check(CLI::Range(1, 256))
       ->capture_default_str();
@@ -328,11 +343,21 @@ absl::StatusOr<std::unique_ptr<odu::library::Library>> OpenLibrary(
   }
   auto watching = std::make_unique<odu::storage::WatchedStore>(*std::move(store));
   *watched = watching.get();
+  odu::library::LibraryOptions options = f.library;
+  options.retrain_lease_ms = f.retrain_lease_s * 1000;
+  if (options.replica_name.empty()) {
+    char host[256] = {};
+    if (::gethostname(host, sizeof(host) - 1) == 0) options.replica_name = host;
+  }
   absl::StatusOr<std::unique_ptr<odu::library::Library>> lib = odu::library::Library::Open(
-      std::move(watching), f.library, [&log](const std::string& m) { log.Info(m); });
+      std::move(watching), options, [&log](const std::string& m) { log.Info(m); });
   if (!lib.ok()) {
     return absl::Status(lib.status().code(), "cannot load the library from " + f.db + ": " +
                                                  std::string(lib.status().message()));
+  }
+  if ((*lib)->replicated()) {
+    log.Info("shared store: replica \"" + options.replica_name +
+             "\" follows the other servers' changes (one retrain at a time fleet-wide)");
   }
   log.Info(
       "library loaded in " +

@@ -73,6 +73,13 @@ CREATE TABLE changes_trimmed(
   upto BIGINT NOT NULL
 );
 INSERT INTO changes_trimmed(upto) VALUES (0);
+-- The fleet-wide retrain lease (one row while a retrain runs).
+CREATE TABLE retrain_lease(
+  id INTEGER PRIMARY KEY CHECK(id = 1),
+  owner TEXT NOT NULL,
+  started_at BIGINT NOT NULL,
+  expires_at BIGINT NOT NULL
+);
 CREATE TABLE probe(
   id INTEGER PRIMARY KEY,
   at BIGINT NOT NULL

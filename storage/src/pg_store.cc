@@ -1,6 +1,7 @@
 // The PostgreSQL store (postgres_store.h).
 #include <fcntl.h>
 #include <spawn.h>
+#include <sys/stat.h>
 #include <sys/wait.h>
 #include <unistd.h>
 
@@ -23,6 +24,7 @@
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_join.h"
 #include "absl/strings/str_split.h"
+#include "absl/time/time.h"
 #include "blob_codec.h"
 #include "odu/core/mutex.h"
 #include "odu/storage/postgres_store.h"
@@ -296,6 +298,10 @@ class PostgresStore final : public Store {
   absl::StatusOr<int64_t> LastChange() override;
   absl::StatusOr<std::vector<Change>> ChangesAfter(int64_t after_seq, int limit) override;
   absl::Status WaitForChange(int timeout_ms) override;
+  absl::Status AcquireRetrainLease(const std::string& owner, int64_t ttl_ms,
+                                   std::optional<RetrainLease>* lapsed) override;
+  absl::Status RenewRetrainLease(const std::string& owner, int64_t ttl_ms) override;
+  absl::Status ReleaseRetrainLease(const std::string& owner) override;
 
  private:
   // One write transaction holding the store's write lock (postgres_store.h).
@@ -948,6 +954,81 @@ absl::Status PostgresStore::WaitForChange(int timeout_ms) {
   return absl::OkStatus();
 }
 
+// The database's clock in Unix epoch milliseconds: one clock for every replica's lease.
+#define ODU_PG_NOW_MS "(extract(epoch from clock_timestamp()) * 1000)::bigint"
+
+absl::Status CheckTtl(int64_t ttl_ms, absl::string_view op) {
+  if (ttl_ms < 1 || ttl_ms > 3600000) {
+    return absl::InvalidArgumentError(
+        absl::StrCat(op, ": ttl_ms is ", ttl_ms, ", must be in [1, 3600000]"));
+  }
+  return absl::OkStatus();
+}
+
+absl::Status PostgresStore::AcquireRetrainLease(const std::string& owner, int64_t ttl_ms,
+                                                std::optional<RetrainLease>* lapsed) {
+  static constexpr absl::string_view kOp = "AcquireRetrainLease";
+  if (absl::Status t = CheckTtl(ttl_ms, kOp); !t.ok()) return t;
+  if (lapsed != nullptr) lapsed->reset();
+  return Write(kOp, [&](Connection& c) -> absl::Status {
+    absl::StatusOr<Result> held =
+        c.Exec("SELECT owner, started_at, expires_at, expires_at < " ODU_PG_NOW_MS
+               " FROM retrain_lease WHERE id = 1",
+               kOp);
+    if (!held.ok()) return held.status();
+    if (held->rows() > 0) {
+      RetrainLease holder{held->String(0, 0), held->Int(0, 1), held->Int(0, 2)};
+      const bool expired = held->Int(0, 3) != 0;
+      if (!expired && holder.owner != owner) {
+        return absl::FailedPreconditionError(absl::StrCat(
+            "a retrain is running: ", holder.owner, " (started ",
+            absl::FormatTime("%Y-%m-%dT%H:%M:%SZ", absl::FromUnixMillis(holder.started_at_ms),
+                             absl::UTCTimeZone()),
+            ", its lease runs to ",
+            absl::FormatTime("%H:%M:%SZ", absl::FromUnixMillis(holder.expires_at_ms),
+                             absl::UTCTimeZone()),
+            "); wait for it or cancel it there"));
+      }
+      if (expired && holder.owner != owner && lapsed != nullptr) *lapsed = holder;
+    }
+    return c
+        .Exec(
+            "INSERT INTO retrain_lease(id, owner, started_at, expires_at) VALUES (1, "
+            "$1, " ODU_PG_NOW_MS ", " ODU_PG_NOW_MS
+            " + $2) ON CONFLICT (id) DO UPDATE SET"
+            " owner = EXCLUDED.owner, started_at = EXCLUDED.started_at,"
+            " expires_at = EXCLUDED.expires_at",
+            Params().Text(owner).Int(ttl_ms), kOp)
+        .status();
+  });
+}
+
+absl::Status PostgresStore::RenewRetrainLease(const std::string& owner, int64_t ttl_ms) {
+  static constexpr absl::string_view kOp = "RenewRetrainLease";
+  if (absl::Status t = CheckTtl(ttl_ms, kOp); !t.ok()) return t;
+  // Not under the write lock: a renewal must not wait behind the retrain's own long writes.
+  absl::StatusOr<Pool::Lease> c = pool_.Acquire();
+  if (!c.ok()) return c.status();
+  absl::StatusOr<Result> r = (*c)->Exec("UPDATE retrain_lease SET expires_at = " ODU_PG_NOW_MS
+                                        " + $2 WHERE id = 1 AND owner = $1",
+                                        Params().Text(owner).Int(ttl_ms), kOp);
+  if (!r.ok()) return r.status();
+  if (r->Affected() == 0) {
+    return absl::FailedPreconditionError(
+        absl::StrCat(kOp, ": ", owner, " no longer holds the retrain lease (it lapsed)"));
+  }
+  return absl::OkStatus();
+}
+
+absl::Status PostgresStore::ReleaseRetrainLease(const std::string& owner) {
+  absl::StatusOr<Pool::Lease> c = pool_.Acquire();
+  if (!c.ok()) return c.status();
+  return (*c)
+      ->Exec("DELETE FROM retrain_lease WHERE id = 1 AND owner = $1", Params().Text(owner),
+             "ReleaseRetrainLease")
+      .status();
+}
+
 std::string FindPgDump(const std::string& configured) {
   if (!configured.empty()) return configured;
   if (const char* path = std::getenv("PATH"); path != nullptr) {
@@ -1001,8 +1082,9 @@ absl::Status PostgresStore::Backup(const std::string& path) {
         absl::StrCat("Backup: pg_dump failed (", WIFEXITED(wstatus) ? "exit " : "signal ",
                      WIFEXITED(wstatus) ? WEXITSTATUS(wstatus) : WTERMSIG(wstatus), ")"));
   }
+  // Owner only, as the SQLite store's backups: the dump holds every stored image.
   const int fd = ::open(partial.c_str(), O_RDONLY | O_CLOEXEC);
-  if (fd < 0 || ::fsync(fd) != 0) {
+  if (fd < 0 || ::fchmod(fd, 0600) != 0 || ::fsync(fd) != 0) {
     const int e = errno;
     if (fd >= 0) ::close(fd);
     return absl::UnavailableError(

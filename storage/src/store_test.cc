@@ -1645,6 +1645,34 @@ TEST_F(PostgresStoreTest, WaitForChangeWakesOnACommitElsewhere) {
   EXPECT_EQ(store_->ChangesAfter(0, 10)->size(), 1u);
 }
 
+// One retrain fleet-wide: the lease names its holder, lapses when not renewed, and the next
+// holder learns whose lapsed.
+TEST_F(PostgresStoreTest, RetrainLeaseIsExclusiveAndLapses) {
+  absl::StatusOr<std::unique_ptr<Store>> other = OpenPostgresStore(uri_);
+  ASSERT_TRUE(other.ok()) << other.status();
+  std::optional<RetrainLease> lapsed;
+  ASSERT_TRUE(store_->AcquireRetrainLease("a:1 retrain 1", 60000, &lapsed).ok());
+  EXPECT_FALSE(lapsed.has_value());
+  const absl::Status busy = (*other)->AcquireRetrainLease("b:2 retrain 1", 60000, &lapsed);
+  EXPECT_EQ(busy.code(), absl::StatusCode::kFailedPrecondition) << busy;
+  EXPECT_NE(busy.message().find("a:1 retrain 1"), absl::string_view::npos) << busy;
+  EXPECT_TRUE(store_->RenewRetrainLease("a:1 retrain 1", 60000).ok());
+  EXPECT_EQ((*other)->RenewRetrainLease("b:2 retrain 1", 60000).code(),
+            absl::StatusCode::kFailedPrecondition);
+  ASSERT_TRUE(store_->ReleaseRetrainLease("a:1 retrain 1").ok());
+  ASSERT_TRUE((*other)->AcquireRetrainLease("b:2 retrain 1", 100, &lapsed).ok());
+  EXPECT_FALSE(lapsed.has_value());  // released, not lapsed
+  // b dies: its lease lapses, c takes it and hears of b; b's renewal then fails.
+  std::this_thread::sleep_for(std::chrono::milliseconds(250));
+  ASSERT_TRUE(store_->AcquireRetrainLease("c:3 retrain 1", 60000, &lapsed).ok());
+  ASSERT_TRUE(lapsed.has_value());
+  EXPECT_EQ(lapsed->owner, "b:2 retrain 1");
+  EXPECT_EQ((*other)->RenewRetrainLease("b:2 retrain 1", 60000).code(),
+            absl::StatusCode::kFailedPrecondition);
+  EXPECT_EQ(store_->AcquireRetrainLease("x", 0, nullptr).code(),
+            absl::StatusCode::kInvalidArgument);
+}
+
 TEST_F(SqliteStoreTest, HasNoChangeLog) {
   EXPECT_EQ(store_->LastChange().status().code(), absl::StatusCode::kUnimplemented);
   EXPECT_EQ(store_->ChangesAfter(0, 10).status().code(), absl::StatusCode::kUnimplemented);

@@ -30,6 +30,14 @@ absl::Status LibraryOptions::Validate() const {
     return absl::InvalidArgumentError(
         absl::StrCat("keep_models is ", keep_models, ", must be 0..1000"));
   }
+  if (retrain_lease_ms < 1000 || retrain_lease_ms > 3600000) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("retrain_lease_ms is ", retrain_lease_ms, ", must be 1000..3600000"));
+  }
+  if (follow_poll_ms < 10 || follow_poll_ms > 60000) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("follow_poll_ms is ", follow_poll_ms, ", must be 10..60000"));
+  }
   return absl::OkStatus();
 }
 
@@ -78,6 +86,8 @@ Library::Library(std::unique_ptr<storage::Store> store, const LibraryOptions& op
       housekeeping_(std::move(housekeeping)) {}
 
 Library::~Library() {
+  stop_following_ = true;
+  if (follower_.joinable()) follower_.join();  // within one follow_poll_ms
   std::thread t;
   {
     core::MutexLock lock(&retrain_mu_);
@@ -115,11 +125,14 @@ std::shared_ptr<Library::Snapshot> Library::MakeSnapshot(int64_t version, const 
 void Library::RetireLater(int64_t model_id) {
   storage::Store* store = store_.get();
   const int keep = options_.keep_models;
+  // Replicas: another server may still serve the model for a moment (until its follower swaps):
+  // its words stay until retention prunes the model.
+  const bool delete_words = !replicated_;
   // Housekeeping only (the words are never read again): an error leaves them to the next
   // start-up. Pruning here never touches a model newer than the active one (a retrain that
   // may be running).
-  housekeeping_->Submit([store, model_id, keep] {
-    (void)store->DeleteModelWords(model_id);
+  housekeeping_->Submit([store, model_id, keep, delete_words] {
+    if (delete_words) (void)store->DeleteModelWords(model_id);
     (void)store->PruneModels(keep, /*never_activated=*/false);
   });
 }
@@ -131,14 +144,22 @@ void Library::DeleteModelLater(int64_t model_id) {
 
 core::FeatureLoader Library::LoaderFor(int64_t model_id, uint64_t feature_hash,
                                        bool lenient) const {
+  // Replicas: another server deletes views without excluding this one's recognitions.
+  lenient = lenient || replicated_;
+  // Replicas: the shared database down (or restarting) must not stop Recognize; the views in
+  // the feature cache are verified as always, the others count as unverified meanwhile.
+  const bool unavailable_is_no_evidence = replicated_;
   storage::Store* store = store_.get();
   FeatureCache* cache = cache_.get();
-  return [store, cache, model_id, feature_hash,
-          lenient](uint64_t id) -> absl::StatusOr<std::shared_ptr<const core::ExternalViewData>> {
+  return [store, cache, model_id, feature_hash, lenient, unavailable_is_no_evidence](
+             uint64_t id) -> absl::StatusOr<std::shared_ptr<const core::ExternalViewData>> {
     if (std::shared_ptr<const core::ExternalViewData> d = cache->Get(model_id, id)) return d;
     absl::StatusOr<core::Features> f = store->LoadFeatures(id, feature_hash);
     absl::StatusOr<std::vector<uint32_t>> w =
         f.ok() ? store->LoadWords(model_id, id) : absl::StatusOr<std::vector<uint32_t>>(f.status());
+    if (!w.ok() && unavailable_is_no_evidence && absl::IsUnavailable(w.status())) {
+      return std::make_shared<const core::ExternalViewData>();  // not cached: read when back
+    }
     if (!w.ok()) {
       if (lenient && absl::IsNotFound(w.status())) {
         absl::StatusOr<storage::ViewRecord> v = store->GetView(id);
@@ -190,30 +211,47 @@ absl::StatusOr<std::unique_ptr<Library>> Library::Open(
   absl::StatusOr<std::unique_ptr<core::ThreadPool>> housekeeping = core::ThreadPool::Create(1);
   if (!housekeeping.ok()) return Annotate(housekeeping.status(), "the housekeeping thread");
   std::unique_ptr<Library> lib(new Library(std::move(store), options, *std::move(housekeeping)));
+  lib->log_ = log;
+  // Read before the load: every change after it is replayed (applying one the load already
+  // saw changes nothing).
+  absl::StatusOr<int64_t> last_change = lib->store_->LastChange();
+  if (last_change.ok()) {
+    lib->replicated_ = true;
+    lib->applied_seq_ = *last_change;
+  } else if (!absl::IsUnimplemented(last_change.status())) {
+    return Annotate(last_change.status(), "reading the change log");
+  }
   absl::StatusOr<std::optional<storage::ModelRecord>> active = lib->store_->LoadActiveModel();
   if (!active.ok()) return Annotate(active.status(), "loading the active model");
   if (!active->has_value()) {
     lib->PruneAtStart(log);
     if (log) log("no model yet: AddView stores views; Recognize needs a Retrain first");
+    if (absl::Status f = lib->StartFollowing(); !f.ok()) return f;
     return lib;
   }
   absl::StatusOr<std::shared_ptr<Snapshot>> snap = lib->LoadSnapshot(**active, log);
   if (!snap.ok()) return snap.status();
-  // Older models' words left by a stop before their snapshot was released.
-  if (absl::Status d = lib->store_->DeleteWordsBefore((*active)->id); !d.ok() && log) {
+  // Older models' words left by a stop before their snapshot was released (replicas: another
+  // server may still serve an older model; retention prunes them).
+  if (absl::Status d =
+          lib->replicated_ ? absl::OkStatus() : lib->store_->DeleteWordsBefore((*active)->id);
+      !d.ok() && log) {
     log(absl::StrCat("old models' words not deleted (they take space, nothing else): ",
                      d.message()));
   }
   lib->PruneAtStart(log);
-  core::MutexLock lock(&lib->snapshot_mu_);
-  lib->snapshot_ = *std::move(snap);
+  {
+    core::MutexLock lock(&lib->snapshot_mu_);
+    lib->snapshot_ = *std::move(snap);
+  }
+  if (absl::Status f = lib->StartFollowing(); !f.ok()) return f;
   return lib;
 }
 
 void Library::PruneAtStart(const std::function<void(const std::string&)>& log) {
-  // No retrain runs yet: models never activated are what failed, cancelled or crashed
-  // retrains left.
-  absl::StatusOr<int> pruned = store_->PruneModels(options_.keep_models, true);
+  // No retrain runs yet here: models never activated are what failed, cancelled or crashed
+  // retrains left. Replicas: another server's retrain may be running; its model stays.
+  absl::StatusOr<int> pruned = store_->PruneModels(options_.keep_models, !replicated_);
   if (!log) return;
   if (!pruned.ok()) {
     log(absl::StrCat("old and unfinished models not deleted (they take space, nothing else): ",

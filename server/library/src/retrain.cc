@@ -22,8 +22,13 @@
 namespace odu::library {
 class Library::Retrain {
  public:
-  Retrain(Library& library, RetrainJob& job, const core::ModelOptions& options)
-      : lib_(library), job_(job), mo_(options), hash_(options.features.Hash()) {}
+  Retrain(Library& library, RetrainJob& job, const core::ModelOptions& options,
+          std::string lease_owner)
+      : lib_(library),
+        job_(job),
+        mo_(options),
+        hash_(options.features.Hash()),
+        lease_owner_(std::move(lease_owner)) {}
 
   // The phases in order: the new model's statistics, or the first error (CANCELLED when asked
   // to stop). `*replaced` gets the snapshot the swap replaced (null when there was none).
@@ -51,6 +56,7 @@ class Library::Retrain {
   RetrainJob& job_;
   const core::ModelOptions mo_;
   const uint64_t hash_;
+  const std::string lease_owner_;
   const double started_ = NowSeconds();
 
   // Tree -> Calibration: the views of the training sample, in canonical order.
@@ -274,6 +280,11 @@ absl::StatusOr<ModelInfo> Library::Retrain::Swap(std::shared_ptr<Snapshot>* repl
     if (absl::Status r = model_->RemoveView(id); !r.ok()) return r;
   }
   if (!catch_up->empty() || !gone.empty()) model_->RefreshIdf();
+  // Still this server's turn (replicas): a lease that lapsed may be another server's now.
+  if (absl::Status l = lib_.store_->RenewRetrainLease(lease_owner_, lib_.options_.retrain_lease_ms);
+      !l.ok()) {
+    return Annotate(l, "before activating the new model");
+  }
   if (absl::Status a = lib_.store_->ActivateModel(model_id_, *catch_up); !a.ok()) return a;
   // Served from now on: a view that cannot be read fails the recognition that needed it.
   model_->SetFeatureLoader(lib_.LoaderFor(model_id_, hash_, /*lenient=*/false));
@@ -362,12 +373,22 @@ absl::StatusOr<std::shared_ptr<RetrainJob>> Library::StartRetrain(const RetrainP
                      "/", st.total, "); wait for it or CancelRetrain"));
   }
   if (retrain_thread_.joinable()) retrain_thread_.join();  // the previous one has finished
+  // Fleet-wide (replicas): one retrain at a time across every server on the store.
+  const std::string owner = absl::StrCat(
+      options_.replica_name.empty() ? "server" : options_.replica_name, " retrain ", next_job_id_);
+  std::optional<storage::RetrainLease> lapsed;
+  if (absl::Status l = store_->AcquireRetrainLease(owner, options_.retrain_lease_ms, &lapsed);
+      !l.ok()) {
+    return l;
+  }
   auto job = std::shared_ptr<RetrainJob>(new RetrainJob(next_job_id_++));
   job->Update({kPhaseFeatures, 0, *n, false, absl::OkStatus(), {}});
   retrain_ = job;
   try {
-    retrain_thread_ = std::thread([this, job, mo] { RunRetrain(job, mo); });
+    retrain_thread_ =
+        std::thread([this, job, mo, owner, lapsed] { RunRetrain(job, mo, owner, lapsed); });
   } catch (const std::system_error& e) {
+    (void)store_->ReleaseRetrainLease(owner);
     const absl::Status failed =
         absl::ResourceExhaustedError(absl::StrCat("cannot start the retrain's thread: ", e.what()));
     job->Update({kPhaseFailed, 0, 0, true, failed, {}});
@@ -376,11 +397,65 @@ absl::StatusOr<std::shared_ptr<RetrainJob>> Library::StartRetrain(const RetrainP
   return job;
 }
 
-void Library::RunRetrain(const std::shared_ptr<RetrainJob>& job,
-                         const core::ModelOptions& options) {
+void Library::RunRetrain(const std::shared_ptr<RetrainJob>& job, const core::ModelOptions& options,
+                         const std::string& lease_owner,
+                         const std::optional<storage::RetrainLease>& lapsed) {
+  if (lapsed.has_value()) {
+    // A server died mid-retrain: its retrain failed; with the lease held here no other runs,
+    // so every model never activated is that one's (or older crashes').
+    absl::StatusOr<int> pruned = store_->PruneModels(options_.keep_models, true);
+    if (log_) {
+      log_(absl::StrCat("retrain ", lapsed->owner,
+                        " lapsed without finishing (its server "
+                        "stopped renewing the lease): marked failed, ",
+                        pruned.ok() ? absl::StrCat(*pruned, " unfinished model(s) deleted")
+                                    : std::string(pruned.status().message())));
+    }
+  }
+  // The lease is renewed every third of its length; a renewal refused (another server holds
+  // it) or failing for longer than the lease stops the retrain.
+  std::atomic<bool> done{false};
+  std::atomic<bool> lost{false};
+  auto renew = [&] {
+    const auto period = std::chrono::milliseconds(options_.retrain_lease_ms / 3);
+    auto last_ok = std::chrono::steady_clock::now();
+    auto next = last_ok + period;
+    while (!done) {
+      if (std::chrono::steady_clock::now() < next) {
+        std::this_thread::sleep_for(std::chrono::milliseconds(20));
+        continue;
+      }
+      const absl::Status r = store_->RenewRetrainLease(lease_owner, options_.retrain_lease_ms);
+      const auto now = std::chrono::steady_clock::now();
+      if (r.ok()) last_ok = now;
+      if (absl::IsFailedPrecondition(r) ||
+          now - last_ok > std::chrono::milliseconds(options_.retrain_lease_ms)) {
+        lost = true;
+        job->Cancel();
+        return;
+      }
+      next = now + period;
+    }
+  };
+  std::thread renewer;
+  absl::Status started;
+  try {
+    renewer = std::thread(renew);
+  } catch (const std::system_error& e) {
+    started = absl::ResourceExhaustedError(
+        absl::StrCat("cannot start the retrain lease's renewal thread: ", e.what()));
+  }
   std::shared_ptr<Snapshot> replaced;
-  Retrain retrain(*this, *job, options);
-  absl::StatusOr<ModelInfo> info = retrain.Run(&replaced);
+  Retrain retrain(*this, *job, options, lease_owner);
+  absl::StatusOr<ModelInfo> info = started.ok() ? retrain.Run(&replaced) : started;
+  done = true;
+  if (renewer.joinable()) renewer.join();
+  if (lost && !info.ok()) {
+    info = absl::AbortedError(
+        absl::StrCat("retrain abandoned: its lease (", lease_owner, ") could not be renewed for ",
+                     options_.retrain_lease_ms / 1000.0, " s, so another server may retrain now"));
+  }
+  (void)store_->ReleaseRetrainLease(lease_owner);  // an error: it lapses by itself
   RetrainStatus last = job->status();
   last.finished = true;
   if (info.ok()) {

@@ -29,10 +29,13 @@
 namespace odu::client {
 
 struct ClientOptions {
-  std::string address = "localhost:50051";  // HOST:PORT of odufinder-server
-  double deadline_s = 10;                   // default per-call deadline (Retrain: none unless set)
-  int max_attempts = 4;                     // Recognize / AddView (1 = no retry)
-  double initial_backoff_s = 0.1;           // doubled per attempt, +-20 % jitter
+  // HOST:PORT of odufinder-server; for replicas, HOST:PORT,HOST:PORT,... or dns:///NAME:PORT
+  // (a name with one record per replica): calls are spread round-robin, and a replica that
+  // is down is passed over (its calls are retried on the others, within max_attempts).
+  std::string address = "localhost:50051";
+  double deadline_s = 10;          // default per-call deadline (Retrain: none unless set)
+  int max_attempts = 4;            // Recognize / AddView (1 = no retry)
+  double initial_backoff_s = 0.1;  // doubled per attempt, +-20 % jitter
   double max_backoff_s = 2;
   // How long one connection attempt (TCP + HTTP/2 handshake) may take before it is abandoned.
   // A loaded server or a slow Wi-Fi link needs more than the retry backoff.

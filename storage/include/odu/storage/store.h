@@ -89,6 +89,13 @@ struct Change {
   int64_t model_id = 0;  // kModelActivated; kViewAdded: the model its words are under (0: none)
 };
 
+// Who holds the fleet-wide retrain lease (Store::AcquireRetrainLease).
+struct RetrainLease {
+  std::string owner;          // e.g. "host-a:50051 retrain 3"
+  int64_t started_at_ms = 0;  // the database's clock, Unix epoch milliseconds
+  int64_t expires_at_ms = 0;
+};
+
 class Store {
  public:
   virtual ~Store() = default;
@@ -211,6 +218,32 @@ class Store {
   virtual absl::Status WaitForChange(int timeout_ms) {
     (void)timeout_ms;
     return absl::UnimplementedError("this store has no change log (one server owns it)");
+  }
+
+  // The retrain lease of a shared store: at most one retrain runs fleet-wide. Takes it for
+  // `owner` for `ttl_ms` (1..3600000, the database's clock); FAILED_PRECONDITION naming the
+  // holder and since when, when another owner holds one that has not expired. `*lapsed` (when
+  // not null) gets the previous holder when its lease had expired unreleased (a server that
+  // died mid-retrain), else nullopt. A store one server owns has no lease to take: OK (the
+  // server's own one-retrain check is the lease).
+  virtual absl::Status AcquireRetrainLease(const std::string& owner, int64_t ttl_ms,
+                                           std::optional<RetrainLease>* lapsed) {
+    (void)owner;
+    (void)ttl_ms;
+    if (lapsed != nullptr) lapsed->reset();
+    return absl::OkStatus();
+  }
+  // Extends `owner`'s lease to `ttl_ms` from now; FAILED_PRECONDITION when `owner` no longer
+  // holds it (it lapsed and another took it).
+  virtual absl::Status RenewRetrainLease(const std::string& owner, int64_t ttl_ms) {
+    (void)owner;
+    (void)ttl_ms;
+    return absl::OkStatus();
+  }
+  // Ends `owner`'s lease (nothing when it holds none).
+  virtual absl::Status ReleaseRetrainLease(const std::string& owner) {
+    (void)owner;
+    return absl::OkStatus();
   }
 
   // "ok" or the integrity problems found, one per line (SQLite: integrity_check, and

@@ -68,6 +68,16 @@ class WatchedStore final : public Store {
     return inner_->ChangesAfter(after_seq, limit);
   }
   absl::Status WaitForChange(int timeout_ms) override { return inner_->WaitForChange(timeout_ms); }
+  absl::Status AcquireRetrainLease(const std::string& owner, int64_t ttl_ms,
+                                   std::optional<RetrainLease>* lapsed) override {
+    return inner_->AcquireRetrainLease(owner, ttl_ms, lapsed);
+  }
+  absl::Status RenewRetrainLease(const std::string& owner, int64_t ttl_ms) override {
+    return inner_->RenewRetrainLease(owner, ttl_ms);
+  }
+  absl::Status ReleaseRetrainLease(const std::string& owner) override {
+    return inner_->ReleaseRetrainLease(owner);
+  }
 
  private:
   // Records the outcome of a write and returns it.

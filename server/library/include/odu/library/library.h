@@ -30,6 +30,19 @@
 // releases it, its model's words are deleted from the store, on the library's housekeeping
 // thread. A failed or cancelled retrain's words are deleted the same way.
 //
+// Replicas: on a store that several servers share (Store::LastChange answers: PostgreSQL), a
+// follower thread applies the other servers' changes from the store's change log, in order:
+// a view added elsewhere is indexed here (its words under this model read from the store, or
+// quantized from its stored features and stored), a view deleted elsewhere leaves the index,
+// and a model activated elsewhere is loaded and swapped in. The thread waits on
+// Store::WaitForChange (LISTEN/NOTIFY), at most `follow_poll_ms` between reads of the log, so a
+// missed wake-up costs latency, never a change; after any gap (a lost connection, a restart)
+// it resumes from the last change it applied. Changes this server made are already applied
+// (AddView and deletes update the index themselves: read your writes) and are skipped. In this
+// mode verification reads a view deleted elsewhere as "no evidence" instead of failing, and a
+// replaced model's words stay until retention prunes the model (other replicas may still serve
+// it for a moment).
+//
 // Thread safety: every public method may be called concurrently.
 #pragma once
 
@@ -69,6 +82,15 @@ struct LibraryOptions {
   // them. Models of failed or cancelled retrains are deleted whole, at the failure and (those
   // a crash left) at start-up. 0..1000.
   int keep_models = 2;
+  // Replicas: the longest wait between two reads of the store's change log (a wake-up comes
+  // sooner when the store has them). 10..60000.
+  int follow_poll_ms = 500;
+  // Replicas: this server's name in the retrain lease and in the messages other servers give
+  // ("host-a:50051"); empty: "server".
+  std::string replica_name;
+  // Replicas: the retrain lease's length (renewed every third of it while the retrain runs):
+  // a server that dies mid-retrain blocks other retrains this long. 1000..3600000.
+  int retrain_lease_ms = 30000;
   absl::Status Validate() const;
 };
 
@@ -224,6 +246,10 @@ class Library {
   storage::Store& store() { return *store_; }
   LibraryStats Stats() const;
   int64_t model_version() const;
+  // Whether the store is shared with other servers (a follower applies their changes).
+  bool replicated() const { return replicated_; }
+  // The store's change log seq up to which this server has applied every change.
+  int64_t applied_change() const { return applied_seq_.load(std::memory_order_acquire); }
 
  private:
   struct Snapshot;
@@ -248,7 +274,20 @@ class Library {
   void DeleteModelLater(int64_t model_id);
   // Start-up retention (no retrain runs): Store::PruneModels(keep_models, never_activated).
   void PruneAtStart(const std::function<void(const std::string&)>& log);
-  void RunRetrain(const std::shared_ptr<RetrainJob>& job, const core::ModelOptions& options);
+  // `lease_owner`: the fleet-wide retrain lease this retrain holds (released at its end);
+  // `lapsed`: a previous holder that died mid-retrain (its unfinished model is deleted first).
+  void RunRetrain(const std::shared_ptr<RetrainJob>& job, const core::ModelOptions& options,
+                  const std::string& lease_owner,
+                  const std::optional<storage::RetrainLease>& lapsed);
+  // Replicas (see the top): the follower thread's loop, one pass over the new changes, and
+  // each kind of change. Reload loads the store's active model whole and swaps it in (a model
+  // activated elsewhere; `force`: also when it is the one served, after the log was trimmed).
+  absl::Status StartFollowing();  // the follower thread, when replicated_
+  void Follow();
+  absl::Status ApplyChanges();
+  absl::Status ApplyViewAdded(uint64_t view_id);
+  absl::Status ApplyViewDeleted(uint64_t view_id);
+  absl::Status Reload(bool force);
   // Quantizes and indexes into `model` each of `ids` (views without words under it): features
   // from the store, or extracted from the stored image under `options` (and stored) when the
   // store has none. Untextured views and views deleted meanwhile are skipped. Returns the words
@@ -285,6 +324,13 @@ class Library {
   core::Mutex stragglers_mu_;
   std::vector<std::thread> stragglers_ ABSL_GUARDED_BY(stragglers_mu_);
   int64_t next_job_id_ ABSL_GUARDED_BY(retrain_mu_) = 1;
+
+  // Replicas: set at Open, before the follower starts.
+  bool replicated_ = false;
+  std::function<void(const std::string&)> log_;
+  std::atomic<int64_t> applied_seq_{0};
+  std::atomic<bool> stop_following_{false};
+  std::thread follower_;
 
   // One thread deleting retired models' words; declared last so that it is stopped (running
   // what is queued) while the store is still there.
