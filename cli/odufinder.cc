@@ -262,7 +262,9 @@ void AddBuildCommand(CommandLine* cl) {
 void AddRecognizeCommand(CommandLine* cl) {
   CLI::App* rec = cl->app.add_subcommand("recognize", "recognize objects in images");
   rec->add_option("--model", cl->model_path, "model file (without it: ask the server)");
-  rec->add_option("--server", cl->online.server, "odufinder-server HOST:PORT when no --model")
+  rec->add_option(
+         "--server", cl->online.server,
+         "odufinder-server HOST:PORT (replicas: H:P,H:P or dns:///NAME:PORT) when no --model")
       ->capture_default_str();
   AddConnectionFlags(rec, cl->online);
   rec->add_option("images", cl->images, "image files")->required();
@@ -330,7 +332,9 @@ void AddCloudCommands(CommandLine* cl) {
                   "metres: the neighbourhood of the crease cut's surface normals")
         ->capture_default_str();
   }
-  rcloud->add_option("--server", cl->online.server, "odufinder-server HOST:PORT")
+  rcloud
+      ->add_option("--server", cl->online.server,
+                   "odufinder-server HOST:PORT (replicas: H:P,H:P or dns:///NAME:PORT)")
       ->capture_default_str();
   AddConnectionFlags(rcloud, cl->online);
   AddInFlightFlag(rcloud, &cloud.in_flight, "ROIs");

@@ -400,7 +400,8 @@ absl::StatusOr<client::ClientOptions> ClientOptionsFrom(const OnlineFlags& f) {
 std::vector<CLI::App*> AddOnlineCommands(CLI::App& app, OnlineFlags& f) {
   std::vector<CLI::App*> cmds;
   auto common = [&](CLI::App* c) {
-    c->add_option("--server", f.server, "odufinder-server address HOST:PORT")
+    c->add_option("--server", f.server,
+                  "odufinder-server address HOST:PORT (replicas: H:P,H:P or dns:///NAME:PORT)")
         ->capture_default_str();
     c->add_flag("--json", f.json, "JSON output");
     c->add_option("--deadline", f.deadline_s, "seconds per call")->capture_default_str();
