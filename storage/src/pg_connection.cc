@@ -198,6 +198,16 @@ absl::StatusOr<bool> Connection::WaitForNotification(int timeout_ms) {
   return drain();
 }
 
+bool Connection::LooksAlive() {
+  if (PQstatus(conn_) != CONNECTION_OK) return false;
+  pollfd fd{PQsocket(conn_), POLLIN, 0};
+  if (fd.fd < 0) return false;
+  // An idle connection that LISTENs on nothing is sent nothing worth keeping it for: what
+  // arrives is a termination notice ahead of the close (a restart, an administrator), or the
+  // close itself. (libpq reads such a message without marking the connection bad.)
+  return ::poll(&fd, 1, 0) == 0;
+}
+
 bool Connection::healthy() const { return PQstatus(conn_) == CONNECTION_OK; }
 
 absl::Status Connection::Error(PGresult* result, absl::string_view op) {

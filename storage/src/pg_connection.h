@@ -96,6 +96,12 @@ class Connection {
   // true when one (or more) arrived, false on timeout. UNAVAILABLE when the connection broke.
   absl::StatusOr<bool> WaitForNotification(int timeout_ms);
 
+  // For an idle connection: false when the server has closed it meanwhile (a restart sends a
+  // termination message, then closes: the socket turns readable), or anything else arrived on
+  // it. A poll without waiting, no round trip; a server that vanished without a word is found
+  // by the next statement instead.
+  bool LooksAlive();
+
   // False once the connection broke (the pool then drops it instead of reusing it).
   bool healthy() const;
   // The SQLSTATE of the last failed statement ("" when the last one succeeded).

@@ -114,7 +114,7 @@ class Pool {
       while (!idle_.empty()) {
         std::unique_ptr<Connection> c = std::move(idle_.back());
         idle_.pop_back();
-        if (c->healthy()) return Lease(this, std::move(c));
+        if (c->LooksAlive()) return Lease(this, std::move(c));
       }
     }
     absl::StatusOr<std::unique_ptr<Connection>> c =

@@ -1573,6 +1573,28 @@ TEST_F(PostgresStoreTest, TextThatIsNotUtf8IsInvalidArgument) {
   Add(MakeView("mug", "req-1", 3));
 }
 
+// Idle pooled connections that the restart closed are noticed when taken, not used: the first
+// calls after the database is back succeed although none was made while it was down.
+TEST_F(PostgresStoreTest, IdleConnectionsClosedByARestartAreNotUsed) {
+  Add(MakeView("mug", "req-1", 3));
+  // Several idle connections in the pool: readers at once.
+  std::vector<std::thread> readers;
+  for (int i = 0; i < 4; ++i) {
+    readers.emplace_back([&] {
+      for (int k = 0; k < 20; ++k) EXPECT_TRUE(store_->CountViews().ok());
+    });
+  }
+  for (std::thread& t : readers) t.join();
+  ASSERT_TRUE(Postgres().server->Stop().ok());
+  ASSERT_TRUE(Postgres().server->StartAgain().ok());
+  for (int i = 0; i < 6; ++i) {
+    absl::StatusOr<uint64_t> n = store_->CountViews();
+    ASSERT_TRUE(n.ok()) << "call " << i << " after the restart: " << n.status();
+    EXPECT_EQ(*n, 1u);
+  }
+  Add(MakeView("cup", "req-2", 3));
+}
+
 // The change log: one row per change a replica must apply, in commit order.
 TEST_F(PostgresStoreTest, ChangeLogRecordsEveryChangeInOrder) {
   const int64_t model = CreateModel("tree");
