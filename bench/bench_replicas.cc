@@ -10,6 +10,8 @@
 //   (d) Recognize calls/s: one library with 2 calling threads vs two libraries on the same
 //       PostgreSQL database with one thread each (2 replicas, one machine): the ratio says what
 //       replication costs a replica; the gain of N machines is reasoned in the doc.
+//   (f) a retrain on one of the 3 libraries of (c): the time from its swap until the other two
+//       serve the new model (their followers load it from the database and swap).
 //   (e) start-up: Library::Open of the same library (the catalog plus --startup-views copies
 //       of its views, written through the Store API) from SQLite and from PostgreSQL, median of
 //       --opens.
@@ -270,6 +272,37 @@ int Main(int argc, char** argv) {
       "(d) Recognize calls/s on this machine (2 threads): 1 replica %.1f | 2 replicas "
       "%.1f | ratio %.2f (medians of 3 rounds)\n",
       Quantile(one, 0.5), Quantile(two, 0.5), Quantile(two, 0.5) / Quantile(one, 0.5));
+
+  // (f) a retrain on one replica: from its swap until the other two serve the new model.
+  {
+    const int64_t old_version = replicas[0]->model_version();
+    absl::StatusOr<std::shared_ptr<odu::library::RetrainJob>> job = replicas[0]->StartRetrain({});
+    if (!job.ok()) Die("retrain: " + std::string(job.status().message()));
+    while (replicas[0]->model_version() == old_version) {
+      if ((*job)->status().finished && !(*job)->status().status.ok()) {
+        Die("retrain: " + std::string((*job)->status().status.message()));
+      }
+      std::this_thread::sleep_for(std::chrono::microseconds(200));
+    }
+    const Clock::time_point swapped = Clock::now();
+    const int64_t version = replicas[0]->model_version();
+    std::vector<double> lag(3, -1);
+    for (bool all = false; !all;) {
+      all = true;
+      for (size_t r = 1; r < 3; ++r) {
+        if (lag[r] < 0 && replicas[r]->model_version() == version) lag[r] = MsSince(swapped);
+        all = all && lag[r] >= 0;
+      }
+      if (MsSince(swapped) > 60000) Die("the new model did not reach every replica in 60 s");
+      std::this_thread::sleep_for(std::chrono::microseconds(200));
+    }
+    while (!(*job)->status().finished) std::this_thread::sleep_for(std::chrono::milliseconds(5));
+    std::printf(
+        "(f) retrain on one replica (%llu views): the other two serve model %lld %.1f and %.1f "
+        "ms after its swap\n",
+        static_cast<unsigned long long>((*job)->status().model.views),
+        static_cast<long long>(version), lag[1], lag[2]);
+  }
   replicas.clear();
 
   // (e) start-up with more views, written through the Store API (features and words copied from
