@@ -213,14 +213,17 @@ TEST_F(Replicas, ViewsDeletesAndRetrainsReachEveryReplica) {
   }
 }
 
-// One retrain fleet-wide; a replica killed mid-retrain holds the lease until it lapses, then
-// another replica's retrain runs and deletes the unfinished model.
+// One retrain fleet-wide, also between two servers of one name; a replica killed mid-retrain
+// holds the lease until it lapses, then another replica's retrain runs and deletes the
+// unfinished model.
 TEST_F(Replicas, OneRetrainAtATimeAndAKilledReplicasLeaseLapses) {
   auto a = StartReplica("a", {"--retrain-lease-seconds", "3", "--calibration-queries", "3000"});
   for (size_t i = 0; i < catalog_.size(); ++i) {
     ASSERT_TRUE(AddView(*a, catalog_[i], "seed-" + std::to_string(i)).ok());
   }
-  auto b = StartReplica("b", {"--retrain-lease-seconds", "3"});
+  // The same name on purpose (a misconfigured fleet, or a restarted server): the lease still
+  // tells the two processes apart.
+  auto b = StartReplica("a", {"--retrain-lease-seconds", "3"});
   // a's retrain runs long (3000 calibration queries); b's Retrain names it.
   auto ctx = ContextWithTimeout(600s);
   auto reader = a->stub().Retrain(ctx.get(), v1::RetrainRequest());
@@ -256,7 +259,9 @@ TEST_F(Replicas, OneRetrainAtATimeAndAKilledReplicasLeaseLapses) {
   std::printf("retrain on b started %.2f s after a was killed (lease 3 s)\n", waited);
   ASSERT_TRUE(run.status.ok()) << run.status.error_message();
   EXPECT_GE(waited, 1.0);  // not before the lease could lapse
-  EXPECT_NE(b->Log().find("retrain a retrain 1 lapsed without finishing"), std::string::npos);
+  const std::string log = b->Log();
+  EXPECT_NE(log.find("retrain a retrain 1 ["), std::string::npos) << "no lapsed retrain of a";
+  EXPECT_NE(log.find("] lapsed without finishing"), std::string::npos);
   EXPECT_EQ(Recognize(*b, catalog_[2].query).label, catalog_[2].label);
   // Only b's model is left (a's unfinished one was deleted).
   absl::StatusOr<std::string> models =

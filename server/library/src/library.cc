@@ -2,6 +2,7 @@
 
 #include <algorithm>
 #include <limits>
+#include <random>
 #include <unordered_set>
 #include <utility>
 
@@ -78,11 +79,19 @@ void RetrainJob::Update(const RetrainStatus& s) {
 
 // ---------------------------------------------------------------------------------------------
 
+namespace {
+std::string InstanceTag() {
+  std::random_device rd;
+  return absl::StrFormat("%08x", static_cast<uint32_t>(rd()));
+}
+}  // namespace
+
 Library::Library(std::unique_ptr<storage::Store> store, const LibraryOptions& options,
                  std::unique_ptr<core::ThreadPool> housekeeping)
     : store_(std::move(store)),
       options_(options),
       cache_(std::make_unique<FeatureCache>(options.feature_cache_views)),
+      instance_(InstanceTag()),
       housekeeping_(std::move(housekeeping)) {}
 
 Library::~Library() {

@@ -374,8 +374,11 @@ absl::StatusOr<std::shared_ptr<RetrainJob>> Library::StartRetrain(const RetrainP
   }
   if (retrain_thread_.joinable()) retrain_thread_.join();  // the previous one has finished
   // Fleet-wide (replicas): one retrain at a time across every server on the store.
-  const std::string owner = absl::StrCat(
-      options_.replica_name.empty() ? "server" : options_.replica_name, " retrain ", next_job_id_);
+  // The instance tag tells two processes of one name apart (a restarted server, or two given
+  // the same --replica-name): a lease is never taken over because its holder has our name.
+  const std::string owner =
+      absl::StrCat(options_.replica_name.empty() ? "server" : options_.replica_name, " retrain ",
+                   next_job_id_, " [", instance_, "]");
   std::optional<storage::RetrainLease> lapsed;
   if (absl::Status l = store_->AcquireRetrainLease(owner, options_.retrain_lease_ms, &lapsed);
       !l.ok()) {

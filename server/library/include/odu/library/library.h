@@ -327,6 +327,8 @@ class Library {
 
   // Replicas: set at Open, before the follower starts.
   bool replicated_ = false;
+  // 8 random hex digits naming this Library instance in the retrain lease.
+  const std::string instance_;
   std::function<void(const std::string&)> log_;
   std::atomic<int64_t> applied_seq_{0};
   std::atomic<bool> stop_following_{false};
