@@ -1541,7 +1541,9 @@ TEST(Server, RetrainSurvivesClientDisconnect) {
   v1::GetStatsResponse st = GetStats(stub);
   EXPECT_TRUE(st.retrain_running()) << "the retrain stopped with its client";
   const Clock::time_point t0 = Clock::now();
-  while (st.model_version() == Trained().version && SecondsSince(t0) < 300) {
+  // The swap comes a moment before the retrain reports its end: wait for both.
+  while ((st.model_version() == Trained().version || st.retrain_running()) &&
+         SecondsSince(t0) < 300) {
     std::this_thread::sleep_for(200ms);
     st = GetStats(stub);
   }

@@ -416,17 +416,24 @@ void Library::RunRetrain(const std::shared_ptr<RetrainJob>& job, const core::Mod
     }
   }
   // The lease is renewed every third of its length; a renewal refused (another server holds
-  // it) or failing for longer than the lease stops the retrain.
-  std::atomic<bool> done{false};
+  // it) or failing for longer than the lease stops the retrain. The renewer is woken at once
+  // when the retrain ends, so the lease is released right after the swap: a Retrain asked for
+  // as soon as this one reports done must not find its lease still held.
+  core::Mutex stop_mu;
+  core::CondVar stop_cv;
+  bool stop = false;  // under stop_mu
   std::atomic<bool> lost{false};
   auto renew = [&] {
     const auto period = std::chrono::milliseconds(options_.retrain_lease_ms / 3);
     auto last_ok = std::chrono::steady_clock::now();
     auto next = last_ok + period;
-    while (!done) {
-      if (std::chrono::steady_clock::now() < next) {
-        std::this_thread::sleep_for(std::chrono::milliseconds(20));
-        continue;
+    for (;;) {
+      {
+        core::MutexLock lock(&stop_mu);
+        while (!stop && std::chrono::steady_clock::now() < next) {
+          stop_cv.WaitUntil(&stop_mu, next);
+        }
+        if (stop) return;
       }
       const absl::Status r = store_->RenewRetrainLease(lease_owner, options_.retrain_lease_ms);
       const auto now = std::chrono::steady_clock::now();
@@ -451,7 +458,11 @@ void Library::RunRetrain(const std::shared_ptr<RetrainJob>& job, const core::Mod
   std::shared_ptr<Snapshot> replaced;
   Retrain retrain(*this, *job, options, lease_owner);
   absl::StatusOr<ModelInfo> info = started.ok() ? retrain.Run(&replaced) : started;
-  done = true;
+  {
+    core::MutexLock lock(&stop_mu);
+    stop = true;
+  }
+  stop_cv.SignalAll();
   if (renewer.joinable()) renewer.join();
   if (lost && !info.ok()) {
     info = absl::AbortedError(
