@@ -107,17 +107,9 @@ absl::Status Library::ApplyViewAdded(uint64_t view_id) {
   if (absl::IsNotFound(words.status())) {
     // Stored by a server on another model (before or after its swap): quantized here, and
     // stored, so that verification reads them as for any view.
-    absl::StatusOr<core::Features> f = store_->LoadFeatures(view_id, snap->feature_hash);
-    if (absl::IsNotFound(f.status())) {
-      f = FeaturesFromImage(view_id, snap->options.features);
-      if (absl::IsNotFound(f.status())) return absl::OkStatus();  // deleted since
-      if (f.ok()) {
-        if (absl::Status p = store_->PutFeatures(view_id, snap->feature_hash, *f); !p.ok()) {
-          return p;
-        }
-      }
-    }
-    if (!f.ok()) return Annotate(f.status(), absl::StrCat("view ", view_id));
+    absl::StatusOr<core::Features> f = StoredFeatures(view_id, snap->options.features);
+    if (absl::IsNotFound(f.status())) return absl::OkStatus();  // deleted since
+    if (!f.ok()) return f.status();
     if (f->size() == 0) return absl::OkStatus();  // an untextured view adds nothing
     words = snap->tree->QuantizeAll(f->descriptors);
     absl::Status put = store_->PutWords(snap->version, {{view_id, *words}});

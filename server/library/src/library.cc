@@ -186,23 +186,31 @@ core::FeatureLoader Library::LoaderFor(int64_t model_id, uint64_t feature_hash,
   };
 }
 
+absl::StatusOr<core::Features> Library::StoredFeatures(uint64_t id,
+                                                       const core::FeatureOptions& options) {
+  const uint64_t hash = options.Hash();
+  absl::StatusOr<core::Features> f = store_->LoadFeatures(id, hash);
+  if (absl::IsNotFound(f.status())) {
+    f = FeaturesFromImage(id, options);
+    if (absl::IsNotFound(f.status())) return f.status();  // deleted meanwhile
+    if (f.ok()) {
+      if (absl::Status p = store_->PutFeatures(id, hash, *f); !p.ok()) return p;
+    }
+  }
+  if (!f.ok()) return Annotate(f.status(), absl::StrCat("view ", id));
+  return f;
+}
+
 absl::StatusOr<std::vector<storage::Store::ViewWords>> Library::IndexViewsWithoutWords(
     const std::vector<uint64_t>& ids, const core::FeatureOptions& options, core::Model& model) {
-  const uint64_t hash = options.Hash();
   std::vector<storage::Store::ViewWords> made;
   for (uint64_t id : ids) {
     absl::StatusOr<storage::ViewRecord> v = store_->GetView(id);
     if (absl::IsNotFound(v.status())) continue;  // deleted since `ids` was read
     if (!v.ok()) return v.status();
-    absl::StatusOr<core::Features> f = store_->LoadFeatures(id, hash);
-    if (absl::IsNotFound(f.status())) {
-      f = FeaturesFromImage(id, options);
-      if (absl::IsNotFound(f.status())) continue;  // deleted meanwhile
-      if (f.ok()) {
-        if (absl::Status p = store_->PutFeatures(id, hash, *f); !p.ok()) return p;
-      }
-    }
-    if (!f.ok()) return Annotate(f.status(), absl::StrCat("view ", id));
+    absl::StatusOr<core::Features> f = StoredFeatures(id, options);
+    if (absl::IsNotFound(f.status())) continue;  // deleted meanwhile
+    if (!f.ok()) return f.status();
     if (f->size() == 0) continue;  // an untextured view adds nothing
     std::vector<uint32_t> words = model.tree().QuantizeAll(f->descriptors);
     made.push_back({id, words});

@@ -292,6 +292,9 @@ class Library {
   // from the store, or extracted from the stored image under `options` (and stored) when the
   // store has none. Untextured views and views deleted meanwhile are skipped. Returns the words
   // made, for the caller to store (LoadSnapshot's repair, the retrain's catch-up at the swap).
+  // A view's features under `options`: the stored ones, or extracted from its stored image and
+  // stored. NOT_FOUND when the view is gone; other errors name the view.
+  absl::StatusOr<core::Features> StoredFeatures(uint64_t id, const core::FeatureOptions& options);
   absl::StatusOr<std::vector<storage::Store::ViewWords>> IndexViewsWithoutWords(
       const std::vector<uint64_t>& ids, const core::FeatureOptions& options, core::Model& model);
   // A stored image's features; with `cancelled`, abandoned (CANCELLED) as soon as it returns
