@@ -10,6 +10,7 @@
 #include "absl/strings/numbers.h"
 #include "absl/strings/str_format.h"
 #include "absl/strings/str_split.h"
+#include "model_file.h"
 #include "odu/client/client.h"
 #include "odu/client/roi.h"
 
@@ -114,9 +115,7 @@ int RoisCommand(const CloudFlags& f) {
   if (!f.annotate.empty()) {
     cv::Mat img = Image(e->cloud);
     for (size_t i = 0; i < rois.size(); ++i) Draw(img, rois[i], std::to_string(i + 1));
-    if (!cv::imwrite(f.annotate, img)) {
-      return Fail(absl::PermissionDeniedError("cannot write " + f.annotate));
-    }
+    if (absl::Status s = WriteImage(f.annotate, img); !s.ok()) return Fail(s);
   }
   if (f.json) {
     nlohmann::json all = nlohmann::json::array();
@@ -172,8 +171,8 @@ int RecognizeCloudCommand(const CloudFlags& f, const OnlineFlags& online) {
                                    r.width, r.height, r.x, r.y, label, conf, UnionNote(r));
     }
   }
-  if (!img.empty() && !cv::imwrite(f.annotate, img)) {
-    return Fail(absl::PermissionDeniedError("cannot write " + f.annotate));
+  if (!img.empty()) {
+    if (absl::Status s = WriteImage(f.annotate, img); !s.ok()) return Fail(s);
   }
   if (f.json) std::cout << nlohmann::json({{"cloud", f.cloud}, {"rois", all}}).dump(2) << "\n";
   return 0;

@@ -65,6 +65,40 @@ absl::StatusOr<cv::Mat> ReadImage(const std::string& path) {
   return img;
 }
 
+absl::Status CheckAnnotatePath(const std::string& path) {
+  const std::filesystem::path p(path);
+  const std::string ext = p.extension().string();
+  bool writer = false;
+  try {
+    writer = !ext.empty() && cv::haveImageWriter(path);
+  } catch (const cv::Exception&) {
+    writer = false;
+  }
+  if (!writer) {
+    return absl::InvalidArgumentError(absl::StrCat("--annotate ", path,
+                                                   ": no image format for the extension '", ext,
+                                                   "' (use .jpg, .png, .bmp, .tif or .webp)"));
+  }
+  const std::filesystem::path dir = p.has_parent_path() ? p.parent_path() : ".";
+  std::error_code ec;
+  if (!std::filesystem::is_directory(dir, ec)) {
+    return absl::NotFoundError(
+        absl::StrCat("--annotate ", path, ": no such folder ", dir.string()));
+  }
+  return absl::OkStatus();
+}
+
+absl::Status WriteImage(const std::string& path, const cv::Mat& image) {
+  bool ok = false;
+  try {
+    ok = cv::imwrite(path, image);
+  } catch (const cv::Exception& e) {
+    return absl::InvalidArgumentError(absl::StrCat("cannot write ", path, ": ", e.what()));
+  }
+  if (!ok) return absl::PermissionDeniedError(absl::StrCat("cannot write ", path));
+  return absl::OkStatus();
+}
+
 absl::StatusOr<std::vector<core::Features>> ExtractAll(
     const std::vector<ManifestEntry>& entries, const core::FeatureOptions& options, int threads,
     const std::function<void(size_t, size_t)>& progress) {

@@ -21,6 +21,12 @@ absl::StatusOr<std::unique_ptr<core::Model>> LoadModel(const std::string& path);
 // imread with a clear error naming the path.
 absl::StatusOr<cv::Mat> ReadImage(const std::string& path);
 
+// An --annotate path checked before any work: INVALID_ARGUMENT naming it when OpenCV has no
+// writer for its extension, NOT_FOUND when its folder does not exist.
+absl::Status CheckAnnotatePath(const std::string& path);
+// cv::imwrite with the errors it can raise (a cv::Exception, or false) as a status naming `path`.
+absl::Status WriteImage(const std::string& path, const cv::Mat& image);
+
 // Features of every entry's image, in order, with `threads` workers; progress(done, total).
 absl::StatusOr<std::vector<core::Features>> ExtractAll(
     const std::vector<ManifestEntry>& entries, const core::FeatureOptions& options, int threads,

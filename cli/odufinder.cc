@@ -2,8 +2,9 @@
 // calibrate. Online (odufinder-server): import, add-view, recognize, eval, retrain, objects,
 // views, delete-view, delete-object, stats, backup, health.
 // Exit status: 0 on success; otherwise the numeric status code of the failure (gRPC's codes:
-// 3 INVALID_ARGUMENT, 5 NOT_FOUND, 9 FAILED_PRECONDITION, 15 DATA_LOSS, ...), and 2 for a
-// command line CLI11 rejects, always with a message on stderr saying what to do.
+// 3 INVALID_ARGUMENT, 5 NOT_FOUND, 9 FAILED_PRECONDITION, 15 DATA_LOSS, ...); a command line
+// that does not parse is INVALID_ARGUMENT too (3); always with a message on stderr saying what
+// to do.
 #include <malloc.h>
 #include <unistd.h>
 
@@ -17,7 +18,9 @@
 #include <string>
 #include <vector>
 
+#include "absl/strings/str_cat.h"
 #include "absl/strings/str_format.h"
+#include "absl/strings/str_join.h"
 #include "auth.h"
 #include "catalog.h"
 #include "cloud.h"
@@ -27,6 +30,7 @@
 #include "odu/core/model_options_flags.h"
 #include "odu/core/recognizer.h"
 #include "online.h"
+#include "progress.h"
 
 namespace odu::cli {
 namespace {
@@ -36,34 +40,21 @@ int Fail(const absl::Status& s) {
   return static_cast<int>(s.code());
 }
 
-// A one-line progress bar on stderr when it is a terminal; silent otherwise.
-class Progress {
- public:
-  Progress() : tty_(isatty(STDERR_FILENO) != 0) {}
-  ~Progress() { Done(); }
-  void operator()(const std::string& phase, uint64_t done, uint64_t total) {
-    if (!tty_) return;
-    if (phase != phase_) {
-      Done();
-      phase_ = phase;
-    }
-    const int width = 30;
-    const int filled = total > 0 ? static_cast<int>(width * done / total) : 0;
-    std::fprintf(stderr, "\r%-22s [%s%s] %llu/%llu", phase.c_str(),
-                 std::string(filled, '#').c_str(), std::string(width - filled, ' ').c_str(),
-                 static_cast<unsigned long long>(done), static_cast<unsigned long long>(total));
-    active_ = true;
-  }
-  void Done() {
-    if (active_) std::fprintf(stderr, "\n");
-    active_ = false;
-  }
-
- private:
-  bool tty_;
-  bool active_ = false;
-  std::string phase_;
-};
+// The recognizer flags the service takes per call; the others are the model file's (--model,
+// --catalog) and are refused without one, never silently dropped.
+constexpr const char* kOnlineRecognizerFlags[] = {"--no-clusters", "--no-verify",
+                                                  "--min-confidence", "--top-n"};
+constexpr const char* kOfflineRecognizerFlags[] = {"--verify-top",
+                                                   "--votes",
+                                                   "--match-depth",
+                                                   "--exhaustive-query-features",
+                                                   "--similarity-min-matches",
+                                                   "--ratio",
+                                                   "--refine-top",
+                                                   "--refine-min-confidence",
+                                                   "--refine-match-depth",
+                                                   "--min-cluster-size",
+                                                   "--radius-formula"};
 
 void AddRecognizerFlags(CLI::App* app, core::RecognizerOptions* r, std::string* formula) {
   app->add_flag("!--no-clusters", r->use_clusters, "query the whole crop only");
@@ -103,6 +94,30 @@ void AddRecognizerFlags(CLI::App* app, core::RecognizerOptions* r, std::string* 
                   "adaptive radius: code (original code) or paper (eq. 1)")
       ->check(CLI::IsMember({"code", "paper"}))
       ->capture_default_str();
+  for (const char* flag : kOfflineRecognizerFlags) {
+    app->get_option(flag)->group("Model file only (--model, --catalog; refused for a server)");
+  }
+}
+
+// The per-call options of the recognizer flags given to `command` for a server; INVALID_ARGUMENT
+// naming a flag that only a model file takes.
+absl::StatusOr<client::RecognizeOptions> OnlineRecognizeOptions(const CLI::App& command,
+                                                                const core::RecognizerOptions& r) {
+  for (const char* flag : kOfflineRecognizerFlags) {
+    if (command.count(flag) > 0) {
+      return absl::InvalidArgumentError(absl::StrCat(
+          flag,
+          " applies to a model file (--model or --catalog) only: the server recognizes "
+          "with its own settings; per call it takes ",
+          absl::StrJoin(kOnlineRecognizerFlags, ", ")));
+    }
+  }
+  client::RecognizeOptions o;
+  if (command.count("--top-n") > 0) o.top_n = r.top_n;
+  o.clusters = r.use_clusters;
+  o.verify = r.verify;
+  if (command.count("--min-confidence") > 0) o.min_confidence = r.min_confidence;
+  return o;
 }
 
 void ApplyFormula(const std::string& formula, core::RecognizerOptions* r) {
@@ -124,7 +139,7 @@ nlohmann::json DetectionJson(const core::Detection& d) {
       {"clusters", d.clusters}};
 }
 
-void Annotate(const cv::Mat& image, const core::Recognition& r, const std::string& path) {
+absl::Status Annotate(const cv::Mat& image, const core::Recognition& r, const std::string& path) {
   cv::Mat canvas = image.clone();
   const double diag = std::hypot(image.cols, image.rows);
   const int thick = std::max(1, static_cast<int>(diag / 600));
@@ -162,7 +177,7 @@ void Annotate(const cv::Mat& image, const core::Recognition& r, const std::strin
     cv::putText(canvas, "unknown", cv::Point(10, 30), cv::FONT_HERSHEY_SIMPLEX, 0.8 * thick,
                 cv::Scalar(0, 0, 255), 2 * thick);
   }
-  cv::imwrite(path, canvas);
+  return WriteImage(path, canvas);
 }
 
 std::string AnnotationPath(const std::string& base, size_t index, size_t count) {
@@ -412,9 +427,11 @@ void PrintRecognition(const std::string& image, const core::Recognition& r) {
 int RunRecognize(const CommandLine& cl) {
   if (cl.model_path.empty()) {
     OnlineFlags online = cl.online;
-    online.json = cl.json;
-    return RecognizeOnline(online, cl.images, cl.annotate, cl.settings.recognizer.top_n,
-                           cl.recognize_in_flight);
+    online.json = cl.json || cl.online.json;
+    absl::StatusOr<client::RecognizeOptions> o =
+        OnlineRecognizeOptions(*cl.recognize, cl.settings.recognizer);
+    if (!o.ok()) return Fail(o.status());
+    return RecognizeOnline(online, cl.images, cl.annotate, *o, cl.recognize_in_flight);
   }
   absl::StatusOr<std::unique_ptr<core::Model>> model = LoadModel(cl.model_path);
   if (!model.ok()) return Fail(model.status());
@@ -427,7 +444,10 @@ int RunRecognize(const CommandLine& cl) {
     absl::StatusOr<core::Recognition> r = (*model)->Recognize(*img, cl.settings.recognizer, &clock);
     if (!r.ok()) return Fail(r.status());
     if (!cl.annotate.empty()) {
-      Annotate(*img, *r, AnnotationPath(cl.annotate, i, images.size()));
+      if (absl::Status s = Annotate(*img, *r, AnnotationPath(cl.annotate, i, images.size()));
+          !s.ok()) {
+        return Fail(s);
+      }
     }
     if (cl.json) {
       all.push_back(RecognitionJson(images[i], *r));
@@ -470,7 +490,11 @@ int RunEval(const CommandLine& cl, Progress& progress) {
           "--metric ukbench needs the view ranking, which the service does not return: use "
           "--model or --catalog"));
     }
-    return EvalOnline(cl.online, cl.queries_path, cl.json_out, cl.json, cl.eval_options.threads);
+    absl::StatusOr<client::RecognizeOptions> o =
+        OnlineRecognizeOptions(*cl.eval, cl.settings.recognizer);
+    if (!o.ok()) return Fail(o.status());
+    return EvalOnline(cl.online, cl.queries_path, cl.json_out, cl.json, cl.eval_options.threads,
+                      *o);
   }
   absl::StatusOr<std::vector<ManifestEntry>> queries = ReadManifest(cl.queries_path);
   if (!queries.ok()) return Fail(queries.status());
@@ -511,12 +535,21 @@ int Main(int argc, char** argv) {
   cl.online_commands = AddOnlineCommands(cl.app, cl.online);
   AddCloudCommands(&cl);
   AddTokenCommand(&cl);
+  cl.app.set_version_flag("--version", "odufinder " ODU_VERSION);
   try {
     cl.app.parse(argc, argv);
   } catch (const CLI::ParseError& e) {
-    return cl.app.exit(e);
+    // --help and --version print and succeed; every other parse error is a usage error,
+    // INVALID_ARGUMENT like any other bad input (CLI11's own codes, 101..120, mean nothing
+    // to a caller).
+    return cl.app.exit(e) == 0 ? 0 : static_cast<int>(absl::StatusCode::kInvalidArgument);
   }
   ApplyFormula(cl.formula, &cl.settings.recognizer);
+  // Before any work (a server call, a model load): an --annotate the end could not write.
+  for (const std::string* annotate : {&cl.annotate, &cl.cloud.annotate}) {
+    if (annotate->empty()) continue;
+    if (absl::Status s = CheckAnnotatePath(*annotate); !s.ok()) return Fail(s);
+  }
   Progress progress;
 
   if (*cl.build) return RunBuild(cl, progress);

@@ -15,9 +15,11 @@
 #include "absl/strings/str_format.h"
 #include "catalog.h"
 #include "eval.h"
+#include "model_file.h"
 #include "odu/client/client.h"
 #include "odu/core/mutex.h"
 #include "odu/core/thread_pool.h"
+#include "progress.h"
 
 namespace odu::cli {
 namespace {
@@ -57,6 +59,18 @@ std::string ImportRequestId(const std::string& label, const std::string& bytes) 
   return absl::StrFormat("import-%016x-%zu", h, bytes.size());
 }
 
+// A view's source as `views` shows it: the file it was added from, as given. Bytes outside
+// printable ASCII become '?' (the server takes printable text only) and a path over the
+// server's 128 bytes keeps its end, where the file name is.
+std::string SourceOf(const std::string& path) {
+  constexpr size_t kMax = 128;
+  std::string out = path.size() > kMax ? "..." + path.substr(path.size() - (kMax - 3)) : path;
+  for (char& c : out) {
+    if (c < 0x20 || c > 0x7e) c = '?';
+  }
+  return out;
+}
+
 bool IsImage(const std::filesystem::path& p) {
   std::string ext = p.extension().string();
   std::transform(ext.begin(), ext.end(), ext.begin(), ::tolower);
@@ -86,16 +100,6 @@ absl::StatusOr<std::vector<ManifestEntry>> ImportEntries(const std::string& sour
   return out;
 }
 
-void Bar(const std::string& phase, uint64_t done, uint64_t total) {
-  if (isatty(STDERR_FILENO) == 0) return;
-  const int width = 30;
-  const int filled = total > 0 ? static_cast<int>(width * std::min(done, total) / total) : 0;
-  std::fprintf(stderr, "\r%-14s [%s%s] %llu/%llu", phase.c_str(), std::string(filled, '#').c_str(),
-               std::string(width - filled, ' ').c_str(), static_cast<unsigned long long>(done),
-               static_cast<unsigned long long>(total));
-  if (done >= total) std::fprintf(stderr, "\n");
-}
-
 nlohmann::json ToJson(const client::Detection& d) {
   nlohmann::json j = {
       {"label", d.label},     {"object_id", d.object_id},   {"view_id", d.view_id},
@@ -104,6 +108,11 @@ nlohmann::json ToJson(const client::Detection& d) {
   if (d.box) {
     j["box"] = {
         {"x", d.box->x}, {"y", d.box->y}, {"width", d.box->width}, {"height", d.box->height}};
+  }
+  if (!d.outline.empty()) {
+    nlohmann::json outline = nlohmann::json::array();
+    for (const client::Point& p : d.outline) outline.push_back({p.x, p.y});
+    j["outline"] = outline;
   }
   return j;
 }
@@ -121,6 +130,7 @@ int Import(client::Client& c, const OnlineFlags& f) {
   if (!entries.ok()) return Fail(entries.status());
   std::atomic<size_t> done{0}, added{0}, duplicate{0};
   std::atomic<bool> stop{false};
+  Progress progress;  // called under result.mu
   struct {
     core::Mutex mu;
     std::vector<std::string> failures ABSL_GUARDED_BY(mu);
@@ -132,9 +142,9 @@ int Import(client::Client& c, const OnlineFlags& f) {
       const ManifestEntry& e = (*entries)[i];
       absl::StatusOr<std::string> bytes = ReadFile(e.path);
       absl::StatusOr<client::AddViewResult> r =
-          bytes.ok()
-              ? c.AddView(e.label, *bytes, {ImportRequestId(e.label, *bytes), "", "import", "", 0})
-              : absl::StatusOr<client::AddViewResult>(bytes.status());
+          bytes.ok() ? c.AddView(e.label, *bytes,
+                                 {ImportRequestId(e.label, *bytes), "", SourceOf(e.path), "", 0})
+                     : absl::StatusOr<client::AddViewResult>(bytes.status());
       core::MutexLock lock(&result.mu);
       if (r.ok()) {
         (r->duplicate ? duplicate : added)++;
@@ -144,7 +154,7 @@ int Import(client::Client& c, const OnlineFlags& f) {
       } else {
         result.failures.push_back(e.path + ": " + std::string(r.status().message()));
       }
-      Bar("import", ++done, entries->size());
+      progress("import", ++done, entries->size());
     }
   });
   // Every worker has returned; the (uncontended) lock keeps the guarded reads checkable.
@@ -175,8 +185,9 @@ int AddViews(client::Client& cl, const OnlineFlags& f) {
     absl::StatusOr<std::string> bytes = ReadFile(path);
     if (!bytes.ok()) return Fail(bytes.status());
     client::AddViewOptions o;
-    o.request_id = f.request_id;
-    o.source = "cli";
+    // Like import: the same image under the same label is the same view (added once).
+    o.request_id = f.request_id.empty() ? ImportRequestId(f.label, *bytes) : f.request_id;
+    o.source = SourceOf(path);
     if (!f.mask.empty()) {
       absl::StatusOr<std::string> m = ReadFile(f.mask);
       if (!m.ok()) return Fail(m.status());
@@ -214,8 +225,10 @@ int Retrain(client::Client& cl, const OnlineFlags& f) {
                          : "retrain started; follow it with `odufinder stats`\n");
     return 0;
   }
+  Progress progress;
   absl::StatusOr<client::ModelStats> m =
-      cl.Retrain(o, [&](const client::RetrainProgress& p) { Bar(p.phase, p.done, p.total); });
+      cl.Retrain(o, [&](const client::RetrainProgress& p) { progress(p.phase, p.done, p.total); });
+  progress.Done();
   if (!m.ok()) return Fail(m.status());
   if (f.json) {
     std::cout << ToJson(*m).dump(2) << "\n";
@@ -485,7 +498,8 @@ int RunOnline(const CLI::App& cmd, const OnlineFlags& f) {
 }
 
 int RecognizeOnline(const OnlineFlags& f, const std::vector<std::string>& images,
-                    const std::string& annotate, int top_n, int in_flight) {
+                    const std::string& annotate, const client::RecognizeOptions& options,
+                    int in_flight) {
   absl::StatusOr<std::unique_ptr<client::Client>> c = Connect(f);
   if (!c.ok()) return Fail(c.status());
   // All files first, so that a missing one fails before any call; then in_flight at a time.
@@ -495,10 +509,8 @@ int RecognizeOnline(const OnlineFlags& f, const std::vector<std::string>& images
     if (!bytes.ok()) return Fail(bytes.status());
     files.push_back(*std::move(bytes));
   }
-  client::RecognizeOptions o;
-  o.top_n = top_n;
-  absl::StatusOr<std::vector<absl::StatusOr<client::Recognition>>> results =
-      (*c)->RecognizeAll(std::vector<std::string_view>(files.begin(), files.end()), o, in_flight);
+  absl::StatusOr<std::vector<absl::StatusOr<client::Recognition>>> results = (*c)->RecognizeAll(
+      std::vector<std::string_view>(files.begin(), files.end()), options, in_flight);
   if (!results.ok()) return Fail(results.status());
   nlohmann::json all = nlohmann::json::array();
   for (size_t i = 0; i < images.size(); ++i) {
@@ -512,12 +524,28 @@ int RecognizeOnline(const OnlineFlags& f, const std::vector<std::string>& images
       for (const client::Detection& d : r->detections) {
         if (!d.accepted || !d.box) continue;
         const cv::Rect box(d.box->x, d.box->y, d.box->width, d.box->height);
-        cv::rectangle(img, box, cv::Scalar(0, 200, 255), 2);
+        // The object's outline (the view's corners through the verified homography) in green,
+        // the box of its matched keypoints thin inside it.
+        cv::Rect anchor = box;  // the label goes above the outline (or the box)
+        if (d.outline.size() == 4) {
+          std::vector<cv::Point> quad;
+          quad.reserve(4);
+          for (const client::Point& p : d.outline) {
+            quad.emplace_back(cvRound(p.x), cvRound(p.y));
+          }
+          cv::polylines(img, quad, /*isClosed=*/true, cv::Scalar(0, 220, 0), 2, cv::LINE_AA);
+          anchor = cv::boundingRect(quad);
+        }
+        cv::rectangle(img, box, cv::Scalar(0, 200, 255), 1);
         const std::string text = absl::StrFormat("%s %.2f", d.label, d.confidence);
-        cv::putText(img, text, cv::Point(box.x, std::max(15, box.y - 5)), cv::FONT_HERSHEY_SIMPLEX,
-                    0.6, cv::Scalar(0, 0, 0), 3);
-        cv::putText(img, text, cv::Point(box.x, std::max(15, box.y - 5)), cv::FONT_HERSHEY_SIMPLEX,
-                    0.6, cv::Scalar(255, 255, 255), 1);
+        // Kept inside the picture: above the box, or inside its top when the box touches the top.
+        int baseline = 0;
+        const cv::Size ts = cv::getTextSize(text, cv::FONT_HERSHEY_SIMPLEX, 0.6, 3, &baseline);
+        const cv::Point at(
+            std::clamp(anchor.x, 0, std::max(0, img.cols - ts.width)),
+            std::clamp(anchor.y - 5, ts.height + 2, std::max(ts.height + 2, img.rows - 2)));
+        cv::putText(img, text, at, cv::FONT_HERSHEY_SIMPLEX, 0.6, cv::Scalar(0, 0, 0), 3);
+        cv::putText(img, text, at, cv::FONT_HERSHEY_SIMPLEX, 0.6, cv::Scalar(255, 255, 255), 1);
       }
       if (r->unknown) {
         cv::putText(img, "unknown", cv::Point(10, 30), cv::FONT_HERSHEY_SIMPLEX, 0.8,
@@ -529,7 +557,7 @@ int RecognizeOnline(const OnlineFlags& f, const std::vector<std::string>& images
         out = absl::StrFormat("%s-%zu%s", annotate.substr(0, dot), i + 1,
                               dot == std::string::npos ? ".jpg" : annotate.substr(dot));
       }
-      if (!cv::imwrite(out, img)) return Fail(absl::PermissionDeniedError("cannot write " + out));
+      if (absl::Status s = WriteImage(out, img); !s.ok()) return Fail(s);
     }
     if (f.json) {
       nlohmann::json objects = nlohmann::json::array();
@@ -564,7 +592,7 @@ int RecognizeOnline(const OnlineFlags& f, const std::vector<std::string>& images
 }
 
 int EvalOnline(const OnlineFlags& f, const std::string& queries_path, const std::string& json_out,
-               bool with_outcomes, int threads) {
+               bool with_outcomes, int threads, const client::RecognizeOptions& options) {
   absl::StatusOr<std::unique_ptr<client::Client>> c = Connect(f);
   if (!c.ok()) return Fail(c.status());
   absl::StatusOr<std::vector<ManifestEntry>> queries = ReadManifest(queries_path);
@@ -576,8 +604,8 @@ int EvalOnline(const OnlineFlags& f, const std::string& queries_path, const std:
       EvaluateWith(*queries, eo, [&](const ManifestEntry& q) -> absl::StatusOr<Answer> {
         absl::StatusOr<std::string> bytes = ReadFile(q.path);
         if (!bytes.ok()) return bytes.status();
-        client::RecognizeOptions o;
-        o.top_n = 5;
+        client::RecognizeOptions o = options;
+        o.top_n = std::max(o.top_n, 5);
         absl::StatusOr<client::Recognition> r = cl.Recognize(*bytes, o);
         if (!r.ok()) return r.status();
         Answer a;

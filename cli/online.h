@@ -60,10 +60,15 @@ int RunOnline(const CLI::App& command, const OnlineFlags& flags);
 // `recognize IMAGE...` against the server (no --model), in_flight images at a time
 // (Client::RecognizeAll: every image is sent unless the link goes down); the output stops at
 // the first image that failed, whose error is the exit status. --annotate draws boxes and labels.
+// `options` carries the recognizer flags the service takes per call (--top-n, --no-clusters,
+// --no-verify, --min-confidence).
 int RecognizeOnline(const OnlineFlags& flags, const std::vector<std::string>& images,
-                    const std::string& annotate, int top_n, int in_flight);
-// `eval --queries Q` against the server; prints the same report as the offline eval.
+                    const std::string& annotate, const client::RecognizeOptions& options,
+                    int in_flight);
+// `eval --queries Q` against the server; prints the same report as the offline eval. Each
+// query is sent with `options` (its top_n raised to at least 5 for the report's recall@5).
 int EvalOnline(const OnlineFlags& flags, const std::string& queries_path,
-               const std::string& json_out, bool with_outcomes, int threads);
+               const std::string& json_out, bool with_outcomes, int threads,
+               const client::RecognizeOptions& options);
 
 }  // namespace odu::cli

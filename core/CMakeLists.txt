@@ -2,6 +2,8 @@
 # client library links it without the engine.
 add_library(odu_concurrency src/thread_pool.cc)
 add_library(odu::concurrency ALIAS odu_concurrency)
+# Linked into the client's shared library (client/CMakeLists.txt) as well as the programs.
+set_target_properties(odu_concurrency PROPERTIES POSITION_INDEPENDENT_CODE ON)
 target_include_directories(odu_concurrency PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/include)
 target_link_libraries(odu_concurrency
   PUBLIC absl::status absl::statusor absl::core_headers Threads::Threads

@@ -20,6 +20,8 @@ endforeach()
 # The generated files alone (scripts/clang-checks.sh needs the headers, not the objects).
 add_custom_target(odu_proto_generated DEPENDS ${odu_proto_srcs})
 add_library(odu_proto STATIC ${odu_proto_srcs})
+# Linked into the client's shared library (client/CMakeLists.txt) as well as the programs.
+set_target_properties(odu_proto PROPERTIES POSITION_INDEPENDENT_CODE ON)
 add_library(odu::proto ALIAS odu_proto)
 # Generated code is not ours to warn about.
 target_include_directories(odu_proto SYSTEM PUBLIC ${CMAKE_CURRENT_BINARY_DIR})

@@ -9,6 +9,7 @@ PACKAGES=(
   libabsl-dev libeigen3-dev libsqlite3-dev sqlite3 libspdlog-dev
   libgtest-dev libgmock-dev libbenchmark-dev
   libcli11-dev nlohmann-json3-dev libpcl-dev libssl-dev openssl python3 python3-yaml
+  python3-grpcio python3-protobuf python3-numpy python3-opencv
   libturbojpeg0-dev prometheus-cpp-dev
   libpq-dev postgresql-15 postgresql-client-15
   clang-14 clang-format clang-tidy-14

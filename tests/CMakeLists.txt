@@ -139,3 +139,9 @@ target_compile_definitions(options_surfaces_test PRIVATE
   ODU_SERVER_BIN="$<TARGET_FILE:odufinder-server>" ODU_CLI_BIN="$<TARGET_FILE:odufinder>")
 add_dependencies(options_surfaces_test odufinder-server odufinder)
 gtest_discover_tests(options_surfaces_test DISCOVERY_TIMEOUT 60)
+
+# What `cmake --install` and `cpack -G DEB` give a robot team, built against and run.
+add_test(NAME install_client
+         COMMAND ${CMAKE_CURRENT_SOURCE_DIR}/install_test.sh ${CMAKE_BINARY_DIR} ${CMAKE_SOURCE_DIR}
+                 $<TARGET_FILE:odufinder-server>)
+set_tests_properties(install_client PROPERTIES TIMEOUT 600 COST 30)

@@ -49,7 +49,10 @@ grep -q '"added": 6' "$work/imp1.json" || fail "first import: $(cat "$work/imp1.
 "$cli" import "$work/catalog.tsv" --server "$S" --json > "$work/imp2.json"
 grep -q '"added": 0' "$work/imp2.json" && grep -q '"duplicates": 6' "$work/imp2.json" ||
   fail "second import added again: $(cat "$work/imp2.json")"
-"$cli" retrain --wait --server "$S" > "$work/retrain.txt" || fail "retrain exited $?"
+"$cli" retrain --wait --server "$S" > "$work/retrain.txt" 2> "$work/retrain.err" || fail "retrain exited $?"
+# Not a terminal: the progress is lines on stderr (each phase's start and end at least).
+grep -qE '^tree [0-9]+/[0-9]+$' "$work/retrain.err" && grep -qx 'done 1/1' "$work/retrain.err" ||
+  fail "no progress lines on a non-terminal: $(cat "$work/retrain.err")"
 grep -q "model 1: 6 views, 6 objects" "$work/retrain.txt" || fail "retrain: $(cat "$work/retrain.txt")"
 
 "$cli" recognize --server "$S" "$samples/box_in_scene.png" --json --annotate "$work/a.jpg" \
@@ -90,12 +93,45 @@ set -e
   || fail "eval exited $?"
 grep -q '"recall_at_1": 1' "$work/eval.json" || fail "online eval: $(cat "$work/eval.txt")"
 
-"$cli" objects --server "$S" --json | grep -q '"label": "starry_night"' || fail "objects"
+# One CLI (issue 15). add-view of an imported file adds nothing (the same request id as
+# import's), and a view's source is the file it came from.
+"$cli" add-view box "$samples/box.png" --server "$S" --json > "$work/again.json" || fail "add-view again"
+grep -q '"duplicate": true' "$work/again.json" || fail "add-view of an imported file added: $(cat "$work/again.json")"
+"$cli" views box --server "$S" --json > "$work/views2.json" || fail "views box"
+grep -q "\"source\": \"$samples/box.png\"" "$work/views2.json" || fail "views source: $(cat "$work/views2.json")"
+# The recognizer flags a server takes reach it per call; the others are refused, not dropped.
+"$cli" recognize --server "$S" "$samples/box_in_scene.png" --min-confidence 1 --json > "$work/strict.json"
+grep -q '"unknown": true' "$work/strict.json" || fail "--min-confidence 1 did not reach the server"
+"$cli" recognize --server "$S" "$samples/box_in_scene.png" --no-verify --json > "$work/nover.json"
+if grep -q '"inliers": [1-9]' "$work/nover.json"; then fail "--no-verify did not reach the server"; fi
+calls_before=$("$cli" stats --server "$S" --json | grep -o '"recognize_calls": [0-9]*')
+for bad in "--ratio 0.7" "--refine-top 3" "--radius-formula paper"; do
+  set +e
+  # shellcheck disable=SC2086
+  "$cli" recognize --server "$S" "$samples/box_in_scene.png" $bad 2> "$work/err"; rc=$?
+  set -e
+  [ "$rc" = 3 ] && grep -q -- "${bad%% *} applies to a model file" "$work/err" ||
+    fail "online $bad exited $rc: $(cat "$work/err")"
+done
+# --annotate is checked before the call; usage errors exit 3; --version.
+set +e
+"$cli" recognize --server "$S" "$samples/box_in_scene.png" --annotate "$work/a.bmpx" 2> "$work/err"; rc=$?
+set -e
+[ "$rc" = 3 ] && grep -q "a.bmpx: no image format" "$work/err" || fail "--annotate .bmpx exited $rc"
+[ "$("$cli" stats --server "$S" --json | grep -o '"recognize_calls": [0-9]*')" = "$calls_before" ] ||
+  fail "refused recognize commands still called the server"
+set +e
+"$cli" recognize --server "$S" --no-such-flag "$samples/box.png" 2> "$work/err"; rc=$?
+set -e
+[ "$rc" = 3 ] || fail "an unknown flag exited $rc (want 3)"
+"$cli" --version | grep -qE '^odufinder [0-9]+\.[0-9]+\.[0-9]+$' || fail "--version"
+
+"$cli" objects --server "$S" --json | grep '"label": "starry_night"' > /dev/null || fail "objects"
 "$cli" views box --server "$S" --json > "$work/views.json"
 view=$(grep -o '"view_id": [0-9]*' "$work/views.json" | head -1 | grep -o '[0-9]*')
 [ -n "$view" ] || fail "views box: $(cat "$work/views.json")"
-"$cli" stats --server "$S" --json | grep -q '"views": 6' || fail "stats"
-"$cli" backup backup.db --server "$S" --json | grep -q '"bytes"' || fail "backup"
+"$cli" stats --server "$S" --json | grep '"views": 6' > /dev/null || fail "stats"
+"$cli" backup backup.db --server "$S" --json | grep '"bytes"' > /dev/null || fail "backup"
 [ -s "$work/backups/backup.db" ] || fail "backup file missing"
 set +e
 "$cli" backup backup.db --server "$S" 2> "$work/err"; rc=$?
@@ -108,7 +144,7 @@ set -e
   || fail "backup to a path exited $rc: $(cat "$work/err")"
 [ ! -e "$work/elsewhere.db" ] || fail "a backup was written outside the backup folder"
 "$cli" delete-view "$view" --server "$S" | grep -q "and its object" || fail "delete-view"
-"$cli" delete-object baboon --server "$S" --json | grep -qE '"views_deleted": ?1' || fail "delete-object"
+"$cli" delete-object baboon --server "$S" --json | grep -E '"views_deleted": ?1' > /dev/null || fail "delete-object"
 
 # Bad input: exit code = gRPC status, message says what was wrong.
 head -c 3000 /dev/urandom > "$work/garbage.jpg"
@@ -164,7 +200,8 @@ if [ -n "$data" ] && [ -f "$data/smvs-dvd/catalog.tsv" ]; then
   "$cli" import "$work/smvs-cat.tsv" --server "$S" > /dev/null || fail "smvs import"
   "$cli" retrain --wait --server "$S" > /dev/null || fail "smvs retrain"
   q1=$(sed -n 2p "$work/smvs-q.tsv" | cut -f1)
-  "$cli" recognize --server "$S" "$q1" --json | grep -q '"label": "dvd-001"' || fail "smvs recognize"
+  "$cli" recognize --server "$S" "$q1" --json > "$work/smvs-r.json" || fail "smvs recognize exited $?"
+  grep -q '"label": "dvd-001"' "$work/smvs-r.json" || fail "smvs recognize: $(head -c 300 "$work/smvs-r.json")"
   "$cli" eval --server "$S" --queries "$work/smvs-q.tsv" --json "$work/smvs.json" > "$work/smvs.txt"
   cat "$work/smvs.txt"
   python3 -c "import json,sys; r=json.load(open('$work/smvs.json'))['recall_at_1']; sys.exit(0 if r>=0.9 else 1)" \

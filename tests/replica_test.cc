@@ -357,7 +357,15 @@ TEST(ChannelTarget, ListsBecomeStaticTargetsAndBadEntriesAreRefused) {
   EXPECT_EQ(*client::internal::ChannelTarget("[::1]:1,[::2]:2"), "ipv6:[::1]:1,[::2]:2");
   EXPECT_EQ(*client::internal::ChannelTarget("localhost:7,10.0.0.2:2"),
             "ipv4:127.0.0.1:7,10.0.0.2:2");
-  for (const char* bad : {"10.0.0.1,10.0.0.2:2", "10.0.0.1:1,dns:///x:2", "10.0.0.1:1,[::1]:2"}) {
+  // A host without a port is on odufinder's port, 50051 (gRPC alone would dial 443).
+  EXPECT_EQ(*client::internal::ChannelTarget("robot-hub"), "robot-hub:50051");
+  EXPECT_EQ(*client::internal::ChannelTarget("[::1]"), "[::1]:50051");
+  EXPECT_EQ(*client::internal::ChannelTarget("::1"), "[::1]:50051");
+  EXPECT_EQ(*client::internal::ChannelTarget("unix:/run/odufinder.sock"),
+            "unix:/run/odufinder.sock");
+  EXPECT_EQ(*client::internal::ChannelTarget("10.0.0.1,10.0.0.2:2"),
+            "ipv4:10.0.0.1:50051,10.0.0.2:2");
+  for (const char* bad : {"10.0.0.1:1,dns:///x:2", "10.0.0.1:1,[::1]:2"}) {
     absl::StatusOr<std::string> t = client::internal::ChannelTarget(bad);
     EXPECT_EQ(t.status().code(), absl::StatusCode::kInvalidArgument) << bad << ": " << t.status();
   }

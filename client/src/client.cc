@@ -13,6 +13,7 @@
 #include <string_view>
 #include <thread>
 
+#include "absl/strings/match.h"
 #include "absl/strings/numbers.h"
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_format.h"
@@ -78,6 +79,8 @@ Detection FromProto(const v1::Detection& d) {
   out.inliers = d.inliers();
   out.matches = d.matches();
   if (d.has_box()) out.box = Box{d.box().x(), d.box().y(), d.box().width(), d.box().height()};
+  out.outline.reserve(d.outline_size());
+  for (const v1::Point& p : d.outline()) out.outline.push_back(Point{p.x(), p.y()});
   out.clusters = d.clusters();
   return out;
 }
@@ -123,13 +126,37 @@ std::vector<std::string> SplitAddresses(const std::string& address) {
   return absl::StrSplit(address, ',', absl::SkipWhitespace());
 }
 
+// HOST gets the default port: "robot-hub" -> "robot-hub:50051", "[::1]" / "::1" ->
+// "[::1]:50051". A HOST:PORT, or anything in gRPC's scheme syntax (dns:///, unix:, ipv4:, ...),
+// is left as it is.
+std::string WithDefaultPort(const std::string& entry) {
+  if (entry.find(":/") != std::string::npos || absl::StartsWith(entry, "unix:") ||
+      absl::StartsWith(entry, "unix-abstract:") || absl::StartsWith(entry, "ipv4:") ||
+      absl::StartsWith(entry, "ipv6:") || absl::StartsWith(entry, "vsock:") ||
+      absl::StartsWith(entry, "dns:")) {
+    return entry;
+  }
+  const std::string port = absl::StrCat(":", Client::kDefaultPort);
+  if (!entry.empty() && entry.front() == '[') {
+    return entry.back() == ']' ? entry + port : entry;  // [v6] or [v6]:PORT
+  }
+  const size_t colons = static_cast<size_t>(std::count(entry.begin(), entry.end(), ':'));
+  if (colons == 0) return entry + port;
+  in6_addr a6{};
+  if (colons > 1 && inet_pton(AF_INET6, entry.c_str(), &a6) == 1) {
+    return absl::StrCat("[", entry, "]", port);  // a bare IPv6 literal
+  }
+  return entry;
+}
+
 }  // namespace
 
 namespace internal {
 
 absl::StatusOr<std::string> ChannelTarget(const std::string& address) {
-  const std::vector<std::string> list = SplitAddresses(address);
-  if (list.size() == 1) return address;  // gRPC's own syntax: HOST:PORT, dns:///NAME:PORT, ...
+  std::vector<std::string> list = SplitAddresses(address);
+  for (std::string& entry : list) entry = WithDefaultPort(entry);
+  if (list.size() == 1) return list[0];  // gRPC's own syntax: HOST:PORT, dns:///NAME:PORT, ...
   // gRPC's static lists take IP literals of one family: names are resolved here, once.
   std::vector<std::string> v4;
   std::vector<std::string> v6;
@@ -384,6 +411,7 @@ absl::StatusOr<Recognition> Client::Recognize(std::string_view image,
   req.set_disable_verification(!options.verify);
   for (const std::string& l : options.scope) req.add_scope(l);
   req.set_robot_id(options.robot_id);
+  if (options.min_confidence) req.set_min_confidence(*options.min_confidence);
   v1::RecognizeResponse resp;
   const double t0 = NowMs();
   grpc::Status s = impl_->WithRetry(options.deadline_s, [&](grpc::ClientContext* ctx) {

@@ -497,6 +497,11 @@ grpc::ServerUnaryReactor* Service::Recognize(grpc::CallbackServerContext* ctx,
         // Before any image work: a bad scope costs no SIFT.
         const std::vector<std::string_view> scope(req->scope().begin(), req->scope().end());
         if (absl::Status s = CheckScope(scope); !s.ok()) return ToGrpc(s);
+        if (req->has_min_confidence() &&
+            !(req->min_confidence() >= 0 && req->min_confidence() <= 1)) {
+          return ToGrpc(absl::InvalidArgumentError(
+              absl::StrCat("min_confidence is ", req->min_confidence(), ", must be in [0, 1]")));
+        }
         ImageLimits limits = options_.image_limits;
         limits.max_pixels = std::min(limits.max_pixels, options_.recognize_max_pixels);
         absl::StatusOr<cv::Mat> img = DecodeChecked(req->image(), limits);
@@ -507,6 +512,7 @@ grpc::ServerUnaryReactor* Service::Recognize(grpc::CallbackServerContext* ctx,
         p.clusters = !req->disable_clusters();
         p.verify = !req->disable_verification();
         p.scope.assign(req->scope().begin(), req->scope().end());
+        if (req->has_min_confidence()) p.min_confidence = req->min_confidence();
         absl::StatusOr<library::RecognizeResult> r =
             library_.Recognize(*img, p, [ctx] { return Expired(ctx); });
         if (!r.ok()) return ToGrpc(r.status());
@@ -528,6 +534,11 @@ grpc::ServerUnaryReactor* Service::Recognize(grpc::CallbackServerContext* ctx,
             out->mutable_box()->set_y(d.box.y);
             out->mutable_box()->set_width(d.box.width);
             out->mutable_box()->set_height(d.box.height);
+            for (const cv::Point2f& c : d.outline) {
+              v1::Point* pt = out->add_outline();
+              pt->set_x(c.x);
+              pt->set_y(c.y);
+            }
           }
           out->set_clusters(static_cast<int32_t>(d.clusters.size()));
         }

@@ -422,6 +422,7 @@ absl::StatusOr<RecognizeResult> Library::Recognize(const cv::Mat& image,
   opts.top_n = params.top_n;
   opts.use_clusters = params.clusters;
   opts.verify = params.verify;
+  if (params.min_confidence) opts.min_confidence = *params.min_confidence;
   if (absl::Status s = opts.Validate(); !s.ok()) return s;
 
   // Features need the snapshot's options only, not its lock (the expensive stage).

@@ -29,9 +29,10 @@
 namespace odu::client {
 
 struct ClientOptions {
-  // HOST:PORT of odufinder-server; for replicas, HOST:PORT,HOST:PORT,... or dns:///NAME:PORT
-  // (a name with one record per replica): calls are spread round-robin, and a replica that
-  // is down is passed over (its calls are retried on the others, within max_attempts).
+  // HOST:PORT of odufinder-server (HOST alone: port 50051, Client::kDefaultPort); for replicas,
+  // HOST:PORT,HOST:PORT,... or dns:///NAME:PORT (a name with one record per replica): calls are
+  // spread round-robin, and a replica that is down is passed over (its calls are retried on the
+  // others, within max_attempts).
   std::string address = "localhost:50051";
   double deadline_s = 10;          // default per-call deadline (Retrain: none unless set)
   int max_attempts = 4;            // Recognize / AddView (1 = no retry)
@@ -65,6 +66,10 @@ struct Box {
   int x = 0, y = 0, width = 0, height = 0;  // request-image pixels
 };
 
+struct Point {
+  float x = 0, y = 0;  // request-image pixels
+};
+
 struct Detection {
   uint64_t object_id = 0;
   std::string label;
@@ -74,7 +79,10 @@ struct Detection {
   bool accepted = false;
   int inliers = 0;
   int matches = 0;
-  std::optional<Box> box;  // when verified
+  std::optional<Box> box;  // when verified: bounds the matched keypoints
+  // When verified: the matched view's corners (its top left, top right, bottom right, bottom
+  // left) mapped into the request, the object's quadrilateral outline; empty otherwise.
+  std::vector<Point> outline;
   int clusters = 0;
 };
 
@@ -100,6 +108,9 @@ struct RecognizeOptions {
   std::vector<std::string> scope;  // only these labels
   std::string robot_id;
   double deadline_s = 0;  // 0 = ClientOptions::deadline_s
+  // The confidence an object needs to be accepted, [0, 1], this call only; unset = the
+  // server's --min-confidence.
+  std::optional<double> min_confidence;
 };
 
 struct AddViewOptions {
@@ -203,6 +214,7 @@ class Client {
   // server admits 8 Recognize calls at once by default, --max-concurrent-recognize, and
   // refuses more with RESOURCE_EXHAUSTED).
   static constexpr int kMaxRecognizeInFlight = 8;
+  static constexpr int kDefaultPort = 50051;  // of an address given without one
   absl::StatusOr<std::vector<absl::StatusOr<Recognition>>> RecognizeAll(
       const std::vector<std::string_view>& images, const RecognizeOptions& options = {},
       int max_in_flight = 2);

@@ -99,6 +99,8 @@ struct RecognizeParams {
   bool clusters = true;
   bool verify = true;
   std::vector<std::string> scope;  // labels; empty = all
+  // Acceptance threshold of this call, [0, 1]; unset = LibraryOptions::recognizer's.
+  std::optional<double> min_confidence;
 };
 
 struct RecognizeResult {
