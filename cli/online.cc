@@ -326,7 +326,8 @@ int Stats(client::Client& cl, const OnlineFlags& f) {
                                  {"retrain_phase", s->retrain_progress.phase},
                                  {"recognize_calls", s->recognize_calls},
                                  {"add_view_calls", s->add_view_calls},
-                                 {"calls_by_identity", s->calls_by_identity}})
+                                 {"calls_by_identity", s->calls_by_identity},
+                                 {"calls_by_robot", s->calls_by_robot}})
                      .dump(2)
               << "\n";
   } else {
@@ -345,6 +346,10 @@ int Stats(client::Client& cl, const OnlineFlags& f) {
             : "");
     for (const auto& [name, calls] : s->calls_by_identity) {
       std::cout << absl::StrFormat("  %s: %llu calls\n", name,
+                                   static_cast<unsigned long long>(calls));
+    }
+    for (const auto& [robot, calls] : s->calls_by_robot) {
+      std::cout << absl::StrFormat("  robot %s: %llu recognize/add-view calls\n", robot,
                                    static_cast<unsigned long long>(calls));
     }
   }

@@ -615,6 +615,7 @@ absl::StatusOr<ServerStats> Client::GetStats() {
   out.recognize_calls = resp.recognize_calls();
   out.add_view_calls = resp.add_view_calls();
   for (const auto& [name, calls] : resp.calls_by_identity()) out.calls_by_identity[name] = calls;
+  for (const auto& [robot, calls] : resp.calls_by_robot()) out.calls_by_robot[robot] = calls;
   return out;
 }
 

@@ -348,6 +348,25 @@ void Service::CountCall(const std::string& identity) {
   ++calls_by_identity_[identity];
 }
 
+namespace {
+constexpr size_t kMaxRobotsCounted = 1000;
+constexpr char kOtherRobots[] = "(other robots)";
+}  // namespace
+
+void Service::CountRobotCall(std::string_view robot_id) {
+  if (robot_id.empty() || !CheckRobotId(robot_id).ok()) return;
+  std::string key(robot_id);
+  core::MutexLock lock(&identity_mu_);
+  auto it = calls_by_robot_.find(key);
+  if (it != calls_by_robot_.end()) {
+    ++it->second;
+  } else if (calls_by_robot_.size() < kMaxRobotsCounted) {
+    calls_by_robot_.emplace(std::move(key), 1);
+  } else {
+    ++calls_by_robot_[kOtherRobots];
+  }
+}
+
 // An admitted call's reactor: a call that ends early (its deadline passed, its client
 // cancelled or went away) gives its slots back at once, not only when a worker reaches it and
 // finds it expired; otherwise calls a client already gave up on would keep refusing others.
@@ -380,6 +399,7 @@ grpc::ServerUnaryReactor* Service::Run(grpc::CallbackServerContext* ctx, const c
   if (absl::Status s = Authorize(ctx, method, log.get(), &caller); !s.ok()) {
     return answer(ToGrpc(s), false);
   }
+  CountRobotCall(robot_id);
   std::shared_ptr<CallToken> call = Enter();
   if (call == nullptr) return answer(ShuttingDown(), false);
   if (in_flight->fetch_add(1) >= limit) {
@@ -692,6 +712,9 @@ grpc::ServerUnaryReactor* Service::GetStats(grpc::CallbackServerContext* ctx,
     resp->set_recognize_calls(recognize_calls_);
     resp->set_add_view_calls(add_view_calls_);
     core::MutexLock lock(&identity_mu_);
+    for (const auto& [robot, calls] : calls_by_robot_) {
+      (*resp->mutable_calls_by_robot())[robot] = calls;
+    }
     for (const auto& [name, calls] : calls_by_identity_) {
       (*resp->mutable_calls_by_identity())[name] = calls;
     }

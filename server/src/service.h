@@ -132,6 +132,7 @@ class Service final : public odufinder::v1::Odufinder::CallbackService {
   absl::StatusOr<Identity> Identify(grpc::CallbackServerContext* ctx, const char* method);
   static absl::Status Permit(const Identity& who, const char* method);
   void CountCall(const std::string& identity);
+  void CountRobotCall(std::string_view robot_id);
 
   Service(library::Library& library, const ServiceOptions& options,
           std::shared_ptr<spdlog::logger> log, std::unique_ptr<core::ThreadPool> pool);
@@ -161,6 +162,9 @@ class Service final : public odufinder::v1::Odufinder::CallbackService {
   absl::flat_hash_map<std::string, int> caller_slots_ ABSL_GUARDED_BY(slots_mu_);  // held, > 0
   core::Mutex identity_mu_;
   absl::flat_hash_map<std::string, uint64_t> calls_by_identity_ ABSL_GUARDED_BY(identity_mu_);
+  // Recognize / AddView calls per robot_id (valid, non-empty ones), at most kMaxRobotsCounted
+  // keys; the calls of robots beyond them are counted under kOtherRobots.
+  absl::flat_hash_map<std::string, uint64_t> calls_by_robot_ ABSL_GUARDED_BY(identity_mu_);
   const double started_;
   const std::unique_ptr<core::ThreadPool> pool_;  // the workers
 };

@@ -166,6 +166,7 @@ class Stats:
     recognize_calls: int
     add_view_calls: int
     calls_by_identity: Dict[str, int] = field(default_factory=dict)
+    calls_by_robot: Dict[str, int] = field(default_factory=dict)  # Recognize/AddView per robot_id
 
 
 # The retrain options and where each goes in RetrainRequest (proto/odufinder/v1).
@@ -546,7 +547,8 @@ class Client:
                      retrain_progress=(_progress(r.retrain_progress) if r.retrain_running
                                        else None),
                      recognize_calls=r.recognize_calls, add_view_calls=r.add_view_calls,
-                     calls_by_identity=dict(r.calls_by_identity))
+                     calls_by_identity=dict(r.calls_by_identity),
+                     calls_by_robot=dict(r.calls_by_robot))
 
     def backup(self, name: str) -> int:
         """Writes a copy of the database as NAME in the server's --backup-dir; its bytes."""

@@ -217,6 +217,9 @@ class ServerTest(unittest.TestCase):
         self.assertIsNone(s.retrain_progress)
         self.assertGreater(s.recognize_calls + s.add_view_calls, 0)
         self.assertIn("anonymous", s.calls_by_identity)
+        self.client.recognize(sample("box.png"), robot_id="py-stats")
+        self.client.recognize(sample("box.png"), robot_id="py-stats")
+        self.assertEqual(self.client.stats().calls_by_robot.get("py-stats"), 2)
         self.assertTrue(self.client.health())
 
     def test_bad_input_is_a_clear_error(self):
@@ -268,6 +271,28 @@ class ServerTest(unittest.TestCase):
         self.assertEqual(out.returncode, 0, out.stderr)
         answers = json.loads(out.stdout)
         self.assertEqual([a["label"] for a in answers], ["box", "graf1"])
+
+
+@unittest.skipIf(not SERVER, "ODU_SERVER_BIN is not set (run through ctest)")
+class RobotCountTest(unittest.TestCase):
+    def test_calls_are_counted_per_robot_id_and_bounded(self):
+        # Calls are counted when admitted, whatever they answer (here: no model yet): 1 100
+        # robots send one call each; the statistics name at most 1 000 of them.
+        work = tempfile.mkdtemp(prefix="odu-python-")
+        server = Server(work)
+        try:
+            with odufinder.Client(server.address) as c:
+                for i in range(1100):
+                    with self.assertRaises(odufinder.Error) as e:
+                        c.recognize(sample("box.png"), robot_id=f"bulk-{i}")
+                    self.assertEqual(e.exception.code.name, "FAILED_PRECONDITION")
+                robots = c.stats().calls_by_robot
+        finally:
+            server.stop()
+            subprocess.run(["rm", "-rf", work], check=False)
+        self.assertEqual(len(robots), 1001)
+        self.assertEqual(robots["bulk-0"], 1)
+        self.assertEqual(robots["(other robots)"], 100)
 
 
 if __name__ == "__main__":

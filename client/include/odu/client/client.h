@@ -194,6 +194,7 @@ struct ServerStats {
   RetrainProgress retrain_progress;
   uint64_t recognize_calls = 0, add_view_calls = 0;
   std::map<std::string, uint64_t> calls_by_identity;  // per tokens-file name
+  std::map<std::string, uint64_t> calls_by_robot;     // Recognize / AddView per robot_id
 };
 
 class Client {
