@@ -436,6 +436,7 @@ int RunRecognize(const CommandLine& cl) {
   absl::StatusOr<std::unique_ptr<core::Model>> model = LoadModel(cl.model_path);
   if (!model.ok()) return Fail(model.status());
   const std::vector<std::string>& images = cl.images;
+  const bool json = cl.json || cl.online.json;  // --json after or before the command
   SteadyClock clock;
   nlohmann::json all = nlohmann::json::array();
   for (size_t i = 0; i < images.size(); ++i) {
@@ -449,13 +450,13 @@ int RunRecognize(const CommandLine& cl) {
         return Fail(s);
       }
     }
-    if (cl.json) {
+    if (json) {
       all.push_back(RecognitionJson(images[i], *r));
     } else {
       PrintRecognition(images[i], *r);
     }
   }
-  if (cl.json) std::cout << (images.size() == 1 ? all[0] : all).dump(2) << "\n";
+  if (json) std::cout << (images.size() == 1 ? all[0] : all).dump(2) << "\n";
   return 0;
 }
 
@@ -528,6 +529,7 @@ int Main(int argc, char** argv) {
   // The order of these calls is the order of the subcommands in --help.
   CommandLine cl;
   cl.app.require_subcommand(1);
+  const std::vector<std::string> shared_flags = AddSharedFlags(cl.app, cl.online);
   AddBuildCommand(&cl);
   AddRecognizeCommand(&cl);
   AddEvalCommand(&cl);
@@ -545,6 +547,22 @@ int Main(int argc, char** argv) {
     return cl.app.exit(e) == 0 ? 0 : static_cast<int>(absl::StatusCode::kInvalidArgument);
   }
   ApplyFormula(cl.formula, &cl.settings.recognizer);
+  // The shared flags before a command that talks to no server would be dropped: refused.
+  for (const std::string& flag : shared_flags) {
+    if (cl.app.count(flag) == 0) continue;
+    for (const CLI::App* offline : {cl.build, cl.calibrate, cl.rois, cl.token_new}) {
+      if (*offline) {
+        return Fail(absl::InvalidArgumentError(
+            absl::StrCat(flag, " is for the commands that talk to a server; `", offline->get_name(),
+                         "` does not")));
+      }
+    }
+    if (*cl.eval && flag == "--json") {
+      return Fail(absl::InvalidArgumentError(
+          "eval writes its JSON report to a file: `eval ... --json FILE`"));
+    }
+  }
+  if (cl.online.json) cl.cloud.json = true;  // rois / recognize-cloud given --json before
   // Before any work (a server call, a model load): an --annotate the end could not write.
   for (const std::string* annotate : {&cl.annotate, &cl.cloud.annotate}) {
     if (annotate->empty()) continue;

@@ -386,6 +386,25 @@ void AddConnectionFlags(CLI::App* c, OnlineFlags& f) {
                 "file holding the bearer token (default: $ODUFINDER_TOKEN)");
 }
 
+std::vector<std::string> AddSharedFlags(CLI::App& app, OnlineFlags& f) {
+  const std::string group = "Before the command: for the commands that talk to a server";
+  app.add_option("--server", f.server,
+                 "odufinder-server address HOST[:PORT] (port 50051 when left out; replicas: "
+                 "H:P,H:P or dns:///NAME:PORT)")
+      ->group(group);
+  app.add_flag("--json", f.json, "JSON output")->group(group);
+  app.add_option("--deadline", f.deadline_s, "seconds per call")->group(group);
+  const size_t before = app.get_options().size();
+  AddConnectionFlags(&app, f);
+  std::vector<std::string> names = {"--server", "--json", "--deadline"};
+  const std::vector<CLI::Option*> all = app.get_options();
+  for (size_t i = before; i < all.size(); ++i) {
+    all[i]->group(group);
+    names.push_back(all[i]->get_name());
+  }
+  return names;
+}
+
 absl::StatusOr<client::ClientOptions> ClientOptionsFrom(const OnlineFlags& f) {
   client::ClientOptions o;
   o.address = f.server;

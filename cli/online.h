@@ -41,6 +41,11 @@ struct OnlineFlags {
 // that talks to the server.
 void AddConnectionFlags(CLI::App* c, OnlineFlags& f);
 
+// The flags every command that talks to a server shares, on `app` itself so that they may
+// come before the command (`odufinder --server H:P import ...`) as well as after it: --server,
+// --json, --deadline and the connection flags. Returns their names.
+std::vector<std::string> AddSharedFlags(CLI::App& app, OnlineFlags& f);
+
 // The client options of the flags: the PEM files and the token read (the token from
 // --token-file, its trailing newline dropped, else from $ODUFINDER_TOKEN); an error names the
 // file that cannot be read.

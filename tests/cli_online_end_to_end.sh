@@ -124,6 +124,14 @@ set +e
 "$cli" recognize --server "$S" --no-such-flag "$samples/box.png" 2> "$work/err"; rc=$?
 set -e
 [ "$rc" = 3 ] || fail "an unknown flag exited $rc (want 3)"
+# The shared flags before the command as well as after it; refused where nothing uses them.
+"$cli" --server "$S" --json objects > "$work/objects-before.json" || fail "--server before objects"
+grep -q '"label": "box"' "$work/objects-before.json" || fail "objects: $(cat "$work/objects-before.json")"
+set +e
+"$cli" --server "$S" build --catalog "$work/catalog.tsv" --out "$work/m.odu" 2> "$work/err"; rc=$?
+set -e
+[ "$rc" = 3 ] && grep -q -- "--server is for the commands that talk to a server" "$work/err" ||
+  fail "--server before build exited $rc: $(cat "$work/err")"
 "$cli" --version | grep -qE '^odufinder [0-9]+\.[0-9]+\.[0-9]+$' || fail "--version"
 
 "$cli" objects --server "$S" --json | grep '"label": "starry_night"' > /dev/null || fail "objects"
