@@ -5,9 +5,12 @@
 #     warnings as errors. clang-tidy also reports the compiler's own diagnostics, so the lock
 #     annotations (core/include/odu/core/mutex.h: ABSL_GUARDED_BY, ...) are checked there too:
 #     a violation is an error named clang-diagnostic-thread-safety-analysis;
-#   - the tests: the compiler's front end only (-fsyntax-only, where the analysis runs; tidy's
-#     checks walk the whole AST, OpenCV's and gRPC's headers included, and are left out there
-#     for CI's time).
+#   - the tests that take locks themselves (their text names core::Mutex, a MutexLock or an
+#     ABSL_ lock annotation): the compiler's front end only (-fsyntax-only, where the analysis
+#     runs; tidy's checks walk the whole AST, OpenCV's and gRPC's headers included, and are left
+#     out there for CI's time). The other tests hold no lock of their own: the annotations of
+#     the headers they include are checked in the sources above, and gcc's -Werror build covers
+#     their warnings; they are skipped (ODU_CLANG_ALL_TESTS=1 parses them too).
 # gcc ignores the annotations; code generation is left out: it finds nothing more here.
 # Usage: scripts/clang-checks.sh [PATH_REGEX]  (only the files whose path matches; default all)
 # ODU_JOBS (default 2) files at a time.
@@ -26,9 +29,18 @@ tracked = subprocess.run(["git", "ls-files", "*.cc"], capture_output=True, text=
                          check=True).stdout.split()
 tidy = {os.path.join(root, f) for f in tracked
         if not f.endswith("_test.cc") and not f.startswith("tests/")}
-entries = [e for e in json.load(open("build/clang/compile_commands.json"))
-           if not os.path.abspath(e["file"]).startswith(build)  # generated code is not ours
-           and only.search(os.path.relpath(e["file"], root))]
+locks = re.compile(r"core::Mutex|MutexLock|ABSL_[A-Z_]*(GUARDED_BY|LOCKS|REQUIRES|ACQUIRE|RELEASE)")
+all_tests = os.environ.get("ODU_CLANG_ALL_TESTS") == "1"
+def wanted(path):
+    if path in tidy or all_tests:
+        return True
+    with open(path, errors="replace") as f:
+        return locks.search(f.read()) is not None
+ours = [e for e in json.load(open("build/clang/compile_commands.json"))
+        if not os.path.abspath(e["file"]).startswith(build)  # generated code is not ours
+        and only.search(os.path.relpath(e["file"], root))]
+entries = [e for e in ours if wanted(os.path.abspath(e["file"]))]
+skipped = len(ours) - len(entries)
 def check(e):
     path = os.path.abspath(e["file"])
     if path in tidy:
@@ -48,6 +60,7 @@ with ThreadPoolExecutor(jobs) as pool:
             print("\n".join(l for l in out.splitlines()
                             if not re.match(r"^\d+ warnings?( and \d+ errors?)? generated\.$", l))[-20000:])
 print(f"clang checks: {len(entries) - failed} of {len(entries)} translation units clean "
-      f"({tidied} through clang-tidy, {len(entries) - tidied} front end only)")
+      f"({tidied} through clang-tidy, {len(entries) - tidied} front end only; "
+      f"{skipped} tests without locks of their own skipped)")
 sys.exit(1 if failed else 0)
 PY

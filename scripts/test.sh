@@ -5,9 +5,10 @@
 #   asan    the asan preset (AddressSanitizer + UndefinedBehaviorSanitizer): the unit tests
 #           (ctest label "unit": core, storage, library, server input checks, ROI) built and run
 #   clang   the clang preset, each translation unit parsed once (scripts/clang-checks.sh):
-#           clang-14 with -Wthread-safety -Werror over every one, so the lock annotations
-#           (ABSL_GUARDED_BY, ...) are checked, and clang-tidy with the checks of .clang-tidy,
-#           warnings as errors, over the non-test sources
+#           clang-14 with -Wthread-safety -Werror over every source and every test that takes
+#           locks itself, so the lock annotations (ABSL_GUARDED_BY, ...) are checked, and
+#           clang-tidy with the checks of .clang-tidy, warnings as errors, over the non-test
+#           sources
 #   fuzz    the libFuzzer targets (tests/fuzz, the fuzz preset) built and each run briefly
 #           ($ODU_FUZZ_SECONDS, default 10) from its seed corpus; scripts/fuzz.sh runs them long
 # The 3-minute idle-connection test (Server.IdleClientConnectionIsKeptAndReused) runs in the
