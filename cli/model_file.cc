@@ -1,10 +1,13 @@
 #include "model_file.h"
 
+#include <algorithm>
 #include <chrono>
+#include <cmath>
 #include <cstdio>
 #include <filesystem>
 #include <fstream>
 #include <opencv2/imgcodecs.hpp>
+#include <opencv2/imgproc.hpp>
 #include <sstream>
 
 #include "absl/strings/str_cat.h"
@@ -86,6 +89,36 @@ absl::Status CheckAnnotatePath(const std::string& path) {
         absl::StrCat("--annotate ", path, ": no such folder ", dir.string()));
   }
   return absl::OkStatus();
+}
+
+int AnnotationThickness(const cv::Mat& image) {
+  return std::max(1, static_cast<int>(std::hypot(image.cols, image.rows) / 600));
+}
+
+void DrawObject(cv::Mat* image, const std::vector<cv::Point>& outline, const cv::Rect& box,
+                const std::string& text) {
+  const int thick = AnnotationThickness(*image);
+  cv::Rect anchor = box;  // the label goes above the outline (or the box)
+  if (!outline.empty()) {
+    cv::polylines(*image, outline, /*isClosed=*/true, cv::Scalar(0, 255, 0), 2 * thick,
+                  cv::LINE_AA);
+    anchor = cv::boundingRect(outline);
+  }
+  cv::rectangle(*image, box, cv::Scalar(0, 200, 255), thick);
+  const double scale = 0.5 * thick;
+  int baseline = 0;
+  const cv::Size ts = cv::getTextSize(text, cv::FONT_HERSHEY_SIMPLEX, scale, 3 * thick, &baseline);
+  const cv::Point at(
+      std::clamp(anchor.x, 0, std::max(0, image->cols - ts.width)),
+      std::clamp(anchor.y - 5, ts.height + 2, std::max(ts.height + 2, image->rows - 2)));
+  cv::putText(*image, text, at, cv::FONT_HERSHEY_SIMPLEX, scale, cv::Scalar(0, 0, 0), 3 * thick);
+  cv::putText(*image, text, at, cv::FONT_HERSHEY_SIMPLEX, scale, cv::Scalar(255, 255, 255), thick);
+}
+
+void DrawUnknown(cv::Mat* image) {
+  const int thick = AnnotationThickness(*image);
+  cv::putText(*image, "unknown", cv::Point(10, 30), cv::FONT_HERSHEY_SIMPLEX, 0.8 * thick,
+              cv::Scalar(0, 0, 255), 2 * thick);
 }
 
 absl::Status WriteImage(const std::string& path, const cv::Mat& image) {

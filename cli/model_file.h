@@ -24,6 +24,15 @@ absl::StatusOr<cv::Mat> ReadImage(const std::string& path);
 // An --annotate path checked before any work: INVALID_ARGUMENT naming it when OpenCV has no
 // writer for its extension, NOT_FOUND when its folder does not exist.
 absl::Status CheckAnnotatePath(const std::string& path);
+// Line thickness for drawing on `image`: 1 up to a 600-pixel diagonal, more on larger images.
+int AnnotationThickness(const cv::Mat& image);
+// One accepted object on an --annotate picture (offline and online draw alike): its outline
+// (the view's corners through the verified homography; may be empty) in green, the box of its
+// matched keypoints thin in orange, and `text` above the outline, kept inside the picture.
+void DrawObject(cv::Mat* image, const std::vector<cv::Point>& outline, const cv::Rect& box,
+                const std::string& text);
+// "unknown" in red at the top left.
+void DrawUnknown(cv::Mat* image);
 // cv::imwrite with the errors it can raise (a cv::Exception, or false) as a status naming `path`.
 absl::Status WriteImage(const std::string& path, const cv::Mat& image);
 

@@ -141,8 +141,7 @@ nlohmann::json DetectionJson(const core::Detection& d) {
 
 absl::Status Annotate(const cv::Mat& image, const core::Recognition& r, const std::string& path) {
   cv::Mat canvas = image.clone();
-  const double diag = std::hypot(image.cols, image.rows);
-  const int thick = std::max(1, static_cast<int>(diag / 600));
+  const int thick = AnnotationThickness(image);
   std::vector<bool> clustered(r.features.size(), false);
   for (size_t c = 0; c < r.clusters.size(); ++c) {
     // Distinct hues per cluster, as in the paper's figs. 4 and 7.
@@ -163,20 +162,11 @@ absl::Status Annotate(const cv::Mat& image, const core::Recognition& r, const st
   }
   for (const core::Detection& d : r.objects) {
     if (!d.accepted || d.box.empty()) continue;
-    std::vector<cv::Point> poly;
-    for (const cv::Point2f& p : d.outline) poly.emplace_back(cvRound(p.x), cvRound(p.y));
-    cv::polylines(canvas, poly, true, cv::Scalar(0, 255, 0), 2 * thick, cv::LINE_AA);
-    cv::rectangle(canvas, d.box, cv::Scalar(0, 200, 255), thick);
-    const std::string text = absl::StrFormat("%s %.2f", d.label, d.confidence);
-    cv::putText(canvas, text, cv::Point(d.box.x, std::max(15, d.box.y - 5)),
-                cv::FONT_HERSHEY_SIMPLEX, 0.5 * thick, cv::Scalar(0, 0, 0), 3 * thick);
-    cv::putText(canvas, text, cv::Point(d.box.x, std::max(15, d.box.y - 5)),
-                cv::FONT_HERSHEY_SIMPLEX, 0.5 * thick, cv::Scalar(255, 255, 255), thick);
+    std::vector<cv::Point> outline;
+    for (const cv::Point2f& p : d.outline) outline.emplace_back(cvRound(p.x), cvRound(p.y));
+    DrawObject(&canvas, outline, d.box, absl::StrFormat("%s %.2f", d.label, d.confidence));
   }
-  if (r.unknown) {
-    cv::putText(canvas, "unknown", cv::Point(10, 30), cv::FONT_HERSHEY_SIMPLEX, 0.8 * thick,
-                cv::Scalar(0, 0, 255), 2 * thick);
-  }
+  if (r.unknown) DrawUnknown(&canvas);
   return WriteImage(path, canvas);
 }
 
@@ -427,7 +417,7 @@ void PrintRecognition(const std::string& image, const core::Recognition& r) {
 int RunRecognize(const CommandLine& cl) {
   if (cl.model_path.empty()) {
     OnlineFlags online = cl.online;
-    online.json = cl.json || cl.online.json;
+    online.json = cl.json;
     absl::StatusOr<client::RecognizeOptions> o =
         OnlineRecognizeOptions(*cl.recognize, cl.settings.recognizer);
     if (!o.ok()) return Fail(o.status());
@@ -436,7 +426,6 @@ int RunRecognize(const CommandLine& cl) {
   absl::StatusOr<std::unique_ptr<core::Model>> model = LoadModel(cl.model_path);
   if (!model.ok()) return Fail(model.status());
   const std::vector<std::string>& images = cl.images;
-  const bool json = cl.json || cl.online.json;  // --json after or before the command
   SteadyClock clock;
   nlohmann::json all = nlohmann::json::array();
   for (size_t i = 0; i < images.size(); ++i) {
@@ -450,13 +439,13 @@ int RunRecognize(const CommandLine& cl) {
         return Fail(s);
       }
     }
-    if (json) {
+    if (cl.json) {
       all.push_back(RecognitionJson(images[i], *r));
     } else {
       PrintRecognition(images[i], *r);
     }
   }
-  if (json) std::cout << (images.size() == 1 ? all[0] : all).dump(2) << "\n";
+  if (cl.json) std::cout << (images.size() == 1 ? all[0] : all).dump(2) << "\n";
   return 0;
 }
 
@@ -562,7 +551,9 @@ int Main(int argc, char** argv) {
           "eval writes its JSON report to a file: `eval ... --json FILE`"));
     }
   }
-  if (cl.online.json) cl.cloud.json = true;  // rois / recognize-cloud given --json before
+  // --json before the command: the flag of recognize and the cloud commands too (eval's --json
+  // takes a file and was refused above).
+  if (cl.online.json) cl.json = cl.cloud.json = true;
   // Before any work (a server call, a model load): an --annotate the end could not write.
   for (const std::string* annotate : {&cl.annotate, &cl.cloud.annotate}) {
     if (annotate->empty()) continue;

@@ -547,34 +547,13 @@ int RecognizeOnline(const OnlineFlags& f, const std::vector<std::string>& images
       cv::Mat img = cv::imread(images[i], cv::IMREAD_COLOR);
       for (const client::Detection& d : r->detections) {
         if (!d.accepted || !d.box) continue;
-        const cv::Rect box(d.box->x, d.box->y, d.box->width, d.box->height);
-        // The object's outline (the view's corners through the verified homography) in green,
-        // the box of its matched keypoints thin inside it.
-        cv::Rect anchor = box;  // the label goes above the outline (or the box)
-        if (d.outline.size() == 4) {
-          std::vector<cv::Point> quad;
-          quad.reserve(4);
-          for (const client::Point& p : d.outline) {
-            quad.emplace_back(cvRound(p.x), cvRound(p.y));
-          }
-          cv::polylines(img, quad, /*isClosed=*/true, cv::Scalar(0, 220, 0), 2, cv::LINE_AA);
-          anchor = cv::boundingRect(quad);
-        }
-        cv::rectangle(img, box, cv::Scalar(0, 200, 255), 1);
-        const std::string text = absl::StrFormat("%s %.2f", d.label, d.confidence);
-        // Kept inside the picture: above the box, or inside its top when the box touches the top.
-        int baseline = 0;
-        const cv::Size ts = cv::getTextSize(text, cv::FONT_HERSHEY_SIMPLEX, 0.6, 3, &baseline);
-        const cv::Point at(
-            std::clamp(anchor.x, 0, std::max(0, img.cols - ts.width)),
-            std::clamp(anchor.y - 5, ts.height + 2, std::max(ts.height + 2, img.rows - 2)));
-        cv::putText(img, text, at, cv::FONT_HERSHEY_SIMPLEX, 0.6, cv::Scalar(0, 0, 0), 3);
-        cv::putText(img, text, at, cv::FONT_HERSHEY_SIMPLEX, 0.6, cv::Scalar(255, 255, 255), 1);
+        std::vector<cv::Point> outline;
+        outline.reserve(d.outline.size());
+        for (const client::Point& p : d.outline) outline.emplace_back(cvRound(p.x), cvRound(p.y));
+        DrawObject(&img, outline, cv::Rect(d.box->x, d.box->y, d.box->width, d.box->height),
+                   absl::StrFormat("%s %.2f", d.label, d.confidence));
       }
-      if (r->unknown) {
-        cv::putText(img, "unknown", cv::Point(10, 30), cv::FONT_HERSHEY_SIMPLEX, 0.8,
-                    cv::Scalar(0, 0, 255), 2);
-      }
+      if (r->unknown) DrawUnknown(&img);
       std::string out = annotate;
       if (images.size() > 1) {
         const size_t dot = annotate.find_last_of('.');

@@ -7,9 +7,7 @@
 
 namespace odu::cli {
 
-Progress::Progress(double interval_s) : Progress(interval_s, isatty(STDERR_FILENO) != 0) {}
-
-Progress::Progress(double interval_s, bool tty) : interval_s_(interval_s), tty_(tty) {}
+Progress::Progress(double interval_s) : interval_s_(interval_s), tty_(isatty(STDERR_FILENO) != 0) {}
 
 Progress::~Progress() { Done(); }
 

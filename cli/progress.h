@@ -14,8 +14,6 @@ namespace odu::cli {
 class Progress {
  public:
   explicit Progress(double interval_s = 5);
-  // `tty` forces the mode (tests); the default asks isatty(stderr).
-  Progress(double interval_s, bool tty);
   ~Progress();
   Progress(const Progress&) = delete;
   Progress& operator=(const Progress&) = delete;
