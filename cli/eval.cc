@@ -3,6 +3,8 @@
 #include <algorithm>
 #include <atomic>
 #include <cmath>
+#include <fstream>
+#include <iostream>
 #include <mutex>
 #include <sstream>
 
@@ -188,6 +190,20 @@ std::string EvalReport::ToTable() const {
       absl::StrFormat("%.1f / %.1f (SIFT median %.1f)", median_ms, p95_ms, median_features_ms));
   row("calibration ECE", absl::StrFormat("%.3f (Brier %.3f)", ece, brier));
   return s.str();
+}
+
+absl::Status EvalReport::Emit(bool json, bool with_outcomes, const std::string& report_path) const {
+  if (json) {
+    std::cout << ToJson(with_outcomes).dump(2) << "\n";
+  } else {
+    std::cout << ToTable();
+  }
+  if (!report_path.empty()) {
+    std::ofstream out(report_path);
+    out << ToJson(with_outcomes).dump(2) << "\n";
+    if (!out) return absl::PermissionDeniedError("cannot write " + report_path);
+  }
+  return absl::OkStatus();
 }
 
 }  // namespace odu::cli

@@ -52,6 +52,10 @@ struct EvalReport {
   std::vector<QueryOutcome> outcomes;
   nlohmann::json ToJson(bool with_outcomes) const;
   std::string ToTable() const;
+  // What `eval` prints: the JSON report on stdout with `json`, else the table; and the JSON
+  // report written to `report_path` when one is given. PERMISSION_DENIED naming the file when
+  // it cannot be written.
+  absl::Status Emit(bool json, bool with_outcomes, const std::string& report_path) const;
 };
 
 // What one recognition answered, whoever ran it (a model in this process, or the service).

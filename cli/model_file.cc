@@ -11,6 +11,7 @@
 #include <sstream>
 
 #include "absl/strings/str_cat.h"
+#include "absl/strings/str_format.h"
 #include "odu/core/calibration_queries.h"
 #include "odu/core/model_io.h"
 #include "odu/core/mutex.h"
@@ -95,30 +96,166 @@ int AnnotationThickness(const cv::Mat& image) {
   return std::max(1, static_cast<int>(std::hypot(image.cols, image.rows) / 600));
 }
 
-void DrawObject(cv::Mat* image, const std::vector<cv::Point>& outline, const cv::Rect& box,
-                const std::string& text) {
-  const int thick = AnnotationThickness(*image);
-  cv::Rect anchor = box;  // the label goes above the outline (or the box)
-  if (!outline.empty()) {
-    cv::polylines(*image, outline, /*isClosed=*/true, cv::Scalar(0, 255, 0), 2 * thick,
-                  cv::LINE_AA);
-    anchor = cv::boundingRect(outline);
-  }
-  cv::rectangle(*image, box, cv::Scalar(0, 200, 255), thick);
-  const double scale = 0.5 * thick;
-  int baseline = 0;
-  const cv::Size ts = cv::getTextSize(text, cv::FONT_HERSHEY_SIMPLEX, scale, 3 * thick, &baseline);
-  const cv::Point at(
-      std::clamp(anchor.x, 0, std::max(0, image->cols - ts.width)),
-      std::clamp(anchor.y - 5, ts.height + 2, std::max(ts.height + 2, image->rows - 2)));
-  cv::putText(*image, text, at, cv::FONT_HERSHEY_SIMPLEX, scale, cv::Scalar(0, 0, 0), 3 * thick);
-  cv::putText(*image, text, at, cv::FONT_HERSHEY_SIMPLEX, scale, cv::Scalar(255, 255, 255), thick);
+std::string AnnotationPath(const std::string& base, size_t index, size_t count) {
+  if (count == 1) return base;
+  const size_t dot = base.find_last_of('.');
+  const std::string stem = dot == std::string::npos ? base : base.substr(0, dot);
+  const std::string ext = dot == std::string::npos ? ".jpg" : base.substr(dot);
+  return absl::StrFormat("%s-%zu%s", stem, index + 1, ext);
 }
 
-void DrawUnknown(cv::Mat* image) {
+std::vector<cv::Rect> PlaceLabels(const std::vector<cv::Rect>& anchors,
+                                  const std::vector<cv::Size>& sizes, cv::Size image) {
+  std::vector<cv::Rect> placed;
+  placed.reserve(anchors.size());
+  const auto inside = [&](cv::Rect r) {
+    r.x = std::clamp(r.x, 0, std::max(0, image.width - r.width));
+    r.y = std::clamp(r.y, 0, std::max(0, image.height - r.height));
+    return r;
+  };
+  const auto free = [&](const cv::Rect& r) {
+    for (const cv::Rect& p : placed) {
+      if ((p & r).area() > 0) return false;
+    }
+    return true;
+  };
+  for (size_t i = 0; i < anchors.size(); ++i) {
+    const cv::Size ts = sizes[i];
+    const cv::Rect& a = anchors[i];
+    // Above the anchor when there is room, else just inside its top.
+    const int y0 = a.y - ts.height - 4 >= 0 ? a.y - ts.height - 4 : a.y + 4;
+    const cv::Rect first = inside(cv::Rect(a.x, y0, ts.width, ts.height));
+    cv::Rect chosen = first;
+    if (!free(first)) {
+      const int step = ts.height + 4;
+      const int steps = image.height / std::max(1, step) + 1;
+      bool found = false;
+      for (int k = 1; k <= steps && !found; ++k) {
+        for (int dir : {1, -1}) {
+          const cv::Rect r(first.x, first.y + dir * k * step, ts.width, ts.height);
+          if (r.y < 0 || r.y + r.height > image.height) continue;
+          if (free(r)) {
+            chosen = r;
+            found = true;
+            break;
+          }
+        }
+      }
+    }
+    placed.push_back(chosen);
+  }
+  return placed;
+}
+
+void DrawRecognition(cv::Mat* image, const client::Recognition& r) {
   const int thick = AnnotationThickness(*image);
-  cv::putText(*image, "unknown", cv::Point(10, 30), cv::FONT_HERSHEY_SIMPLEX, 0.8 * thick,
-              cv::Scalar(0, 0, 255), 2 * thick);
+  if (r.evidence) {
+    const std::vector<client::Keypoint>& kps = r.evidence->keypoints;
+    std::vector<bool> clustered(kps.size(), false);
+    for (size_t c = 0; c < r.evidence->clusters.size(); ++c) {
+      // Distinct hues per cluster, as in the paper's figs. 4 and 7.
+      cv::Mat hsv(1, 1, CV_8UC3, cv::Scalar(static_cast<double>((c * 47) % 180), 220, 255)), bgr;
+      cv::cvtColor(hsv, bgr, cv::COLOR_HSV2BGR);
+      const cv::Vec3b col = bgr.at<cv::Vec3b>(0, 0);
+      for (int i : r.evidence->clusters[c]) {
+        if (i < 0 || static_cast<size_t>(i) >= kps.size()) continue;  // a server's data
+        clustered[i] = true;
+        cv::circle(*image, cv::Point2f(kps[i].x, kps[i].y),
+                   std::max(3, static_cast<int>(kps[i].size / 2)),
+                   cv::Scalar(col[0], col[1], col[2]), thick, cv::LINE_AA);
+      }
+    }
+    for (size_t i = 0; i < kps.size(); ++i) {
+      if (clustered[i]) continue;
+      cv::circle(*image, cv::Point2f(kps[i].x, kps[i].y), 2, cv::Scalar(128, 128, 128), 1,
+                 cv::LINE_AA);
+    }
+    for (const client::Detection& d : r.detections) {
+      if (!d.accepted) continue;
+      for (int i : d.matched_keypoints) {
+        if (i < 0 || static_cast<size_t>(i) >= kps.size()) continue;
+        cv::circle(*image, cv::Point2f(kps[i].x, kps[i].y), 2 + thick, cv::Scalar(0, 255, 0),
+                   cv::FILLED, cv::LINE_AA);
+      }
+    }
+  }
+  std::vector<cv::Rect> anchors;
+  std::vector<cv::Size> sizes;
+  std::vector<std::string> texts;
+  const double scale = 0.5 * thick;
+  for (const client::Detection& d : r.detections) {
+    if (!d.accepted || !d.box) continue;
+    const cv::Rect box(d.box->x, d.box->y, d.box->width, d.box->height);
+    cv::Rect anchor = box;
+    if (!d.outline.empty()) {
+      std::vector<cv::Point> outline;
+      outline.reserve(d.outline.size());
+      for (const client::Point& p : d.outline) outline.emplace_back(cvRound(p.x), cvRound(p.y));
+      cv::polylines(*image, outline, /*isClosed=*/true, cv::Scalar(0, 255, 0), 2 * thick,
+                    cv::LINE_AA);
+      anchor = cv::boundingRect(outline);
+    }
+    cv::rectangle(*image, box, cv::Scalar(0, 200, 255), thick);
+    texts.push_back(absl::StrFormat("%s %.2f", d.label, d.confidence));
+    int baseline = 0;
+    const cv::Size ts =
+        cv::getTextSize(texts.back(), cv::FONT_HERSHEY_SIMPLEX, scale, 3 * thick, &baseline);
+    anchors.push_back(anchor);
+    sizes.emplace_back(ts.width, ts.height + baseline);
+  }
+  const std::vector<cv::Rect> at = PlaceLabels(anchors, sizes, image->size());
+  for (size_t i = 0; i < at.size(); ++i) {
+    const cv::Point origin(at[i].x, at[i].y + at[i].height - sizes[i].height / 4);
+    cv::putText(*image, texts[i], origin, cv::FONT_HERSHEY_SIMPLEX, scale, cv::Scalar(0, 0, 0),
+                3 * thick);
+    cv::putText(*image, texts[i], origin, cv::FONT_HERSHEY_SIMPLEX, scale,
+                cv::Scalar(255, 255, 255), thick);
+  }
+  if (r.unknown) {
+    cv::putText(*image, "unknown", cv::Point(10, 30), cv::FONT_HERSHEY_SIMPLEX, 0.8 * thick,
+                cv::Scalar(0, 0, 255), 2 * thick);
+  }
+}
+
+client::Recognition ToClientRecognition(const core::Recognition& r, bool evidence) {
+  client::Recognition out;
+  out.unknown = r.unknown;
+  out.num_keypoints = r.num_keypoints;
+  out.num_clusters = static_cast<int>(r.clusters.size());
+  out.times = {0,
+               r.times.features_ms,
+               r.times.quantize_ms,
+               r.times.cluster_ms,
+               r.times.query_ms,
+               r.times.verify_ms,
+               r.times.total_ms};
+  for (const core::Detection& d : r.objects) {
+    client::Detection& o = out.detections.emplace_back();
+    o.object_id = d.object_id;
+    o.label = d.label;
+    o.view_id = d.best_view;
+    o.score = d.score;
+    o.confidence = d.confidence;
+    o.accepted = d.accepted;
+    o.inliers = d.inliers;
+    o.matches = d.matches;
+    if (!d.box.empty()) {
+      o.box = client::Box{d.box.x, d.box.y, d.box.width, d.box.height};
+      for (const cv::Point2f& p : d.outline) o.outline.push_back(client::Point{p.x, p.y});
+    }
+    o.clusters = static_cast<int>(d.clusters.size());
+    if (evidence) o.matched_keypoints = d.matched;
+  }
+  if (evidence) {
+    client::Evidence& e = out.evidence.emplace();
+    e.keypoints.reserve(r.features.size());
+    for (const core::Keypoint& k : r.features.keypoints) {
+      e.keypoints.push_back(client::Keypoint{k.x, k.y, k.scale});
+    }
+    e.clusters = r.clusters;
+    e.radius = r.radius;
+  }
+  return out;
 }
 
 absl::Status WriteImage(const std::string& path, const cv::Mat& image) {

@@ -23,6 +23,7 @@
 #include "absl/strings/str_join.h"
 #include "auth.h"
 #include "catalog.h"
+#include "client_json.h"
 #include "cloud.h"
 #include "eval.h"
 #include "model_file.h"
@@ -125,59 +126,6 @@ void ApplyFormula(const std::string& formula, core::RecognizerOptions* r) {
       formula == "paper" ? core::RadiusFormula::kPaperEq1 : core::RadiusFormula::kOriginalCode;
 }
 
-nlohmann::json DetectionJson(const core::Detection& d) {
-  return {
-      {"label", d.label},
-      {"object_id", d.object_id},
-      {"best_view", d.best_view},
-      {"score", d.score},
-      {"confidence", d.confidence},
-      {"accepted", d.accepted},
-      {"inliers", d.inliers},
-      {"matches", d.matches},
-      {"box", {{"x", d.box.x}, {"y", d.box.y}, {"width", d.box.width}, {"height", d.box.height}}},
-      {"clusters", d.clusters}};
-}
-
-absl::Status Annotate(const cv::Mat& image, const core::Recognition& r, const std::string& path) {
-  cv::Mat canvas = image.clone();
-  const int thick = AnnotationThickness(image);
-  std::vector<bool> clustered(r.features.size(), false);
-  for (size_t c = 0; c < r.clusters.size(); ++c) {
-    // Distinct hues per cluster, as in the paper's figs. 4 and 7.
-    cv::Mat hsv(1, 1, CV_8UC3, cv::Scalar(static_cast<double>((c * 47) % 180), 220, 255)), bgr;
-    cv::cvtColor(hsv, bgr, cv::COLOR_HSV2BGR);
-    const cv::Vec3b col = bgr.at<cv::Vec3b>(0, 0);
-    for (int i : r.clusters[c]) {
-      clustered[i] = true;
-      const core::Keypoint& k = r.features.keypoints[i];
-      cv::circle(canvas, cv::Point2f(k.x, k.y), std::max(3, static_cast<int>(k.scale / 2)),
-                 cv::Scalar(col[0], col[1], col[2]), thick, cv::LINE_AA);
-    }
-  }
-  for (size_t i = 0; i < r.features.size(); ++i) {
-    if (clustered[i]) continue;
-    const core::Keypoint& k = r.features.keypoints[i];
-    cv::circle(canvas, cv::Point2f(k.x, k.y), 2, cv::Scalar(128, 128, 128), 1, cv::LINE_AA);
-  }
-  for (const core::Detection& d : r.objects) {
-    if (!d.accepted || d.box.empty()) continue;
-    std::vector<cv::Point> outline;
-    for (const cv::Point2f& p : d.outline) outline.emplace_back(cvRound(p.x), cvRound(p.y));
-    DrawObject(&canvas, outline, d.box, absl::StrFormat("%s %.2f", d.label, d.confidence));
-  }
-  if (r.unknown) DrawUnknown(&canvas);
-  return WriteImage(path, canvas);
-}
-
-std::string AnnotationPath(const std::string& base, size_t index, size_t count) {
-  if (count == 1) return base;
-  const size_t dot = base.find_last_of('.');
-  const std::string stem = dot == std::string::npos ? base : base.substr(0, dot);
-  const std::string ext = dot == std::string::npos ? ".jpg" : base.substr(dot);
-  return absl::StrFormat("%s-%zu%s", stem, index + 1, ext);
-}
-
 // Everything the command line binds to. CLI11 writes into these members while parsing, so they
 // live beside the App that refers to them. Some are shared by several subcommands (--model of
 // recognize and eval, --threads of build and calibrate, the recognizer flags, ...), as they
@@ -196,6 +144,8 @@ struct CommandLine {
   std::string model_path, annotate;
   std::vector<std::string> images;
   bool json = false;
+  bool evidence = false;  // recognize --evidence
+  bool outcomes = false;  // eval --outcomes
   int recognize_in_flight = 2;
   // eval
   CLI::App* eval = nullptr;
@@ -228,6 +178,7 @@ void AddTokenCommand(CommandLine* cl) {
   nw->add_option("--role", cl->token_role, "reader, robot or admin")
       ->required()
       ->check(CLI::IsMember({"reader", "robot", "admin"}));
+  nw->add_flag("--json", cl->json, "JSON output: {name, role, token, tokens_file_line}");
   cl->token_new = nw;
 }
 
@@ -237,9 +188,18 @@ int RunTokenNew(const CommandLine& cl) {
   }
   absl::StatusOr<std::string> token = server::NewToken();
   if (!token.ok()) return Fail(token.status());
-  std::cout << *token << "\n"
-            << server::TokenFileLine(cl.token_name, *server::ParseRole(cl.token_role), *token)
-            << "\n";
+  const std::string line =
+      server::TokenFileLine(cl.token_name, *server::ParseRole(cl.token_role), *token);
+  if (cl.json) {
+    std::cout << nlohmann::json({{"name", cl.token_name},
+                                 {"role", cl.token_role},
+                                 {"token", *token},
+                                 {"tokens_file_line", line}})
+                     .dump(2)
+              << "\n";
+    return 0;
+  }
+  std::cout << *token << "\n" << line << "\n";
   return 0;
 }
 
@@ -256,6 +216,7 @@ void AddBuildCommand(CommandLine* cl) {
       ->required();
   build->add_option("--out", cl->out_path, "model file to write")->required();
   build->add_option("--threads", cl->settings.threads, "worker threads")->capture_default_str();
+  build->add_flag("--json", cl->json, "JSON output (docs/CLI.md)");
   build
       ->add_option("--calibration", cl->settings.calibration_queries,
                    "warped catalog images used to calibrate confidences (0 = none)")
@@ -274,7 +235,9 @@ void AddRecognizeCommand(CommandLine* cl) {
   AddConnectionFlags(rec, cl->online);
   rec->add_option("images", cl->images, "image files")->required();
   rec->add_option("--annotate", cl->annotate, "write the image with clusters, boxes and labels");
-  rec->add_flag("--json", cl->json, "JSON output");
+  rec->add_flag("--json", cl->json, "JSON output: an array, one element per image (docs/CLI.md)");
+  rec->add_flag("--evidence", cl->evidence,
+                "with --json: each image's keypoints, clusters and matched keypoints too");
   AddInFlightFlag(rec, &cl->recognize_in_flight, "with the server: images");
   AddRecognizerFlags(rec, &cl->settings.recognizer, &cl->formula);
   cl->recognize = rec;
@@ -291,11 +254,12 @@ void AddEvalCommand(CommandLine* cl) {
   AddConnectionFlags(ev, cl->online);
   model_opt->excludes(catalog_opt);
   ev->add_option("--queries", cl->queries_path, "queries manifest")->required();
-  ev->add_option("--json", cl->json_out, "write the report as JSON here");
+  ev->add_flag("--json", cl->json, "print the report as JSON (docs/CLI.md) instead of the table");
+  ev->add_option("--report", cl->json_out, "also write the JSON report to this file");
   ev->add_option("--metric", cl->metric, "extra metric")->check(CLI::IsMember({"ukbench"}));
   ev->add_option("--threads", cl->eval_options.threads, "queries in parallel")
       ->capture_default_str();
-  ev->add_flag("--outcomes", cl->json, "include every query's outcome in the JSON");
+  ev->add_flag("--outcomes", cl->outcomes, "include every query's outcome in the JSON");
   AddRecognizerFlags(ev, &cl->settings.recognizer, &cl->formula);
   core::AddModelOptionFlags(ev, &cl->settings.model);  // for --catalog
   cl->eval = ev;
@@ -309,6 +273,7 @@ void AddCalibrateCommand(CommandLine* cl) {
       ->required();
   cal->add_option("--out", cl->cal_out, "model file to write (may be --model)")->required();
   cal->add_option("--threads", cl->settings.threads, "worker threads")->capture_default_str();
+  cal->add_flag("--json", cl->json, "JSON output (docs/CLI.md)");
   cl->calibrate = cal;
 }
 
@@ -364,30 +329,24 @@ int RunBuild(const CommandLine& cl, Progress& progress) {
       BuildFromCatalog(cl.catalog_path, cl.settings, progress);
   if (!model.ok()) return Fail(model.status());
   if (absl::Status s = SaveModel(**model, cl.out_path); !s.ok()) return Fail(s);
+  const core::Model& m = **model;
+  if (cl.json) {
+    std::cout << nlohmann::json({{"model", cl.out_path},
+                                 {"views", m.views().size()},
+                                 {"objects", m.labels().size()},
+                                 {"words", m.tree().NumWords()},
+                                 {"branching", m.tree().branching()},
+                                 {"levels", m.tree().levels()},
+                                 {"calibrated", m.calibration().calibrated()}})
+                     .dump(2)
+              << "\n";
+    return 0;
+  }
   std::cout << absl::StrFormat(
       "model %s: %zu views, %zu objects, %u words (K=%d, L=%d), %s confidence\n", cl.out_path,
-      (*model)->views().size(), (*model)->labels().size(), (*model)->tree().NumWords(),
-      (*model)->tree().branching(), (*model)->tree().levels(),
-      (*model)->calibration().calibrated() ? "calibrated" : "uncalibrated");
+      m.views().size(), m.labels().size(), m.tree().NumWords(), m.tree().branching(),
+      m.tree().levels(), m.calibration().calibrated() ? "calibrated" : "uncalibrated");
   return 0;
-}
-
-nlohmann::json RecognitionJson(const std::string& image, const core::Recognition& r) {
-  nlohmann::json objects = nlohmann::json::array();
-  for (const core::Detection& d : r.objects) objects.push_back(DetectionJson(d));
-  return {{"image", image},
-          {"unknown", r.unknown},
-          {"objects", objects},
-          {"keypoints", r.num_keypoints},
-          {"clusters", r.clusters.size()},
-          {"radius", r.radius},
-          {"times_ms",
-           {{"features", r.times.features_ms},
-            {"quantize", r.times.quantize_ms},
-            {"cluster", r.times.cluster_ms},
-            {"query", r.times.query_ms},
-            {"verify", r.times.verify_ms},
-            {"total", r.times.total_ms}}}};
 }
 
 void PrintRecognition(const std::string& image, const core::Recognition& r) {
@@ -421,6 +380,7 @@ int RunRecognize(const CommandLine& cl) {
     absl::StatusOr<client::RecognizeOptions> o =
         OnlineRecognizeOptions(*cl.recognize, cl.settings.recognizer);
     if (!o.ok()) return Fail(o.status());
+    o->evidence = cl.evidence;
     return RecognizeOnline(online, cl.images, cl.annotate, *o, cl.recognize_in_flight);
   }
   absl::StatusOr<std::unique_ptr<core::Model>> model = LoadModel(cl.model_path);
@@ -433,19 +393,24 @@ int RunRecognize(const CommandLine& cl) {
     if (!img.ok()) return Fail(img.status());
     absl::StatusOr<core::Recognition> r = (*model)->Recognize(*img, cl.settings.recognizer, &clock);
     if (!r.ok()) return Fail(r.status());
+    const client::Recognition answer = ToClientRecognition(*r, cl.evidence);
     if (!cl.annotate.empty()) {
-      if (absl::Status s = Annotate(*img, *r, AnnotationPath(cl.annotate, i, images.size()));
+      cv::Mat canvas = img->clone();
+      DrawRecognition(&canvas, ToClientRecognition(*r, /*evidence=*/true));
+      if (absl::Status s = WriteImage(AnnotationPath(cl.annotate, i, images.size()), canvas);
           !s.ok()) {
         return Fail(s);
       }
     }
     if (cl.json) {
-      all.push_back(RecognitionJson(images[i], *r));
+      // The server's schema; a model file has no model version and no round trip.
+      all.push_back(client::RecognitionJson(images[i], answer, /*model_version_known=*/false,
+                                            /*round_trip=*/false));
     } else {
       PrintRecognition(images[i], *r);
     }
   }
-  if (cl.json) std::cout << (images.size() == 1 ? all[0] : all).dump(2) << "\n";
+  if (cl.json) std::cout << all.dump(2) << "\n";
   return 0;
 }
 
@@ -467,8 +432,15 @@ int RunCalibrate(const CommandLine& cl, Progress& progress) {
   absl::StatusOr<size_t> samples = (*model)->Calibrate(cq, cl.settings.recognizer);
   if (!samples.ok()) return Fail(samples.status());
   if (absl::Status s = SaveModel(**model, cl.cal_out); !s.ok()) return Fail(s);
-  std::cout << absl::StrFormat("calibrated on %zu samples from %zu photos: %s\n", *samples,
-                               queries->size(), cl.cal_out);
+  if (cl.json) {
+    std::cout << nlohmann::json(
+                     {{"model", cl.cal_out}, {"samples", *samples}, {"photos", queries->size()}})
+                     .dump(2)
+              << "\n";
+  } else {
+    std::cout << absl::StrFormat("calibrated on %zu samples from %zu photos: %s\n", *samples,
+                                 queries->size(), cl.cal_out);
+  }
   return 0;
 }
 
@@ -483,7 +455,9 @@ int RunEval(const CommandLine& cl, Progress& progress) {
     absl::StatusOr<client::RecognizeOptions> o =
         OnlineRecognizeOptions(*cl.eval, cl.settings.recognizer);
     if (!o.ok()) return Fail(o.status());
-    return EvalOnline(cl.online, cl.queries_path, cl.json_out, cl.json, cl.eval_options.threads,
+    OnlineFlags online = cl.online;
+    online.json = cl.json;
+    return EvalOnline(online, cl.queries_path, cl.json_out, cl.outcomes, cl.eval_options.threads,
                       *o);
   }
   absl::StatusOr<std::vector<ManifestEntry>> queries = ReadManifest(cl.queries_path);
@@ -497,12 +471,7 @@ int RunEval(const CommandLine& cl, Progress& progress) {
   eval_options.ukbench = cl.metric == "ukbench";
   absl::StatusOr<EvalReport> report = Evaluate(**model, *queries, eval_options);
   if (!report.ok()) return Fail(report.status());
-  std::cout << report->ToTable();
-  if (!cl.json_out.empty()) {
-    std::ofstream out(cl.json_out);
-    out << report->ToJson(cl.json).dump(2) << "\n";
-    if (!out) return Fail(absl::PermissionDeniedError("cannot write " + cl.json_out));
-  }
+  if (absl::Status s = report->Emit(cl.json, cl.outcomes, cl.json_out); !s.ok()) return Fail(s);
   return 0;
 }
 
@@ -540,19 +509,15 @@ int Main(int argc, char** argv) {
   for (const std::string& flag : shared_flags) {
     if (cl.app.count(flag) == 0) continue;
     for (const CLI::App* offline : {cl.build, cl.calibrate, cl.rois, cl.token_new}) {
-      if (*offline) {
+      // --json is every command's; the rest are for a server.
+      if (*offline && flag != "--json") {
         return Fail(absl::InvalidArgumentError(
             absl::StrCat(flag, " is for the commands that talk to a server; `", offline->get_name(),
                          "` does not")));
       }
     }
-    if (*cl.eval && flag == "--json") {
-      return Fail(absl::InvalidArgumentError(
-          "eval writes its JSON report to a file: `eval ... --json FILE`"));
-    }
   }
-  // --json before the command: the flag of recognize and the cloud commands too (eval's --json
-  // takes a file and was refused above).
+  // --json before the command: the flag of every command's own.
   if (cl.online.json) cl.json = cl.cloud.json = true;
   // Before any work (a server call, a model load): an --annotate the end could not write.
   for (const std::string* annotate : {&cl.annotate, &cl.cloud.annotate}) {

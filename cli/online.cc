@@ -14,6 +14,7 @@
 
 #include "absl/strings/str_format.h"
 #include "catalog.h"
+#include "client_json.h"
 #include "eval.h"
 #include "model_file.h"
 #include "odu/client/client.h"
@@ -100,31 +101,6 @@ absl::StatusOr<std::vector<ManifestEntry>> ImportEntries(const std::string& sour
   return out;
 }
 
-nlohmann::json ToJson(const client::Detection& d) {
-  nlohmann::json j = {
-      {"label", d.label},     {"object_id", d.object_id},   {"view_id", d.view_id},
-      {"score", d.score},     {"confidence", d.confidence}, {"accepted", d.accepted},
-      {"inliers", d.inliers}, {"matches", d.matches},       {"clusters", d.clusters}};
-  if (d.box) {
-    j["box"] = {
-        {"x", d.box->x}, {"y", d.box->y}, {"width", d.box->width}, {"height", d.box->height}};
-  }
-  if (!d.outline.empty()) {
-    nlohmann::json outline = nlohmann::json::array();
-    for (const client::Point& p : d.outline) outline.push_back({p.x, p.y});
-    j["outline"] = outline;
-  }
-  return j;
-}
-
-nlohmann::json ToJson(const client::ModelStats& m) {
-  return {{"version", m.version}, {"branching", m.branching},
-          {"levels", m.levels},   {"seed", m.seed},
-          {"words", m.words},     {"views", m.views},
-          {"objects", m.objects}, {"training_descriptors", m.training_descriptors},
-          {"sha256", m.sha256},   {"build_seconds", m.build_seconds}};
-}
-
 int Import(client::Client& c, const OnlineFlags& f) {
   absl::StatusOr<std::vector<ManifestEntry>> entries = ImportEntries(f.import_source);
   if (!entries.ok()) return Fail(entries.status());
@@ -198,13 +174,7 @@ int AddViews(client::Client& cl, const OnlineFlags& f) {
       return Fail(absl::Status(r.status().code(), path + ": " + std::string(r.status().message())));
     }
     if (f.json) {
-      all.push_back({{"image", path},
-                     {"view_id", r->view_id},
-                     {"object_id", r->object_id},
-                     {"duplicate", r->duplicate},
-                     {"model_version", r->model_version},
-                     {"keypoints", r->num_keypoints},
-                     {"request_id", r->request_id}});
+      all.push_back(client::AddViewJson(path, *r));
     } else {
       std::cout << absl::StrFormat("%s: view %llu of \"%s\"%s, %d keypoints, model %lld\n", path,
                                    static_cast<unsigned long long>(r->view_id), f.label,
@@ -231,7 +201,7 @@ int Retrain(client::Client& cl, const OnlineFlags& f) {
   progress.Done();
   if (!m.ok()) return Fail(m.status());
   if (f.json) {
-    std::cout << ToJson(*m).dump(2) << "\n";
+    std::cout << client::ModelStatsJson(*m).dump(2) << "\n";
   } else {
     std::cout << absl::StrFormat(
         "model %lld: %llu views, %llu objects, %llu words (K=%d, L=%d), %.1f s\n",
@@ -256,7 +226,7 @@ int ListObjects(client::Client& cl, const OnlineFlags& f) {
   nlohmann::json all = nlohmann::json::array();
   for (const client::ObjectInfo& o : *r) {
     if (f.json) {
-      all.push_back({{"object_id", o.object_id}, {"label", o.label}, {"views", o.num_views}});
+      all.push_back(client::ObjectJson(o));
     } else {
       std::cout << absl::StrFormat("%6llu  %-40s %llu views\n",
                                    static_cast<unsigned long long>(o.object_id), o.label,
@@ -274,14 +244,7 @@ int ListViews(client::Client& cl, const OnlineFlags& f) {
   nlohmann::json all = nlohmann::json::array();
   for (const client::ViewInfo& v : r->second) {
     if (f.json) {
-      all.push_back({{"view_id", v.view_id},
-                     {"request_id", v.request_id},
-                     {"source", v.source},
-                     {"robot_id", v.robot_id},
-                     {"width", v.image_width},
-                     {"height", v.image_height},
-                     {"keypoints", v.num_keypoints},
-                     {"created_at_unix_ms", v.created_at_unix_ms}});
+      all.push_back(client::ViewJson(v));
     } else {
       std::cout << absl::StrFormat("%8llu  %dx%d  %4d keypoints  %s  %s\n",
                                    static_cast<unsigned long long>(v.view_id), v.image_width,
@@ -316,20 +279,7 @@ int Stats(client::Client& cl, const OnlineFlags& f) {
   absl::StatusOr<client::ServerStats> s = cl.GetStats();
   if (!s.ok()) return Fail(s.status());
   if (f.json) {
-    std::cout << nlohmann::json({{"objects", s->objects},
-                                 {"views", s->views},
-                                 {"words", s->words},
-                                 {"model_version", s->model_version},
-                                 {"index_memory_bytes", s->index_memory_bytes},
-                                 {"uptime_seconds", s->uptime_seconds},
-                                 {"retrain_running", s->retrain_running},
-                                 {"retrain_phase", s->retrain_progress.phase},
-                                 {"recognize_calls", s->recognize_calls},
-                                 {"add_view_calls", s->add_view_calls},
-                                 {"calls_by_identity", s->calls_by_identity},
-                                 {"calls_by_robot", s->calls_by_robot}})
-                     .dump(2)
-              << "\n";
+    std::cout << client::StatsJson(*s).dump(2) << "\n";
   } else {
     std::cout << absl::StrFormat(
         "%llu objects, %llu views, model %lld (%llu words), index %.1f MB, up %.0f s, "
@@ -533,8 +483,10 @@ int RecognizeOnline(const OnlineFlags& f, const std::vector<std::string>& images
     if (!bytes.ok()) return Fail(bytes.status());
     files.push_back(*std::move(bytes));
   }
-  absl::StatusOr<std::vector<absl::StatusOr<client::Recognition>>> results = (*c)->RecognizeAll(
-      std::vector<std::string_view>(files.begin(), files.end()), options, in_flight);
+  client::RecognizeOptions o = options;
+  o.evidence = o.evidence || !annotate.empty();  // --annotate draws it
+  absl::StatusOr<std::vector<absl::StatusOr<client::Recognition>>> results =
+      (*c)->RecognizeAll(std::vector<std::string_view>(files.begin(), files.end()), o, in_flight);
   if (!results.ok()) return Fail(results.status());
   nlohmann::json all = nlohmann::json::array();
   for (size_t i = 0; i < images.size(); ++i) {
@@ -545,34 +497,20 @@ int RecognizeOnline(const OnlineFlags& f, const std::vector<std::string>& images
     }
     if (!annotate.empty()) {
       cv::Mat img = cv::imread(images[i], cv::IMREAD_COLOR);
-      for (const client::Detection& d : r->detections) {
-        if (!d.accepted || !d.box) continue;
-        std::vector<cv::Point> outline;
-        outline.reserve(d.outline.size());
-        for (const client::Point& p : d.outline) outline.emplace_back(cvRound(p.x), cvRound(p.y));
-        DrawObject(&img, outline, cv::Rect(d.box->x, d.box->y, d.box->width, d.box->height),
-                   absl::StrFormat("%s %.2f", d.label, d.confidence));
+      DrawRecognition(&img, *r);
+      if (absl::Status s = WriteImage(AnnotationPath(annotate, i, images.size()), img); !s.ok()) {
+        return Fail(s);
       }
-      if (r->unknown) DrawUnknown(&img);
-      std::string out = annotate;
-      if (images.size() > 1) {
-        const size_t dot = annotate.find_last_of('.');
-        out = absl::StrFormat("%s-%zu%s", annotate.substr(0, dot), i + 1,
-                              dot == std::string::npos ? ".jpg" : annotate.substr(dot));
-      }
-      if (absl::Status s = WriteImage(out, img); !s.ok()) return Fail(s);
     }
     if (f.json) {
-      nlohmann::json objects = nlohmann::json::array();
-      for (const client::Detection& d : r->detections) objects.push_back(ToJson(d));
-      all.push_back({{"image", images[i]},
-                     {"unknown", r->unknown},
-                     {"objects", objects},
-                     {"model_version", r->model_version},
-                     {"keypoints", r->num_keypoints},
-                     {"clusters", r->num_clusters},
-                     {"server_ms", r->times.total_ms},
-                     {"round_trip_ms", r->round_trip_ms}});
+      if (options.evidence) {
+        all.push_back(client::RecognitionJson(images[i], *r));
+      } else {  // asked for --annotate's drawing only
+        client::Recognition plain = *r;
+        plain.evidence.reset();
+        for (client::Detection& d : plain.detections) d.matched_keypoints.clear();
+        all.push_back(client::RecognitionJson(images[i], plain));
+      }
       continue;
     }
     std::cout << images[i] << ": " << (r->unknown ? "unknown" : "") << "\n";
@@ -590,12 +528,13 @@ int RecognizeOnline(const OnlineFlags& f, const std::vector<std::string>& images
                                  static_cast<long long>(r->model_version), r->num_keypoints,
                                  r->times.total_ms, r->round_trip_ms);
   }
-  if (f.json) std::cout << (images.size() == 1 ? all[0] : all).dump(2) << "\n";
+  if (f.json) std::cout << all.dump(2) << "\n";
   return 0;
 }
 
-int EvalOnline(const OnlineFlags& f, const std::string& queries_path, const std::string& json_out,
-               bool with_outcomes, int threads, const client::RecognizeOptions& options) {
+int EvalOnline(const OnlineFlags& f, const std::string& queries_path,
+               const std::string& report_path, bool with_outcomes, int threads,
+               const client::RecognizeOptions& options) {
   absl::StatusOr<std::unique_ptr<client::Client>> c = Connect(f);
   if (!c.ok()) return Fail(c.status());
   absl::StatusOr<std::vector<ManifestEntry>> queries = ReadManifest(queries_path);
@@ -623,12 +562,7 @@ int EvalOnline(const OnlineFlags& f, const std::string& queries_path, const std:
         return a;
       });
   if (!report.ok()) return Fail(report.status());
-  std::cout << report->ToTable();
-  if (!json_out.empty()) {
-    std::ofstream out(json_out);
-    out << report->ToJson(with_outcomes).dump(2) << "\n";
-    if (!out) return Fail(absl::PermissionDeniedError("cannot write " + json_out));
-  }
+  if (absl::Status s = report->Emit(f.json, with_outcomes, report_path); !s.ok()) return Fail(s);
   return 0;
 }
 

@@ -70,10 +70,11 @@ int RunOnline(const CLI::App& command, const OnlineFlags& flags);
 int RecognizeOnline(const OnlineFlags& flags, const std::vector<std::string>& images,
                     const std::string& annotate, const client::RecognizeOptions& options,
                     int in_flight);
-// `eval --queries Q` against the server; prints the same report as the offline eval. Each
-// query is sent with `options` (its top_n raised to at least 5 for the report's recall@5).
+// `eval --queries Q` against the server; prints the same report as the offline eval (JSON with
+// flags.json; also written to `report_path` when given). Each query is sent with `options` (its
+// top_n raised to at least 5 for the report's recall@5).
 int EvalOnline(const OnlineFlags& flags, const std::string& queries_path,
-               const std::string& json_out, bool with_outcomes, int threads,
+               const std::string& report_path, bool with_outcomes, int threads,
                const client::RecognizeOptions& options);
 
 }  // namespace odu::cli

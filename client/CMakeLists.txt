@@ -35,6 +35,13 @@ if(TARGET odu_proto)
   add_library(odu_client_objects OBJECT src/client.cc src/learn.cc)
   odu_client_libraries(odu_client client odufinder-client
                        odu_proto odu_concurrency gRPC::grpc++ absl::strings absl::str_format)
+  # odu_client_json: the JSON of the client's types, one schema for the CLI (online and offline)
+  # and the server's HTTP API (docs/CLI.md); and src/in_process.h, a Client over the server's
+  # own in-process channel (the HTTP gateway). Internal: not installed.
+  add_library(odu_client_json STATIC src/client_json.cc)
+  target_include_directories(odu_client_json PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/src)
+  target_link_libraries(odu_client_json PUBLIC odu_client nlohmann_json::nlohmann_json gRPC::grpc++
+                                        PRIVATE odu_warnings)
 endif()
 
 # ---------------------------------------------------------------------------------------------

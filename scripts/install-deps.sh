@@ -13,6 +13,7 @@ PACKAGES=(
   libturbojpeg0-dev prometheus-cpp-dev
   libpq-dev postgresql-15 postgresql-client-15
   clang-14 clang-format clang-tidy-14
+  libcpp-httplib-dev
 )
 missing=()
 for p in "${PACKAGES[@]}"; do

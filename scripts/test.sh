@@ -19,6 +19,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/install-deps.sh
+bash scripts/install-web-test.sh  # Chromium and playwright-core for the web page's test
 checks="${ODU_CHECKS:-format dev asan clang fuzz}"
 preset="${ODU_PRESET:-dev}"
 timings=()

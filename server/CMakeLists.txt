@@ -37,8 +37,28 @@ target_link_libraries(odu_server
   PRIVATE absl::str_format
   PRIVATE odu_warnings)
 
+# The HTTP/JSON API and the operators' page (http_api.h): Debian's cpp-httplib (a compiled
+# library there, with OpenSSL), over the client library on the server's in-process channel. The
+# page's files (web/) are compiled in, so the server is one file to deploy.
+pkg_check_modules(HTTPLIB REQUIRED IMPORTED_TARGET cpp-httplib)
+file(READ ${CMAKE_CURRENT_SOURCE_DIR}/web/index.html ODU_WEB_INDEX_HTML)
+file(READ ${CMAKE_CURRENT_SOURCE_DIR}/web/app.js ODU_WEB_APP_JS)
+foreach(text ODU_WEB_INDEX_HTML ODU_WEB_APP_JS)
+  if("${${text}}" MATCHES "\\)odu_web\"")
+    message(FATAL_ERROR "server/web: a file holds the raw-string end )odu_web\"")
+  endif()
+endforeach()
+set_property(DIRECTORY APPEND PROPERTY CMAKE_CONFIGURE_DEPENDS
+             ${CMAKE_CURRENT_SOURCE_DIR}/web/index.html ${CMAKE_CURRENT_SOURCE_DIR}/web/app.js)
+configure_file(web/web_assets.h.in ${CMAKE_CURRENT_BINARY_DIR}/generated/web_assets.h @ONLY)
+add_library(odu_http STATIC src/http_api.cc)
+target_include_directories(odu_http PRIVATE ${CMAKE_CURRENT_BINARY_DIR}/generated)
+target_link_libraries(odu_http
+  PUBLIC odu_auth odu_input_check odu_client_json gRPC::grpc++ absl::statusor
+  PRIVATE PkgConfig::HTTPLIB spdlog::spdlog absl::strings odu_warnings)
+
 add_executable(odufinder-server src/main.cc)
-target_link_libraries(odufinder-server PRIVATE odu_server CLI11::CLI11 gRPC::grpc++_reflection absl::str_format OpenSSL::Crypto
+target_link_libraries(odufinder-server PRIVATE odu_server odu_http CLI11::CLI11 gRPC::grpc++_reflection absl::str_format OpenSSL::Crypto
                                                odu_warnings)
 
 add_executable(input_check_test src/input_check_test.cc)

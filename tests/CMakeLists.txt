@@ -145,3 +145,23 @@ add_test(NAME install_client
          COMMAND ${CMAKE_CURRENT_SOURCE_DIR}/install_test.sh ${CMAKE_BINARY_DIR} ${CMAKE_SOURCE_DIR}
                  $<TARGET_FILE:odufinder-server>)
 set_tests_properties(install_client PROPERTIES TIMEOUT 600 COST 30)
+
+# The HTTP/JSON API (server --http-listen, docs/HTTP.md) against real servers: open, and HTTPS
+# with tokens. Debian's python (python3-opencv) and the standard library only.
+find_program(ODU_DEBIAN_PYTHON NAMES python3 PATHS /usr/bin NO_DEFAULT_PATH)
+add_test(NAME http_api
+         COMMAND ${ODU_DEBIAN_PYTHON} -m unittest -v http_api_test
+         WORKING_DIRECTORY ${CMAKE_CURRENT_SOURCE_DIR})
+set_tests_properties(http_api PROPERTIES
+  TIMEOUT 600 COST 20 LABELS http
+  ENVIRONMENT "ODU_SERVER_BIN=$<TARGET_FILE:odufinder-server>;ODU_CLI_BIN=$<TARGET_FILE:odufinder>;ODU_SOURCE_DIR=${CMAKE_SOURCE_DIR};ODU_OPENCV_SAMPLES=${ODU_OPENCV_SAMPLES};PYTHONDONTWRITEBYTECODE=1")
+
+# The operators' page in headless Chromium (Debian's /usr/bin/chromium) driven by playwright-core
+# (tests/web, installed by scripts/install-web-test.sh): skipped with a message when Chromium
+# or playwright-core is absent. Screenshots go to web-artifacts/ in the build folder.
+add_test(NAME web_page
+         COMMAND node ${CMAKE_CURRENT_SOURCE_DIR}/web/page_test.mjs
+         WORKING_DIRECTORY ${CMAKE_BINARY_DIR})
+set_tests_properties(web_page PROPERTIES
+  TIMEOUT 600 COST 20 LABELS http SKIP_RETURN_CODE 77
+  ENVIRONMENT "ODU_SERVER_BIN=$<TARGET_FILE:odufinder-server>;ODU_OPENCV_SAMPLES=${ODU_OPENCV_SAMPLES};ODU_WEB_ARTIFACTS=${CMAKE_BINARY_DIR}/web-artifacts")

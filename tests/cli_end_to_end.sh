@@ -23,6 +23,32 @@ grep -q "6 views, 6 objects" "$work/build.txt" || fail "build summary: $(cat "$w
 grep -q '"label": "box"' "$work/r.json" || fail "box not recognized: $(head -c 600 "$work/r.json")"
 grep -q '"unknown": false' "$work/r.json" || fail "box_in_scene called unknown"
 [ -s "$work/a.jpg" ] || fail "no annotated image"
+# One schema (docs/CLI.md): an array, one element per image, the server's field names; the
+# evidence when asked.
+"$bin" recognize --model "$work/m.odumodel" "$samples/box_in_scene.png" --json --evidence \
+  > "$work/re.json" || fail "recognize --evidence exited $?"
+python3 - "$work" <<'PY' || fail "recognize --json schema: $(head -c 600 "$work/re.json")"
+import json, sys
+w = sys.argv[1]
+plain = json.load(open(w + "/r.json"))
+assert isinstance(plain, list) and len(plain) == 1, type(plain)
+r = plain[0]
+assert set(r) == {"image", "unknown", "objects", "model_version", "keypoints", "clusters",
+                  "times_ms", "round_trip_ms"}, sorted(r)
+assert r["model_version"] is None and r["round_trip_ms"] is None
+assert isinstance(r["clusters"], int)
+best = r["objects"][0]
+assert {"label", "object_id", "view_id", "score", "confidence", "accepted", "inliers",
+        "matches", "clusters", "box", "outline"} == set(best), sorted(best)
+ev = json.load(open(w + "/re.json"))[0]["evidence"]
+assert len(ev["keypoints"]) == r["keypoints"] and len(ev["clusters"]) == r["clusters"]
+m = json.load(open(w + "/re.json"))[0]["objects"][0]["matched_keypoints"]
+assert len(m) == best["inliers"] and all(0 <= k < len(ev["keypoints"]) for k in m)
+PY
+"$bin" build --catalog "$work/catalog.tsv" --out "$work/m2.odumodel" --k 8 --levels 4 --calibration 0 --json \
+  > "$work/build.json" || fail "build --json exited $?"
+python3 -c "import json,sys; b=json.load(open(sys.argv[1])); assert b['views'] == 6 and b['objects'] == 6, b" \
+  "$work/build.json" || fail "build --json: $(cat "$work/build.json")"
 
 {
   printf 'path\tlabel\n'
@@ -30,7 +56,7 @@ grep -q '"unknown": false' "$work/r.json" || fail "box_in_scene called unknown"
   printf '%s\tgraf1\n' "$samples/graf3.png"
   printf '%s\t__unknown__\n' "$samples/squirrel_cls.jpg"
 } > "$work/queries.tsv"
-"$bin" eval --model "$work/m.odumodel" --queries "$work/queries.tsv" --json "$work/e.json" \
+"$bin" eval --model "$work/m.odumodel" --queries "$work/queries.tsv" --report "$work/e.json" \
   > "$work/eval.txt" || fail "eval exited $?"
 for key in queries recall_at_1 recall_at_5 false_accept_rate false_reject_rate median_ms p95_ms; do
   grep -q "\"$key\"" "$work/e.json" || fail "eval JSON lacks $key"

@@ -73,7 +73,7 @@ import json, sys
 w = sys.argv[1]
 answers = json.load(open(w + "/r3.json"))
 names = ("box_in_scene.png", "box.png", "graf3.png")
-alone = [json.load(open(w + "/one-" + n + ".json"))["keypoints"] for n in names]
+alone = [json.load(open(w + "/one-" + n + ".json"))[0]["keypoints"] for n in names]
 assert [a["keypoints"] for a in answers] == alone, ([a["keypoints"] for a in answers], alone)
 assert len(set(alone)) == 3, alone
 assert [a["image"].rsplit("/", 1)[1] for a in answers] == list(names)
@@ -89,9 +89,37 @@ set -e
   printf '%s\tgraf1\n' "$samples/graf3.png"
   printf '%s\tleuvenA\n' "$samples/leuvenB.jpg"
 } > "$work/queries.tsv"
-"$cli" eval --server "$S" --queries "$work/queries.tsv" --json "$work/eval.json" > "$work/eval.txt" \
+"$cli" eval --server "$S" --queries "$work/queries.tsv" --report "$work/eval.json" > "$work/eval.txt" \
   || fail "eval exited $?"
 grep -q '"recall_at_1": 1' "$work/eval.json" || fail "online eval: $(cat "$work/eval.txt")"
+"$cli" eval --server "$S" --queries "$work/queries.tsv" --json > "$work/eval-stdout.json" \
+  || fail "eval --json exited $?"
+python3 -c "import json,sys; r=json.load(open(sys.argv[1])); assert r['recall_at_1'] == 1, r" \
+  "$work/eval-stdout.json" || fail "eval --json on stdout: $(head -c 300 "$work/eval-stdout.json")"
+# One schema online and offline (docs/CLI.md): the same fields, a model file's answer differing
+# only in having no model version and no round trip; the evidence when asked.
+"$cli" build --catalog "$work/catalog.tsv" --out "$work/m.odumodel" --k 8 --levels 4 \
+  --max-keypoints 600 --upsample-first-octave false --calibration 0 > /dev/null || fail "offline build"
+"$cli" recognize --model "$work/m.odumodel" "$samples/box_in_scene.png" --json --evidence \
+  > "$work/off.json" || fail "offline recognize"
+"$cli" recognize --server "$S" "$samples/box_in_scene.png" --json --evidence \
+  > "$work/on.json" || fail "online recognize --evidence"
+python3 - "$work" <<'PY' || fail "online and offline JSON differ: $(head -c 400 "$work/on.json")"
+import json, sys
+w = sys.argv[1]
+off, on = json.load(open(w + "/off.json")), json.load(open(w + "/on.json"))
+assert isinstance(off, list) and isinstance(on, list) and len(off) == len(on) == 1
+off, on = off[0], on[0]
+assert set(off) == set(on), (sorted(off), sorted(on))
+assert set(off["objects"][0]) == set(on["objects"][0]), (off["objects"][0], on["objects"][0])
+assert set(off["evidence"]) == set(on["evidence"]) == {"keypoints", "clusters", "radius"}
+assert set(off["times_ms"]) == set(on["times_ms"])
+assert on["model_version"] == 1 and off["model_version"] is None
+assert on["objects"][0]["label"] == off["objects"][0]["label"] == "box"
+best = on["objects"][0]
+assert len(best["matched_keypoints"]) == best["inliers"]
+assert len(on["evidence"]["keypoints"]) == on["keypoints"]
+PY
 
 # One CLI (issue 15). add-view of an imported file adds nothing (the same request id as
 # import's), and a view's source is the file it came from.
@@ -210,7 +238,7 @@ if [ -n "$data" ] && [ -f "$data/smvs-dvd/catalog.tsv" ]; then
   q1=$(sed -n 2p "$work/smvs-q.tsv" | cut -f1)
   "$cli" recognize --server "$S" "$q1" --json > "$work/smvs-r.json" || fail "smvs recognize exited $?"
   grep -q '"label": "dvd-001"' "$work/smvs-r.json" || fail "smvs recognize: $(head -c 300 "$work/smvs-r.json")"
-  "$cli" eval --server "$S" --queries "$work/smvs-q.tsv" --json "$work/smvs.json" > "$work/smvs.txt"
+  "$cli" eval --server "$S" --queries "$work/smvs-q.tsv" --report "$work/smvs.json" > "$work/smvs.txt"
   cat "$work/smvs.txt"
   python3 -c "import json,sys; r=json.load(open('$work/smvs.json'))['recall_at_1']; sys.exit(0 if r>=0.9 else 1)" \
     || fail "smvs subset recall@1 below 0.9: $(cat "$work/smvs.txt")"

@@ -21,6 +21,7 @@
 #include "absl/strings/str_split.h"
 #include "channel_target.h"
 #include "grpc/health/v1/health.grpc.pb.h"
+#include "in_process.h"
 #include "odu/core/address.h"
 #include "odu/core/mutex.h"
 #include "odu/core/thread_pool.h"
@@ -82,6 +83,7 @@ Detection FromProto(const v1::Detection& d) {
   out.outline.reserve(d.outline_size());
   for (const v1::Point& p : d.outline()) out.outline.push_back(Point{p.x(), p.y()});
   out.clusters = d.clusters();
+  out.matched_keypoints.assign(d.matched_keypoints().begin(), d.matched_keypoints().end());
   return out;
 }
 
@@ -402,6 +404,16 @@ absl::StatusOr<std::unique_ptr<Client>> Client::Connect(const ClientOptions& opt
   return std::unique_ptr<Client>(new Client(std::move(impl)));
 }
 
+std::unique_ptr<Client> internal::ChannelAccess::Over(std::shared_ptr<grpc::Channel> channel,
+                                                      const ClientOptions& options) {
+  auto impl = std::make_unique<Client::Impl>();
+  impl->options = options;
+  impl->channel = std::move(channel);
+  impl->stub = v1::Odufinder::NewStub(impl->channel);
+  impl->health = grpc::health::v1::Health::NewStub(impl->channel);
+  return std::unique_ptr<Client>(new Client(std::move(impl)));
+}
+
 absl::StatusOr<Recognition> Client::Recognize(std::string_view image,
                                               const RecognizeOptions& options) {
   v1::RecognizeRequest req;
@@ -412,6 +424,7 @@ absl::StatusOr<Recognition> Client::Recognize(std::string_view image,
   for (const std::string& l : options.scope) req.add_scope(l);
   req.set_robot_id(options.robot_id);
   if (options.min_confidence) req.set_min_confidence(*options.min_confidence);
+  req.set_include_evidence(options.evidence);
   v1::RecognizeResponse resp;
   const double t0 = NowMs();
   grpc::Status s = impl_->WithRetry(options.deadline_s, [&](grpc::ClientContext* ctx) {
@@ -429,6 +442,17 @@ absl::StatusOr<Recognition> Client::Recognize(std::string_view image,
   out.times = {t.decode_ms(), t.features_ms(), t.quantize_ms(), t.cluster_ms(),
                t.query_ms(),  t.verify_ms(),   t.total_ms()};
   out.round_trip_ms = NowMs() - t0;
+  if (resp.has_evidence()) {
+    Evidence& e = out.evidence.emplace();
+    e.keypoints.reserve(resp.evidence().keypoints_size());
+    for (const v1::Keypoint& k : resp.evidence().keypoints()) {
+      e.keypoints.push_back(Keypoint{k.x(), k.y(), k.size()});
+    }
+    for (const v1::Cluster& c : resp.evidence().clusters()) {
+      e.clusters.emplace_back(c.keypoints().begin(), c.keypoints().end());
+    }
+    e.radius = resp.evidence().radius();
+  }
   return out;
 }
 
@@ -627,6 +651,18 @@ absl::StatusOr<uint64_t> Client::Backup(const std::string& name) {
     return s;
   }
   return resp.bytes();
+}
+
+absl::StatusOr<ViewImage> Client::GetViewImage(uint64_t view_id, int max_side) {
+  v1::GetViewImageRequest req;
+  req.set_view_id(view_id);
+  req.set_max_side(max_side);
+  v1::GetViewImageResponse resp;
+  if (absl::Status s = impl_->Unary(&v1::Odufinder::Stub::GetViewImage, req, &resp); !s.ok()) {
+    return s;
+  }
+  return ViewImage{std::move(*resp.mutable_jpeg()), resp.width(), resp.height(),
+                   resp.stored_width(), resp.stored_height()};
 }
 
 absl::StatusOr<bool> Client::Health() {

@@ -503,6 +503,7 @@ absl::Status Model::VerifyCandidate(const FeatureSet& query, uint64_t view_id,
       d.best_view = view_id;
       d.box = r.box;
       d.outline = r.corners;
+      d.matched = std::move(r.inlier_query_indices);
     }
   }
   return absl::OkStatus();

@@ -55,11 +55,10 @@ std::optional<Role> ParseRole(std::string_view name) {
 
 std::optional<Role> RequiredRole(std::string_view method) {
   static constexpr std::pair<std::string_view, Role> kMethods[] = {
-      {"Recognize", Role::kReader},    {"ListObjects", Role::kReader},
-      {"GetObject", Role::kReader},    {"GetStats", Role::kReader},
-      {"AddView", Role::kRobot},       {"Retrain", Role::kAdmin},
-      {"CancelRetrain", Role::kAdmin}, {"DeleteView", Role::kAdmin},
-      {"DeleteObject", Role::kAdmin},  {"Backup", Role::kAdmin},
+      {"Recognize", Role::kReader},   {"ListObjects", Role::kReader},  {"GetObject", Role::kReader},
+      {"GetStats", Role::kReader},    {"GetViewImage", Role::kReader}, {"AddView", Role::kRobot},
+      {"Retrain", Role::kAdmin},      {"CancelRetrain", Role::kAdmin}, {"DeleteView", Role::kAdmin},
+      {"DeleteObject", Role::kAdmin}, {"Backup", Role::kAdmin},
   };
   for (const auto& [name, role] : kMethods) {
     if (name == method) return role;

@@ -19,7 +19,7 @@ using ::testing::HasSubstr;
 using ::testing::Not;
 
 TEST(Roles, EveryMethodNeedsTheRoleTheIssueNames) {
-  for (const char* m : {"Recognize", "ListObjects", "GetObject", "GetStats"}) {
+  for (const char* m : {"Recognize", "ListObjects", "GetObject", "GetStats", "GetViewImage"}) {
     EXPECT_EQ(RequiredRole(m), Role::kReader) << m;
   }
   EXPECT_EQ(RequiredRole("AddView"), Role::kRobot);

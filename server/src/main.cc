@@ -38,6 +38,7 @@
 #include "auth.h"
 #include "backup_dir.h"
 #include "health.h"
+#include "http_api.h"
 #include "log_format.h"
 #include "metrics.h"
 #include "odu/core/address.h"
@@ -96,6 +97,8 @@ struct ServerFlags {
   std::string audit_log;
   std::string metrics_listen;
   bool metrics_public = false;
+  std::string http_listen, http_port_file;
+  int http_threads = 8;
   // Connections (transport.h), in the flags' units.
   double min_client_ping_s = 5, keepalive_s = 60, keepalive_timeout_s = 20;
   double max_connection_idle_s = 1800, max_connection_age_s = 0, max_connection_age_grace_s = 300;
@@ -153,6 +156,15 @@ void AddServerFlags(CLI::App* app, ServerFlags* f) {
   app->add_flag("--metrics-public", f->metrics_public,
                 "allow --metrics-listen on a non-loopback address (plain HTTP, no tokens: anyone "
                 "who reaches it reads call counts and caller names)");
+  app->add_option("--http-listen", f->http_listen,
+                  "serve the HTTP/JSON API and the operators' page at HOST:PORT (port 0 = any "
+                  "free port; off without it): HTTPS with --tls-cert, the same tokens and roles "
+                  "as gRPC (docs/HTTP.md); plaintext beyond loopback needs --insecure");
+  app->add_option("--http-port-file", f->http_port_file,
+                  "write the HTTP port to this file once serving");
+  app->add_option("--http-threads", f->http_threads, "HTTP requests served at once")
+      ->check(CLI::Range(1, 256))
+      ->capture_default_str();
   app->add_option("--log-format", f->log_format, "text, or json: one JSON object per call")
       ->check(CLI::IsMember({"text", "json"}))
       ->capture_default_str();
@@ -408,6 +420,14 @@ absl::Status CheckTransport(const ServerFlags& f) {
       if (absl::Status s = CheckPem(f.tls_client_ca, "--tls-client-ca", false); !s.ok()) return s;
     }
   }
+  if (!f.http_listen.empty() && f.tls_cert.empty() &&
+      !odu::core::IsLoopbackAddress(f.http_listen) && !f.insecure) {
+    return absl::InvalidArgumentError(absl::StrCat(
+        "--http-listen ", f.http_listen,
+        " is not a loopback address and there is no TLS: anyone on the network could read "
+        "tokens and call it in plaintext. Give --tls-cert and --tls-key (the HTTP API serves "
+        "HTTPS with them), listen on 127.0.0.1, or pass --insecure on a network you trust"));
+  }
   if (f.tls_cert.empty() && !odu::core::IsLoopbackAddress(f.listen) && !f.insecure) {
     return absl::InvalidArgumentError(absl::StrCat(
         "--listen ", f.listen,
@@ -631,6 +651,36 @@ int Main(int argc, char** argv) {
     std::rename((flags.port_file + ".tmp").c_str(), flags.port_file.c_str());
   }
 
+  std::unique_ptr<odu::server::HttpApi> http;
+  if (!flags.http_listen.empty()) {
+    odu::server::HttpOptions h;
+    h.listen = flags.http_listen;
+    h.tls_cert = flags.tls_cert;
+    h.tls_key = flags.tls_key;
+    h.tls_client_ca = flags.tls_client_ca;
+    h.max_body_bytes = std::min<size_t>(flags.service.image_limits.max_bytes,
+                                        static_cast<size_t>(flags.max_message_bytes));
+    h.threads = flags.http_threads;
+    h.json_logs = log.json;
+    grpc::ChannelArguments args;
+    args.SetMaxReceiveMessageSize(static_cast<int>(flags.max_message_bytes));
+    args.SetMaxSendMessageSize(static_cast<int>(flags.max_message_bytes));
+    absl::StatusOr<std::unique_ptr<odu::server::HttpApi>> started =
+        odu::server::HttpApi::Start(h, server->InProcessChannel(args), log.logger);
+    if (!started.ok()) {
+      DrainAndStop(0, **svc, health, *server, log);
+      return Fail(started.status(), 2);
+    }
+    http = *std::move(started);
+    std::string host = flags.http_listen.substr(0, flags.http_listen.rfind(':'));
+    log.Info(absl::StrCat("HTTP API and page on ", http->tls() ? "https://" : "http://", host, ":",
+                          http->port(), "/"));
+    if (!flags.http_port_file.empty()) {
+      std::ofstream(flags.http_port_file + ".tmp") << http->port() << "\n";
+      std::rename((flags.http_port_file + ".tmp").c_str(), flags.http_port_file.c_str());
+    }
+  }
+
   int sig = 0;
   StorageWatch storage_watch(*storage, health, log);
   for (;;) {
@@ -660,6 +710,8 @@ int Main(int argc, char** argv) {
     }
   }
   log.Info(std::string("signal ") + (sig == SIGTERM ? "SIGTERM" : "SIGINT") + ": draining");
+  // HTTP first: its requests in flight are answered while the gRPC service still serves them.
+  if (http) http->Stop();
   DrainAndStop(flags.drain_seconds, **svc, health, *server, log);
   if (absl::Status s = (*lib)->store().Checkpoint(); !s.ok()) {
     log.Error("WAL checkpoint failed: " + std::string(s.message()));

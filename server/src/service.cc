@@ -7,6 +7,7 @@
 #include <ctime>
 #include <filesystem>
 #include <nlohmann/json.hpp>
+#include <opencv2/imgproc.hpp>
 
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_format.h"
@@ -561,6 +562,24 @@ grpc::ServerUnaryReactor* Service::Recognize(grpc::CallbackServerContext* ctx,
             }
           }
           out->set_clusters(static_cast<int32_t>(d.clusters.size()));
+          if (req->include_evidence()) {
+            for (int k : d.matched) out->add_matched_keypoints(k);
+          }
+        }
+        if (req->include_evidence()) {
+          v1::Evidence* e = resp->mutable_evidence();
+          e->mutable_keypoints()->Reserve(static_cast<int>(rec.features.size()));
+          for (const core::Keypoint& k : rec.features.keypoints) {
+            v1::Keypoint* kp = e->add_keypoints();
+            kp->set_x(k.x);
+            kp->set_y(k.y);
+            kp->set_size(k.scale);
+          }
+          for (const std::vector<int>& c : rec.clusters) {
+            v1::Cluster* out = e->add_clusters();
+            for (int k : c) out->add_keypoints(k);
+          }
+          e->set_radius(rec.radius);
         }
         resp->set_unknown(rec.unknown);
         resp->set_model_version(r->model_version);
@@ -741,6 +760,54 @@ grpc::ServerUnaryReactor* Service::Backup(grpc::CallbackServerContext* ctx,
         return grpc::Status::OK;
       },
       req->name());
+}
+
+grpc::ServerUnaryReactor* Service::GetViewImage(grpc::CallbackServerContext* ctx,
+                                                const v1::GetViewImageRequest* req,
+                                                v1::GetViewImageResponse* resp) {
+  return Run(
+      ctx, "GetViewImage", &other_in_flight_, 64,
+      [this, req, resp](int64_t*) {
+        if (req->view_id() == 0) {
+          return grpc::Status(grpc::INVALID_ARGUMENT, "view_id is 0; view ids start at 1");
+        }
+        const int max_side = req->max_side() == 0 ? 256 : req->max_side();
+        if (max_side < 16 || max_side > 4096) {
+          return grpc::Status(
+              grpc::INVALID_ARGUMENT,
+              absl::StrCat("max_side is ", req->max_side(), ", must be 0 (256) or in 16..4096"));
+        }
+        absl::StatusOr<std::string> stored = library_.store().LoadImage(req->view_id());
+        if (!stored.ok()) return ToGrpc(stored.status());
+        // It passed these checks when it was added; a stored image that no longer does is data
+        // loss, not the caller's fault.
+        absl::StatusOr<cv::Mat> img = DecodeChecked(*stored, options_.image_limits);
+        if (!img.ok()) {
+          return grpc::Status(grpc::DATA_LOSS,
+                              absl::StrCat("the stored image of view ", req->view_id(),
+                                           " does not decode: ", img.status().message()));
+        }
+        resp->set_stored_width(img->cols);
+        resp->set_stored_height(img->rows);
+        cv::Mat out = *img;
+        const int side = std::max(img->cols, img->rows);
+        if (side > max_side) {
+          const double f = static_cast<double>(max_side) / side;
+          cv::resize(
+              *img, out,
+              cv::Size(std::max(1, cvRound(img->cols * f)), std::max(1, cvRound(img->rows * f))), 0,
+              0, cv::INTER_AREA);
+        }
+        std::vector<uchar> jpeg;
+        if (!cv::imencode(".jpg", out, jpeg, {cv::IMWRITE_JPEG_QUALITY, 85})) {
+          return grpc::Status(grpc::INTERNAL, "JPEG encoding of the thumbnail failed");
+        }
+        resp->set_jpeg(jpeg.data(), jpeg.size());
+        resp->set_width(out.cols);
+        resp->set_height(out.rows);
+        return grpc::Status::OK;
+      },
+      absl::StrCat(req->view_id()));
 }
 
 // ---------------------------------------------------------------------------------------------

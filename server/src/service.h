@@ -108,6 +108,9 @@ class Service final : public odufinder::v1::Odufinder::CallbackService {
   grpc::ServerUnaryReactor* Backup(grpc::CallbackServerContext* ctx,
                                    const odufinder::v1::BackupRequest* req,
                                    odufinder::v1::BackupResponse* resp) override;
+  grpc::ServerUnaryReactor* GetViewImage(grpc::CallbackServerContext* ctx,
+                                         const odufinder::v1::GetViewImageRequest* req,
+                                         odufinder::v1::GetViewImageResponse* resp) override;
 
  private:
   class CallLog;

@@ -8,12 +8,13 @@
 The gRPC stubs (odufinder.v1) are generated from proto/ when the project is built.
 """
 
-from ._client import (DEFAULT_PORT, AddViewResult, Box, Client, Detection, Error, ModelStats,
+from ._client import (DEFAULT_PORT, AddViewResult, Box, Client, Detection, Error, Evidence,
+                      Keypoint, ModelStats,
                       ObjectInfo, Point, Recognition, RetrainProgress, StageTimes, Stats,
                       ViewInfo, channel_target)
 from ._image import encode_png
 from ._version import __version__
 
-__all__ = ["DEFAULT_PORT", "AddViewResult", "Box", "Client", "Detection", "Error", "ModelStats",
-           "ObjectInfo", "Point", "Recognition", "RetrainProgress", "StageTimes", "Stats",
+__all__ = ["DEFAULT_PORT", "AddViewResult", "Box", "Client", "Detection", "Error", "Evidence",
+           "Keypoint", "ModelStats", "ObjectInfo", "Point", "Recognition", "RetrainProgress", "StageTimes", "Stats",
            "ViewInfo", "channel_target", "encode_png", "__version__"]

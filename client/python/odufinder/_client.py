@@ -69,6 +69,24 @@ class Detection:
     # left) in request pixels, the object's quadrilateral outline; None otherwise.
     outline: Optional[Tuple[Point, Point, Point, Point]]
     clusters: int  # keypoint clusters that voted for the object
+    # With recognize(evidence=True), when verified: indices into Evidence.keypoints of the
+    # request keypoints that matched the view (the verified model's inliers).
+    matched_keypoints: Tuple[int, ...] = ()
+
+
+@dataclass(frozen=True)
+class Keypoint:
+    x: float
+    y: float
+    size: float  # diameter, request pixels
+
+
+@dataclass(frozen=True)
+class Evidence:
+    """What the recognition saw (recognize(evidence=True))."""
+    keypoints: Tuple[Keypoint, ...]
+    clusters: Tuple[Tuple[int, ...], ...]  # indices into keypoints, per cluster
+    radius: float  # the clustering radius, pixels
 
 
 @dataclass(frozen=True)
@@ -91,6 +109,7 @@ class Recognition:
     num_clusters: int
     times: StageTimes  # server side
     round_trip_ms: float  # measured here, retries included
+    evidence: Optional[Evidence] = None  # with recognize(evidence=True)
 
     @property
     def best(self) -> Optional[Detection]:
@@ -288,7 +307,8 @@ def _detection(d: "pb.Detection") -> Detection:
         outline = (p[0], p[1], p[2], p[3])
     return Detection(label=d.label, object_id=d.object_id, view_id=d.view_id, score=d.score,
                      confidence=d.confidence, accepted=d.accepted, inliers=d.inliers,
-                     matches=d.matches, box=_box(d), outline=outline, clusters=d.clusters)
+                     matches=d.matches, box=_box(d), outline=outline, clusters=d.clusters,
+                     matched_keypoints=tuple(d.matched_keypoints))
 
 
 def _model(m: "pb.ModelStats") -> ModelStats:
@@ -422,8 +442,8 @@ class Client:
 
     def recognize(self, image: ImageLike, *, top_n: int = 0, clusters: bool = True,
                   verify: bool = True, scope: Sequence[str] = (), robot_id: str = "",
-                  min_confidence: Optional[float] = None, color: str = "bgr",
-                  deadline: Optional[float] = None) -> Recognition:
+                  min_confidence: Optional[float] = None, evidence: bool = False,
+                  color: str = "bgr", deadline: Optional[float] = None) -> Recognition:
         """The objects in `image`: JPEG/PNG bytes, a file path, or a uint8 numpy array
         (HxW grey or HxWx3 in `color` order, "bgr" as OpenCV gives it, or "rgb").
 
@@ -431,7 +451,8 @@ class Client:
         over-segmentation (a crop of exactly one object). `verify=False`: no geometric
         verification (no boxes, lower confidences). `scope`: only these labels.
         `min_confidence`: the acceptance threshold of this call, in [0, 1] (None: the
-        server's).
+        server's). `evidence=True`: the answer's `evidence` (keypoints, clusters) and each
+        verified detection's `matched_keypoints` too.
         """
         if min_confidence is not None and not 0 <= min_confidence <= 1:
             raise ValueError(f"min_confidence is {min_confidence}, must be in [0, 1]")
@@ -445,6 +466,7 @@ class Client:
                                   robot_id=_check_text("robot_id", robot_id, 128))
         if min_confidence is not None:
             req.min_confidence = min_confidence
+        req.include_evidence = evidence
         t0 = time.monotonic()
         r = self._retried(self._stub.Recognize, req, deadline)
         t = r.times
@@ -454,7 +476,11 @@ class Client:
             num_clusters=r.num_clusters,
             times=StageTimes(t.decode_ms, t.features_ms, t.quantize_ms, t.cluster_ms,
                              t.query_ms, t.verify_ms, t.total_ms),
-            round_trip_ms=(time.monotonic() - t0) * 1000)
+            round_trip_ms=(time.monotonic() - t0) * 1000,
+            evidence=(Evidence(
+                keypoints=tuple(Keypoint(k.x, k.y, k.size) for k in r.evidence.keypoints),
+                clusters=tuple(tuple(c.keypoints) for c in r.evidence.clusters),
+                radius=r.evidence.radius) if r.HasField("evidence") else None))
 
     def add_view(self, label: str, image: ImageLike, *, request_id: Optional[str] = None,
                  mask: Optional[ImageLike] = None, source: str = "python", robot_id: str = "",
@@ -554,6 +580,14 @@ class Client:
         """Writes a copy of the database as NAME in the server's --backup-dir; its bytes."""
         return self._once(self._stub.Backup,
                           pb.BackupRequest(name=_check_text("name", name, 64))).bytes
+
+    def view_image(self, view_id: int, max_side: int = 0) -> bytes:
+        """A stored view's image as JPEG bytes, its longer side at most `max_side` pixels
+        (16..4096; 0: 256), e.g. a thumbnail."""
+        if max_side != 0 and not 16 <= max_side <= 4096:
+            raise ValueError(f"max_side is {max_side}, must be 0 (256) or 16..4096")
+        return self._once(self._stub.GetViewImage,
+                          pb.GetViewImageRequest(view_id=view_id, max_side=max_side)).jpeg
 
     def health(self) -> bool:
         """True when the server answers SERVING (False: NOT_SERVING, e.g. draining)."""

@@ -14,6 +14,7 @@ import time
 import unittest
 
 import cv2
+import grpc
 import numpy as np
 
 import odufinder
@@ -157,6 +158,30 @@ class ServerTest(unittest.TestCase):
         self.assertGreater(cv2.contourArea(quad), 0.9 * d.box.width * d.box.height)
         h, w = cv2.imread(sample("box_in_scene.png")).shape[:2]
         self.assertTrue(all(-w <= p.x <= 2 * w and -h <= p.y <= 2 * h for p in d.outline))
+
+    def test_evidence_and_thumbnails_when_asked(self):
+        plain = self.client.recognize(sample("box_in_scene.png"))
+        self.assertIsNone(plain.evidence)
+        self.assertEqual(plain.best.matched_keypoints, ())
+        r = self.client.recognize(sample("box_in_scene.png"), evidence=True)
+        e = r.evidence
+        self.assertEqual(len(e.keypoints), r.num_keypoints)
+        self.assertEqual(len(e.clusters), r.num_clusters)
+        self.assertGreater(e.radius, 0)
+        d = r.best
+        self.assertEqual(len(d.matched_keypoints), d.inliers)
+        for k in d.matched_keypoints:
+            p = e.keypoints[k]
+            self.assertTrue(d.box.x - 1 <= p.x <= d.box.x + d.box.width + 1)
+            self.assertTrue(d.box.y - 1 <= p.y <= d.box.y + d.box.height + 1)
+        jpeg = self.client.view_image(d.view_id, max_side=100)
+        img = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
+        self.assertEqual(max(img.shape[:2]), 100)
+        with self.assertRaisesRegex(ValueError, "max_side is 8"):
+            self.client.view_image(d.view_id, max_side=8)
+        with self.assertRaises(odufinder.Error) as e:
+            self.client.view_image(987654)
+        self.assertEqual(e.exception.code, grpc.StatusCode.NOT_FOUND)
 
     def test_per_request_switches_reach_the_server(self):
         r = self.client.recognize(sample("box_in_scene.png"), verify=False, clusters=False,

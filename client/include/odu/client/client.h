@@ -28,6 +28,10 @@
 
 namespace odu::client {
 
+namespace internal {
+struct ChannelAccess;  // client/src/in_process.h: a Client over a given channel (the server's own)
+}
+
 struct ClientOptions {
   // HOST:PORT of odufinder-server (HOST alone: port 50051, Client::kDefaultPort); for replicas,
   // HOST:PORT,HOST:PORT,... or dns:///NAME:PORT (a name with one record per replica): calls are
@@ -70,6 +74,12 @@ struct Point {
   float x = 0, y = 0;  // request-image pixels
 };
 
+// A keypoint of the request image (RecognizeOptions::evidence).
+struct Keypoint {
+  float x = 0, y = 0;  // request-image pixels
+  float size = 0;      // diameter, pixels
+};
+
 struct Detection {
   uint64_t object_id = 0;
   std::string label;
@@ -84,6 +94,16 @@ struct Detection {
   // left) mapped into the request, the object's quadrilateral outline; empty otherwise.
   std::vector<Point> outline;
   int clusters = 0;
+  // With RecognizeOptions::evidence, when verified: indices into Evidence::keypoints of the
+  // request keypoints that matched the view (the verified model's inliers).
+  std::vector<int> matched_keypoints;
+};
+
+// What the recognition saw (RecognizeOptions::evidence).
+struct Evidence {
+  std::vector<Keypoint> keypoints;
+  std::vector<std::vector<int>> clusters;  // indices into keypoints, per cluster
+  double radius = 0;                       // the clustering radius, pixels
 };
 
 struct StageTimes {
@@ -97,8 +117,9 @@ struct Recognition {
   int64_t model_version = 0;
   int num_keypoints = 0;
   int num_clusters = 0;
-  StageTimes times;          // server side
-  double round_trip_ms = 0;  // measured here, including retries
+  StageTimes times;                  // server side
+  double round_trip_ms = 0;          // measured here, including retries
+  std::optional<Evidence> evidence;  // with RecognizeOptions::evidence
 };
 
 struct RecognizeOptions {
@@ -111,6 +132,9 @@ struct RecognizeOptions {
   // The confidence an object needs to be accepted, [0, 1], this call only; unset = the
   // server's --min-confidence.
   std::optional<double> min_confidence;
+  // Ask for the evidence too: keypoints, clusters, each verified detection's matched keypoints
+  // (a few hundred points more an answer).
+  bool evidence = false;
 };
 
 struct AddViewOptions {
@@ -185,6 +209,13 @@ struct ViewInfo {
   int64_t created_at_unix_ms = 0;
 };
 
+// A stored view's image, scaled to fit the asked size (GetViewImage).
+struct ViewImage {
+  std::string jpeg;
+  int width = 0, height = 0;                // of `jpeg`
+  int stored_width = 0, stored_height = 0;  // of the stored image
+};
+
 struct ServerStats {
   uint64_t objects = 0, views = 0, words = 0;
   int64_t model_version = 0;
@@ -238,6 +269,9 @@ class Client {
   // A backup of the library written on the SERVER's machine, as file `name` in its
   // --backup-dir (FAILED_PRECONDITION when it has none). Bytes written.
   absl::StatusOr<uint64_t> Backup(const std::string& name);
+  // A stored view's image as a JPEG whose longer side is at most `max_side` (16..4096; 0 = 256),
+  // e.g. a thumbnail. NOT_FOUND for an unknown view.
+  absl::StatusOr<ViewImage> GetViewImage(uint64_t view_id, int max_side = 0);
   // grpc.health.v1: true when SERVING. UNAVAILABLE when the server cannot be reached.
   absl::StatusOr<bool> Health();
 
@@ -245,6 +279,7 @@ class Client {
 
  private:
   struct Impl;
+  friend struct internal::ChannelAccess;
   explicit Client(std::unique_ptr<Impl> impl);
   std::unique_ptr<Impl> impl_;
 };

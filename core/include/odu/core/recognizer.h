@@ -83,6 +83,7 @@ struct Detection {
   cv::Rect box;                          // query pixels; empty when unverified
   std::array<cv::Point2f, 4> outline{};  // the view's outline in query pixels (when verified)
   std::vector<int> clusters;             // indices into Recognition::clusters that voted for it
+  std::vector<int> matched;  // when verified: the query keypoints that are the model's inliers
 };
 
 struct StageTimes {
