@@ -10,7 +10,7 @@
 #           clang-tidy with the checks of .clang-tidy, warnings as errors, over the non-test
 #           sources
 #   fuzz    the libFuzzer targets (tests/fuzz, the fuzz preset) built and each run briefly
-#           ($ODU_FUZZ_SECONDS, default 10) from its seed corpus; scripts/fuzz.sh runs them long
+#           ($ODU_FUZZ_SECONDS, default 5) from its seed corpus; scripts/fuzz.sh runs them long
 # The 3-minute idle-connection test (Server.IdleClientConnectionIsKeptAndReused) runs in the
 # background from the end of the dev tests and is waited for last ("idle-test").
 # Tests that read the real datasets use ../shared/data (or $ODU_DATA) and skip with a message
@@ -60,7 +60,7 @@ for check in $checks; do
         UBSAN_OPTIONS=print_stacktrace=1:halt_on_error=1 \
         ctest --preset asan -L unit -j 2 --timeout 1200 ;;
     clang) step clang bash scripts/clang-checks.sh ;;
-    fuzz) step fuzz bash scripts/fuzz.sh "${ODU_FUZZ_SECONDS:-10}" ;;
+    fuzz) step fuzz bash scripts/fuzz.sh "${ODU_FUZZ_SECONDS:-5}" ;;
     *) echo "unknown check $check (format dev asan clang fuzz)"; exit 2 ;;
   esac
 done

@@ -157,8 +157,8 @@ set_tests_properties(http_api PROPERTIES
   ENVIRONMENT "ODU_SERVER_BIN=$<TARGET_FILE:odufinder-server>;ODU_CLI_BIN=$<TARGET_FILE:odufinder>;ODU_SOURCE_DIR=${CMAKE_SOURCE_DIR};ODU_OPENCV_SAMPLES=${ODU_OPENCV_SAMPLES};PYTHONDONTWRITEBYTECODE=1")
 
 # The operators' page in headless Chromium (Debian's /usr/bin/chromium) driven by playwright-core
-# (tests/web, installed by scripts/install-web-test.sh): skipped with a message when Chromium
-# or playwright-core is absent. Screenshots go to web-artifacts/ in the build folder.
+# (tests/web, installed by scripts/install-web-test.sh): skipped with a message when Chromium is
+# absent (and only then). Screenshots go to web-artifacts/ in the build folder.
 add_test(NAME web_page
          COMMAND node ${CMAKE_CURRENT_SOURCE_DIR}/web/page_test.mjs
          WORKING_DIRECTORY ${CMAKE_BINARY_DIR})

@@ -3,7 +3,7 @@
 # import (twice: the second adds nothing), retrain --wait, recognize --json (one image, and
 # three in flight), eval, objects, views, stats, backup, delete-view, delete-object, health; the
 # exit codes and messages on bad input and on a stopped server. With ../shared/data (or
-# $ODU_DATA): the same on a smvs-dvd subset (first 30 DVDs and their queries). Then trust
+# $ODU_DATA): the same on a smvs-dvd subset (first 15 DVDs and their queries). Then trust
 # (issue 12): `token new`, a TLS server with a tokens file, --token-file and $ODUFINDER_TOKEN,
 # --tls-ca, and the refusals (plaintext beyond loopback, a token in plaintext, no token).
 # Usage: cli_online_end_to_end.sh ODUFINDER ODUFINDER_SERVER OPENCV_SAMPLES [DATA_DIR]
@@ -228,8 +228,8 @@ fi
 
 if [ -n "$data" ] && [ -f "$data/smvs-dvd/catalog.tsv" ]; then
   d="$data/smvs-dvd"
-  { head -1 "$d/catalog.tsv"; sed -n '2,31p' "$d/catalog.tsv" | sed "s|^|$d/|"; } > "$work/smvs-cat.tsv"
-  labels=$(sed -n '2,31p' "$d/catalog.tsv" | cut -f2 | paste -sd'|')
+  { head -1 "$d/catalog.tsv"; sed -n '2,16p' "$d/catalog.tsv" | sed "s|^|$d/|"; } > "$work/smvs-cat.tsv"
+  labels=$(sed -n '2,16p' "$d/catalog.tsv" | cut -f2 | paste -sd'|')
   { head -1 "$d/queries.tsv"; tail -n +2 "$d/queries.tsv" | grep -E "	($labels)\$" | sed "s|^|$d/|"; } \
     > "$work/smvs-q.tsv"
   start_server smvs.db

@@ -2,8 +2,8 @@
 // Chromium, driven by playwright-core: the page loads, shows the model and lists the catalog,
 // shows a view's thumbnail, answers a dropped photo with the right label, retrains while
 // showing progress, and deletes an object only once the confirmation is accepted.
-// Screenshots go to $ODU_WEB_ARTIFACTS. Exit 77 (ctest: skipped) when Chromium or
-// playwright-core is absent.
+// Screenshots go to $ODU_WEB_ARTIFACTS. Exit 77 (ctest: skipped) when Chromium is absent, and
+// only then.
 import { spawn } from 'node:child_process';
 import fs from 'node:fs';
 import os from 'node:os';
@@ -24,8 +24,9 @@ let chromium;
 try {
   ({ chromium } = await import(path.join(here, 'node_modules', 'playwright-core', 'index.mjs')));
 } catch (e) {
-  console.log(`SKIP: playwright-core is not installed in tests/web (scripts/install-web-test.sh): ${e.message}`);
-  process.exit(77);
+  // Chromium is here, so the test must run: a missing driver is a failed install, not a skip.
+  console.error(`FAILED: playwright-core is not installed in tests/web (run scripts/install-web-test.sh): ${e.message}`);
+  process.exit(1);
 }
 
 function check(cond, what) {
