@@ -55,7 +55,7 @@ add_library(odu_http STATIC src/http_api.cc)
 target_include_directories(odu_http PRIVATE ${CMAKE_CURRENT_BINARY_DIR}/generated)
 target_link_libraries(odu_http
   PUBLIC odu_auth odu_input_check odu_client_json gRPC::grpc++ absl::statusor
-  PRIVATE PkgConfig::HTTPLIB spdlog::spdlog absl::strings odu_warnings)
+  PRIVATE PkgConfig::HTTPLIB OpenSSL::SSL spdlog::spdlog absl::strings odu_warnings)
 
 add_executable(odufinder-server src/main.cc)
 target_link_libraries(odufinder-server PRIVATE odu_server odu_http CLI11::CLI11 gRPC::grpc++_reflection absl::str_format OpenSSL::Crypto

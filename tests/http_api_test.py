@@ -81,12 +81,14 @@ class Server:
 class Http:
     """One request at a time to the server's HTTP port: (status, headers, body, json or None)."""
 
-    def __init__(self, port, tls_ca=None, token=None):
-        self.port, self.tls_ca, self.token = port, tls_ca, token
+    def __init__(self, port, tls_ca=None, token=None, cert=None):
+        self.port, self.tls_ca, self.token, self.cert = port, tls_ca, token, cert
 
     def request(self, method, path, body=None, headers=None, token=None):
         if self.tls_ca:
             ctx = ssl.create_default_context(cafile=self.tls_ca)
+            if self.cert:  # (certificate, key) files: mTLS
+                ctx.load_cert_chain(*self.cert)
             conn = http.client.HTTPSConnection("localhost", self.port, context=ctx, timeout=60)
         else:
             conn = http.client.HTTPConnection("127.0.0.1", self.port, timeout=60)
@@ -403,6 +405,88 @@ class TrustedServerTest(unittest.TestCase):
                                                     b"\xff" * 300000)
         self.assertEqual(status, 413, doc)
         self.assertIn("--max-message-bytes", doc["error"]["message"])
+
+
+class CertificateRotationTest(unittest.TestCase):
+    def test_a_rotated_certificate_serves_the_next_connection(self):
+        with tempfile.TemporaryDirectory() as d:
+            make = os.path.join(SOURCE, "scripts", "make-certs.sh")
+            for site in ("old", "new"):
+                subprocess.run(["bash", make, f"{d}/{site}"], check=True, capture_output=True)
+            os.makedirs(d + "/live")
+
+            def install(site, name):  # through a rename, as a mounted secret changes
+                with open(f"{d}/{site}/{name}", "rb") as src:
+                    data = src.read()
+                with open(f"{d}/live/{name}.tmp", "wb") as dst:
+                    dst.write(data)
+                os.replace(f"{d}/live/{name}.tmp", f"{d}/live/{name}")
+
+            def health(site):
+                return Http(server.http_port, tls_ca=f"{d}/{site}/ca.pem").request(
+                    "GET", "/healthz")[0]
+
+            install("old", "server.pem")
+            install("old", "server.key")
+            server = Server(d, "--tls-cert", d + "/live/server.pem", "--tls-key",
+                            d + "/live/server.key", "--tls-reload-seconds", "1")
+            try:
+                self.assertEqual(health("old"), 200)
+                # A half-written rotation (the new certificate, the old key): the old set stays.
+                install("new", "server.pem")
+                time.sleep(1.5)
+                self.assertEqual(health("old"), 200)
+                install("new", "server.key")
+                time.sleep(1.5)
+                self.assertEqual(health("new"), 200)
+                with self.assertRaises(ssl.SSLError):
+                    health("old")
+            finally:
+                server.stop()
+
+
+class ClientCertificateTest(unittest.TestCase):
+    """HTTPS with --tls-client-ca: the verified certificate's name is an identity, as over gRPC."""
+
+    def test_the_certificate_is_the_identity_and_a_token_decides_over_it(self):
+        with tempfile.TemporaryDirectory() as d:
+            subprocess.run(["bash", os.path.join(SOURCE, "scripts", "make-certs.sh"), d + "/pki",
+                            "--client", "cam-1", "--client", "stranger"],
+                           check=True, capture_output=True)
+            out = subprocess.run([CLI, "token", "new", "--name", "admin-1", "--role", "admin"],
+                                 check=True, capture_output=True, text=True).stdout
+            admin, line = out.split("\n", 1)
+            with open(d + "/tokens.tsv", "w") as f:
+                f.write(line + "cam-1\trobot\tx509\n")
+            pki = d + "/pki"
+            server = Server(d, "--tls-cert", pki + "/server.pem", "--tls-key", pki + "/server.key",
+                            "--tls-client-ca", pki + "/ca.pem", "--auth-tokens", d + "/tokens.tsv")
+            try:
+                def api(client, token=None):
+                    cert = (f"{pki}/client-{client}.pem", f"{pki}/client-{client}.key")
+                    return Http(server.http_port, tls_ca=pki + "/ca.pem", token=token, cert=cert)
+                status, _, _, doc = api("cam-1").request("GET", "/v1/objects")
+                self.assertEqual((status, doc), (200, []))
+                status, _, _, doc = api("cam-1").image("POST", "/v1/views?label=box",
+                                                       read(sample("box.png")))
+                self.assertEqual(status, 201, doc)
+                view = doc["view_id"]
+                status, _, _, doc = api("cam-1").request("DELETE", f"/v1/views/{view}")
+                self.assertEqual(status, 403, doc)
+                self.assertIn("DeleteView needs role admin; cam-1 has role robot",
+                              doc["error"]["message"])
+                status, _, _, doc = api("cam-1", admin).request("DELETE", f"/v1/views/{view}")
+                self.assertEqual(status, 200, doc)
+                # Signed by the site CA, but not in the tokens file: no identity.
+                status, _, _, doc = api("stranger").request("GET", "/v1/objects")
+                self.assertEqual(status, 401, doc)
+                self.assertIn("stranger", doc["error"]["message"])
+                # No certificate at all: the handshake fails.
+                with self.assertRaises((ssl.SSLError, OSError, http.client.HTTPException)):
+                    Http(server.http_port, tls_ca=pki + "/ca.pem", token=admin).request(
+                        "GET", "/v1/objects")
+            finally:
+                server.stop()
 
 
 class RefusalTest(unittest.TestCase):

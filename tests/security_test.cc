@@ -285,6 +285,26 @@ TEST(Security, RoleMatrixOverMtlsWithTheCertificateAsIdentity) {
   CheckMatrix(server.stub(), true);
 }
 
+TEST(Security, TheHttpGatewaysCertificateMetadataIsNotBelievedFromTheNetwork) {
+  // With --http-listen the server vouches for the HTTP listener's verified client certificates
+  // over its in-process channel (service.h, kHttpCertificateMetadata) with a secret made at
+  // start-up; a network caller claiming to be the gateway is refused, whatever it guesses.
+  ServerProcess server(SecureServer(true, {"--http-listen", "127.0.0.1:0"}));
+  ASSERT_TRUE(server.Start());
+  for (const std::string value : {"guess admin-1", "admin-1", " admin-1", ""}) {
+    v1::GetStatsResponse resp;
+    auto ctx = Ctx("");
+    ctx->AddMetadata("odu-http-client-certificate", value);
+    const grpc::Status s = server.stub().GetStats(ctx.get(), {}, &resp);
+    EXPECT_EQ(s.error_code(), grpc::UNAUTHENTICATED) << "'" << value << "'";
+    EXPECT_NE(s.error_message().find("odu-http-client-certificate"), std::string::npos)
+        << s.error_message();
+  }
+  // The same call without it: cam-1's certificate is its identity (role robot).
+  v1::GetStatsResponse resp;
+  EXPECT_TRUE(server.stub().GetStats(Ctx("").get(), {}, &resp).ok());
+}
+
 TEST(Security, TlsRefusesPlaintextUntrustedAndExpiredClients) {
   ServerProcess server(SecureServer(true));
   ASSERT_TRUE(server.Start());

@@ -296,6 +296,7 @@ struct Client::Impl {
   std::shared_ptr<grpc::Channel> channel;
   std::unique_ptr<v1::Odufinder::Stub> stub;
   std::unique_ptr<grpc::health::v1::Health::Stub> health;
+  std::vector<std::pair<std::string, std::string>> metadata;  // ChannelAccess::Over's
 
   void Prepare(grpc::ClientContext* ctx, double deadline_s) const {
     ctx->set_deadline(DeadlineIn(deadline_s > 0 ? deadline_s : options.deadline_s));
@@ -303,6 +304,7 @@ struct Client::Impl {
   }
   void Authorize(grpc::ClientContext* ctx) const {
     if (!options.token.empty()) ctx->AddMetadata("authorization", "Bearer " + options.token);
+    for (const auto& [key, value] : metadata) ctx->AddMetadata(key, value);
   }
 
   // One unary call without retry (the operator's calls: a person sees the error at once).
@@ -404,10 +406,12 @@ absl::StatusOr<std::unique_ptr<Client>> Client::Connect(const ClientOptions& opt
   return std::unique_ptr<Client>(new Client(std::move(impl)));
 }
 
-std::unique_ptr<Client> internal::ChannelAccess::Over(std::shared_ptr<grpc::Channel> channel,
-                                                      const ClientOptions& options) {
+std::unique_ptr<Client> internal::ChannelAccess::Over(
+    std::shared_ptr<grpc::Channel> channel, const ClientOptions& options,
+    std::vector<std::pair<std::string, std::string>> metadata) {
   auto impl = std::make_unique<Client::Impl>();
   impl->options = options;
+  impl->metadata = std::move(metadata);
   impl->channel = std::move(channel);
   impl->stub = v1::Odufinder::NewStub(impl->channel);
   impl->health = grpc::health::v1::Health::NewStub(impl->channel);

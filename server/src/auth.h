@@ -45,6 +45,11 @@ std::optional<std::string_view> BearerToken(std::string_view authorization);
 // A name of the tokens file: 1..64 bytes of [A-Za-z0-9._@-].
 absl::Status CheckIdentityName(std::string_view name);
 
+// The metadata by which the server's HTTP listener (http_api.h) tells the service, over the
+// in-process channel, the common name of the client certificate it verified: "SECRET NAME",
+// believed only with ServiceOptions::in_process_secret.
+inline constexpr char kHttpCertificateMetadata[] = "odu-http-client-certificate";
+
 class TokenTable {
  public:
   // Parses the text of a tokens file; INVALID_ARGUMENT naming `source`, the line and what is

@@ -1,8 +1,14 @@
 #include "http_api.h"
 
 #include <httplib.h>
+#include <openssl/err.h>
+#include <openssl/pem.h>
+#include <openssl/ssl.h>
+#include <openssl/x509.h>
 #include <spdlog/spdlog.h>
+#include <sys/stat.h>
 
+#include <array>
 #include <chrono>
 #include <nlohmann/json.hpp>
 #include <optional>
@@ -20,6 +26,7 @@
 #include "input_check.h"
 #include "log_format.h"
 #include "odu/core/address.h"
+#include "odu/core/mutex.h"
 #include "web_assets.h"
 
 namespace odu::server {
@@ -146,6 +153,25 @@ absl::StatusOr<std::string> BearerOf(const httplib::Request& req) {
   return std::string(*token);
 }
 
+// The common name of the client certificate the TLS handshake verified (--tls-client-ca), when
+// it is a name the tokens file can hold ([A-Za-z0-9._@-], 1..64): it is the caller's identity,
+// as over gRPC (auth.h, kHttpCertificateMetadata).
+std::optional<std::string> VerifiedClientName(const httplib::Request& req) {
+  if (req.ssl == nullptr) return std::nullopt;
+  SSL* ssl = const_cast<SSL*>(req.ssl);  // OpenSSL's getters take a non-const SSL
+  if (SSL_get_verify_result(ssl) != X509_V_OK) return std::nullopt;
+  X509* peer = SSL_get1_peer_certificate(ssl);
+  if (peer == nullptr) return std::nullopt;
+  char name[128] = {};
+  const int n =
+      X509_NAME_get_text_by_NID(X509_get_subject_name(peer), NID_commonName, name, sizeof(name));
+  X509_free(peer);
+  if (n <= 0 || !CheckIdentityName(std::string_view(name, static_cast<size_t>(n))).ok()) {
+    return std::nullopt;
+  }
+  return std::string(name, static_cast<size_t>(n));
+}
+
 // Query parameters.
 absl::StatusOr<std::optional<int64_t>> IntParam(const httplib::Request& req, const char* name) {
   if (!req.has_param(name)) return std::optional<int64_t>();
@@ -268,6 +294,136 @@ absl::StatusOr<client::RetrainOptions> RetrainOptionsOf(const std::string& body)
 
 }  // namespace
 
+// The HTTP listener's certificate, key and client CA, handed to each TLS handshake by OpenSSL's
+// certificate callback and re-read when a file changes: a new set replaces the one in use only
+// once every file parses and the key matches the certificate (a half-written rotation keeps the
+// old set), as gRPC's file watcher does for the gRPC listener.
+class HttpApi::TlsFiles {
+ public:
+  TlsFiles(const HttpOptions& o)
+      : cert_(o.tls_cert),
+        key_(o.tls_key),
+        ca_(o.tls_client_ca),
+        reload_ns_(int64_t{o.tls_reload_seconds} * 1'000'000'000) {}
+
+  // The first read; the error names the file.
+  absl::Status Load() {
+    absl::StatusOr<std::shared_ptr<const Set>> set = Read();
+    if (!set.ok()) return set.status();
+    core::MutexLock lock(&mu_);
+    current_ = *std::move(set);
+    stamps_ = Stamps();
+    checked_ns_ = NowNs();
+    return absl::OkStatus();
+  }
+
+  // SSL_CTX_set_cert_cb: the current set on this connection.
+  static int OnHandshake(SSL* ssl, void* self) {
+    const std::shared_ptr<const Set> set = static_cast<TlsFiles*>(self)->Current();
+    if (SSL_use_cert_and_key(ssl, set->leaf, set->key, set->chain, 1) != 1) return 0;
+    if (set->ca != nullptr && SSL_set1_verify_cert_store(ssl, set->ca) != 1) return 0;
+    return 1;
+  }
+
+ private:
+  struct Set {
+    X509* leaf = nullptr;
+    STACK_OF(X509) * chain = nullptr;
+    EVP_PKEY* key = nullptr;
+    X509_STORE* ca = nullptr;  // null without a client CA
+    Set() = default;
+    Set(const Set&) = delete;
+    Set& operator=(const Set&) = delete;
+    ~Set() {
+      X509_free(leaf);
+      sk_X509_pop_free(chain, X509_free);
+      EVP_PKEY_free(key);
+      X509_STORE_free(ca);
+    }
+  };
+  struct Stamp {
+    int64_t size = -1, mtime_ns = -1;
+    uint64_t inode = 0;
+    bool operator==(const Stamp&) const = default;
+  };
+
+  static int64_t NowNs() {
+    return std::chrono::duration_cast<std::chrono::nanoseconds>(
+               std::chrono::steady_clock::now().time_since_epoch())
+        .count();
+  }
+  static Stamp StampOf(const std::string& path) {
+    struct stat st {};
+    if (path.empty() || stat(path.c_str(), &st) != 0) return {};
+    return {st.st_size, st.st_mtim.tv_sec * 1'000'000'000 + st.st_mtim.tv_nsec, st.st_ino};
+  }
+  std::array<Stamp, 3> Stamps() const { return {StampOf(cert_), StampOf(key_), StampOf(ca_)}; }
+
+  absl::StatusOr<std::shared_ptr<const Set>> Read() const {
+    auto set = std::make_shared<Set>();
+    const auto fail = [](const std::string& what, const std::string& path) {
+      ERR_clear_error();
+      return absl::InvalidArgumentError(
+          absl::StrCat("--http-listen: cannot read the TLS ", what, " ", path));
+    };
+    BIO* in = BIO_new_file(cert_.c_str(), "r");
+    if (in == nullptr) return fail("certificate", cert_);
+    set->leaf = PEM_read_bio_X509(in, nullptr, nullptr, nullptr);
+    set->chain = sk_X509_new_null();
+    while (set->leaf != nullptr && set->chain != nullptr) {
+      X509* next = PEM_read_bio_X509(in, nullptr, nullptr, nullptr);
+      if (next == nullptr) break;
+      sk_X509_push(set->chain, next);
+    }
+    BIO_free(in);
+    ERR_clear_error();  // the end of the chain reads as an error
+    if (set->leaf == nullptr || set->chain == nullptr) return fail("certificate", cert_);
+    in = BIO_new_file(key_.c_str(), "r");
+    if (in == nullptr) return fail("key", key_);
+    set->key = PEM_read_bio_PrivateKey(in, nullptr, nullptr, nullptr);
+    BIO_free(in);
+    if (set->key == nullptr) return fail("key", key_);
+    if (X509_check_private_key(set->leaf, set->key) != 1) {
+      ERR_clear_error();
+      return absl::InvalidArgumentError(
+          absl::StrCat("--http-listen: the TLS key ", key_, " does not match ", cert_));
+    }
+    if (!ca_.empty()) {
+      set->ca = X509_STORE_new();
+      if (set->ca == nullptr || X509_STORE_load_file(set->ca, ca_.c_str()) != 1) {
+        return fail("client CA", ca_);
+      }
+    }
+    return std::shared_ptr<const Set>(std::move(set));
+  }
+
+  std::shared_ptr<const Set> Current() {
+    core::MutexLock lock(&mu_);
+    const int64_t now = NowNs();
+    if (now - checked_ns_ >= reload_ns_) {
+      checked_ns_ = now;
+      const std::array<Stamp, 3> stamps = Stamps();
+      if (stamps != stamps_) {
+        absl::StatusOr<std::shared_ptr<const Set>> set = Read();
+        if (set.ok()) {  // else the set in use stays, and the files are tried again next time
+          current_ = *std::move(set);
+          stamps_ = stamps;
+        }
+      }
+    }
+    return current_;
+  }
+
+  const std::string cert_, key_, ca_;
+  const int64_t reload_ns_;
+  core::Mutex mu_;
+  std::shared_ptr<const Set> current_ ABSL_GUARDED_BY(mu_);
+  std::array<Stamp, 3> stamps_ ABSL_GUARDED_BY(mu_);
+  int64_t checked_ns_ ABSL_GUARDED_BY(mu_) = 0;
+};
+
+HttpApi::HttpApi() = default;
+
 absl::StatusOr<std::unique_ptr<HttpApi>> HttpApi::Start(
     const HttpOptions& options, const std::shared_ptr<grpc::Channel>& channel,
     const std::shared_ptr<spdlog::logger>& log) {
@@ -286,14 +442,21 @@ absl::StatusOr<std::unique_ptr<HttpApi>> HttpApi::Start(
   if (options.tls_cert.empty()) {
     api->http_ = std::make_unique<httplib::Server>();
   } else {
-    auto tls = std::make_unique<httplib::SSLServer>(
-        options.tls_cert.c_str(), options.tls_key.c_str(),
-        options.tls_client_ca.empty() ? nullptr : options.tls_client_ca.c_str());
+    api->tls_files_ = std::make_unique<TlsFiles>(options);
+    if (absl::Status s = api->tls_files_->Load(); !s.ok()) return s;
+    TlsFiles* files = api->tls_files_.get();
+    const bool client_ca = !options.tls_client_ca.empty();
+    auto tls = std::make_unique<httplib::SSLServer>([files, client_ca](SSL_CTX& ctx) {
+      SSL_CTX_set_min_proto_version(&ctx, TLS1_2_VERSION);
+      SSL_CTX_set_options(&ctx, SSL_OP_NO_COMPRESSION | SSL_OP_NO_RENEGOTIATION);
+      SSL_CTX_set_cert_cb(&ctx, &TlsFiles::OnHandshake, files);
+      if (client_ca) {
+        SSL_CTX_set_verify(&ctx, SSL_VERIFY_PEER | SSL_VERIFY_FAIL_IF_NO_PEER_CERT, nullptr);
+      }
+      return true;
+    });
     if (!tls->is_valid()) {
-      return absl::InvalidArgumentError(absl::StrCat(
-          "--http-listen: cannot load the TLS certificate ", options.tls_cert, " and key ",
-          options.tls_key,
-          options.tls_client_ca.empty() ? "" : " and client CA " + options.tls_client_ca));
+      return absl::InternalError("--http-listen: OpenSSL could not make a TLS context");
     }
     api->http_ = std::move(tls);
     api->tls_ = true;
@@ -310,9 +473,10 @@ absl::StatusOr<std::unique_ptr<HttpApi>> HttpApi::Start(
 
   // A client for one request: its bearer token, the in-process channel, no retries (the HTTP
   // caller decides about those).
+  const std::string secret = options.in_process_secret;
   auto client_for =
-      [channel,
-       deadline_s](const httplib::Request& req) -> absl::StatusOr<std::unique_ptr<client::Client>> {
+      [channel, deadline_s,
+       secret](const httplib::Request& req) -> absl::StatusOr<std::unique_ptr<client::Client>> {
     absl::StatusOr<std::string> token = BearerOf(req);
     if (!token.ok()) return token.status();
     client::ClientOptions o;
@@ -320,8 +484,13 @@ absl::StatusOr<std::unique_ptr<HttpApi>> HttpApi::Start(
     o.token = *token;
     o.deadline_s = deadline_s;
     o.max_attempts = 1;
-    return client::internal::ChannelAccess::Over(channel, o);
+    std::vector<std::pair<std::string, std::string>> metadata;
+    if (std::optional<std::string> cn = VerifiedClientName(req); cn && !secret.empty()) {
+      metadata.emplace_back(kHttpCertificateMetadata, secret + " " + *cn);
+    }
+    return client::internal::ChannelAccess::Over(channel, o, std::move(metadata));
   };
+
   // Wraps a handler: the browser checks, then `body` with a client, errors as JSON.
   using Body =
       std::function<absl::Status(const httplib::Request&, httplib::Response&, client::Client&)>;

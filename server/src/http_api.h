@@ -32,10 +32,16 @@ struct HttpOptions {
   // TLS (the gRPC listener's --tls-cert / --tls-key / --tls-client-ca): HTTPS when cert is set;
   // with client_ca, a client certificate signed by it is required.
   std::string tls_cert, tls_key, tls_client_ca;
+  // The TLS files are re-read when they change (size, time or inode), checked on a handshake
+  // at most this often: rotation without a restart, as for gRPC (--tls-reload-seconds).
+  int tls_reload_seconds = 1;
   size_t max_body_bytes = 32 << 20;  // larger bodies: 413
   int threads = 8;                   // requests served at once
   double deadline_s = 30;            // of each gRPC call made for a request
   bool json_logs = false;            // one line per request, as the service's log lines
+  // ServiceOptions::in_process_secret: a verified client certificate's name goes to the service
+  // with it, as the caller's identity. Empty: client certificates are checked, not identities.
+  std::string in_process_secret;
 };
 
 class HttpApi {
@@ -53,7 +59,9 @@ class HttpApi {
   void Stop();
 
  private:
-  HttpApi() = default;
+  class TlsFiles;
+  HttpApi();
+  std::unique_ptr<TlsFiles> tls_files_;  // outlives http_ (its SSL_CTX calls into it)
   std::unique_ptr<httplib::Server> http_;
   std::thread thread_;
   int port_ = 0;

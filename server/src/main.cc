@@ -605,6 +605,12 @@ int Main(int argc, char** argv) {
   odu::storage::WatchedStore* storage = nullptr;
   absl::StatusOr<std::unique_ptr<odu::library::Library>> lib = OpenLibrary(flags, log, &storage);
   if (!lib.ok()) return Fail(lib.status(), 1);
+  if (!flags.http_listen.empty()) {
+    // What lets the HTTP gateway vouch for the client certificates it verified (service.h).
+    absl::StatusOr<std::string> secret = odu::server::NewToken();
+    if (!secret.ok()) return Fail(secret.status(), 1);
+    flags.service.in_process_secret = *std::move(secret);
+  }
   absl::StatusOr<std::unique_ptr<odu::server::Service>> svc =
       odu::server::Service::Create(**lib, flags.service, log.logger);
   if (!svc.ok()) return Fail(svc.status(), 1);
@@ -658,10 +664,12 @@ int Main(int argc, char** argv) {
     h.tls_cert = flags.tls_cert;
     h.tls_key = flags.tls_key;
     h.tls_client_ca = flags.tls_client_ca;
+    h.tls_reload_seconds = flags.tls_reload_seconds;
     h.max_body_bytes = std::min<size_t>(flags.service.image_limits.max_bytes,
                                         static_cast<size_t>(flags.max_message_bytes));
     h.threads = flags.http_threads;
     h.json_logs = log.json;
+    h.in_process_secret = flags.service.in_process_secret;
     grpc::ChannelArguments args;
     args.SetMaxReceiveMessageSize(static_cast<int>(flags.max_message_bytes));
     args.SetMaxSendMessageSize(static_cast<int>(flags.max_message_bytes));

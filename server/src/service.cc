@@ -266,6 +266,24 @@ absl::StatusOr<Identity> Service::Identify(grpc::CallbackServerContext* ctx, con
       break;
     }
   }
+  if (auto it = ctx->client_metadata().find(kHttpCertificateMetadata);
+      it != ctx->client_metadata().end()) {
+    // From the HTTP gateway in this process, with the secret only it knows: the common name of
+    // the client certificate it verified. Anyone else sending this metadata is refused.
+    const std::string_view value(it->second.data(), it->second.size());
+    const size_t space = value.find(' ');
+    const std::string_view secret = value.substr(0, space);
+    const std::string& want = options_.in_process_secret;
+    unsigned diff = want.empty() || space == std::string_view::npos || secret.size() != want.size();
+    for (size_t i = 0; i < want.size() && i < secret.size(); ++i) {
+      diff |= static_cast<unsigned char>(secret[i] ^ want[i]);  // no early exit
+    }
+    if (diff != 0) {
+      return absl::UnauthenticatedError(
+          absl::StrCat(kHttpCertificateMetadata, " metadata is only the server's own"));
+    }
+    common_name = EscapeForLog(value.substr(space + 1), 64);
+  }
   if (options_.tokens == nullptr) {
     // No --auth-tokens: everyone is admin (the loopback default; docs/SECURITY.md).
     return common_name ? Identity{*common_name, Role::kAdmin, "certificate"}

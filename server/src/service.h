@@ -48,6 +48,11 @@ struct ServiceOptions {
   // --auth-tokens: who may call what (auth.h). Null: every caller is admin, as "anonymous"
   // (or the client certificate's common name under mTLS): the loopback default.
   std::shared_ptr<TokenFile> tokens;
+  // The server's HTTP gateway (http_api.h) calls over the in-process channel; the client
+  // certificate it verified reaches the service as metadata kHttpCertificateMetadata
+  // "SECRET NAME", believed only with this process's secret (random, made at start-up, never
+  // sent off the machine). Empty: that metadata is never believed.
+  std::string in_process_secret;
   // --backup-dir: Backup creates its files here and nowhere else. Empty: Backup is refused
   // with FAILED_PRECONDITION.
   std::string backup_dir;
