@@ -13,6 +13,8 @@ odu_bench(bench_index)
 odu_bench(bench_recognition odu_test_support)
 odu_bench(bruteforce_baseline nlohmann_json::nlohmann_json)
 odu_bench(make_small_crops)
+# Our SIFT against cv::SIFT (docs/SIFT.md): speed ratios, repeatability, matching score.
+odu_bench(bench_sift odu_test_support nlohmann_json::nlohmann_json)
 
 # Service benchmarks (docs/BENCHMARKS.md, "Service"): the gRPC server against the library it
 # serves, in one process; start-up time and memory of a large library.

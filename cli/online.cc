@@ -446,6 +446,7 @@ client::RetrainOptions RetrainOptionsFrom(const core::ModelOptions& v,
   set("features.edge_threshold", o.edge_threshold, v.features.edge_threshold);
   set("features.max_keypoints", o.max_keypoints, v.features.max_keypoints);
   set("features.root_sift", o.root_sift, v.features.root_sift);
+  set("features.extractor", o.extractor, v.features.extractor);
   set("index.stop_word_fraction", o.stop_word_fraction, v.index.stop_word_fraction);
   set("index.idf_refresh_fraction", o.idf_refresh_fraction, v.index.idf_refresh_fraction);
   set("max_training_descriptors", o.max_training_descriptors, v.max_training_descriptors);

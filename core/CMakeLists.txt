@@ -12,6 +12,7 @@ target_link_libraries(odu_concurrency
 # odu_core: the pure recognition engine (no files, sockets, SQL, clocks, env or logging).
 set(ODU_CORE_SOURCES
   src/features.cc
+  src/sift.cc
   src/vocabulary_tree.cc
   src/tree_kmeans.cc
   src/inverted_index.cc
@@ -26,6 +27,12 @@ set(ODU_CORE_SOURCES
   src/byte_io.cc
 )
 add_library(odu_core ${ODU_CORE_SOURCES})
+# Our SIFT's loops are written for the vectorizer (sift.cc): -O3 whatever the build type's level;
+# no errno from sqrt and no floating-point traps (which nothing here enables), so that selects
+# and sqrt vectorize. Neither changes a result: no reassociation, no fast-math; and no fused
+# multiply-add either, so that the SSE2, AVX2 and AVX-512 versions give the same bits.
+set_source_files_properties(src/sift.cc PROPERTIES COMPILE_OPTIONS
+                            "-O3;-fno-math-errno;-fno-trapping-math;-ffp-contract=off")
 add_library(odu::core ALIAS odu_core)
 target_include_directories(odu_core PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/include
                                     PRIVATE ${CMAKE_CURRENT_SOURCE_DIR}/src)
@@ -42,6 +49,7 @@ function(odu_core_test name)
 endfunction()
 
 odu_core_test(features_test)
+odu_core_test(sift_test)
 odu_core_test(vocabulary_tree_test)
 odu_core_test(inverted_index_test)
 odu_core_test(segmentation_test)

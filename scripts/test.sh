@@ -35,7 +35,7 @@ step() {
   "$@"
   timings+=("$(printf '%-6s %5d' "$name" $((SECONDS - t0)))")
 }
-unit_tests=(features_test vocabulary_tree_test inverted_index_test segmentation_test
+unit_tests=(features_test sift_test vocabulary_tree_test inverted_index_test segmentation_test
             verification_test calibration_test recognizer_test model_io_test training_sample_test
             thread_pool_test mutex_test model_options_test store_test sha256_test library_test
             input_check_test auth_test roi_test)

@@ -524,6 +524,7 @@ v1::RetrainRequest internal::RetrainRequestOf(const RetrainOptions& o) {
   if (o.edge_threshold) f.set_edge_threshold(*o.edge_threshold);
   if (o.max_keypoints) f.set_max_keypoints(*o.max_keypoints);
   if (o.root_sift) f.set_root_sift(*o.root_sift);
+  if (o.extractor) f.set_extractor(*o.extractor);
   if (f.ByteSizeLong() > 0) *req.mutable_features() = f;  // no empty message on the wire
   v1::IndexOptions i;
   if (o.stop_word_fraction) i.set_stop_word_fraction(*o.stop_word_fraction);

@@ -14,6 +14,7 @@
 #include "absl/strings/str_cat.h"
 #include "byte_io.h"
 #include "odu/core/mutex.h"
+#include "sift.h"
 
 namespace odu::core {
 
@@ -73,11 +74,22 @@ absl::StatusOr<Features> ExtractFeatures(const cv::Mat& image, const FeatureOpti
       cv::resize(gray, work, cv::Size(), scale, scale,
                  scale < 1.0 ? cv::INTER_AREA : cv::INTER_CUBIC);
     }
-    cv::Ptr<cv::SIFT> sift =
-        cv::SIFT::create(0, 3, options.contrast_threshold, options.edge_threshold, 1.6);
     std::vector<cv::KeyPoint> kps;
     cv::Mat desc;
-    sift->detectAndCompute(work, cv::noArray(), kps, desc);
+    if (options.extractor == kExtractorOurs) {
+      // Strongest first already, and only max_keypoints of them described (sift.h).
+      internal::SiftOptions so;
+      so.contrast_threshold = options.contrast_threshold;
+      so.edge_threshold = options.edge_threshold;
+      so.max_keypoints = options.max_keypoints;
+      if (absl::Status s = internal::DetectAndComputeSift(work, so, &kps, &desc); !s.ok()) {
+        return s;
+      }
+    } else {
+      cv::Ptr<cv::SIFT> sift =
+          cv::SIFT::create(0, 3, options.contrast_threshold, options.edge_threshold, 1.6);
+      sift->detectAndCompute(work, cv::noArray(), kps, desc);
+    }
     std::vector<int> order(kps.size());
     std::iota(order.begin(), order.end(), 0);
     // Strongest first; position breaks ties so the result does not depend on sort internals.

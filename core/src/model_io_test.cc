@@ -2,6 +2,8 @@
 
 #include <gtest/gtest.h>
 
+#include "byte_io.h"
+#include "odu/core/model_options.h"
 #include "test_support.h"
 
 namespace odu::core {
@@ -42,6 +44,50 @@ TEST(ModelIoTest, CorruptTruncatedAndForeignBytesAreDataLoss) {
   absl::Status s = DeserializeModel(flipped).status();
   EXPECT_EQ(s.code(), absl::StatusCode::kDataLoss);
   EXPECT_NE(s.message().find("checksum"), std::string::npos) << s;
+}
+
+TEST(ModelIoTest, AFileOfFormatVersionOneReadsWithTheFieldsAddedSinceAtTheirDefaults) {
+  // A version 1 file is today's layout without the fields of later versions
+  // (features.extractor, version 2): made here from a version 2 file by taking them out.
+  std::unique_ptr<Model> model =
+      testing::BuildSampleModel({"box.png", "graf1.png"}, testing::SmallModelOptions());
+  ASSERT_NE(model, nullptr);
+  const std::string v2 = SerializeModel(*model);
+  ASSERT_EQ(ModelOptionsVersion(), 2);
+  std::string body = v2.substr(0, v2.size() - 8);  // without the checksum
+  internal::ByteWriter version1;
+  version1.U32(1);
+  body.replace(8, 4, version1.data());
+  size_t offset = 12;  // magic, version
+  size_t removed = 0;
+  ForEachModelOption(model->options(), [&](const OptionSpec& spec, const auto& value) {
+    internal::ByteWriter w;
+    internal::WriteOption(w, value);
+    if (spec.since > 1) {
+      body.erase(offset, w.data().size());
+      removed += w.data().size();
+    } else {
+      offset += w.data().size();
+    }
+  });
+  ASSERT_EQ(removed, 4u);  // the extractor's int32
+  internal::ByteWriter tail;
+  tail.U64(internal::Fnv1a64(body));
+  absl::StatusOr<std::unique_ptr<Model>> back = DeserializeModel(body + tail.data());
+  ASSERT_TRUE(back.ok()) << back.status();
+  EXPECT_EQ((*back)->options().features.extractor, kExtractorOpenCv);
+  EXPECT_EQ((*back)->views().size(), model->views().size());
+  EXPECT_EQ(SerializeModel(**back), v2);  // written back as version 2, the same model
+  // A version this build does not know is refused, naming it.
+  std::string v3 = body;
+  internal::ByteWriter three;
+  three.U32(3);
+  v3.replace(8, 4, three.data());
+  internal::ByteWriter tail3;
+  tail3.U64(internal::Fnv1a64(v3));
+  const absl::Status s = DeserializeModel(v3 + tail3.data()).status();
+  EXPECT_EQ(s.code(), absl::StatusCode::kDataLoss);
+  EXPECT_NE(s.message().find("version 3"), std::string::npos) << s;
 }
 
 }  // namespace

@@ -27,9 +27,9 @@ TEST(ModelOptionsTest, FeatureHashesOfExistingLibrariesAreUnchanged) {
   EXPECT_EQ(f.Hash(), 7876289697445703167ULL);
 }
 
-TEST(ModelOptionsTest, DefaultsAreValidAndTheFormatIsVersionOne) {
+TEST(ModelOptionsTest, DefaultsAreValidAndTheFormatIsVersionTwo) {
   EXPECT_TRUE(ModelOptions().Validate().ok()) << ModelOptions().Validate();
-  EXPECT_EQ(ModelOptionsVersion(), 1);
+  EXPECT_EQ(ModelOptionsVersion(), 2);  // 2: features.extractor
 }
 
 TEST(ModelOptionsTest, NamesAndFlagsAreUnique) {
@@ -44,7 +44,7 @@ TEST(ModelOptionsTest, NamesAndFlagsAreUnique) {
     }
     EXPECT_FALSE(spec.help.empty()) << OptionPath(spec);
   });
-  EXPECT_EQ(paths.size(), 14u);
+  EXPECT_EQ(paths.size(), 15u);
 }
 
 TEST(ModelOptionsTest, ValidationNamesTheFieldTheValueAndTheLimits) {

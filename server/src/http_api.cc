@@ -26,6 +26,7 @@
 #include "input_check.h"
 #include "log_format.h"
 #include "odu/core/address.h"
+#include "odu/core/features.h"
 #include "odu/core/mutex.h"
 #include "web_assets.h"
 
@@ -273,6 +274,18 @@ absl::StatusOr<client::RetrainOptions> RetrainOptionsOf(const std::string& body)
       s = integer(&o.max_keypoints);
     } else if (key == "root_sift") {
       s = boolean(&o.root_sift);
+    } else if (key == "extractor") {
+      if (v.is_string()) {  // the names of the CLI's --extractor
+        const std::string name = v.get<std::string>();
+        if (name == "opencv" || name == "ours") {
+          o.extractor = name == "opencv" ? core::kExtractorOpenCv : core::kExtractorOurs;
+        } else {
+          s = absl::InvalidArgumentError(absl::StrCat("extractor is \"", EscapeForLog(name, 40),
+                                                      "\", not opencv, ours, 0 or 1"));
+        }
+      } else {
+        s = integer(&o.extractor);
+      }
     } else if (key == "stop_word_fraction") {
       s = number(&o.stop_word_fraction);
     } else if (key == "idf_refresh_fraction") {
@@ -284,7 +297,7 @@ absl::StatusOr<client::RetrainOptions> RetrainOptionsOf(const std::string& body)
           absl::StrCat("unknown retrain option \"", EscapeForLog(key, 40),
                        "\" (branching, levels, seed, max_iterations, max_image_side, "
                        "min_image_side, upsample_first_octave, contrast_threshold, "
-                       "edge_threshold, max_keypoints, root_sift, stop_word_fraction, "
+                       "edge_threshold, max_keypoints, root_sift, extractor, stop_word_fraction, "
                        "idf_refresh_fraction, max_training_descriptors)"));
     }
     if (!s.ok()) return s;

@@ -191,7 +191,7 @@ class Stats:
 # The retrain options and where each goes in RetrainRequest (proto/odufinder/v1).
 _RETRAIN_TOP = ("branching", "levels", "seed", "max_iterations", "max_training_descriptors")
 _RETRAIN_FEATURES = ("max_image_side", "min_image_side", "contrast_threshold", "max_keypoints",
-                     "root_sift", "upsample_first_octave", "edge_threshold")
+                     "root_sift", "upsample_first_octave", "edge_threshold", "extractor")
 _RETRAIN_INDEX = ("stop_word_fraction", "idf_refresh_fraction")
 
 
@@ -508,7 +508,8 @@ class Client:
         the new model. Options (each optional; unset keeps the current model's value):
         branching, levels, seed, max_iterations, max_training_descriptors, max_image_side,
         min_image_side, contrast_threshold, max_keypoints, root_sift, upsample_first_octave,
-        edge_threshold, stop_word_fraction, idf_refresh_fraction.
+        edge_threshold, extractor (0 = OpenCV's SIFT, 1 = ours), stop_word_fraction,
+        idf_refresh_fraction.
 
         Leaving the loop early stops the progress, not the retrain (cancel_retrain does).
         A retrain already running: Error FAILED_PRECONDITION.

@@ -171,6 +171,7 @@ struct RetrainOptions {
   std::optional<double> edge_threshold;
   std::optional<int> max_keypoints;
   std::optional<bool> root_sift;
+  std::optional<int> extractor;  // 0 = OpenCV's SIFT, 1 = ours (docs/SIFT.md)
   // Index.
   std::optional<double> stop_word_fraction;
   std::optional<double> idf_refresh_fraction;

@@ -15,6 +15,8 @@
 namespace odu::core {
 
 inline constexpr int kDescriptorSize = 128;
+inline constexpr int kExtractorOpenCv = 0;  // FeatureOptions::extractor
+inline constexpr int kExtractorOurs = 1;
 
 struct Keypoint {
   float x = 0;  // pixels in the image given to Extract (full resolution)
@@ -49,6 +51,9 @@ struct FeatureOptions {
   double edge_threshold = 10;        // cv::SIFT edgeThreshold (default 10)
   int max_keypoints = 1500;          // strongest by response; 0 = all
   bool root_sift = true;             // RootSIFT instead of plain SIFT
+  // Which SIFT: kExtractorOpenCv (cv::SIFT) or kExtractorOurs (core/src/sift.cc, docs/SIFT.md),
+  // the same keypoints and descriptors by the same definitions, made faster.
+  int extractor = 0;
 
   absl::Status Validate() const;
   // A stable 64-bit hash of every field above (FNV-1a over a canonical encoding). Models store

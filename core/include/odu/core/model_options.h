@@ -53,6 +53,9 @@ struct OptionSpec {
   int since = 1;                   // the model format version that added the field
   std::string_view negation_flag;  // booleans that default to true: a flag that turns them off
   std::string_view alias;          // an older name of the flag, still accepted
+  // Integer fields that name one of a few choices: their names for 0, 1, ... (comma
+  // separated); a flag takes the name or the number.
+  std::string_view choices;
 };
 
 inline constexpr double kNoLimit = std::numeric_limits<double>::infinity();
@@ -121,6 +124,15 @@ void ForEachFeatureOption(Features& f, Visitor&& v) {
                .help = "RootSIFT descriptors (off: plain SIFT)",
                .negation_flag = "no-rootsift"},
     f.root_sift);
+  v(OptionSpec{.group = "features",
+               .name = "extractor",
+               .flag = "extractor",
+               .help = "the SIFT: opencv (cv::SIFT) or ours (docs/SIFT.md); 0 or 1",
+               .min = 0,
+               .max = 1,
+               .since = 2,
+               .choices = "opencv,ours"},
+    f.extractor);
 }
 
 template <typename Tree, typename Visitor>

@@ -31,7 +31,21 @@ inline ModelOptionFlags AddModelOptionFlags(CLI::App* app, ModelOptions* options
     std::string names = "--" + std::string(spec.flag);
     if (!spec.alias.empty()) names += ",--" + std::string(spec.alias);
     std::vector<CLI::Option*>& mine = flags[OptionPath(spec)];
-    mine.push_back(app->add_option(names, value, std::string(spec.help))->capture_default_str());
+    CLI::Option* opt = app->add_option(names, value, std::string(spec.help));
+    opt->capture_default_str();
+    if constexpr (std::is_same_v<T, int>) {
+      if (!spec.choices.empty()) {  // a name or its number
+        std::map<std::string, int> by_name;
+        int i = 0;
+        for (std::string_view rest = spec.choices; !rest.empty(); ++i) {
+          const size_t comma = rest.find(',');
+          by_name[std::string(rest.substr(0, comma))] = i;
+          rest = comma == std::string_view::npos ? std::string_view() : rest.substr(comma + 1);
+        }
+        opt->transform(CLI::CheckedTransformer(by_name));
+      }
+    }
+    mine.push_back(opt);
     if constexpr (std::is_same_v<T, bool>) {
       if (!spec.negation_flag.empty()) {
         mine.push_back(app->add_flag("!--" + std::string(spec.negation_flag), value,
