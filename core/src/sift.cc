@@ -30,11 +30,14 @@ namespace sift_kernels {
 
 constexpr int kGridWidth = 4;  // the descriptor's 4x4 cells
 constexpr int kGridBins = 8;   // of 8 orientations
+constexpr int kGridHalf = kGridWidth / 2;
 
 // out[x] = k[0] * c[x] + sum_i k[i] * (up[i-1][x] + down[i-1][x]): a column pass of a
 // symmetric kernel of radius `half`.
 ODU_SIMD_CLONES void BlurColumns(const float* const* up, const float* const* down, const float* c,
                                  const float* k, int half, int n, float* out) {
+  // Tap by tap over the row (a row fits in the first-level cache): blocks of 32 outputs summed
+  // in registers over every tap measured 1.4x slower for the whole extraction here.
   const float k0 = k[0];
   for (int x = 0; x < n; ++x) out[x] = k0 * c[x];
   for (int i = 1; i <= half; ++i) {
@@ -61,37 +64,46 @@ ODU_SIMD_CLONES void Subtract(const float* a, const float* b, int n, float* out)
   for (int x = 0; x < n; ++x) out[x] = a[x] - b[x];
 }
 
-inline float Max3(const float* p, int c) {
-  const float a = p[c - 1] > p[c] ? p[c - 1] : p[c];
-  return a > p[c + 1] ? a : p[c + 1];
-}
-inline float Min3(const float* p, int c) {
-  const float a = p[c - 1] < p[c] ? p[c - 1] : p[c];
-  return a < p[c + 1] ? a : p[c + 1];
-}
-
 // flags[c] = 1 where the DoG value at row `rows[4]`, column c (c0 <= c < c1) exceeds `thr` in
 // magnitude and is a maximum (positive) or minimum (negative) of its 26 neighbours, ties
-// allowed as in OpenCV. `rows`: previous scale's rows r-1, r, r+1, then this scale's, then the
-// next scale's.
+// allowed as in OpenCV (v >= the maximum of the 3x3x3 cube it is the centre of). `rows`: the
+// previous scale's rows r-1, r, r+1, then this scale's, then the next scale's; `colmax` and
+// `colmin` hold a row's floats, for the cube's column maxima and minima.
 ODU_SIMD_CLONES void ExtremaRow(const float* const* rows, int c0, int c1, float thr,
-                                uint8_t* flags) {
-  const float *p0 = rows[0], *p1 = rows[1], *p2 = rows[2];
-  const float *s0 = rows[3], *s1 = rows[4], *s2 = rows[5];
-  const float *n0 = rows[6], *n1 = rows[7], *n2 = rows[8];
-  for (int c = c0; c < c1; ++c) {
-    const float v = s1[c];
-    float mx = s1[c - 1] > s1[c + 1] ? s1[c - 1] : s1[c + 1];
-    float mn = s1[c - 1] < s1[c + 1] ? s1[c - 1] : s1[c + 1];
-    const float m[8] = {Max3(p0, c), Max3(p1, c), Max3(p2, c), Max3(s0, c),
-                        Max3(s2, c), Max3(n0, c), Max3(n1, c), Max3(n2, c)};
-    const float l[8] = {Min3(p0, c), Min3(p1, c), Min3(p2, c), Min3(s0, c),
-                        Min3(s2, c), Min3(n0, c), Min3(n1, c), Min3(n2, c)};
-    for (int j = 0; j < 8; ++j) {
-      mx = mx > m[j] ? mx : m[j];
-      mn = mn < l[j] ? mn : l[j];
+                                float* __restrict colmax, float* __restrict colmin,
+                                uint8_t* __restrict flags) {
+  const float *r0 = rows[0], *r1 = rows[1], *r2 = rows[2], *r3 = rows[3], *r4 = rows[4];
+  const float *r5 = rows[5], *r6 = rows[6], *r7 = rows[7], *r8 = rows[8];
+  for (int c = c0 - 1; c < c1 + 1; ++c) {  // the 9 values of each column
+    float mx = r0[c], mn = r0[c];
+    for (const float v : {r1[c], r2[c], r3[c], r4[c], r5[c], r6[c], r7[c], r8[c]}) {
+      mx = mx > v ? mx : v;
+      mn = mn < v ? mn : v;
     }
+    colmax[c] = mx;
+    colmin[c] = mn;
+  }
+  for (int c = c0; c < c1; ++c) {
+    const float v = r4[c];
+    float mx = colmax[c - 1] > colmax[c] ? colmax[c - 1] : colmax[c];
+    mx = mx > colmax[c + 1] ? mx : colmax[c + 1];
+    float mn = colmin[c - 1] < colmin[c] ? colmin[c - 1] : colmin[c];
+    mn = mn < colmin[c + 1] ? mn : colmin[c + 1];
     flags[c] = static_cast<uint8_t>(((v > thr) & (v >= mx)) | ((v < -thr) & (v <= mn)));
+  }
+}
+
+// One row i of an orientation histogram's window, columns x0 .. x0 + n - 1 (inside the image):
+// each sample's gradient and the exponent of its Gaussian weight, (i^2 + j^2) * expf_scale.
+ODU_SIMD_CLONES void OrientationRow(const float* row, const float* above, const float* below,
+                                    int x0, int j0, int n, int i, float expf_scale,
+                                    float* __restrict dx, float* __restrict dy,
+                                    float* __restrict w) {
+  for (int t = 0; t < n; ++t) {
+    const int x = x0 + t, j = j0 + t;
+    dx[t] = row[x + 1] - row[x - 1];
+    dy[t] = above[x] - below[x];
+    w[t] = static_cast<float>(i * i + j * j) * expf_scale;
   }
 }
 
@@ -153,7 +165,7 @@ ODU_SIMD_CLONES void DescriptorRow(const float* __restrict row, const float* __r
                                    float* __restrict dy, float* __restrict rbin,
                                    float* __restrict cbin, float* __restrict w,
                                    float* __restrict valid) {
-  constexpr float kHalf = kGridWidth / 2 - 0.5f;
+  constexpr float kHalf = kGridHalf - 0.5f;
   for (int t = 0; t < n; ++t) {
     const int c = px + j0 + t;
     const float fj = static_cast<float>(j0 + t);
@@ -240,6 +252,7 @@ struct Workspace {
   std::vector<float> pad, kernel;
   std::vector<const float*> up, down;
   std::vector<uint8_t> flags;
+  std::vector<float> colmax, colmin;
   std::vector<float> dx, dy, w, rbin, cbin, ori, mag, valid, votes;
   std::vector<int> idx;
 };
@@ -258,7 +271,7 @@ int Reflect101(int p, int n) {
 // cv::GaussianBlur(src, dst, Size(), sigma, sigma) for CV_32F: ksize = round(8 sigma + 1) | 1,
 // BORDER_REFLECT_101; separable, columns first.
 void GaussianBlur(const cv::Mat& src, cv::Mat& dst, double sigma, Workspace& ws) {
-  const int ksize = static_cast<int>(std::lround(sigma * 8 + 1)) | 1;
+  const int ksize = static_cast<int>(std::lrint(sigma * 8 + 1)) | 1;
   const int half = ksize / 2;
   std::vector<double> kd(half + 1);
   double sum = 0;
@@ -406,9 +419,9 @@ bool Refine(const std::vector<cv::Mat>& dog, int octave, int layer, int r, int c
     if (std::fabs(xi) < 0.5f && std::fabs(xr) < 0.5f && std::fabs(xc) < 0.5f) break;
     constexpr float kFar = static_cast<float>(INT32_MAX / 3);
     if (std::fabs(xi) > kFar || std::fabs(xr) > kFar || std::fabs(xc) > kFar) return false;
-    c += static_cast<int>(std::lround(xc));
-    r += static_cast<int>(std::lround(xr));
-    layer += static_cast<int>(std::lround(xi));
+    c += static_cast<int>(std::lrint(xc));
+    r += static_cast<int>(std::lrint(xr));
+    layer += static_cast<int>(std::lrint(xi));
     const cv::Mat& img = dog[octave * (kLayers + 2) + 1];
     if (layer < 1 || layer > kLayers || c < kBorder || c >= img.cols - kBorder || r < kBorder ||
         r >= img.rows - kBorder) {
@@ -430,7 +443,7 @@ bool Refine(const std::vector<cv::Mat>& dog, int octave, int layer, int r, int c
   out->x = (static_cast<float>(c) + xc) * static_cast<float>(1 << octave);
   out->y = (static_cast<float>(r) + xr) * static_cast<float>(1 << octave);
   out->packed_octave =
-      octave + (layer << 8) + (static_cast<int>(std::lround((xi + 0.5) * 255)) << 16);
+      octave + (layer << 8) + (static_cast<int>(std::lrint((xi + 0.5) * 255)) << 16);
   out->size = static_cast<float>(o.sigma) *
               std::pow(2.0f, (static_cast<float>(layer) + xi) / kLayers) *
               static_cast<float>(1 << octave) * 2;
@@ -450,26 +463,20 @@ float OrientationHistogram(const cv::Mat& img, int r, int c, int radius, float s
   ws.ori.resize(len);
   ws.mag.resize(len);
   int k = 0;
-  for (int i = -radius; i <= radius; ++i) {
+  const int j0 = std::max(-radius, 1 - c), j1 = std::min(radius, img.cols - 2 - c);
+  for (int i = -radius; i <= radius && j0 <= j1; ++i) {
     const int y = r + i;
     if (y <= 0 || y >= img.rows - 1) continue;
-    const float* row = img.ptr<float>(y);
-    const float* above = img.ptr<float>(y - 1);
-    const float* below = img.ptr<float>(y + 1);
-    for (int j = -radius; j <= radius; ++j) {
-      const int x = c + j;
-      if (x <= 0 || x >= img.cols - 1) continue;
-      ws.dx[k] = row[x + 1] - row[x - 1];
-      ws.dy[k] = above[x] - below[x];
-      ws.w[k] = static_cast<float>(i * i + j * j) * expf_scale;
-      ++k;
-    }
+    kern::OrientationRow(img.ptr<float>(y), img.ptr<float>(y - 1), img.ptr<float>(y + 1), c + j0,
+                         j0, j1 - j0 + 1, i, expf_scale, ws.dx.data() + k, ws.dy.data() + k,
+                         ws.w.data() + k);
+    k += j1 - j0 + 1;
   }
   kern::Gradients(ws.dx.data(), ws.dy.data(), ws.w.data(), k, ws.ori.data(), ws.mag.data());
   float raw[kOriBins + 4] = {};
   float* temp = raw + 2;
   for (int j = 0; j < k; ++j) {
-    int bin = static_cast<int>(std::lround(kOriBins / 360.0f * ws.ori[j]));
+    int bin = static_cast<int>(std::lrint(kOriBins / 360.0f * ws.ori[j]));
     if (bin >= kOriBins) bin -= kOriBins;
     if (bin < 0) bin += kOriBins;
     temp[bin] += ws.mag[j];
@@ -492,13 +499,13 @@ float OrientationHistogram(const cv::Mat& img, int r, int c, int radius, float s
 void Descriptor(const cv::Mat& img, float ptx, float pty, float ori, float scl, float* dst,
                 Workspace& ws) {
   constexpr int d = kDescWidth, n = kDescBins;
-  const int px = static_cast<int>(std::lround(ptx)), py = static_cast<int>(std::lround(pty));
+  const int px = static_cast<int>(std::lrint(ptx)), py = static_cast<int>(std::lrint(pty));
   float cos_t = std::cos(ori * static_cast<float>(CV_PI / 180));
   float sin_t = std::sin(ori * static_cast<float>(CV_PI / 180));
   const float bins_per_rad = n / 360.0f;
   const float exp_scale = -1.0f / (d * d * 0.5f);
   const float hist_width = kDescSclFactor * scl;
-  int radius = static_cast<int>(std::lround(hist_width * 1.4142135623730951f * (d + 1) * 0.5f));
+  int radius = static_cast<int>(std::lrint(hist_width * 1.4142135623730951f * (d + 1) * 0.5f));
   radius = std::min(radius, static_cast<int>(std::sqrt(static_cast<double>(img.cols) * img.cols +
                                                        static_cast<double>(img.rows) * img.rows)));
   cos_t /= hist_width;
@@ -528,8 +535,8 @@ void Descriptor(const cv::Mat& img, float ptx, float pty, float ori, float scl, 
     if (r <= 0 || r >= rows - 1) continue;
     const float fi = static_cast<float>(i);
     int j0 = std::max(-radius, 1 - px), j1 = std::min(radius, cols - 2 - px);
-    narrow(sin_t, fi * cos_t + d / 2 - 0.5f, -1, d, &j0, &j1);   // rbin
-    narrow(cos_t, -fi * sin_t + d / 2 - 0.5f, -1, d, &j0, &j1);  // cbin
+    narrow(sin_t, fi * cos_t + kern::kGridHalf - 0.5f, -1, d, &j0, &j1);   // rbin
+    narrow(cos_t, -fi * sin_t + kern::kGridHalf - 0.5f, -1, d, &j0, &j1);  // cbin
     if (j1 < j0) continue;
     kern::DescriptorRow(img.ptr<float>(r), img.ptr<float>(r - 1), img.ptr<float>(r + 1), px, j0,
                         j1 - j0 + 1, fi, cos_t, sin_t, exp_scale, ws.dx.data() + k,
@@ -544,20 +551,29 @@ void Descriptor(const cv::Mat& img, float ptx, float pty, float ori, float scl, 
                         ws.votes.data() + 4 * len, ws.votes.data() + 5 * len,
                         ws.votes.data() + 6 * len, ws.votes.data() + 7 * len);
   constexpr int kHistLen = (d + 2) * (d + 2) * (n + 2);
-  float hist[kHistLen] = {};
+  // Two histograms, even and odd samples, summed at the end: neighbouring samples mostly vote
+  // into the same bins, and one histogram would make each add wait for the one before.
+  float hist[kHistLen] = {}, odd[kHistLen] = {};
   const float* vote = ws.votes.data();
-  for (int j = 0; j < k; ++j) {
+  const auto add = [&](float* h, int j) {
     // Samples outside the window vote 0, which changes nothing.
     const int idx = ws.idx[j];
-    hist[idx] += vote[j];
-    hist[idx + 1] += vote[len + j];
-    hist[idx + (n + 2)] += vote[2 * len + j];
-    hist[idx + (n + 3)] += vote[3 * len + j];
-    hist[idx + (d + 2) * (n + 2)] += vote[4 * len + j];
-    hist[idx + (d + 2) * (n + 2) + 1] += vote[5 * len + j];
-    hist[idx + (d + 3) * (n + 2)] += vote[6 * len + j];
-    hist[idx + (d + 3) * (n + 2) + 1] += vote[7 * len + j];
+    h[idx] += vote[j];
+    h[idx + 1] += vote[len + j];
+    h[idx + (n + 2)] += vote[2 * len + j];
+    h[idx + (n + 3)] += vote[3 * len + j];
+    h[idx + (d + 2) * (n + 2)] += vote[4 * len + j];
+    h[idx + (d + 2) * (n + 2) + 1] += vote[5 * len + j];
+    h[idx + (d + 3) * (n + 2)] += vote[6 * len + j];
+    h[idx + (d + 3) * (n + 2) + 1] += vote[7 * len + j];
+  };
+  int sample = 0;
+  for (; sample + 1 < k; sample += 2) {
+    add(hist, sample);
+    add(odd, sample + 1);
   }
+  if (sample < k) add(hist, sample);
+  for (int b = 0; b < kHistLen; ++b) hist[b] += odd[b];
   for (int i = 0; i < d; ++i) {
     for (int j = 0; j < d; ++j) {
       const int idx = ((i + 1) * (d + 2) + (j + 1)) * (n + 2);
@@ -608,7 +624,7 @@ absl::Status DetectAndComputeSift(const cv::Mat& gray, const SiftOptions& o,
   const float assumed = o.upsample ? kInitSigma * 2 : kInitSigma;
   const double sig_diff = std::sqrt(std::max(sigma * sigma - assumed * assumed, 0.01f));
   int octaves =
-      static_cast<int>(std::lround(
+      static_cast<int>(std::lrint(
           std::log(static_cast<double>(std::min(base.cols, base.rows))) / std::log(2.) - 2)) -
       first_octave;
   while (octaves > 1 && std::min(base.cols, base.rows) >> (octaves - 1) < 1) --octaves;
@@ -658,12 +674,23 @@ absl::Status DetectAndComputeSift(const cv::Mat& gray, const SiftOptions& o,
       const cv::Mat &img = ws.dog[idx], &prev = ws.dog[idx - 1], &next = ws.dog[idx + 1];
       if (img.rows <= 2 * kBorder || img.cols <= 2 * kBorder) continue;
       ws.flags.assign(img.cols, 0);
+      ws.colmax.resize(img.cols);
+      ws.colmin.resize(img.cols);
       for (int r = kBorder; r < img.rows - kBorder; ++r) {
         const float* rows[9] = {prev.ptr<float>(r - 1), prev.ptr<float>(r), prev.ptr<float>(r + 1),
                                 img.ptr<float>(r - 1),  img.ptr<float>(r),  img.ptr<float>(r + 1),
                                 next.ptr<float>(r - 1), next.ptr<float>(r), next.ptr<float>(r + 1)};
-        kern::ExtremaRow(rows, kBorder, img.cols - kBorder, threshold, ws.flags.data());
+        kern::ExtremaRow(rows, kBorder, img.cols - kBorder, threshold, ws.colmax.data(),
+                         ws.colmin.data(), ws.flags.data());
         for (int c = kBorder; c < img.cols - kBorder; ++c) {
+          if (c + 8 <= img.cols - kBorder) {  // most of a row is not an extremum: 8 at a time
+            uint64_t eight;
+            std::memcpy(&eight, ws.flags.data() + c, sizeof(eight));
+            if (eight == 0) {
+              c += 7;
+              continue;
+            }
+          }
           if (!ws.flags[c]) continue;
           Candidate cand;
           if (Refine(ws.dog, oc, i, r, c, o, &cand)) cands.push_back(cand);
@@ -702,7 +729,7 @@ absl::Status DetectAndComputeSift(const cv::Mat& gray, const SiftOptions& o,
     const float scl_octv = cand.size * 0.5f / static_cast<float>(1 << cand.octave);
     const float omax = OrientationHistogram(
         ws.gauss[cand.octave * (kLayers + 3) + cand.layer], cand.r, cand.c,
-        static_cast<int>(std::lround(kOriRadius * scl_octv)), kOriSigmaFactor * scl_octv, hist, ws);
+        static_cast<int>(std::lrint(kOriRadius * scl_octv)), kOriSigmaFactor * scl_octv, hist, ws);
     const float mag_thr = omax * kOriPeakRatio;
     for (int j = 0; j < kOriBins; ++j) {
       const int l = j > 0 ? j - 1 : kOriBins - 1;
