@@ -1,7 +1,9 @@
 // Whole recognition of a 640x480 photo divided by SIFT extraction alone, on the same image and
 // threads, measured side by side (interleaved), median of the repetitions.
-// Usage: bench_recognition [IMAGE] [REPETITIONS]
+// Usage: bench_recognition [IMAGE] [REPETITIONS] [--extractor opencv|ours]
 //   default image: opencv-doc box_in_scene.png resized to 640x480; catalog: opencv-doc samples.
+//   --extractor: the model's SIFT (docs/SIFT.md); "SIFT alone" is always cv::SIFT's, so with
+//   ours the ratio is whole recognition with our SIFT / cv::SIFT alone (issue 16: <= 0.4).
 #include <malloc.h>
 
 #include <algorithm>
@@ -40,6 +42,10 @@ int Main(int argc, char** argv) {
                  "the photo (default: opencv-doc box_in_scene.png resized to 640x480)");
   app.add_option("repetitions", reps, "repetitions after one warm-up (fewer count as 3)")
       ->capture_default_str();
+  std::string extractor = "opencv";
+  app.add_option("--extractor", extractor, "the model's SIFT: opencv or ours")
+      ->check(CLI::IsMember({"opencv", "ours"}))
+      ->capture_default_str();
   if (const std::optional<int> exit_code = odu::bench::ParseFlags(app, argc, argv)) {
     return *exit_code;
   }
@@ -59,6 +65,10 @@ int Main(int argc, char** argv) {
     return 2;
   }
   odu::core::ModelOptions options;  // the shipped defaults
+  options.features.extractor =
+      extractor == "ours" ? odu::core::kExtractorOurs : odu::core::kExtractorOpenCv;
+  odu::core::FeatureOptions opencv_sift = options.features;
+  opencv_sift.extractor = odu::core::kExtractorOpenCv;
   std::unique_ptr<odu::core::Model> model =
       odu::testing::BuildSampleModel(odu::testing::SampleCatalog(), options);
   if (model == nullptr) return 2;
@@ -66,7 +76,7 @@ int Main(int argc, char** argv) {
   std::vector<double> sift, whole, ratio, stages[5];
   for (int i = 0; i < reps + 1; ++i) {
     const double t0 = NowMs();
-    absl::StatusOr<odu::core::Features> f = odu::core::ExtractFeatures(image, options.features);
+    absl::StatusOr<odu::core::Features> f = odu::core::ExtractFeatures(image, opencv_sift);
     const double t1 = NowMs();
     absl::StatusOr<odu::core::Recognition> r = model->Recognize(image, ropts);
     const double t2 = NowMs();
@@ -78,9 +88,11 @@ int Main(int argc, char** argv) {
   }
   std::printf("image %dx%d, %d repetitions (after 1 warm-up), catalog %zu views, %u words\n",
               image.cols, image.rows, reps, model->views().size(), model->tree().NumWords());
-  std::printf("SIFT alone            median %8.2f ms\n", Median(sift));
-  std::printf("whole recognition     median %8.2f ms\n", Median(whole));
-  std::printf("ratio whole / SIFT    median %8.3f  (target <= 1.15)\n", Median(ratio));
+  std::printf("cv::SIFT alone        median %8.2f ms\n", Median(sift));
+  std::printf("whole recognition     median %8.2f ms  (the model's SIFT: %s)\n", Median(whole),
+              extractor.c_str());
+  std::printf("ratio whole / cv::SIFT median %7.3f  (target <= %s)\n", Median(ratio),
+              extractor == "ours" ? "0.4" : "1.15");
   return 0;
 }
 

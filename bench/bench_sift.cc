@@ -3,7 +3,7 @@
 // measured side by side in one run, the order alternating, the median over rounds and
 // images; and quality on pairs with known homographies.
 //
-//   bench_sift [--rounds 7] [--iterations 3] [--json OUT] [--profile N]
+//   bench_sift [--rounds 7] [--iterations 3] [--json OUT] [--profile N] [--compare IMAGE...]
 //
 // Speed: speedup = cv::SIFT's time / ours on the same image, at 640x480 and 1024x768 (opencv-
 // doc's graf1, graf3, box_in_scene, scaled), cv::SIFT on 1 thread (cv::setNumThreads(1)); and
@@ -20,6 +20,7 @@
 #include <nlohmann/json.hpp>
 #include <opencv2/core/utility.hpp>
 #include <opencv2/features2d.hpp>
+#include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
 #include <random>
 #include <string>
@@ -186,6 +187,47 @@ std::vector<Pair> Pairs() {
   return pairs;
 }
 
+// Per image: our keypoints against cv::SIFT's on it (both all keypoints, upsampling on): the
+// counts, the fraction of OpenCV's found by ours at the same place (0.05 px), size (1 %) and
+// angle (1 degree), and the mean distance of the paired descriptors / 512.
+int Compare(const std::vector<std::string>& paths) {
+  std::printf("%8s %8s %8s %8s  %s\n", "ours", "opencv", "found", "desc", "image");
+  for (const std::string& path : paths) {
+    const cv::Mat gray = cv::imread(path, cv::IMREAD_GRAYSCALE);
+    if (gray.empty()) {
+      std::fprintf(stderr, "bench_sift: cannot read %s\n", path.c_str());
+      return 1;
+    }
+    Extracted a, b;
+    sift::SiftOptions o;
+    if (!sift::DetectAndComputeSift(gray, o, &a.keypoints, &a.descriptors).ok()) return 1;
+    cv::SIFT::create(0, 3, 0.04, 10, 1.6)
+        ->detectAndCompute(gray, cv::noArray(), b.keypoints, b.descriptors);
+    size_t found = 0;
+    double err = 0;
+    for (size_t i = 0; i < b.keypoints.size(); ++i) {
+      const cv::KeyPoint& t = b.keypoints[i];
+      for (size_t j = 0; j < a.keypoints.size(); ++j) {
+        const cv::KeyPoint& k = a.keypoints[j];
+        double da = std::fabs(k.angle - t.angle);
+        da = std::min(da, 360 - da);
+        if (std::fabs(k.pt.x - t.pt.x) <= 0.05f && std::fabs(k.pt.y - t.pt.y) <= 0.05f &&
+            std::fabs(k.size - t.size) <= 0.01f * t.size && da <= 1.0) {
+          ++found;
+          err += cv::norm(b.descriptors.row(static_cast<int>(i)),
+                          a.descriptors.row(static_cast<int>(j)), cv::NORM_L2) /
+                 512;
+          break;
+        }
+      }
+    }
+    std::printf("%8zu %8zu %8.4f %8.4f  %s %dx%d\n", a.keypoints.size(), b.keypoints.size(),
+                b.keypoints.empty() ? 1.0 : static_cast<double>(found) / b.keypoints.size(),
+                found ? err / found : 0.0, path.c_str(), gray.cols, gray.rows);
+  }
+  return 0;
+}
+
 int Main(int argc, char** argv) {
   CLI::App app("Our SIFT against cv::SIFT: speed (ratios in one run) and quality");
   int rounds = 7, iterations = 3;
@@ -199,7 +241,11 @@ int Main(int argc, char** argv) {
   app.add_option("--profile", profile,
                  "only run our SIFT this many times on graf1 at 640x480 (for perf record)")
       ->check(CLI::Range(0, 100000));
+  std::vector<std::string> compare;
+  app.add_option("--compare", compare,
+                 "only compare our keypoints and descriptors with cv::SIFT's on these images");
   if (const std::optional<int> code = odu::bench::ParseFlags(app, argc, argv)) return *code;
+  if (!compare.empty()) return Compare(compare);
   if (profile > 0) {
     cv::Mat scaled;
     cv::resize(Gray("graf1.png"), scaled, cv::Size(640, 480), 0, 0, cv::INTER_AREA);

@@ -7,6 +7,7 @@
 #include <cstdint>
 #include <cstring>
 #include <numeric>
+#include <opencv2/core/utility.hpp>
 
 #include "absl/strings/str_cat.h"
 
@@ -249,7 +250,7 @@ struct Workspace {
   std::vector<cv::Mat> gauss;  // octaves x (kLayers + 3)
   std::vector<cv::Mat> dog;    // octaves x (kLayers + 2)
   cv::Mat input, base, tmp;
-  std::vector<float> pad, kernel;
+  std::vector<float> pad;
   std::vector<const float*> up, down;
   std::vector<uint8_t> flags;
   std::vector<float> colmax, colmin;
@@ -262,6 +263,27 @@ Workspace& ThreadWorkspace() {
   return ws;
 }
 
+// body(begin, end) over [0, n) in chunks of `grain` (at least), on cv::parallel_for_'s threads
+// (cv::setNumThreads: the server's --opencv-threads, 1 by default, runs it in the calling
+// thread alone). Each piece's result must not depend on how the range was cut: the answer is
+// the same for any number of threads.
+template <typename Body>
+void ParallelFor(int n, int grain, const Body& body) {
+  if (n <= 0) return;
+  const int pieces = std::max(1, n / std::max(1, grain));
+  if (pieces == 1 || cv::getNumThreads() <= 1) {
+    body(0, n);
+    return;
+  }
+  cv::parallel_for_(
+      cv::Range(0, pieces),
+      [&](const cv::Range& r) {
+        body(static_cast<int>(static_cast<int64_t>(r.start) * n / pieces),
+             static_cast<int>(static_cast<int64_t>(r.end) * n / pieces));
+      },
+      pieces);
+}
+
 int Reflect101(int p, int n) {
   if (n == 1) return 0;
   while (p < 0 || p >= n) p = p < 0 ? -p : 2 * n - 2 - p;
@@ -270,7 +292,7 @@ int Reflect101(int p, int n) {
 
 // cv::GaussianBlur(src, dst, Size(), sigma, sigma) for CV_32F: ksize = round(8 sigma + 1) | 1,
 // BORDER_REFLECT_101; separable, columns first.
-void GaussianBlur(const cv::Mat& src, cv::Mat& dst, double sigma, Workspace& ws) {
+void GaussianBlur(const cv::Mat& src, cv::Mat& dst, double sigma) {
   const int ksize = static_cast<int>(std::lrint(sigma * 8 + 1)) | 1;
   const int half = ksize / 2;
   std::vector<double> kd(half + 1);
@@ -281,29 +303,32 @@ void GaussianBlur(const cv::Mat& src, cv::Mat& dst, double sigma, Workspace& ws)
     sum += t;
     if (i >= half) kd[i - half] = t;
   }
-  ws.kernel.resize(half + 1);
-  float* k = ws.kernel.data();
-  for (int i = 0; i <= half; ++i) k[i] = static_cast<float>(kd[i] / sum);
+  std::vector<float> kf(half + 1);
+  for (int i = 0; i <= half; ++i) kf[i] = static_cast<float>(kd[i] / sum);
+  const float* k = kf.data();
   const int rows = src.rows, cols = src.cols;
   dst.create(rows, cols, CV_32F);
-  ws.up.resize(half);
-  ws.down.resize(half);
-  ws.pad.resize(cols + 2 * half);
-  float* p = ws.pad.data() + half;
   // Row by row, the column pass into a padded row and the row pass from it: the rows a column
   // pass reads stay in cache from the row before, and nothing image-sized is written twice.
-  for (int y = 0; y < rows; ++y) {
-    for (int i = 1; i <= half; ++i) {
-      ws.up[i - 1] = src.ptr<float>(Reflect101(y - i, rows));
-      ws.down[i - 1] = src.ptr<float>(Reflect101(y + i, rows));
+  ParallelFor(rows, 32, [&](int y0, int y1) {
+    Workspace& ws = ThreadWorkspace();  // this thread's scratch rows
+    ws.up.resize(half);
+    ws.down.resize(half);
+    ws.pad.resize(cols + 2 * half);
+    float* p = ws.pad.data() + half;
+    for (int y = y0; y < y1; ++y) {
+      for (int i = 1; i <= half; ++i) {
+        ws.up[i - 1] = src.ptr<float>(Reflect101(y - i, rows));
+        ws.down[i - 1] = src.ptr<float>(Reflect101(y + i, rows));
+      }
+      kern::BlurColumns(ws.up.data(), ws.down.data(), src.ptr<float>(y), k, half, cols, p);
+      for (int i = 1; i <= half; ++i) {
+        p[-i] = p[Reflect101(-i, cols)];
+        p[cols - 1 + i] = p[Reflect101(cols - 1 + i, cols)];
+      }
+      kern::BlurRow(p, k, half, cols, dst.ptr<float>(y));
     }
-    kern::BlurColumns(ws.up.data(), ws.down.data(), src.ptr<float>(y), k, half, cols, p);
-    for (int i = 1; i <= half; ++i) {
-      p[-i] = p[Reflect101(-i, cols)];
-      p[cols - 1 + i] = p[Reflect101(cols - 1 + i, cols)];
-    }
-    kern::BlurRow(p, k, half, cols, dst.ptr<float>(y));
-  }
+  });
 }
 
 // cv::resize(src, dst, 2x, INTER_LINEAR) for CV_32F: each output pixel from the input at
@@ -631,7 +656,7 @@ absl::Status DetectAndComputeSift(const cv::Mat& gray, const SiftOptions& o,
   octaves = std::max(octaves, 1);
   ws.gauss.resize(static_cast<size_t>(octaves) * (kLayers + 3));
   ws.dog.resize(static_cast<size_t>(octaves) * (kLayers + 2));
-  GaussianBlur(base, ws.gauss[0], sig_diff, ws);
+  GaussianBlur(base, ws.gauss[0], sig_diff);
 
   // The Gaussian pyramid: each scale from the previous one; an octave starts from the previous
   // octave's scale 2 sigma, decimated.
@@ -650,7 +675,7 @@ absl::Status DetectAndComputeSift(const cv::Mat& gray, const SiftOptions& o,
       if (i == 0) {
         Decimate(ws.gauss[(oc - 1) * (kLayers + 3) + kLayers], dst);
       } else {
-        GaussianBlur(ws.gauss[oc * (kLayers + 3) + i - 1], dst, sig[i], ws);
+        GaussianBlur(ws.gauss[oc * (kLayers + 3) + i - 1], dst, sig[i]);
       }
     }
     for (int i = 0; i < kLayers + 2; ++i) {
@@ -658,9 +683,11 @@ absl::Status DetectAndComputeSift(const cv::Mat& gray, const SiftOptions& o,
       const cv::Mat& b = ws.gauss[oc * (kLayers + 3) + i];
       cv::Mat& dst = ws.dog[oc * (kLayers + 2) + i];
       dst.create(a.rows, a.cols, CV_32F);
-      for (int y = 0; y < a.rows; ++y) {
-        kern::Subtract(a.ptr<float>(y), b.ptr<float>(y), a.cols, dst.ptr<float>(y));
-      }
+      ParallelFor(a.rows, 64, [&](int y0, int y1) {
+        for (int y = y0; y < y1; ++y) {
+          kern::Subtract(a.ptr<float>(y), b.ptr<float>(y), a.cols, dst.ptr<float>(y));
+        }
+      });
     }
   }
 
@@ -668,34 +695,48 @@ absl::Status DetectAndComputeSift(const cv::Mat& gray, const SiftOptions& o,
   const float threshold =
       std::floor(static_cast<float>(0.5 * o.contrast_threshold / kLayers * 255));
   std::vector<Candidate> cands;
+  constexpr int kRowsAPiece = 16;
+  std::vector<std::vector<Candidate>> found;  // per piece of rows, merged in order
   for (int oc = 0; oc < octaves; ++oc) {
     for (int i = 1; i <= kLayers; ++i) {
       const int idx = oc * (kLayers + 2) + i;
       const cv::Mat &img = ws.dog[idx], &prev = ws.dog[idx - 1], &next = ws.dog[idx + 1];
       if (img.rows <= 2 * kBorder || img.cols <= 2 * kBorder) continue;
-      ws.flags.assign(img.cols, 0);
-      ws.colmax.resize(img.cols);
-      ws.colmin.resize(img.cols);
-      for (int r = kBorder; r < img.rows - kBorder; ++r) {
-        const float* rows[9] = {prev.ptr<float>(r - 1), prev.ptr<float>(r), prev.ptr<float>(r + 1),
-                                img.ptr<float>(r - 1),  img.ptr<float>(r),  img.ptr<float>(r + 1),
-                                next.ptr<float>(r - 1), next.ptr<float>(r), next.ptr<float>(r + 1)};
-        kern::ExtremaRow(rows, kBorder, img.cols - kBorder, threshold, ws.colmax.data(),
-                         ws.colmin.data(), ws.flags.data());
-        for (int c = kBorder; c < img.cols - kBorder; ++c) {
-          if (c + 8 <= img.cols - kBorder) {  // most of a row is not an extremum: 8 at a time
-            uint64_t eight;
-            std::memcpy(&eight, ws.flags.data() + c, sizeof(eight));
-            if (eight == 0) {
-              c += 7;
-              continue;
+      const int scan_rows = img.rows - 2 * kBorder;
+      const int pieces = (scan_rows + kRowsAPiece - 1) / kRowsAPiece;
+      found.assign(pieces, {});
+      ParallelFor(pieces, 1, [&](int p0, int p1) {
+        Workspace& s = ThreadWorkspace();
+        s.flags.assign(img.cols, 0);
+        s.colmax.resize(img.cols);
+        s.colmin.resize(img.cols);
+        for (int piece = p0; piece < p1; ++piece) {
+          const int r0 = kBorder + piece * kRowsAPiece;
+          const int r1 = std::min(img.rows - kBorder, r0 + kRowsAPiece);
+          for (int r = r0; r < r1; ++r) {
+            const float* rows[9] = {
+                prev.ptr<float>(r - 1), prev.ptr<float>(r), prev.ptr<float>(r + 1),
+                img.ptr<float>(r - 1),  img.ptr<float>(r),  img.ptr<float>(r + 1),
+                next.ptr<float>(r - 1), next.ptr<float>(r), next.ptr<float>(r + 1)};
+            kern::ExtremaRow(rows, kBorder, img.cols - kBorder, threshold, s.colmax.data(),
+                             s.colmin.data(), s.flags.data());
+            for (int c = kBorder; c < img.cols - kBorder; ++c) {
+              if (c + 8 <= img.cols - kBorder) {  // most of a row is not an extremum
+                uint64_t eight;
+                std::memcpy(&eight, s.flags.data() + c, sizeof(eight));
+                if (eight == 0) {
+                  c += 7;
+                  continue;
+                }
+              }
+              if (!s.flags[c]) continue;
+              Candidate cand;
+              if (Refine(ws.dog, oc, i, r, c, o, &cand)) found[piece].push_back(cand);
             }
           }
-          if (!ws.flags[c]) continue;
-          Candidate cand;
-          if (Refine(ws.dog, oc, i, r, c, o, &cand)) cands.push_back(cand);
         }
-      }
+      });
+      for (const std::vector<Candidate>& f : found) cands.insert(cands.end(), f.begin(), f.end());
     }
   }
   // The same extremum reached from two starting points, once (KeyPointsFilter::
@@ -722,27 +763,37 @@ absl::Status DetectAndComputeSift(const cv::Mat& gray, const SiftOptions& o,
     const Candidate* cand;
     float angle;
   };
-  std::vector<Oriented> oriented;
-  oriented.reserve(cands.size() + cands.size() / 4);
-  float hist[kOriBins];
-  for (const Candidate& cand : cands) {
-    const float scl_octv = cand.size * 0.5f / static_cast<float>(1 << cand.octave);
-    const float omax = OrientationHistogram(
-        ws.gauss[cand.octave * (kLayers + 3) + cand.layer], cand.r, cand.c,
-        static_cast<int>(std::lrint(kOriRadius * scl_octv)), kOriSigmaFactor * scl_octv, hist, ws);
-    const float mag_thr = omax * kOriPeakRatio;
-    for (int j = 0; j < kOriBins; ++j) {
-      const int l = j > 0 ? j - 1 : kOriBins - 1;
-      const int r2 = j < kOriBins - 1 ? j + 1 : 0;
-      if (hist[j] > hist[l] && hist[j] > hist[r2] && hist[j] >= mag_thr) {
-        float bin = static_cast<float>(j) +
-                    0.5f * (hist[l] - hist[r2]) / (hist[l] - 2 * hist[j] + hist[r2]);
-        bin = bin < 0 ? kOriBins + bin : bin >= kOriBins ? bin - kOriBins : bin;
-        float angle = 360.0f - (360.0f / kOriBins) * bin;
-        if (std::fabs(angle - 360.0f) < FLT_EPSILON) angle = 0;
-        oriented.push_back({&cand, angle});
+  std::vector<float> angles(cands.size() * kOriBins);  // at most one a bin
+  std::vector<int> num_angles(cands.size(), 0);
+  ParallelFor(static_cast<int>(cands.size()), 16, [&](int c0, int c1) {
+    Workspace& s = ThreadWorkspace();
+    float hist[kOriBins];
+    for (int ci = c0; ci < c1; ++ci) {
+      const Candidate& cand = cands[ci];
+      const float scl_octv = cand.size * 0.5f / static_cast<float>(1 << cand.octave);
+      const float omax = OrientationHistogram(
+          ws.gauss[cand.octave * (kLayers + 3) + cand.layer], cand.r, cand.c,
+          static_cast<int>(std::lrint(kOriRadius * scl_octv)), kOriSigmaFactor * scl_octv, hist, s);
+      const float mag_thr = omax * kOriPeakRatio;
+      for (int j = 0; j < kOriBins; ++j) {
+        const int l = j > 0 ? j - 1 : kOriBins - 1;
+        const int r2 = j < kOriBins - 1 ? j + 1 : 0;
+        if (hist[j] > hist[l] && hist[j] > hist[r2] && hist[j] >= mag_thr) {
+          float bin = static_cast<float>(j) +
+                      0.5f * (hist[l] - hist[r2]) / (hist[l] - 2 * hist[j] + hist[r2]);
+          bin = bin < 0 ? kOriBins + bin : bin >= kOriBins ? bin - kOriBins : bin;
+          float angle = 360.0f - (360.0f / kOriBins) * bin;
+          if (std::fabs(angle - 360.0f) < FLT_EPSILON) angle = 0;
+          angles[static_cast<size_t>(ci) * kOriBins + num_angles[ci]++] = angle;
+        }
       }
     }
+  });
+  std::vector<Oriented> oriented;
+  oriented.reserve(cands.size() + cands.size() / 4);
+  for (size_t ci = 0; ci < cands.size(); ++ci) {
+    for (int a = 0; a < num_angles[ci]; ++a)
+      oriented.push_back({&cands[ci], angles[ci * kOriBins + a]});
   }
   if (o.max_keypoints > 0 && static_cast<int>(oriented.size()) > o.max_keypoints) {
     oriented.resize(o.max_keypoints);
@@ -753,14 +804,20 @@ absl::Status DetectAndComputeSift(const cv::Mat& gray, const SiftOptions& o,
   descriptors->create(static_cast<int>(oriented.size()), kDescWidth * kDescWidth * kDescBins,
                       CV_32F);
   keypoints->reserve(oriented.size());
+  ParallelFor(static_cast<int>(oriented.size()), 16, [&](int k0, int k1) {
+    Workspace& s = ThreadWorkspace();
+    for (int i = k0; i < k1; ++i) {
+      const Candidate& cand = *oriented[i].cand;
+      const float octave_scale = 1.0f / static_cast<float>(1 << cand.octave);
+      float angle = 360.0f - oriented[i].angle;
+      if (std::fabs(angle - 360.0f) < FLT_EPSILON) angle = 0;
+      Descriptor(ws.gauss[cand.octave * (kLayers + 3) + cand.layer], cand.x * octave_scale,
+                 cand.y * octave_scale, angle, cand.size * octave_scale * 0.5f,
+                 descriptors->ptr<float>(i), s);
+    }
+  });
   for (size_t i = 0; i < oriented.size(); ++i) {
     const Candidate& cand = *oriented[i].cand;
-    const float octave_scale = 1.0f / static_cast<float>(1 << cand.octave);
-    float angle = 360.0f - oriented[i].angle;
-    if (std::fabs(angle - 360.0f) < FLT_EPSILON) angle = 0;
-    Descriptor(ws.gauss[cand.octave * (kLayers + 3) + cand.layer], cand.x * octave_scale,
-               cand.y * octave_scale, angle, cand.size * octave_scale * 0.5f,
-               descriptors->ptr<float>(static_cast<int>(i)), ws);
     cv::KeyPoint kp(cand.x * to_input, cand.y * to_input, cand.size * to_input, oriented[i].angle,
                     cand.response);
     kp.octave = o.upsample

@@ -8,6 +8,7 @@
 #include <algorithm>
 #include <cmath>
 #include <cstdio>
+#include <opencv2/core/utility.hpp>
 #include <opencv2/features2d.hpp>
 #include <opencv2/imgproc.hpp>
 
@@ -122,6 +123,26 @@ TEST(SiftTest, RepeatedCallsAndOtherSizesGiveTheSameAnswer) {
   ASSERT_TRUE(DetectAndComputeSift(a, o, &k3, &d3).ok());
   ASSERT_EQ(k1.size(), k3.size());
   EXPECT_EQ(cv::norm(d1, d3, cv::NORM_INF), 0);
+}
+
+TEST(SiftTest, TheAnswerDoesNotDependOnTheNumberOfThreads) {
+  // cv::setNumThreads decides how many threads work on one image (sift.cc, ParallelFor).
+  const cv::Mat gray = Gray("graf1.png");
+  const int before = cv::getNumThreads();
+  std::vector<cv::KeyPoint> k1, k4;
+  cv::Mat d1, d4;
+  cv::setNumThreads(1);
+  ASSERT_TRUE(DetectAndComputeSift(gray, SiftOptions(), &k1, &d1).ok());
+  cv::setNumThreads(4);
+  ASSERT_TRUE(DetectAndComputeSift(gray, SiftOptions(), &k4, &d4).ok());
+  cv::setNumThreads(before);
+  ASSERT_EQ(k1.size(), k4.size());
+  for (size_t i = 0; i < k1.size(); ++i) {
+    ASSERT_EQ(k1[i].pt, k4[i].pt) << i;
+    ASSERT_EQ(k1[i].angle, k4[i].angle) << i;
+    ASSERT_EQ(k1[i].response, k4[i].response) << i;
+  }
+  EXPECT_EQ(cv::norm(d1, d4, cv::NORM_INF), 0);
 }
 
 TEST(SiftTest, TinyAndWrongImagesAreHandled) {
