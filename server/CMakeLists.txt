@@ -58,6 +58,7 @@ target_link_libraries(odu_http
   PRIVATE PkgConfig::HTTPLIB OpenSSL::SSL spdlog::spdlog absl::strings odu_warnings)
 
 add_executable(odufinder-server src/main.cc)
+target_compile_definitions(odufinder-server PRIVATE ODU_VERSION="${PROJECT_VERSION}")
 target_link_libraries(odufinder-server PRIVATE odu_server odu_http CLI11::CLI11 gRPC::grpc++_reflection absl::str_format OpenSSL::Crypto
                                                odu_warnings)
 

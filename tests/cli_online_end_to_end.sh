@@ -161,6 +161,8 @@ set -e
 [ "$rc" = 3 ] && grep -q -- "--server is for the commands that talk to a server" "$work/err" ||
   fail "--server before build exited $rc: $(cat "$work/err")"
 "$cli" --version | grep -qE '^odufinder [0-9]+\.[0-9]+\.[0-9]+$' || fail "--version"
+[ "$("$srv" --version)" = "$("$cli" --version | sed 's/^odufinder /odufinder-server /')" ] ||
+  fail "odufinder-server --version: $("$srv" --version)"
 
 "$cli" objects --server "$S" --json | grep '"label": "starry_night"' > /dev/null || fail "objects"
 "$cli" views box --server "$S" --json > "$work/views.json"

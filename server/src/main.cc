@@ -536,6 +536,7 @@ int Main(int argc, char** argv) {
   CLI::App app{"odufinder-server: the ODUfinder model-library service (gRPC)"};
   ServerFlags flags;
   AddServerFlags(&app, &flags);
+  app.set_version_flag("--version", "odufinder-server " ODU_VERSION);
   CLI11_PARSE(app, argc, argv);
 
   const sigset_t signals = BlockStopSignals();
