@@ -239,7 +239,8 @@ int Main(int argc, char** argv) {
   app.add_option("--json", json_out, "also write the figures to this JSON file");
   int profile = 0;
   app.add_option("--profile", profile,
-                 "only run our SIFT this many times on graf1 at 640x480 (for perf record)")
+                 "only run our SIFT this many times on graf1 at 640x480, one thread (for perf "
+                 "record)")
       ->check(CLI::Range(0, 100000));
   std::vector<std::string> compare;
   app.add_option("--compare", compare,
@@ -247,6 +248,7 @@ int Main(int argc, char** argv) {
   if (const std::optional<int> code = odu::bench::ParseFlags(app, argc, argv)) return *code;
   if (!compare.empty()) return Compare(compare);
   if (profile > 0) {
+    cv::setNumThreads(1);  // one thread, as the speedups without "2threads" are measured
     cv::Mat scaled;
     cv::resize(Gray("graf1.png"), scaled, cv::Size(640, 480), 0, 0, cv::INTER_AREA);
     std::printf("%.2f ms per image\n", MsPerImage(profile, scaled, Ours));
