@@ -29,6 +29,7 @@
 #include "bench_flags.h"
 #include "bench_stats.h"
 #include "sift.h"
+#include "sift_agreement.h"
 #include "test_support.h"
 
 namespace {
@@ -198,32 +199,15 @@ int Compare(const std::vector<std::string>& paths) {
       std::fprintf(stderr, "bench_sift: cannot read %s\n", path.c_str());
       return 1;
     }
-    Extracted a, b;
-    sift::SiftOptions o;
-    if (!sift::DetectAndComputeSift(gray, o, &a.keypoints, &a.descriptors).ok()) return 1;
-    cv::SIFT::create(0, 3, 0.04, 10, 1.6)
-        ->detectAndCompute(gray, cv::noArray(), b.keypoints, b.descriptors);
-    size_t found = 0;
-    double err = 0;
-    for (size_t i = 0; i < b.keypoints.size(); ++i) {
-      const cv::KeyPoint& t = b.keypoints[i];
-      for (size_t j = 0; j < a.keypoints.size(); ++j) {
-        const cv::KeyPoint& k = a.keypoints[j];
-        double da = std::fabs(k.angle - t.angle);
-        da = std::min(da, 360 - da);
-        if (std::fabs(k.pt.x - t.pt.x) <= 0.05f && std::fabs(k.pt.y - t.pt.y) <= 0.05f &&
-            std::fabs(k.size - t.size) <= 0.01f * t.size && da <= 1.0) {
-          ++found;
-          err += cv::norm(b.descriptors.row(static_cast<int>(i)),
-                          a.descriptors.row(static_cast<int>(j)), cv::NORM_L2) /
-                 512;
-          break;
-        }
-      }
+    const absl::StatusOr<odu::testing::SiftAgreement> a = odu::testing::CompareSiftWithOpenCv(gray);
+    if (!a.ok()) {
+      std::fprintf(stderr, "bench_sift: %s\n", std::string(a.status().message()).c_str());
+      return 1;
     }
-    std::printf("%8zu %8zu %8.4f %8.4f  %s %dx%d\n", a.keypoints.size(), b.keypoints.size(),
-                b.keypoints.empty() ? 1.0 : static_cast<double>(found) / b.keypoints.size(),
-                found ? err / found : 0.0, path.c_str(), gray.cols, gray.rows);
+    std::printf(
+        "%8zu %8zu %8.4f %8.4f  %s %dx%d\n", a->ours, a->theirs,
+        a->theirs == 0 ? 1.0 : static_cast<double>(a->found) / static_cast<double>(a->theirs),
+        a->descriptor_error, path.c_str(), gray.cols, gray.rows);
   }
   return 0;
 }

@@ -58,6 +58,16 @@ absl::Status CheckOption(const OptionSpec& spec, double value) {
       absl::StrCat(OptionPath(spec), " is ", Number(value), ", must be ", Limits(spec)));
 }
 
+std::vector<std::string_view> OptionChoices(const OptionSpec& spec) {
+  std::vector<std::string_view> names;
+  for (std::string_view rest = spec.choices; !rest.empty();) {
+    const size_t comma = rest.find(',');
+    names.push_back(rest.substr(0, comma));
+    rest = comma == std::string_view::npos ? std::string_view() : rest.substr(comma + 1);
+  }
+  return names;
+}
+
 int ModelOptionsVersion() {
   int version = 1;
   const ModelOptions defaults;

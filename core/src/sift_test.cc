@@ -14,6 +14,7 @@
 
 #include "odu/core/features.h"
 #include "odu/core/model_options.h"
+#include "sift_agreement.h"
 #include "test_support.h"
 
 namespace odu::core::internal {
@@ -38,43 +39,16 @@ struct Comparison {
   double descriptor_error = 0;  // mean L2 distance of matched descriptors / 512
 };
 
-// Each of OpenCV's keypoints paired with ours at the same position (0.05 px), size (1 %) and
-// angle (1 degree); the descriptors of the pairs compared.
+// sift_agreement.h's pairing, as fractions.
 Comparison Compare(const cv::Mat& gray) {
-  std::vector<cv::KeyPoint> theirs, ours;
-  cv::Mat dt, dours;
-  cv::Ptr<cv::SIFT> sift = cv::SIFT::create(0, 3, 0.04, 10, 1.6);  // doubles the first octave
-  sift->detectAndCompute(gray, cv::noArray(), theirs, dt);
-  EXPECT_TRUE(DetectAndComputeSift(gray, SiftOptions(), &ours, &dours).ok());
+  absl::StatusOr<odu::testing::SiftAgreement> a = odu::testing::CompareSiftWithOpenCv(gray);
+  EXPECT_TRUE(a.ok()) << a.status();
+  if (!a.ok()) return {};
   Comparison c;
-  c.ours = ours.size();
-  c.theirs = theirs.size();
-  std::vector<int> order(ours.size());
-  for (size_t i = 0; i < ours.size(); ++i) order[i] = static_cast<int>(i);
-  std::sort(order.begin(), order.end(), [&](int a, int b) { return ours[a].pt.x < ours[b].pt.x; });
-  size_t matched = 0;
-  double err = 0;
-  for (size_t i = 0; i < theirs.size(); ++i) {
-    const cv::KeyPoint& t = theirs[i];
-    auto lo = std::lower_bound(order.begin(), order.end(), t.pt.x - 0.05f,
-                               [&](int a, float x) { return ours[a].pt.x < x; });
-    int best = -1;
-    for (auto it = lo; it != order.end() && ours[*it].pt.x <= t.pt.x + 0.05f; ++it) {
-      const cv::KeyPoint& k = ours[*it];
-      double da = std::fabs(k.angle - t.angle);
-      da = std::min(da, 360 - da);
-      if (std::fabs(k.pt.y - t.pt.y) <= 0.05f && std::fabs(k.size - t.size) <= 0.01f * t.size &&
-          da <= 1.0) {
-        best = *it;
-        break;
-      }
-    }
-    if (best < 0) continue;
-    ++matched;
-    err += cv::norm(dt.row(static_cast<int>(i)), dours.row(best), cv::NORM_L2) / 512;
-  }
-  c.matched = c.theirs ? static_cast<double>(matched) / c.theirs : 0;
-  c.descriptor_error = matched ? err / matched : 1;
+  c.ours = a->ours;
+  c.theirs = a->theirs;
+  c.matched = c.theirs ? static_cast<double>(a->found) / static_cast<double>(c.theirs) : 0;
+  c.descriptor_error = a->found ? a->descriptor_error : 1;
   return c;
 }
 

@@ -157,15 +157,19 @@ std::optional<Identity> TokenTable::FindCertificate(std::string_view common_name
   return std::nullopt;
 }
 
-absl::StatusOr<TokenFile::Stamp> TokenFile::StampOf(const std::string& path) {
+bool SameSecret(std::string_view a, std::string_view b) {
+  return a.size() == b.size() && CRYPTO_memcmp(a.data(), b.data(), a.size()) == 0;
+}
+
+absl::StatusOr<FileStamp> FileStampOf(const std::string& path, std::string_view what) {
   struct stat st {};
   if (::stat(path.c_str(), &st) != 0) {
-    return absl::NotFoundError(absl::StrCat("cannot stat tokens file ", path, ": ",
+    return absl::NotFoundError(absl::StrCat("cannot stat ", std::string(what), " ", path, ": ",
                                             std::generic_category().message(errno)));
   }
-  return Stamp{static_cast<int64_t>(st.st_size),
-               static_cast<int64_t>(st.st_mtim.tv_sec) * 1000000000 + st.st_mtim.tv_nsec,
-               static_cast<uint64_t>(st.st_ino)};
+  return FileStamp{static_cast<int64_t>(st.st_size),
+                   static_cast<int64_t>(st.st_mtim.tv_sec) * 1000000000 + st.st_mtim.tv_nsec,
+                   static_cast<uint64_t>(st.st_ino)};
 }
 
 absl::StatusOr<std::unique_ptr<TokenFile>> TokenFile::Open(const std::string& path) {
@@ -182,7 +186,7 @@ std::shared_ptr<const TokenTable> TokenFile::table() const {
 
 absl::Status TokenFile::Reload(bool force, bool* changed) {
   *changed = false;
-  absl::StatusOr<Stamp> stamp = StampOf(path_);
+  absl::StatusOr<FileStamp> stamp = FileStampOf(path_, "tokens file");
   if (!stamp.ok()) return stamp.status();
   if (!force && *stamp == stamp_) return absl::OkStatus();
   std::ifstream in(path_, std::ios::binary);

@@ -45,6 +45,20 @@ std::optional<std::string_view> BearerToken(std::string_view authorization);
 // A name of the tokens file: 1..64 bytes of [A-Za-z0-9._@-].
 absl::Status CheckIdentityName(std::string_view name);
 
+// Secrets compared in constant time (CRYPTO_memcmp): false when the lengths differ.
+bool SameSecret(std::string_view a, std::string_view b);
+
+// What tells that a file was replaced or edited: its size, modification time and inode (a
+// renamed file and a Kubernetes secret's symlink swap both change it). The tokens file and the
+// HTTP listener's TLS files are re-read when theirs changes.
+struct FileStamp {
+  int64_t size = -1, mtime_ns = -1;
+  uint64_t inode = 0;
+  bool operator==(const FileStamp&) const = default;
+};
+// NOT_FOUND naming `what` and the path when the file cannot be stat'ed.
+absl::StatusOr<FileStamp> FileStampOf(const std::string& path, std::string_view what);
+
 // The metadata by which the server's HTTP listener (http_api.h) tells the service, over the
 // in-process channel, the common name of the client certificate it verified: "SECRET NAME",
 // believed only with ServiceOptions::in_process_secret.
@@ -92,16 +106,10 @@ class TokenFile {
   absl::Status Reload(bool force, bool* changed);
 
  private:
-  struct Stamp {
-    int64_t size = -1, mtime_ns = -1;
-    uint64_t inode = 0;
-    bool operator==(const Stamp&) const = default;
-  };
   explicit TokenFile(std::string path) : path_(std::move(path)) {}
-  static absl::StatusOr<Stamp> StampOf(const std::string& path);
 
   const std::string path_;
-  Stamp stamp_;  // of the version in use (Reload's thread only)
+  FileStamp stamp_;  // of the version in use (Reload's thread only)
   mutable core::Mutex mu_;
   std::shared_ptr<const TokenTable> table_ ABSL_GUARDED_BY(mu_);
 };

@@ -6,7 +6,6 @@
 #include <openssl/ssl.h>
 #include <openssl/x509.h>
 #include <spdlog/spdlog.h>
-#include <sys/stat.h>
 
 #include <array>
 #include <chrono>
@@ -26,7 +25,7 @@
 #include "input_check.h"
 #include "log_format.h"
 #include "odu/core/address.h"
-#include "odu/core/features.h"
+#include "odu/core/model_options.h"
 #include "odu/core/mutex.h"
 #include "web_assets.h"
 
@@ -214,6 +213,25 @@ absl::StatusOr<uint64_t> ViewIdOf(const std::string& text) {
   return id;
 }
 
+// A choice option given by name, as its command-line flag takes it ("extractor": "ours" for
+// --extractor ours): its number; INVALID_ARGUMENT naming the choices; NOT_FOUND when `key` is
+// not a choice option (model_options.h, OptionSpec::choices).
+absl::StatusOr<int> ChoiceNamed(const std::string& key, const std::string& name) {
+  std::vector<std::string_view> names;
+  const core::ModelOptions defaults;
+  core::ForEachModelOption(defaults, [&](const core::OptionSpec& spec, const auto&) {
+    if (spec.name == key) names = core::OptionChoices(spec);
+  });
+  if (names.empty()) return absl::NotFoundError(key);
+  std::string listed;
+  for (size_t i = 0; i < names.size(); ++i) {
+    if (names[i] == name) return static_cast<int>(i);
+    listed += std::string(names[i]) + ", ";
+  }
+  return absl::InvalidArgumentError(absl::StrCat(key, " is \"", EscapeForLog(name, 40), "\", not ",
+                                                 listed, "0 or ", names.size() - 1));
+}
+
 // The body of POST /v1/retrain: {"branching": 10, ...} (client::RetrainOptions' fields).
 absl::StatusOr<client::RetrainOptions> RetrainOptionsOf(const std::string& body) {
   client::RetrainOptions o;
@@ -226,6 +244,13 @@ absl::StatusOr<client::RetrainOptions> RetrainOptionsOf(const std::string& body)
     const std::string& key = item.key();
     const json& v = item.value();
     const auto integer = [&](std::optional<int>* out) -> absl::Status {
+      if (v.is_string()) {
+        if (absl::StatusOr<int> c = ChoiceNamed(key, v.get<std::string>());
+            c.status().code() != absl::StatusCode::kNotFound) {
+          if (c.ok()) *out = *c;
+          return c.status();
+        }
+      }
       if (!v.is_number_integer() || v.get<int64_t>() < INT32_MIN || v.get<int64_t>() > INT32_MAX) {
         return absl::InvalidArgumentError(absl::StrCat(key, " is ", v.dump(), ", not an integer"));
       }
@@ -275,17 +300,7 @@ absl::StatusOr<client::RetrainOptions> RetrainOptionsOf(const std::string& body)
     } else if (key == "root_sift") {
       s = boolean(&o.root_sift);
     } else if (key == "extractor") {
-      if (v.is_string()) {  // the names of the CLI's --extractor
-        const std::string name = v.get<std::string>();
-        if (name == "opencv" || name == "ours") {
-          o.extractor = name == "opencv" ? core::kExtractorOpenCv : core::kExtractorOurs;
-        } else {
-          s = absl::InvalidArgumentError(absl::StrCat("extractor is \"", EscapeForLog(name, 40),
-                                                      "\", not opencv, ours, 0 or 1"));
-        }
-      } else {
-        s = integer(&o.extractor);
-      }
+      s = integer(&o.extractor);
     } else if (key == "stop_word_fraction") {
       s = number(&o.stop_word_fraction);
     } else if (key == "idf_refresh_fraction") {
@@ -354,23 +369,16 @@ class HttpApi::TlsFiles {
       X509_STORE_free(ca);
     }
   };
-  struct Stamp {
-    int64_t size = -1, mtime_ns = -1;
-    uint64_t inode = 0;
-    bool operator==(const Stamp&) const = default;
-  };
-
   static int64_t NowNs() {
     return std::chrono::duration_cast<std::chrono::nanoseconds>(
                std::chrono::steady_clock::now().time_since_epoch())
         .count();
   }
-  static Stamp StampOf(const std::string& path) {
-    struct stat st {};
-    if (path.empty() || stat(path.c_str(), &st) != 0) return {};
-    return {st.st_size, st.st_mtim.tv_sec * 1'000'000'000 + st.st_mtim.tv_nsec, st.st_ino};
+  // A missing file (or no client CA) stamps as FileStamp{}: a file that appears is a change.
+  static FileStamp StampOf(const std::string& path) {
+    return path.empty() ? FileStamp{} : FileStampOf(path, "TLS file").value_or(FileStamp{});
   }
-  std::array<Stamp, 3> Stamps() const { return {StampOf(cert_), StampOf(key_), StampOf(ca_)}; }
+  std::array<FileStamp, 3> Stamps() const { return {StampOf(cert_), StampOf(key_), StampOf(ca_)}; }
 
   absl::StatusOr<std::shared_ptr<const Set>> Read() const {
     auto set = std::make_shared<Set>();
@@ -415,7 +423,7 @@ class HttpApi::TlsFiles {
     const int64_t now = NowNs();
     if (now - checked_ns_ >= reload_ns_) {
       checked_ns_ = now;
-      const std::array<Stamp, 3> stamps = Stamps();
+      const std::array<FileStamp, 3> stamps = Stamps();
       if (stamps != stamps_) {
         absl::StatusOr<std::shared_ptr<const Set>> set = Read();
         if (set.ok()) {  // else the set in use stays, and the files are tried again next time
@@ -431,7 +439,7 @@ class HttpApi::TlsFiles {
   const int64_t reload_ns_;
   core::Mutex mu_;
   std::shared_ptr<const Set> current_ ABSL_GUARDED_BY(mu_);
-  std::array<Stamp, 3> stamps_ ABSL_GUARDED_BY(mu_);
+  std::array<FileStamp, 3> stamps_ ABSL_GUARDED_BY(mu_);
   int64_t checked_ns_ ABSL_GUARDED_BY(mu_) = 0;
 };
 

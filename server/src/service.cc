@@ -272,13 +272,9 @@ absl::StatusOr<Identity> Service::Identify(grpc::CallbackServerContext* ctx, con
     // the client certificate it verified. Anyone else sending this metadata is refused.
     const std::string_view value(it->second.data(), it->second.size());
     const size_t space = value.find(' ');
-    const std::string_view secret = value.substr(0, space);
     const std::string& want = options_.in_process_secret;
-    unsigned diff = want.empty() || space == std::string_view::npos || secret.size() != want.size();
-    for (size_t i = 0; i < want.size() && i < secret.size(); ++i) {
-      diff |= static_cast<unsigned char>(secret[i] ^ want[i]);  // no early exit
-    }
-    if (diff != 0) {
+    if (want.empty() || space == std::string_view::npos ||
+        !SameSecret(value.substr(0, space), want)) {
       return absl::UnauthenticatedError(
           absl::StrCat(kHttpCertificateMetadata, " metadata is only the server's own"));
     }

@@ -21,6 +21,7 @@
 #include <limits>
 #include <string>
 #include <string_view>
+#include <vector>
 
 #include "absl/status/status.h"
 #include "odu/core/features.h"
@@ -67,6 +68,9 @@ std::string OptionPath(const OptionSpec& spec);
 absl::Status CheckOption(const OptionSpec& spec, double value);
 // The model format version: the largest `since` of any field.
 int ModelOptionsVersion();
+// A choice field's names for its values 0, 1, ... (`spec.choices` split at the commas); empty
+// for the other fields.
+std::vector<std::string_view> OptionChoices(const OptionSpec& spec);
 
 // Calls v(spec, field) for each field of the struct, in the model format's order; `field` is a
 // reference to an int, uint64_t, double or bool member. Works on const and mutable structs.

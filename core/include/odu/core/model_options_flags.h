@@ -36,11 +36,9 @@ inline ModelOptionFlags AddModelOptionFlags(CLI::App* app, ModelOptions* options
     if constexpr (std::is_same_v<T, int>) {
       if (!spec.choices.empty()) {  // a name or its number
         std::map<std::string, int> by_name;
-        int i = 0;
-        for (std::string_view rest = spec.choices; !rest.empty(); ++i) {
-          const size_t comma = rest.find(',');
-          by_name[std::string(rest.substr(0, comma))] = i;
-          rest = comma == std::string_view::npos ? std::string_view() : rest.substr(comma + 1);
+        const std::vector<std::string_view> choices = OptionChoices(spec);
+        for (size_t i = 0; i < choices.size(); ++i) {
+          by_name[std::string(choices[i])] = static_cast<int>(i);
         }
         opt->transform(CLI::CheckedTransformer(by_name));
       }
